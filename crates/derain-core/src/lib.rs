@@ -1,0 +1,1 @@
+//! The derain engine (being built: see issue 5).
