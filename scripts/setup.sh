@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# Installs everything the Python side needs into .venv (idempotent): the system's EGL/Mesa libraries
+# for the headless renderer, the Python dependencies, and the `derain` package with its native module
+# (the Rust core, built by maturin). Called by scripts/test.sh; safe to run again.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+log() { printf '\033[1m[setup]\033[0m %s\n' "$*" >&2; }
+
+# The scene generator renders offscreen through EGL; Mesa's llvmpipe does it on the CPU.
+if ! ldconfig -p 2>/dev/null | grep -q 'libEGL_mesa.so'; then
+  if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+    log "installing Mesa EGL (headless OpenGL on the CPU)"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null
+  else
+    log "warning: Mesa's EGL (libEGL_mesa.so) not found; install libegl1 libegl-mesa0 libgl1-mesa-dri"
+  fi
+fi
+
+command -v cargo >/dev/null 2>&1 || { log "error: cargo not found: install Rust (rustup) first"; exit 1; }
+
+PYTHON=${PYTHON:-python3}
+if [ ! -x .venv/bin/python ]; then
+  log "creating .venv"
+  "$PYTHON" -m venv .venv
+fi
+.venv/bin/python -m pip install -q --upgrade pip
+
+# Dev profile: dependencies and derain-core are optimised there (see Cargo.toml), and it shares the
+# compiled tract with `cargo test`, so the bindings cost no second multi-minute build.
+log "installing the derain package (builds the Rust core's Python module)"
+MATURIN_PEP517_ARGS="--profile dev" .venv/bin/pip install -q -e "python[dev]"
+.venv/bin/python -c "import derain._native" || { log "error: the native module did not build"; exit 1; }
+log "ready: .venv"
