@@ -1,0 +1,138 @@
+"""The paper's deraining network: a DCGAN discriminator as encoder, a DCGAN generator as decoder,
+joined U-Net style at every resolution.
+
+Seferian & Yang grew DCGAN (built for 64x64) to 256x256 by adding two stride-2 stages on each side.
+Channel widths double from ``width`` per stage as in DCGAN and stop doubling at ``8 * width`` (DCGAN's
+deepest width), which keeps the two extra stages from multiplying the parameter count by 16.
+
+Choices the paper leaves open, made here and stated so that a reader can change them:
+- ReLU in the encoder too (the paper says its layers use ReLU "predominantly"; DCGAN's discriminator
+  used LeakyReLU). ``encoder_activation="leaky_relu"`` restores DCGAN's choice.
+- The 1x1 code has ``code_channels`` channels (DCGAN's latent size, 100) and a sigmoid, no BatchNorm
+  (DCGAN's discriminator head has none, and BatchNorm over a 1x1 map degenerates at small batches).
+- The skip fusion is ``concat(decoder, encoder) -> 1x1 conv -> BatchNorm -> ReLU`` at 4, 8, ..., 128
+  pixels; at 256 the decoder's block is the tanh output itself, so there is nothing to fuse.
+- The output is tanh (in [-1, 1]) while targets are in [0, 1]: the network learns to stay in the upper
+  half, and the preprocessing contract clamps to [0, 1] before 8-bit conversion.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+IMAGE_SIZE = 256
+#: Spatial sizes of the encoder's stage outputs, from the input side down to the 4x4 map.
+STAGE_SIZES = (128, 64, 32, 16, 8, 4)
+
+
+@dataclass(frozen=True)
+class DerainNetConfig:
+    width: int = 64
+    code_channels: int = 100
+    encoder_activation: str = "relu"  # "relu" | "leaky_relu"
+
+    def __post_init__(self) -> None:
+        if self.width < 1:
+            raise ValueError(f"DerainNetConfig.width must be >= 1, got {self.width}")
+        if self.code_channels < 1:
+            raise ValueError(f"DerainNetConfig.code_channels must be >= 1, got {self.code_channels}")
+        if self.encoder_activation not in ("relu", "leaky_relu"):
+            raise ValueError(
+                f"DerainNetConfig.encoder_activation must be 'relu' or 'leaky_relu', "
+                f"got {self.encoder_activation!r}"
+            )
+
+    def stage_channels(self) -> list[int]:
+        """Channels of each encoder stage (128 px ... 4 px); the decoder mirrors them."""
+        return [self.width * min(2**i, 8) for i in range(len(STAGE_SIZES))]
+
+
+def _activation(name: str) -> nn.Module:
+    return nn.LeakyReLU(0.2, inplace=True) if name == "leaky_relu" else nn.ReLU(inplace=True)
+
+
+class _Fuse(nn.Module):
+    """Concatenate a decoder block with the encoder block of the same size and restore its channels."""
+
+    def __init__(self, decoder_channels: int, encoder_channels: int) -> None:
+        super().__init__()
+        self.mix = nn.Sequential(
+            nn.Conv2d(decoder_channels + encoder_channels, decoder_channels, 1, bias=False),
+            nn.BatchNorm2d(decoder_channels),
+            nn.ReLU(inplace=True),
+        )
+
+    def forward(self, decoded: torch.Tensor, encoded: torch.Tensor) -> torch.Tensor:
+        return self.mix(torch.cat([decoded, encoded], dim=1))
+
+
+class DerainNet(nn.Module):
+    """Rainy RGB in [0, 1] (N x 3 x 256 x 256) -> derained RGB (tanh range), same shape."""
+
+    def __init__(self, config: DerainNetConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or DerainNetConfig()
+        channels = self.config.stage_channels()
+        act = self.config.encoder_activation
+
+        encoder: list[nn.Module] = []
+        in_channels = 3
+        for i, out_channels in enumerate(channels):
+            layers: list[nn.Module] = [nn.Conv2d(in_channels, out_channels, 4, 2, 1, bias=i == 0)]
+            if i > 0:  # no BatchNorm on the encoder's input layer (DCGAN)
+                layers.append(nn.BatchNorm2d(out_channels))
+            layers.append(_activation(act))
+            encoder.append(nn.Sequential(*layers))
+            in_channels = out_channels
+        self.encoder = nn.ModuleList(encoder)
+        self.code = nn.Sequential(nn.Conv2d(channels[-1], self.config.code_channels, 4, 1, 0), nn.Sigmoid())
+
+        # Decoder stage j produces the map of size STAGE_SIZES[-1 - j] (4 px first).
+        decoder: list[nn.Module] = [
+            nn.Sequential(
+                nn.ConvTranspose2d(self.config.code_channels, channels[-1], 4, 1, 0, bias=False),
+                nn.BatchNorm2d(channels[-1]),
+                nn.ReLU(inplace=True),
+            )
+        ]
+        fuse: list[nn.Module] = [_Fuse(channels[-1], channels[-1])]
+        for j in range(len(channels) - 1, 0, -1):
+            decoder.append(
+                nn.Sequential(
+                    nn.ConvTranspose2d(channels[j], channels[j - 1], 4, 2, 1, bias=False),
+                    nn.BatchNorm2d(channels[j - 1]),
+                    nn.ReLU(inplace=True),
+                )
+            )
+            fuse.append(_Fuse(channels[j - 1], channels[j - 1]))
+        self.decoder = nn.ModuleList(decoder)
+        self.fuse = nn.ModuleList(fuse)
+        # No BatchNorm on the decoder's output layer (DCGAN).
+        self.head = nn.Sequential(nn.ConvTranspose2d(channels[0], 3, 4, 2, 1), nn.Tanh())
+        _init_dcgan(self)
+
+    def forward(self, rainy: torch.Tensor) -> torch.Tensor:
+        skips = []
+        x = rainy
+        for stage in self.encoder:
+            x = stage(x)
+            skips.append(x)
+        x = self.code(x)
+        for stage, fuse, skip in zip(self.decoder, self.fuse, reversed(skips), strict=True):
+            x = fuse(stage(x), skip)
+        return self.head(x)
+
+
+def _init_dcgan(model: nn.Module) -> None:
+    """DCGAN's initialisation: conv weights N(0, 0.02), BatchNorm weights N(1, 0.02)."""
+    for module in model.modules():
+        if isinstance(module, nn.Conv2d | nn.ConvTranspose2d):
+            nn.init.normal_(module.weight, 0.0, 0.02)
+            if module.bias is not None:
+                nn.init.zeros_(module.bias)
+        elif isinstance(module, nn.BatchNorm2d):
+            nn.init.normal_(module.weight, 1.0, 0.02)
+            nn.init.zeros_(module.bias)
