@@ -1,0 +1,162 @@
+"""A training run folder: its checkpoint, resolved config and results, read and written in one place.
+
+``runs/NAME/`` holds ``config.json`` (the resolved configuration), ``checkpoint.pt`` (the latest
+epoch, written atomically so a crash never leaves a torn file), ``metrics.jsonl`` and ``metrics.csv``
+(one row per epoch) and, once training has finished, ``summary.json`` (final and test metrics).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+CHECKPOINT = "checkpoint.pt"
+CONFIG = "config.json"
+METRICS_JSONL = "metrics.jsonl"
+METRICS_CSV = "metrics.csv"
+SUMMARY = "summary.json"
+
+
+class RunError(RuntimeError):
+    """A run folder is missing, incomplete or inconsistent."""
+
+
+def _atomic_write(path: Path, write) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_json(path: Path, value: Any) -> None:
+    def write(tmp: str) -> None:
+        Path(tmp).write_text(json.dumps(value, indent=2, sort_keys=True) + "\n")
+
+    _atomic_write(path, write)
+
+
+def read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise RunError(f"{path} is missing") from exc
+    except (OSError, json.JSONDecodeError) as exc:
+        raise RunError(f"cannot read {path}: {exc}") from exc
+
+
+def save_checkpoint(run_dir: Path, state: dict[str, Any]) -> None:
+    _atomic_write(run_dir / CHECKPOINT, lambda tmp: torch.save(state, tmp))
+
+
+def load_checkpoint(run_dir: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    path = run_dir / CHECKPOINT
+    if not path.is_file():
+        raise RunError(f"{path} is missing: nothing to resume or export (train first)")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as exc:  # torch raises many types for a corrupt file
+        raise RunError(f"cannot load {path}: {exc}") from exc
+    for key in ("model", "arch", "state_dict", "epoch"):
+        if key not in state:
+            raise RunError(f"{path} is not a derain checkpoint (no {key!r})")
+    return state
+
+
+def append_metrics(run_dir: Path, row: dict[str, Any]) -> None:
+    with open(run_dir / METRICS_JSONL, "a") as f:
+        f.write(json.dumps(row, sort_keys=True) + "\n")
+    write_metrics_csv(run_dir)
+
+
+def read_metrics(run_dir: Path) -> list[dict[str, Any]]:
+    path = run_dir / METRICS_JSONL
+    if not path.exists():
+        return []
+    rows = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError as exc:
+                raise RunError(f"{path}:{n} is not JSON: {exc}") from exc
+    return rows
+
+
+def truncate_metrics(run_dir: Path, last_epoch: int) -> None:
+    """Drop rows after ``last_epoch`` (written after the last checkpoint by a run that then died)."""
+    rows = [r for r in read_metrics(run_dir) if int(r.get("epoch", 0)) <= last_epoch]
+
+    def write(tmp: str) -> None:
+        Path(tmp).write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
+
+    _atomic_write(run_dir / METRICS_JSONL, write)
+    write_metrics_csv(run_dir)
+
+
+def write_metrics_csv(run_dir: Path) -> None:
+    rows = read_metrics(run_dir)
+    columns = sorted({k for r in rows for k in r}, key=lambda k: (k != "epoch", k))
+
+    def write(tmp: str) -> None:
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=columns)
+            writer.writeheader()
+            writer.writerows(rows)
+
+    _atomic_write(run_dir / METRICS_CSV, write)
+
+
+def load_model(run_dir: Path) -> tuple[nn.Module, dict[str, Any]]:
+    """The run's model (eval mode, CPU) and its checkpoint."""
+    from derain.models import build_model
+
+    state = load_checkpoint(run_dir)
+    model = build_model(state["model"], state["arch"])
+    model.load_state_dict(state["state_dict"])
+    return model.eval(), state
+
+
+def load_run_for_export(run_dir: Path) -> tuple[nn.Module, dict[str, Any]]:
+    """The model and the provenance record docs/contract.md describes."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise RunError(f"run folder {run_dir} does not exist")
+    model, state = load_model(run_dir)
+    config = read_json(run_dir / CONFIG)
+    summary = read_json(run_dir / SUMMARY) if (run_dir / SUMMARY).exists() else {}
+    if not summary.get("complete"):
+        raise RunError(
+            f"{run_dir} has not finished training (no complete {SUMMARY}); "
+            f"resume it with --resume before exporting"
+        )
+    data_meta = config.get("data_meta", {})
+    provenance = {
+        "model": state["model"],
+        "arch": state["arch"],
+        "scheme": config.get("scheme"),
+        "rain": config.get("rain"),
+        "data": {
+            "preset": data_meta.get("preset"),
+            "generator": data_meta.get("generator"),
+            "generator_version": data_meta.get("generator_version", data_meta.get("version")),
+            "max_frames_per_town": config.get("max_frames_per_town"),
+        },
+        "epochs": int(state["epoch"]),
+        "seed": config.get("seed"),
+        "metrics": summary.get("test", {}),
+        "commit": config.get("commit"),
+        "run": run_dir.name,
+    }
+    return model, provenance

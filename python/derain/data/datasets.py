@@ -1,0 +1,317 @@
+"""Torch datasets over a recording, made with the preprocessing contract the service uses.
+
+Every frame passes through ``derain.contract.prepare_frame`` (the Rust core's centre crop and triangle
+resize) and, for steering, ``derain.contract.steering_input`` (road crop, resize, YUV), so training
+sees exactly what the deployed model will see. Items are dicts. Images are returned as uint8 CHW
+tensors (a quarter of float32's memory in worker queues and caches); ``to_unit_float`` turns them
+into the network's [0, 1] floats on the training device.
+
+A dataset is a list of *sequences*: one town's frames in time order for one rainy weather. Its
+``lengths`` feed the batch samplers, which index frames as sequence offset + position.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+RAIN_CHOICES = ("heavy_rain", "light_rain", "both")
+
+
+def rain_weathers(rain: str) -> tuple[str, ...]:
+    """The rainy weathers a ``--rain`` choice trains on."""
+    if rain == "both":
+        return ("heavy_rain", "light_rain")
+    if rain in ("heavy_rain", "light_rain"):
+        return (rain,)
+    raise ValueError(f"unknown rain choice {rain!r}; choose one of {list(RAIN_CHOICES)}")
+
+
+def open_recording(root: str | Path):
+    """Open a recording folder with a clear error when it is missing or not a recording."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"data folder {root} does not exist (make one with `derain data generate`)")
+    if not (root / "meta.json").is_file():
+        raise FileNotFoundError(f"{root} is not a recording: {root / 'meta.json'} is missing")
+    from derain.data.layout import Recording
+
+    return Recording.open(root)
+
+
+def recording_meta(root: str | Path) -> dict[str, Any]:
+    """The recording's meta.json (generator, version, preset, ...), for provenance."""
+    path = Path(root) / "meta.json"
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"cannot read {path}: {exc}") from exc
+
+
+def to_unit_float(images: torch.Tensor) -> torch.Tensor:
+    """uint8 images -> float32 in [0, 1], the contract's input scaling (value / 255)."""
+    return images.float().div_(255.0)
+
+
+def _chw(image: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1)))
+
+
+@dataclass(frozen=True)
+class FrameRef:
+    town: str
+    weather: str
+    frame: int
+
+
+class PairedFrames(Dataset):
+    """(rainy, clear) pairs of some towns, one sequence per (town, rainy weather).
+
+    ``patch_size`` crops a random square (the same for both images) whose position is a pure function
+    of ``(seed, epoch, index)``; call ``set_epoch``. Items: ``{"rainy", "clear"}`` uint8 (3, S, S)
+    tensors and ``"index"``.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        towns: Sequence[str],
+        rain: str = "heavy_rain",
+        max_frames_per_town: int | None = None,
+        patch_size: int | None = None,
+        seed: int = 0,
+    ) -> None:
+        from derain import contract
+
+        self._contract = contract
+        self.root = Path(root)
+        self.recording = open_recording(self.root)
+        if not towns:
+            raise ValueError(f"no towns given for {self.root}")
+        if patch_size is not None and not 1 <= patch_size <= 256:
+            raise ValueError(f"patch_size must be in 1..256, got {patch_size}")
+        self.patch_size = patch_size
+        self.seed = seed
+        self.epoch = 0
+        self.sequences: list[list[FrameRef]] = []
+        for weather in rain_weathers(rain):
+            for town in towns:
+                pairs = self.recording.pairs(town, rainy=weather)
+                if max_frames_per_town is not None:
+                    pairs = pairs[:max_frames_per_town]
+                if not pairs:
+                    raise ValueError(f"{self.root / town} has no {weather}/clear frame pairs")
+                self.sequences.append([FrameRef(town, weather, int(record.frame)) for record, _, _ in pairs])
+        self.refs = [ref for seq in self.sequences for ref in seq]
+        self.lengths = [len(seq) for seq in self.sequences]
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.refs)
+
+    def load(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """The prepared (256, 256, 3) uint8 rainy and clear frames of one item, uncropped."""
+        ref = self.refs[index]
+        prepare = self._contract.prepare_frame
+        rainy = prepare(self.recording.load_image(ref.town, ref.weather, ref.frame))
+        clear = prepare(self.recording.load_image(ref.town, "clear", ref.frame))
+        return rainy, clear
+
+    def crop_origin(self, index: int) -> tuple[int, int] | None:
+        if self.patch_size is None or self.patch_size == 256:
+            return None
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, self.epoch, index]))
+        top, left = rng.integers(0, 256 - self.patch_size + 1, size=2)
+        return int(top), int(left)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        rainy, clear = self.load(index)
+        item = {"rainy": _chw(rainy), "clear": _chw(clear), "index": index}
+        return crop_item(item, self.crop_origin(index), self.patch_size)
+
+
+def crop_item(item: dict[str, Any], origin: tuple[int, int] | None, size: int | None) -> dict[str, Any]:
+    if origin is None or size is None:
+        return item
+    top, left = origin
+    for key in ("rainy", "clear"):
+        item[key] = item[key][..., top : top + size, left : left + size]
+    return item
+
+
+class CachedPairs(Dataset):
+    """A ``PairedFrames`` decoded once into two uint8 tensors (optionally on the GPU), so that epochs
+    after the first cost no PNG decoding; 196 KiB per image (cpu preset: ~0.8 GB, paper: ~6.3 GB)."""
+
+    def __init__(self, source: PairedFrames, device: torch.device | str = "cpu", progress: bool = False):
+        from torch.utils.data import DataLoader
+
+        self.source = source
+        self.lengths = source.lengths
+        n = len(source)
+        self.rainy = torch.empty((n, 3, 256, 256), dtype=torch.uint8)
+        self.clear = torch.empty((n, 3, 256, 256), dtype=torch.uint8)
+        whole = _Uncropped(source)
+        loader = DataLoader(whole, batch_size=32, num_workers=_default_workers(), collate_fn=_stack_uncropped)
+        if progress:
+            from tqdm import tqdm
+
+            loader = tqdm(loader, desc="caching frames", unit="batch", leave=False)
+        for indices, rainy, clear in loader:
+            self.rainy[indices] = rainy
+            self.clear[indices] = clear
+        self.rainy = self.rainy.to(device)
+        self.clear = self.clear.to(device)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.source.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def batch(self, indices: Sequence[int]) -> dict[str, torch.Tensor]:
+        """Gather a batch directly (no DataLoader), on the cache's device."""
+        idx = torch.as_tensor(list(indices), dtype=torch.long, device=self.rainy.device)
+        rainy, clear = self.rainy.index_select(0, idx), self.clear.index_select(0, idx)
+        size = self.source.patch_size
+        if size is None or size == 256:
+            return {"rainy": rainy, "clear": clear}
+        origins = [self.source.crop_origin(int(i)) for i in indices]
+        rainy = torch.stack(
+            [r[:, t : t + size, c : c + size] for r, (t, c) in zip(rainy, origins, strict=True)]
+        )
+        clear = torch.stack(
+            [r[:, t : t + size, c : c + size] for r, (t, c) in zip(clear, origins, strict=True)]
+        )
+        return {"rainy": rainy, "clear": clear}
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        item = {"rainy": self.rainy[index].cpu(), "clear": self.clear[index].cpu(), "index": index}
+        return crop_item(item, self.source.crop_origin(index), self.source.patch_size)
+
+
+class _Uncropped(Dataset):
+    def __init__(self, source: PairedFrames) -> None:
+        self.source = source
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def __getitem__(self, index: int):
+        rainy, clear = self.source.load(index)
+        return index, _chw(rainy), _chw(clear)
+
+
+def _stack_uncropped(items):
+    indices = torch.tensor([i for i, _, _ in items], dtype=torch.long)
+    return indices, torch.stack([r for _, r, _ in items]), torch.stack([c for _, _, c in items])
+
+
+def _default_workers() -> int:
+    import os
+
+    return min(8, len(os.sched_getaffinity(0)))
+
+
+class SteeringFrames(Dataset):
+    """Frames of some towns in one weather with their recorded steering-wheel angle, as PilotNet input.
+
+    With ``augment`` (training), each item is shifted horizontally by up to ``max_shift`` pixels of the
+    256x256 frame, with the label corrected by ``shift_correction_deg_per_px`` per pixel (a scene
+    shifted right means the car points left of its path, so it must steer right, i.e. positive), and
+    its brightness scaled by a factor in ``brightness``; the draw is a pure function of
+    ``(seed, epoch, index)``. Items: ``{"yuv": float32 (3, 66, 200), "steering": float32 (1,)}``.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        towns: Sequence[str],
+        weather: str = "clear",
+        max_frames_per_town: int | None = None,
+        augment: bool = False,
+        max_shift: int = 16,
+        shift_correction_deg_per_px: float = 0.5,
+        brightness: tuple[float, float] = (0.6, 1.4),
+        seed: int = 0,
+    ) -> None:
+        from derain import contract
+
+        self._contract = contract
+        self.root = Path(root)
+        self.recording = open_recording(self.root)
+        if not towns:
+            raise ValueError(f"no towns given for {self.root}")
+        self.weather = weather
+        self.augment = augment
+        self.max_shift = max_shift
+        self.shift_correction = shift_correction_deg_per_px
+        self.brightness = brightness
+        self.seed = seed
+        self.epoch = 0
+        self.refs: list[FrameRef] = []
+        self.angles: list[float] = []
+        for town in towns:
+            records = self.recording.frames(town)
+            if max_frames_per_town is not None:
+                records = records[:max_frames_per_town]
+            if not records:
+                raise ValueError(f"{self.root / town} has no frames")
+            for record in records:
+                self.refs.append(FrameRef(town, weather, int(record.frame)))
+                self.angles.append(float(record.steering_wheel_deg))
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.refs)
+
+    def augmentation(self, index: int) -> tuple[int, float]:
+        """(horizontal shift in pixels, brightness factor) of an item this epoch."""
+        if not self.augment:
+            return 0, 1.0
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, self.epoch, index]))
+        shift = int(rng.integers(-self.max_shift, self.max_shift + 1))
+        factor = float(rng.uniform(*self.brightness))
+        return shift, factor
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        ref = self.refs[index]
+        frame = self._contract.prepare_frame(self.recording.load_image(ref.town, ref.weather, ref.frame))
+        shift, factor = self.augmentation(index)
+        angle = self.angles[index] + shift * self.shift_correction
+        if shift:
+            frame = shift_horizontally(frame, shift)
+        if factor != 1.0:
+            frame = np.clip(frame.astype(np.float32) * factor, 0, 255).round().astype(np.uint8)
+        yuv = self._contract.steering_input(np.ascontiguousarray(frame))
+        return {
+            "yuv": torch.from_numpy(np.asarray(yuv, dtype=np.float32)),
+            "steering": torch.tensor([angle], dtype=torch.float32),
+            "index": index,
+        }
+
+
+def shift_horizontally(frame: np.ndarray, shift: int) -> np.ndarray:
+    """Move an HxWxC image ``shift`` pixels to the right (left when negative), repeating the edge column
+    into the uncovered strip."""
+    if shift == 0:
+        return frame
+    out = np.empty_like(frame)
+    if shift > 0:
+        out[:, shift:] = frame[:, :-shift]
+        out[:, :shift] = frame[:, :1]
+    else:
+        out[:, :shift] = frame[:, -shift:]
+        out[:, shift:] = frame[:, -1:]
+    return out

@@ -1,0 +1,539 @@
+"""`derain train`: train a deraining network (derain_net or PReNet) on a recording.
+
+Defaults are the paper's (section 4): 100 epochs, batch 10, MSE loss, Adam with lr 2e-4 and betas
+(0.5, 0.999), the STRB batching scheme. A run folder gets the resolved config, one metrics row per
+epoch (JSONL and CSV), an atomic checkpoint every epoch (``--resume`` continues from it), and at the
+end test MSE, PSNR and SSIM in ``summary.json``. Under ``torchrun`` it trains with DDP (gloo on CPU,
+nccl on GPU); each rank takes a disjoint share of every epoch's batches. On CUDA it uses bfloat16
+autocast (float16 with loss scaling where bfloat16 is missing). On the CPU a run is deterministic for
+a given seed and thread count, and ``--resume`` continues it exactly.
+
+The loop in ``fit`` is shared with ``derain train-steering`` through a small ``Task`` that says which
+dataset keys are input and target, the loss, and the evaluation metrics.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import math
+import os
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.utils.data import DataLoader, Dataset
+
+from derain import checkpoint as run_files
+from derain.data.samplers import SCHEMES, SchemeBatchSampler
+from derain.provenance import git_commit, utc_now
+
+# The paper's training defaults.
+PAPER_DEFAULTS: dict[str, Any] = {
+    "model": "derain_net",
+    "width": 64,
+    "scheme": "strb",
+    "rain": "heavy_rain",
+    "epochs": 100,
+    "batch_size": 10,
+    "lr": 2e-4,
+    "beta1": 0.5,
+    "beta2": 0.999,
+    "loss": None,  # resolved per model: mse (derain_net, the paper) or ssim (PReNet's own loss)
+    "patch_size": None,  # resolved per model: full frames (derain_net) or 100x100 patches (PReNet)
+    "max_frames_per_town": None,
+    "max_eval_frames_per_town": None,
+    "seed": 0,
+    "cache": "auto",
+    "workers": None,
+}
+PRENET_LOSS, PRENET_PATCH = "ssim", 100
+
+
+# ----------------------------------------------------------------------------------------------------
+# The task: what is input, what is target, how to score
+
+
+@dataclass
+class Task:
+    """What ``fit`` trains: datasets, the keys of input and target, the loss and evaluation metrics.
+
+    ``metrics(prediction, target)`` returns per-item tensors, summed over a split and averaged.
+    ``prepare(batch, device)`` turns a collated batch into float ``(input, target)`` on the device.
+    """
+
+    train: Dataset
+    val: Dataset
+    test: Dataset
+    loss: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+    metrics: Callable[[torch.Tensor, torch.Tensor], dict[str, torch.Tensor]]
+    prepare: Callable[[dict[str, torch.Tensor], torch.device], tuple[torch.Tensor, torch.Tensor]]
+    val_loss_metric: str = "mse"
+    train_lengths: Sequence[int] = field(default_factory=list)
+
+
+def image_metrics(prediction: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Per-frame MSE, PSNR and SSIM of the contract's output: clamped to [0, 1] as the service does."""
+    from derain.metrics import mse, psnr, ssim
+
+    y = prediction.float().clamp(0.0, 1.0)
+    t = target.float()
+    return {"mse": mse(y, t), "psnr": psnr(y, t), "ssim": ssim(y, t)}
+
+
+def make_loss(name: str) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    if name == "mse":
+        return lambda y, t: nn.functional.mse_loss(y.float(), t.float())
+    if name == "ssim":
+        from derain.metrics import ssim
+
+        return lambda y, t: 1.0 - ssim(y.float(), t.float()).mean()
+    raise ValueError(f"unknown loss {name!r}; choose 'mse' or 'ssim'")
+
+
+def _prepare_images(
+    batch: dict[str, torch.Tensor], device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor]:
+    from derain.data.datasets import to_unit_float
+
+    rainy = to_unit_float(batch["rainy"].to(device, non_blocking=True))
+    clear = to_unit_float(batch["clear"].to(device, non_blocking=True))
+    return rainy, clear
+
+
+def derain_task(config: dict[str, Any], device: torch.device) -> Task:
+    from derain.data.datasets import CachedPairs, PairedFrames, open_recording
+
+    recording = open_recording(config["data"])
+    splits = {s: recording.split_towns(s) for s in ("train", "val", "test")}
+    for split, towns in splits.items():
+        if not towns:
+            raise ValueError(f"{config['data']}/meta.json names no {split} towns")
+
+    def pairs(split: str, limit: int | None, patch: int | None) -> PairedFrames:
+        return PairedFrames(config["data"], splits[split], config["rain"], limit, patch, config["seed"])
+
+    train = pairs("train", config["max_frames_per_town"], config["patch_size"])
+    val = pairs("val", config["max_eval_frames_per_town"], None)
+    test = pairs("test", config["max_eval_frames_per_town"], None)
+    if config["cache"] != "none":
+        cache_device = device if config["cache"] == "device" else torch.device("cpu")
+        train = CachedPairs(train, cache_device, progress=is_main())
+    return Task(
+        train=train,
+        val=val,
+        test=test,
+        loss=make_loss(config["loss"]),
+        metrics=image_metrics,
+        prepare=_prepare_images,
+        train_lengths=train.lengths,
+    )
+
+
+# ----------------------------------------------------------------------------------------------------
+# Distributed and device set-up
+
+
+def is_main() -> bool:
+    return not (dist.is_available() and dist.is_initialized()) or dist.get_rank() == 0
+
+
+def world() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def select_device(name: str | None) -> torch.device:
+    if name in (None, "auto"):
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError(f"--device {name}: CUDA is not available on this machine")
+    device = torch.device(name)
+    if device.type == "cuda" and "LOCAL_RANK" in os.environ:
+        device = torch.device("cuda", int(os.environ["LOCAL_RANK"]))
+    return device
+
+
+def init_distributed(device: torch.device) -> bool:
+    """Join the process group that ``torchrun`` describes in the environment, if any."""
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1 or dist.is_initialized():
+        return dist.is_initialized()
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    return True
+
+
+def _all_sum(values: list[float], device: torch.device) -> list[float]:
+    if not (dist.is_available() and dist.is_initialized()):
+        return values
+    t = torch.tensor(values, dtype=torch.float64, device=device)
+    dist.all_reduce(t)
+    return t.tolist()
+
+
+def autocast(device: torch.device, enabled: bool):
+    if device.type != "cuda" or not enabled:
+        return contextlib.nullcontext()
+    dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    return torch.autocast("cuda", dtype=dtype)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Batches
+
+
+def train_batches(task: Task, sampler: SchemeBatchSampler, workers: int, device: torch.device) -> Iterator:
+    """This rank's batches of the current epoch: gathered from the cache or loaded by workers."""
+    if hasattr(task.train, "batch"):
+        for indices in sampler:
+            yield task.train.batch(indices)
+        return
+    loader = DataLoader(
+        task.train,
+        batch_sampler=sampler,
+        num_workers=workers,
+        pin_memory=device.type == "cuda",
+        persistent_workers=False,  # fresh workers each epoch see the dataset's set_epoch
+    )
+    yield from loader
+
+
+def eval_batches(dataset: Dataset, batch_size: int, workers: int, device: torch.device) -> Iterator:
+    rank, size = world()
+    n = len(dataset)
+    batches = [list(range(i, min(i + batch_size, n))) for i in range(0, n, batch_size)][rank::size]
+    if not batches:
+        return iter(())
+    return iter(
+        DataLoader(dataset, batch_sampler=batches, num_workers=workers, pin_memory=device.type == "cuda")
+    )
+
+
+@torch.no_grad()
+def evaluate(model: nn.Module, task: Task, dataset: Dataset, config: dict, device: torch.device) -> dict:
+    """Mean of the task's per-item metrics over a split (all ranks together)."""
+    model.eval()
+    names: list[str] = []
+    sums: list[float] = []
+    count = 0
+    for batch in eval_batches(dataset, config["batch_size"], config["workers"], device):
+        x, target = task.prepare(batch, device)
+        with autocast(device, config["amp"]):
+            y = model(x)
+        scores = task.metrics(y.float(), target)
+        if not names:
+            names = sorted(scores)
+            sums = [0.0] * len(names)
+        for i, name in enumerate(names):
+            sums[i] += float(scores[name].double().sum())
+        count += x.shape[0]
+    if not names:  # this rank had no batch; still join the reduction
+        names = sorted(task.metrics(torch.zeros(1, 3, 16, 16), torch.zeros(1, 3, 16, 16)))
+        sums = [0.0] * len(names)
+    totals = _all_sum([*sums, float(count)], device)
+    total_count = totals[-1]
+    if total_count == 0:
+        raise ValueError("evaluation split is empty")
+    return {name: totals[i] / total_count for i, name in enumerate(names)}
+
+
+# ----------------------------------------------------------------------------------------------------
+# The loop
+
+
+def fit(config: dict[str, Any], make_task: Callable[[dict, torch.device], Task], resume: bool) -> dict:
+    """Train ``config["model"]`` on the task, one checkpoint per epoch; returns the summary."""
+    from derain.models import build_model, flops_per_frame, parameter_count
+
+    run_dir = Path(config["out"])
+    device = select_device(config.get("device"))
+    distributed = init_distributed(device)
+    rank, world_size = world()
+    if config.get("threads"):
+        torch.set_num_threads(int(config["threads"]))
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = True
+    config["amp"] = bool(config.get("amp", True)) and device.type == "cuda"
+    if config.get("workers") is None:
+        config["workers"] = min(4, max(0, (os.cpu_count() or 1) // max(1, world_size) - 1))
+
+    torch.manual_seed(config["seed"])
+    model = build_model(config["model"], config["arch"]).to(device)
+    optimizer = torch.optim.Adam(
+        model.parameters(), lr=config["lr"], betas=(config["beta1"], config["beta2"])
+    )
+    use_scaler = config["amp"] and not torch.cuda.is_bf16_supported()
+    scaler = torch.amp.GradScaler("cuda", enabled=use_scaler)
+    start_epoch = 0
+    if resume:
+        state = run_files.load_checkpoint(run_dir, map_location=device)
+        model.load_state_dict(state["state_dict"])
+        optimizer.load_state_dict(state["optimizer"])
+        if state.get("scaler"):
+            scaler.load_state_dict(state["scaler"])
+        start_epoch = int(state["epoch"])
+        if is_main():
+            run_files.truncate_metrics(run_dir, start_epoch)
+    elif is_main():
+        run_dir.mkdir(parents=True, exist_ok=True)
+    if is_main():
+        flops = flops_per_frame(model.to("cpu").eval()) if config.get("count_flops", True) else None
+        model.to(device)
+        config["parameters"], config["flops_per_frame"] = parameter_count(model), flops
+        config["world_size"] = world_size
+        run_files.write_json(run_dir / run_files.CONFIG, config)
+        print(
+            f"{config['model']} {config['arch']}: {config['parameters']:,} parameters"
+            + (f", {flops / 1e9:.2f} GFLOPs per frame" if flops else "")
+            + f"; device {device}, world size {world_size}, run folder {run_dir}"
+        )
+
+    task = make_task(config, device)
+    sampler = SchemeBatchSampler(task.train_lengths, config["scheme"], config["batch_size"], config["seed"])
+    train_model: nn.Module = model
+    if distributed:
+        train_model = nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None
+        )
+
+    for epoch in range(start_epoch, config["epochs"]):
+        sampler.set_epoch(epoch)
+        task.train.set_epoch(epoch)
+        row = train_epoch(train_model, task, sampler, optimizer, scaler, config, device, epoch)
+        val = evaluate(model, task, task.val, config, device)
+        row.update({f"val_{k}": v for k, v in val.items()})
+        row["val_loss"] = val[task.val_loss_metric]
+        if is_main():
+            run_files.save_checkpoint(
+                run_dir,
+                {
+                    "model": config["model"],
+                    "arch": config["arch"],
+                    "state_dict": model.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "scaler": scaler.state_dict() if use_scaler else None,
+                    "epoch": epoch + 1,
+                    "config": config,
+                },
+            )
+            run_files.append_metrics(run_dir, row)
+            print(_format_row(row))
+        if distributed:
+            dist.barrier()
+
+    test = evaluate(model, task, task.test, config, device)
+    rows = run_files.read_metrics(run_dir) if is_main() else []
+    summary = {
+        "complete": True,
+        "epochs": config["epochs"],
+        "final": rows[-1] if rows else {},
+        "test": {f"test_{k}": v for k, v in test.items()},
+        "finished": utc_now(),
+    }
+    if is_main():
+        run_files.write_json(run_dir / run_files.SUMMARY, summary)
+        print("test: " + ", ".join(f"{k} {v:.5g}" for k, v in summary["test"].items()))
+    if distributed:
+        dist.barrier()
+        dist.destroy_process_group()
+    return summary
+
+
+def train_epoch(model, task, sampler, optimizer, scaler, config, device, epoch) -> dict[str, Any]:
+    from torch.distributed.algorithms.join import Join
+    from tqdm import tqdm
+
+    model.train()
+    distributed = isinstance(model, nn.parallel.DistributedDataParallel)
+    loss_sum, frames, steps, wait = 0.0, 0, 0, 0.0
+    started = time.perf_counter()
+    bar = tqdm(
+        total=len(sampler),
+        desc=f"epoch {epoch + 1}/{config['epochs']}",
+        unit="step",
+        disable=not is_main() or not config.get("progress", True),
+        leave=False,
+    )
+    # Ranks may hold one batch more than others; Join lets the finished ones shadow the all-reduce.
+    with Join([model]) if distributed else contextlib.nullcontext():
+        batches = train_batches(task, sampler, config["workers"], device)
+        while True:
+            t0 = time.perf_counter()
+            batch = next(batches, None)
+            wait += time.perf_counter() - t0
+            if batch is None:
+                break
+            x, target = task.prepare(batch, device)
+            optimizer.zero_grad(set_to_none=True)
+            with autocast(device, config["amp"]):
+                y = model(x)
+            loss = task.loss(y, target)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"loss became {loss.item()} at epoch {epoch + 1}, step {steps + 1}")
+            scaler.scale(loss).backward()
+            scaler.step(optimizer)
+            scaler.update()
+            loss_sum += float(loss.detach()) * x.shape[0]
+            frames += x.shape[0]
+            steps += 1
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss_sum / frames:.4g}")
+    bar.close()
+    elapsed = time.perf_counter() - started
+    loss_total, frame_total = _all_sum([loss_sum, float(frames)], device)
+    return {
+        "epoch": epoch + 1,
+        "train_loss": loss_total / max(frame_total, 1.0),
+        "steps": steps,
+        "epoch_s": round(elapsed, 3),
+        "steps_per_s": round(steps / elapsed, 4) if elapsed else math.nan,
+        "frames_per_s": round(frames / elapsed, 3) if elapsed else math.nan,
+        "data_wait_s": round(wait, 3),
+    }
+
+
+def _format_row(row: dict[str, Any]) -> str:
+    keys = ["train_loss", "val_loss", "val_psnr", "val_ssim", "val_mae"]
+    parts = [f"{k} {row[k]:.5g}" for k in keys if k in row]
+    return (
+        f"epoch {row['epoch']}: "
+        + ", ".join(parts)
+        + f" ({row['epoch_s']:.1f} s, {row['steps_per_s']:.2f} steps/s, data wait {row['data_wait_s']:.1f} s)"
+    )
+
+
+# ----------------------------------------------------------------------------------------------------
+# Configuration and the CLI
+
+
+def resolve_config(args: dict[str, Any], defaults: dict[str, Any], saved: dict[str, Any] | None) -> dict:
+    """Merge CLI values (None = not given) with the saved config of a resumed run or the defaults.
+
+    A resumed run keeps its saved settings; only ``epochs`` (to extend it) and the machine settings
+    may change, and a conflicting value is refused rather than silently ignored.
+    """
+    machine = {"device", "workers", "threads", "progress", "amp", "cache"}
+    if saved is not None:
+        conflicts = [
+            f"--{k.replace('_', '-')} {v} (run has {saved.get(k)})"
+            for k, v in args.items()
+            if v is not None and k not in machine | {"epochs", "out"} and k in saved and saved.get(k) != v
+        ]
+        if conflicts:
+            raise ValueError(f"cannot change a resumed run's settings: {', '.join(conflicts)}")
+        config = dict(saved)
+        for k in machine | {"epochs"}:
+            if args.get(k) is not None:
+                config[k] = args[k]
+        return config
+    config = dict(defaults)
+    config.update({k: v for k, v in args.items() if v is not None})
+    return config
+
+
+def derain_config(args: dict[str, Any], saved: dict[str, Any] | None) -> dict[str, Any]:
+    config = resolve_config(args, PAPER_DEFAULTS, saved)
+    if saved is not None:
+        return config
+    if config["scheme"] not in SCHEMES:
+        raise ValueError(f"unknown scheme {config['scheme']!r}; choose one of {list(SCHEMES)}")
+    if config["model"] == "derain_net":
+        config["arch"] = {"width": int(config["width"])}
+        config["loss"] = config["loss"] or "mse"
+    elif config["model"] == "prenet":
+        if args.get("width") is not None:
+            raise ValueError("--width applies to derain_net only (PReNet's width is fixed at 32 channels)")
+        config["arch"] = {}
+        config["loss"] = config["loss"] or PRENET_LOSS
+        config["patch_size"] = config["patch_size"] or PRENET_PATCH
+    else:
+        raise ValueError(f"`derain train` trains derain_net or prenet, not {config['model']!r}")
+    config.pop("width", None)
+    from derain.data.datasets import recording_meta
+
+    config["data_meta"] = recording_meta(config["data"])
+    config["commit"] = git_commit()
+    config["started"] = utc_now()
+    return config
+
+
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments every training command shares (defaults are None: 'not given', see resolve_config)."""
+    parser.add_argument("--data", type=Path, help="recording folder (required unless --resume)")
+    parser.add_argument("--out", type=Path, required=True, help="run folder (runs/NAME)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    parser.add_argument(
+        "--epochs", type=int, help="epochs in total (extend a resumed run with a larger value)"
+    )
+    parser.add_argument("--batch-size", type=int)
+    parser.add_argument("--lr", type=float)
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--max-frames-per-town", type=int, help="train on the first N frames of each town")
+    parser.add_argument(
+        "--max-eval-frames-per-town", type=int, help="validate and test on the first N frames"
+    )
+    parser.add_argument("--device", help="cpu, cuda, cuda:N (default: cuda when present)")
+    parser.add_argument("--workers", type=int, help="data-loader worker processes")
+    parser.add_argument("--threads", type=int, help="torch CPU threads")
+    parser.add_argument("--no-amp", dest="amp", action="store_const", const=False, help="no mixed precision")
+    parser.add_argument("--no-progress", dest="progress", action="store_const", const=False)
+
+
+def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> None:
+    parser = subparsers.add_parser(name, help=help, description=__doc__.splitlines()[0])
+    add_common_arguments(parser)
+    parser.add_argument("--model", choices=["derain_net", "prenet"], help="default derain_net")
+    parser.add_argument("--width", type=int, help="derain_net base width (default 64, DCGAN's)")
+    parser.add_argument("--scheme", choices=SCHEMES, help="batching scheme (default strb)")
+    parser.add_argument(
+        "--rain",
+        choices=["heavy_rain", "light_rain", "both"],
+        help="rainy weather paired with clear frames (default heavy_rain; both = each frame twice)",
+    )
+    parser.add_argument("--loss", choices=["mse", "ssim"], help="default mse (derain_net), ssim (prenet)")
+    parser.add_argument("--patch-size", type=int, help="train on random square patches (default: prenet 100)")
+    parser.add_argument(
+        "--cache",
+        choices=["auto", "none", "cpu", "device"],
+        help="decode the train frames once into memory (auto = cpu; device = on the GPU)",
+    )
+    parser.set_defaults(func=_main)
+
+
+def _cli_values(args: argparse.Namespace) -> dict[str, Any]:
+    values = {k: v for k, v in vars(args).items() if k not in ("func", "command", "resume")}
+    if values.get("data") is not None:
+        values["data"] = str(values["data"])
+    values["out"] = str(values["out"])
+    return values
+
+
+def saved_config(args: argparse.Namespace) -> dict[str, Any] | None:
+    out = Path(args.out)
+    has_checkpoint = (out / run_files.CHECKPOINT).exists()
+    if args.resume:
+        if not has_checkpoint:
+            raise FileNotFoundError(f"--resume: {out / run_files.CHECKPOINT} does not exist")
+        return run_files.read_json(out / run_files.CONFIG)
+    if has_checkpoint:
+        raise ValueError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    if args.data is None:
+        raise ValueError("--data is required for a new run")
+    return None
+
+
+def _main(args: argparse.Namespace) -> int:
+    values = _cli_values(args)
+    saved = saved_config(args)
+    config = derain_config(values, saved)
+    if config["cache"] == "auto":
+        config["cache"] = "cpu"
+    fit(config, derain_task, resume=args.resume)
+    return 0

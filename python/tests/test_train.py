@@ -1,0 +1,94 @@
+"""The training loop on a synthetic task: the loss falls, runs resume exactly, run folders are complete."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from _synthetic import StreakPairs, streak_config, streak_task
+
+from derain import checkpoint as run_files
+from derain.models import build_model
+from derain.train import evaluate, fit, image_metrics, resolve_config
+
+torch.set_num_threads(1)
+
+
+def test_a_few_steps_lower_the_loss(tmp_path):
+    config = streak_config(tmp_path / "run", epochs=3, lr=1e-3)
+    torch.manual_seed(config["seed"])
+    untrained = build_model("derain_net", config["arch"])
+    task = streak_task(config, torch.device("cpu"))
+    before = evaluate(untrained, task, task.train, {**config, "amp": False}, torch.device("cpu"))["mse"]
+    summary = fit(config, streak_task, resume=False)
+    rows = run_files.read_metrics(tmp_path / "run")
+    assert [r["epoch"] for r in rows] == [1, 2, 3]
+    assert rows[0]["steps"] == 3  # 12 frames, batches of 4
+    model, _ = run_files.load_model(tmp_path / "run")
+    after = evaluate(model, task, task.train, {**config, "amp": False}, torch.device("cpu"))["mse"]
+    # Training-mode loss falls fast; eval mode lags while BatchNorm's running statistics catch up.
+    assert rows[-1]["train_loss"] < 0.85 * rows[0]["train_loss"]
+    assert after < before
+    assert summary["complete"] and set(summary["test"]) == {"test_mse", "test_psnr", "test_ssim"}
+
+
+def test_run_folder_holds_config_metrics_checkpoint_and_summary(tmp_path):
+    fit(streak_config(tmp_path / "run"), streak_task, resume=False)
+    run = tmp_path / "run"
+    config = json.loads((run / "config.json").read_text())
+    assert config["scheme"] == "strb" and config["parameters"] > 0
+    header = (run / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert header[0] == "epoch" and {"train_loss", "val_loss", "val_psnr", "val_ssim"} <= set(header)
+    assert json.loads((run / "summary.json").read_text())["complete"] is True
+    assert not list(run.glob(".*.tmp")), "atomic writes leave no temporary files"
+
+
+@pytest.mark.parametrize("scheme", ["stsb", "rtrb"])
+def test_one_epoch_plus_resume_equals_two_epochs(tmp_path, scheme):
+    straight = tmp_path / "straight"
+    fit(streak_config(straight, epochs=2, scheme=scheme), streak_task, resume=False)
+    split = tmp_path / "split"
+    fit(streak_config(split, epochs=1, scheme=scheme), streak_task, resume=False)
+    fit(streak_config(split, epochs=2, scheme=scheme), streak_task, resume=True)
+    a, b = run_files.load_checkpoint(straight), run_files.load_checkpoint(split)
+    assert a["epoch"] == b["epoch"] == 2
+    for key, value in a["state_dict"].items():
+        assert torch.allclose(value.float(), b["state_dict"][key].float(), atol=1e-6), key
+    rows_a, rows_b = run_files.read_metrics(straight), run_files.read_metrics(split)
+    assert [r["epoch"] for r in rows_b] == [1, 2]
+    assert rows_a[1]["train_loss"] == pytest.approx(rows_b[1]["train_loss"], rel=1e-6)
+
+
+def test_resume_drops_metric_rows_written_after_the_last_checkpoint(tmp_path):
+    run = tmp_path / "run"
+    fit(streak_config(run, epochs=1), streak_task, resume=False)
+    run_files.append_metrics(run, {"epoch": 2, "train_loss": 9.9})  # a run that died mid-epoch
+    fit(streak_config(run, epochs=2), streak_task, resume=True)
+    rows = run_files.read_metrics(run)
+    assert [r["epoch"] for r in rows] == [1, 2] and rows[1]["train_loss"] != 9.9
+
+
+def test_resume_refuses_changed_settings_but_extends_epochs():
+    saved = {"scheme": "strb", "epochs": 1, "seed": 0, "device": "cpu", "out": "x"}
+    with pytest.raises(ValueError, match="--scheme rtrb"):
+        resolve_config({"scheme": "rtrb", "epochs": None}, {}, saved)
+    config = resolve_config({"scheme": "strb", "epochs": 5, "device": "cuda", "seed": None}, {}, saved)
+    assert (config["epochs"], config["device"], config["seed"]) == (5, "cuda", 0)
+
+
+def test_missing_checkpoint_is_a_clear_error(tmp_path):
+    with pytest.raises(run_files.RunError, match="checkpoint.pt is missing"):
+        run_files.load_checkpoint(tmp_path)
+    (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(run_files.RunError, match="cannot load"):
+        run_files.load_checkpoint(tmp_path)
+
+
+def test_image_metrics_clamp_like_the_service():
+    data = StreakPairs(towns=1, frames=1)
+    target = data[0]["clear"].float().unsqueeze(0) / 255
+    over = target + 0.5  # a tanh output above 1 is clamped to 1 by the contract
+    scores = image_metrics(over, target)
+    expected = ((target.clamp(max=1.0) - (target + 0.5).clamp(max=1.0)) ** 2).mean()
+    assert scores["mse"].item() == pytest.approx(expected.item(), rel=1e-5)
