@@ -1,0 +1,53 @@
+"""Contact sheets of a recording: for each town, a few consecutive frames in every weather."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from derain.data.layout import WEATHERS, Recording
+
+
+def contact_sheet(
+    root: str | Path,
+    out: str | Path,
+    towns: list[str] | None = None,
+    frames: int = 3,
+    start: int | None = None,
+    scale: float = 0.5,
+) -> Path:
+    """Write a PNG grid: one row per (town, frame), columns clear / light_rain / heavy_rain."""
+    from PIL import Image, ImageDraw
+
+    rec = Recording.open(root)
+    towns = towns or rec.towns
+    unknown = [t for t in towns if t not in rec.towns]
+    if unknown:
+        raise ValueError(f"{rec.root}: no town(s) {', '.join(unknown)} (has {', '.join(rec.towns)})")
+    rows = []
+    for town in towns:
+        recs = rec.frames(town)
+        first = len(recs) // 2 - frames // 2 if start is None else start
+        first = max(0, min(first, len(recs) - frames))
+        for r in recs[first : first + frames]:
+            tiles = []
+            for weather in WEATHERS:
+                im = Image.fromarray(rec.load_image(town, weather, r.frame))
+                im = im.resize(
+                    (max(1, int(im.width * scale)), max(1, int(im.height * scale))), Image.BILINEAR
+                )
+                draw = ImageDraw.Draw(im)
+                label = f"{town} #{r.frame} {weather}"
+                if weather == "clear":
+                    label += f"  steer {r.steering_wheel_deg:+.0f} deg {r.segment}"
+                draw.rectangle((0, 0, 7 * len(label) + 4, 12), fill=(0, 0, 0))
+                draw.text((2, 0), label, fill=(255, 255, 255))
+                tiles.append(np.asarray(im))
+            rows.append(np.concatenate(tiles, axis=1))
+    if not rows:
+        raise ValueError(f"{rec.root}: nothing to preview")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(np.concatenate(rows, axis=0)).save(out, optimize=True)
+    return out

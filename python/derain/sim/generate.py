@@ -1,0 +1,240 @@
+"""Generate a recording: drive every town, render each frame in all three weathers, write the layout.
+
+Work is split into chunks of consecutive frames of one town and spread over worker processes, each
+with its own OpenGL context and the town's geometry built once. Files are written atomically and
+finished frames are skipped, so an interrupted run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from derain.data import layout
+from derain.data.presets import SPLITS, frames_per_town
+
+GENERATOR = "derain.sim"
+GENERATOR_VERSION = "1.0"
+DEFAULT_SEED = 2024
+DEFAULT_DT_S = 0.1
+DEFAULT_STEERING_RATIO = 14.0
+CHUNK_FRAMES = 20
+
+
+@dataclass(frozen=True)
+class GenerateSummary:
+    root: Path
+    frames_total: int
+    frames_rendered: int
+    seconds: float
+
+    @property
+    def frames_per_second(self) -> float:
+        return self.frames_rendered / self.seconds if self.seconds > 0 else 0.0
+
+
+def _meta(seed: int, dt: float, steering_ratio: float, towns: dict[str, int], preset: str) -> dict:
+    from derain.sim import renderer
+    from derain.sim.rain import weather_meta
+
+    return {
+        "generator": GENERATOR,
+        "generator_version": GENERATOR_VERSION,
+        "preset": preset,
+        "seed": seed,
+        "dt_s": dt,
+        "steering_ratio": steering_ratio,
+        "camera": {
+            "width": renderer.WIDTH,
+            "height": renderer.HEIGHT,
+            "hfov_deg": renderer.HFOV_DEG,
+            "height_m": renderer.CAMERA_HEIGHT_M,
+            "forward_m": renderer.CAMERA_FORWARD_M,
+            "pitch_deg": renderer.CAMERA_PITCH_DEG,
+            "mount": "hood",
+        },
+        "conventions": "x east, y north (m); yaw_deg counter-clockwise from +x; steering and curvature "
+        "positive = turning right; steering_wheel_deg = road_wheel_deg * steering_ratio",
+        "weathers": weather_meta(),
+        "splits": {s: list(t) for s, t in SPLITS.items()},
+        "towns": dict(sorted(towns.items())),
+    }
+
+
+_COMPARED = ("generator", "generator_version", "seed", "dt_s", "steering_ratio", "camera", "weathers")
+
+
+def _merge_meta(root: Path, meta: dict) -> dict:
+    """Resume only into a recording made with the same settings; add this run's towns to it."""
+    path = root / layout.META_FILE
+    if not path.exists():
+        return meta
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise layout.RecordingError(f"{path}: unreadable JSON ({exc}); remove it to start afresh") from exc
+    for key in _COMPARED:
+        if old.get(key) != meta.get(key):
+            raise layout.RecordingError(
+                f"{path}: was written with a different {key} ({old.get(key)!r} vs {meta.get(key)!r}); "
+                "use another --out or remove the old recording"
+            )
+    for town, n in old.get("towns", {}).items():
+        if town in meta["towns"] and meta["towns"][town] != n:
+            raise layout.RecordingError(
+                f"{path}: {town} has {n} frames there but this run asks for {meta['towns'][town]}; "
+                "use another --out"
+            )
+    merged = dict(meta)
+    merged["towns"] = dict(sorted({**old.get("towns", {}), **meta["towns"]}.items()))
+    if old.get("preset") != meta["preset"]:
+        merged["preset"] = "mixed"
+    return merged
+
+
+def drive_town(town_name: str, frames: int, seed: int, dt: float, steering_ratio: float):
+    """(Town, EgoStates, FrameRecords) of a town: deterministic for the arguments."""
+    from derain.sim.towns import build_town, route_length_for
+    from derain.sim.vehicle import drive
+
+    town = build_town(town_name, seed, route_length_for(town_name, frames, dt))
+    states = drive(town, frames, dt, seed)
+    records = [
+        layout.FrameRecord(
+            frame=s.frame,
+            time_s=s.time_s,
+            x=s.x,
+            y=s.y,
+            yaw_deg=s.yaw_deg,
+            road_wheel_deg=s.road_wheel_deg,
+            steering_wheel_deg=s.road_wheel_deg * steering_ratio,
+            curvature=s.curvature,
+            segment=s.segment,
+        )
+        for s in states
+    ]
+    return town, states, records
+
+
+def rain_rng(seed: int, town_name: str, frame: int, weather: str) -> np.random.Generator:
+    """The generator of a frame's drops: new drops every frame, identical across runs."""
+    from derain.sim.towns import town_index
+
+    return np.random.default_rng([seed, town_index(town_name), frame, layout.WEATHERS.index(weather), 99])
+
+
+def render_frame(renderer, state, seed: int, town_name: str, want_depth: bool = False):
+    """{weather: image} for one frame, plus {weather: depth} when asked (geometry checks)."""
+    from derain.sim.renderer import camera_for
+
+    cam = camera_for(state.x, state.y, state.yaw_deg, state.speed)
+    images, depths = {}, {}
+    for weather in layout.WEATHERS:
+        images[weather], depths[weather] = renderer.render(
+            cam, weather, rain_rng(seed, town_name, state.frame, weather), want_depth=want_depth
+        )
+    return images, depths
+
+
+def _frame_done(root: Path, town: str, frame: int) -> bool:
+    name = layout.image_name(frame)
+    return all((root / town / w / name).is_file() for w in layout.WEATHERS)
+
+
+# --------------------------------------------------------------------------------------------- workers
+
+_WORKER: dict = {}
+
+
+def _worker_init() -> None:
+    # one rasteriser thread per process: the processes already use every core
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+
+
+def _render_chunk(task) -> int:
+    root, town_name, n_frames, seed, dt, steering_ratio, frames = task
+    cached = _WORKER.get("town")
+    if cached is None or cached[0] != (town_name, n_frames, seed, dt):
+        from derain.sim.renderer import Renderer, create_context
+
+        if cached is not None:
+            cached[1].release()
+        ctx = _WORKER.get("ctx") or create_context()
+        _WORKER["ctx"] = ctx
+        town, states, _ = drive_town(town_name, n_frames, seed, dt, steering_ratio)
+        _WORKER["town"] = ((town_name, n_frames, seed, dt), Renderer(town, ctx), states)
+        cached = _WORKER["town"]
+    _, renderer, states = cached
+    root = Path(root)
+    for f in frames:
+        images, _ = render_frame(renderer, states[f], seed, town_name)
+        for weather, image in images.items():
+            layout.atomic_write_bytes(
+                root / town_name / weather / layout.image_name(f), layout.encode_png(image)
+            )
+    return len(frames)
+
+
+def generate(
+    root: str | os.PathLike,
+    preset: str = "cpu",
+    towns: list[str] | None = None,
+    frames: int | None = None,
+    seed: int = DEFAULT_SEED,
+    dt: float = DEFAULT_DT_S,
+    steering_ratio: float = DEFAULT_STEERING_RATIO,
+    workers: int | None = None,
+    progress: bool = True,
+) -> GenerateSummary:
+    """Generate (or finish) a recording at ``root``. ``frames`` overrides the preset's counts."""
+    from tqdm import tqdm
+
+    root = Path(root)
+    counts = frames_per_town(preset)
+    if towns:
+        unknown = [t for t in towns if t not in counts]
+        if unknown:
+            raise ValueError(f"unknown town(s) {', '.join(unknown)}; known: {', '.join(counts)}")
+        counts = {t: counts[t] for t in towns}
+    if frames is not None:
+        if frames < 1:
+            raise ValueError(f"frames must be at least 1, not {frames}")
+        counts = {t: frames for t in counts}
+    if steering_ratio <= 0:
+        raise ValueError(f"steering ratio must be positive, not {steering_ratio}")
+    root.mkdir(parents=True, exist_ok=True)
+    meta = _merge_meta(root, _meta(seed, dt, steering_ratio, counts, preset))
+    # the drive is cheap and deterministic: write every frames.csv first
+    tasks = []
+    for town_name, n in counts.items():
+        _, _, records = drive_town(town_name, n, seed, dt, steering_ratio)
+        csv_path = root / town_name / layout.FRAMES_FILE
+        data = layout.frames_csv_bytes(records)
+        if not csv_path.is_file() or csv_path.read_bytes() != data:
+            layout.atomic_write_bytes(csv_path, data)
+        todo = [f for f in range(n) if not _frame_done(root, town_name, f)]
+        for i in range(0, len(todo), CHUNK_FRAMES):
+            tasks.append((str(root), town_name, n, seed, dt, steering_ratio, todo[i : i + CHUNK_FRAMES]))
+    layout.write_meta(root, meta)
+    total = sum(counts.values())
+    todo_frames = sum(len(t[-1]) for t in tasks)
+    start = time.perf_counter()
+    workers = workers or os.cpu_count() or 1
+    bar = tqdm(total=total, initial=total - todo_frames, unit="frame", desc="render", disable=not progress)
+    if workers <= 1 or len(tasks) <= 1:
+        _worker_init()
+        for task in tasks:
+            bar.update(_render_chunk(task))
+    else:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
+            for done in pool.imap_unordered(_render_chunk, tasks):
+                bar.update(done)
+    bar.close()
+    return GenerateSummary(root, total, todo_frames, time.perf_counter() - start)

@@ -1,0 +1,91 @@
+"""Weather: the lighting, wetness and fog of each weather, and rain drops as 3D particles.
+
+Rain streaks are what a camera records of a falling drop during its exposure: a thin segment from
+where the drop was to where it went, relative to the (moving) camera. Drops are drawn anew every
+frame from a per-frame seed, so rain is high-frequency in time while the scene changes slowly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Weather:
+    name: str
+    sun_intensity: float  # direct light multiplier
+    ambient: float  # sky light multiplier
+    overcast: float  # 0 blue sky with sun .. 1 grey overcast
+    fog_density: float  # 1/m, exponential veil
+    wetness: float  # 0 dry .. 1 soaked (darker road, sky sheen, puddles)
+    desaturation: float  # 0 .. 1 toward grey
+    exposure: float  # tone-map exposure
+    drops: int  # drops in the camera's view volume per frame
+    drop_diameter_mm: tuple[float, float]  # range of drop sizes
+    streak_opacity: float  # opacity of a near drop's streak
+    wind_mps: tuple[float, float]  # wind in the vehicle frame: (forward, right)
+    exposure_s: float = 1.0 / 30.0  # shutter time: streak length = relative speed x exposure
+
+
+WEATHER_PRESETS: dict[str, Weather] = {
+    "clear": Weather("clear", 1.0, 1.0, 0.0, 0.0007, 0.0, 0.0, 1.35, 0, (0.0, 0.0), 0.0, (0.0, 0.0)),
+    "light_rain": Weather(
+        "light_rain", 0.22, 1.0, 0.75, 0.005, 0.65, 0.35, 1.45, 3500, (0.7, 1.8), 0.45, (-0.6, 0.9)
+    ),
+    "heavy_rain": Weather(
+        "heavy_rain", 0.05, 0.9, 1.0, 0.011, 1.0, 0.55, 1.4, 8000, (1.0, 3.2), 0.48, (-1.5, 2.5)
+    ),
+}
+
+
+def weather_meta() -> dict[str, dict]:
+    """The weather parameters as recorded in meta.json."""
+    return {name: asdict(w) for name, w in WEATHER_PRESETS.items()}
+
+
+def terminal_speed(diameter_mm: np.ndarray) -> np.ndarray:
+    """Fall speed of a rain drop (Atlas et al. 1973 fit), m/s."""
+    return np.clip(9.65 - 10.3 * np.exp(-0.6 * diameter_mm), 1.0, 9.5)
+
+
+def sample_streaks(
+    weather: Weather,
+    rng: np.random.Generator,
+    eye: np.ndarray,
+    forward: np.ndarray,
+    right: np.ndarray,
+    up: np.ndarray,
+    tan_half_fov: tuple[float, float],
+    vehicle_velocity: np.ndarray,
+    near: float = 0.6,
+    far: float = 28.0,
+) -> np.ndarray:
+    """(N, 8) float32 instances: streak start (3), end (3), drop diameter in metres, brightness."""
+    n = weather.drops
+    if n == 0:
+        return np.zeros((0, 8), dtype=np.float32)
+    # uniform density in the view frustum: depth pdf proportional to depth squared
+    u = rng.random(n)
+    depth = np.cbrt(u * (far**3 - near**3) + near**3)
+    sx = rng.uniform(-1.15, 1.15, n) * tan_half_fov[0]
+    sy = rng.uniform(-1.25, 1.15, n) * tan_half_fov[1]
+    pos = eye + depth[:, None] * (forward + sx[:, None] * right + sy[:, None] * up)
+    lo, hi = weather.drop_diameter_mm
+    diameter = lo + (hi - lo) * rng.power(0.6, n)  # more small drops than large ones
+    fall = terminal_speed(diameter) * rng.uniform(0.9, 1.1, n)
+    flat_forward = forward - forward[2] * np.array([0.0, 0.0, 1.0])
+    flat_forward /= np.linalg.norm(flat_forward) + 1e-9
+    wind = weather.wind_mps[0] * flat_forward + weather.wind_mps[1] * right
+    gust = rng.normal(0.0, 0.3, (n, 3)) * np.array([1.0, 1.0, 0.0])
+    velocity = wind[None, :] + gust - vehicle_velocity[None, :]
+    velocity[:, 2] -= fall
+    end = pos + velocity * weather.exposure_s
+    brightness = weather.streak_opacity * rng.uniform(0.55, 1.0, n)
+    out = np.empty((n, 8), dtype=np.float32)
+    out[:, 0:3] = pos
+    out[:, 3:6] = end
+    out[:, 6] = diameter * 1e-3
+    out[:, 7] = brightness
+    return out

@@ -1,0 +1,252 @@
+"""Headless OpenGL rasteriser (moderngl on EGL): a town's geometry uploaded once, any weather drawn.
+
+On a machine without a GPU, Mesa's llvmpipe runs the same shaders on the CPU.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from derain.sim import shaders
+from derain.sim.meshes import CELL_SIZE_M, VERTEX_FLOATS
+from derain.sim.rain import WEATHER_PRESETS, Weather, sample_streaks
+from derain.sim.towns import Town
+
+WIDTH, HEIGHT = 384, 288
+HFOV_DEG = 90.0
+NEAR_M, FAR_M = 0.5, 2600.0
+CAMERA_HEIGHT_M = 1.45
+CAMERA_FORWARD_M = 1.9  # from the rear axle to the hood camera
+CAMERA_PITCH_DEG = -6.0
+DRAW_RADIUS_M = 520.0
+SUN_DIR = np.array([0.35, -0.25, 0.9])  # sunny noon: high sun slightly to the south-east
+
+
+class RendererUnavailable(RuntimeError):
+    """No OpenGL context could be made (EGL or Mesa missing)."""
+
+
+def create_context():
+    """An offscreen OpenGL 3.3 context on EGL, or an error naming the missing system library."""
+    try:
+        import moderngl
+    except ImportError as exc:  # pragma: no cover - moderngl is a hard dependency
+        raise RendererUnavailable(f"the moderngl package is not installed ({exc})") from exc
+    try:
+        return moderngl.create_standalone_context(backend="egl", require=330)
+    except Exception as exc:
+        raise RendererUnavailable(
+            "cannot create an offscreen OpenGL context on EGL: the system library libEGL.so.1 with a "
+            "Mesa (or vendor) OpenGL driver is needed, e.g. `apt-get install libegl1 libgl1-mesa-dri` "
+            f"({type(exc).__name__}: {exc})"
+        ) from exc
+
+
+@dataclass(frozen=True)
+class Camera:
+    eye: np.ndarray
+    forward: np.ndarray
+    right: np.ndarray
+    up: np.ndarray
+    view_proj: np.ndarray  # column-major-ready 4x4 (row-major numpy; transposed on upload)
+    velocity: np.ndarray  # world m/s of the camera
+
+
+def camera_for(x: float, y: float, yaw_deg: float, speed: float = 0.0) -> Camera:
+    """The hood camera of a car whose rear axle is at (x, y) heading ``yaw_deg``."""
+    yaw = np.radians(yaw_deg)
+    pitch = np.radians(CAMERA_PITCH_DEG)
+    heading = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    eye = np.array([x, y, CAMERA_HEIGHT_M]) + CAMERA_FORWARD_M * heading
+    forward = np.array([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)])
+    right = np.array([np.sin(yaw), -np.cos(yaw), 0.0])
+    up = np.cross(right, forward)
+    view = np.eye(4)
+    view[0, :3], view[1, :3], view[2, :3] = right, up, -forward
+    view[:3, 3] = -view[:3, :3] @ eye
+    aspect = WIDTH / HEIGHT
+    t = np.tan(np.radians(HFOV_DEG) / 2)
+    proj = np.zeros((4, 4))
+    proj[0, 0] = 1.0 / t
+    proj[1, 1] = aspect / t
+    proj[2, 2] = -(FAR_M + NEAR_M) / (FAR_M - NEAR_M)
+    proj[2, 3] = -2 * FAR_M * NEAR_M / (FAR_M - NEAR_M)
+    proj[3, 2] = -1.0
+    return Camera(eye, forward, right, up, proj @ view, heading * speed)
+
+
+def tan_half_fov() -> tuple[float, float]:
+    t = np.tan(np.radians(HFOV_DEG) / 2)
+    return t, t * HEIGHT / WIDTH
+
+
+def focal_px() -> float:
+    return (WIDTH / 2) / np.tan(np.radians(HFOV_DEG) / 2)
+
+
+class Renderer:
+    """Renders one town. Build once per worker; call ``render`` for every frame and weather."""
+
+    def __init__(self, town: Town, ctx=None) -> None:
+        import moderngl
+
+        self.ctx = ctx if ctx is not None else create_context()
+        ctx = self.ctx
+        self.town = town
+        self.scene_prog = ctx.program(vertex_shader=shaders.SCENE_VS, fragment_shader=shaders.SCENE_FS)
+        self.sky_prog = ctx.program(vertex_shader=shaders.SKY_VS, fragment_shader=shaders.SKY_FS)
+        self.rain_prog = ctx.program(vertex_shader=shaders.RAIN_VS, fragment_shader=shaders.RAIN_FS)
+        layout = "3f 3f 3f 2f 1f 4f"
+        attrs = ("in_pos", "in_normal", "in_color", "in_uv", "in_mat", "in_extra")
+        keys = list(town.cells)
+        blocks = [town.cells[k] for k in keys]
+        sizes = [len(b) for b in blocks]
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]) if sizes else np.zeros(0)
+        self.cell_keys = np.array(keys, dtype=np.float64).reshape(-1, 2)
+        self.cell_ranges = list(zip(starts.tolist(), sizes, strict=True))
+        all_cells = np.concatenate(blocks) if blocks else np.zeros((0, VERTEX_FLOATS), np.float32)
+        assert all_cells.shape[1] == VERTEX_FLOATS
+        self.cells_vbo = ctx.buffer(all_cells.astype("f4").tobytes())
+        self.cells_vao = ctx.vertex_array(self.scene_prog, [(self.cells_vbo, layout, *attrs)])
+        self.static_vbo = ctx.buffer(town.static.astype("f4").tobytes())
+        self.static_vao = ctx.vertex_array(self.scene_prog, [(self.static_vbo, layout, *attrs)])
+        self.hills_vbo = ctx.buffer(town.hills.astype("f4").tobytes())
+        self.hills_vao = ctx.vertex_array(self.scene_prog, [(self.hills_vbo, layout, *attrs)])
+        sky_quad = np.array([-1, -1, 3, -1, -1, 3], dtype="f4")
+        self.sky_vao = ctx.vertex_array(self.sky_prog, [(ctx.buffer(sky_quad.tobytes()), "2f", "in_xy")])
+        corners = np.array([[0, -1], [1, -1], [1, 1], [0, -1], [1, 1], [0, 1]], dtype="f4")
+        self.corner_vbo = ctx.buffer(corners.tobytes())
+        self.rain_capacity = 0
+        self.rain_vbo = None
+        self.rain_vao = None
+        self.color_rb = ctx.renderbuffer((WIDTH, HEIGHT), components=4)
+        self.depth_tex = ctx.depth_texture((WIDTH, HEIGHT))
+        self.fbo = ctx.framebuffer(color_attachments=[self.color_rb], depth_attachment=self.depth_tex)
+        self._moderngl = moderngl
+
+    def _ensure_rain_capacity(self, n: int) -> None:
+        if n <= self.rain_capacity:
+            return
+        self.rain_capacity = max(n, 1024)
+        if self.rain_vbo is not None:
+            self.rain_vbo.release()
+            self.rain_vao.release()
+        self.rain_vbo = self.ctx.buffer(reserve=self.rain_capacity * 8 * 4, dynamic=True)
+        self.rain_vao = self.ctx.vertex_array(
+            self.rain_prog,
+            [
+                (self.corner_vbo, "2f", "in_corner"),
+                (self.rain_vbo, "3f 3f 1f 1f/i", "in_p0", "in_p1", "in_diameter", "in_bright"),
+            ],
+        )
+
+    def _set_weather(self, prog, weather: Weather, cam: Camera) -> None:
+        values = {
+            "u_sun_dir": tuple((SUN_DIR / np.linalg.norm(SUN_DIR)).tolist()),
+            "u_sun": weather.sun_intensity,
+            "u_ambient": weather.ambient,
+            "u_overcast": weather.overcast,
+            "u_fog": weather.fog_density,
+            "u_wet": weather.wetness,
+            "u_desat": weather.desaturation,
+            "u_exposure": weather.exposure,
+            "u_eye": tuple(cam.eye.tolist()),
+        }
+        for name, value in values.items():
+            if name in prog:
+                prog[name].value = value
+
+    def _visible_cells(self, cam: Camera) -> list[tuple[int, int]]:
+        if len(self.cell_keys) == 0:
+            return []
+        centres = (self.cell_keys + 0.5) * CELL_SIZE_M
+        rel = centres - cam.eye[:2]
+        dist = np.hypot(rel[:, 0], rel[:, 1])
+        fwd = cam.forward[:2] / (np.linalg.norm(cam.forward[:2]) + 1e-9)
+        ahead = rel @ fwd
+        keep = np.nonzero((dist < DRAW_RADIUS_M) & (ahead > -CELL_SIZE_M * 0.75))[0]
+        keep = keep[np.argsort(dist[keep], kind="stable")]
+        return [self.cell_ranges[i] for i in keep]
+
+    def render(
+        self,
+        cam: Camera,
+        weather: Weather | str,
+        rng: np.random.Generator | None = None,
+        want_depth: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """RGB uint8 (H, W, 3) image, and the scene depth (H, W) float32 in [0, 1] if asked for."""
+        mgl = self._moderngl
+        if isinstance(weather, str):
+            weather = WEATHER_PRESETS[weather]
+        ctx = self.ctx
+        self.fbo.use()
+        ctx.viewport = (0, 0, WIDTH, HEIGHT)
+        ctx.clear(0.0, 0.0, 0.0, 1.0, depth=1.0)
+        vp = cam.view_proj.T.astype("f4").tobytes()
+        # scene near to far, then the ground, then the sky behind it all, so that hidden pixels
+        # are rejected by the depth test before their (costly) shading
+        ctx.enable(mgl.DEPTH_TEST)
+        ctx.disable(mgl.BLEND)
+        ctx.depth_func = "<="
+        prog = self.scene_prog
+        self._set_weather(prog, weather, cam)
+        prog["u_vp"].write(vp)
+        prog["u_offset"].value = (0.0, 0.0, 0.0)
+        for first, count in self._visible_cells(cam):
+            self.cells_vao.render(mgl.TRIANGLES, vertices=count, first=first)
+        self.static_vao.render(mgl.TRIANGLES)
+        prog["u_offset"].value = (float(cam.eye[0]), float(cam.eye[1]), 0.0)
+        self.hills_vao.render(mgl.TRIANGLES)
+        self._set_weather(self.sky_prog, weather, cam)
+        self.sky_prog["u_inv_vp"].write(np.linalg.inv(cam.view_proj).T.astype("f4").tobytes())
+        ctx.depth_mask = False
+        self.sky_vao.render(mgl.TRIANGLES)
+        ctx.depth_mask = True
+        depth = None
+        if want_depth:
+            raw = self.fbo.read(attachment=-1, dtype="f4")
+            depth = np.frombuffer(raw, dtype=np.float32).reshape(HEIGHT, WIDTH)[::-1].copy()
+        # rain: streaks tested against the scene's depth, never writing it
+        if weather.drops > 0:
+            if rng is None:
+                raise ValueError("rain needs a random generator for its drops")
+            inst = sample_streaks(
+                weather, rng, cam.eye, cam.forward, cam.right, cam.up, tan_half_fov(), cam.velocity
+            )
+            self._ensure_rain_capacity(len(inst))
+            self.rain_vbo.write(inst.tobytes())
+            ctx.enable(mgl.BLEND)
+            ctx.blend_func = mgl.SRC_ALPHA, mgl.ONE_MINUS_SRC_ALPHA
+            ctx.depth_mask = False
+            rp = self.rain_prog
+            rp["u_vp"].write(vp)
+            rp["u_viewport"].value = (float(WIDTH), float(HEIGHT))
+            rp["u_focal"].value = float(focal_px())
+            tint = 0.80 + 0.1 * weather.ambient * (1 - weather.overcast * 0.3)
+            rp["u_tint"].value = (tint, tint, min(1.0, tint + 0.02))
+            self.rain_vao.render(mgl.TRIANGLES, vertices=6, instances=len(inst))
+            ctx.depth_mask = True
+            ctx.disable(mgl.BLEND)
+        raw = self.fbo.read(components=3, alignment=1)
+        image = np.frombuffer(raw, dtype=np.uint8).reshape(HEIGHT, WIDTH, 3)[::-1].copy()
+        return image, depth
+
+    def release(self) -> None:
+        for obj in (
+            self.cells_vao,
+            self.cells_vbo,
+            self.static_vao,
+            self.static_vbo,
+            self.hills_vao,
+            self.hills_vbo,
+            self.fbo,
+            self.color_rb,
+            self.depth_tex,
+        ):
+            obj.release()
+        if self.rain_vao is not None:
+            self.rain_vao.release()
+            self.rain_vbo.release()
