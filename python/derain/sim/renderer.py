@@ -21,7 +21,9 @@ CAMERA_HEIGHT_M = 1.45
 CAMERA_FORWARD_M = 1.9  # from the rear axle to the hood camera
 CAMERA_PITCH_DEG = -6.0
 DRAW_RADIUS_M = 520.0
-SUN_DIR = np.array([0.35, -0.25, 0.9])  # sunny noon: high sun slightly to the south-east
+SUN_DIR = np.array([0.5, -0.45, 0.74])  # sunny noon: high sun to the south-east
+SHADOW_MAP_PX = 2048
+SHADOW_EXTENT_M = 100.0  # half-width of the shadowed square around the view
 
 
 class RendererUnavailable(RuntimeError):
@@ -98,6 +100,7 @@ class Renderer:
         self.scene_prog = ctx.program(vertex_shader=shaders.SCENE_VS, fragment_shader=shaders.SCENE_FS)
         self.sky_prog = ctx.program(vertex_shader=shaders.SKY_VS, fragment_shader=shaders.SKY_FS)
         self.rain_prog = ctx.program(vertex_shader=shaders.RAIN_VS, fragment_shader=shaders.RAIN_FS)
+        self.shadow_prog = ctx.program(vertex_shader=shaders.SHADOW_VS, fragment_shader=shaders.SHADOW_FS)
         layout = "3f 3f 3f 2f 1f 4f"
         attrs = ("in_pos", "in_normal", "in_color", "in_uv", "in_mat", "in_extra")
         keys = list(town.cells)
@@ -110,6 +113,7 @@ class Renderer:
         assert all_cells.shape[1] == VERTEX_FLOATS
         self.cells_vbo = ctx.buffer(all_cells.astype("f4").tobytes())
         self.cells_vao = ctx.vertex_array(self.scene_prog, [(self.cells_vbo, layout, *attrs)])
+        self.cells_shadow_vao = ctx.vertex_array(self.shadow_prog, [(self.cells_vbo, "3f 52x", "in_pos")])
         self.static_vbo = ctx.buffer(town.static.astype("f4").tobytes())
         self.static_vao = ctx.vertex_array(self.scene_prog, [(self.static_vbo, layout, *attrs)])
         self.hills_vbo = ctx.buffer(town.hills.astype("f4").tobytes())
@@ -124,6 +128,11 @@ class Renderer:
         self.color_rb = ctx.renderbuffer((WIDTH, HEIGHT), components=4)
         self.depth_tex = ctx.depth_texture((WIDTH, HEIGHT))
         self.fbo = ctx.framebuffer(color_attachments=[self.color_rb], depth_attachment=self.depth_tex)
+        self.shadow_tex = ctx.depth_texture((SHADOW_MAP_PX, SHADOW_MAP_PX))
+        self.shadow_tex.compare_func = "<="
+        self.shadow_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        self.shadow_fbo = ctx.framebuffer(depth_attachment=self.shadow_tex)
+        self._shadow_key = None
         self._moderngl = moderngl
 
     def _ensure_rain_capacity(self, n: int) -> None:
@@ -170,6 +179,41 @@ class Renderer:
         keep = keep[np.argsort(dist[keep], kind="stable")]
         return [self.cell_ranges[i] for i in keep]
 
+    def _light_view_proj(self, cam: Camera) -> np.ndarray:
+        sun = SUN_DIR / np.linalg.norm(SUN_DIR)
+        fwd = cam.forward[:2] / (np.linalg.norm(cam.forward[:2]) + 1e-9)
+        centre = np.array([*(cam.eye[:2] + fwd * SHADOW_EXTENT_M * 0.7), 0.0])
+        eye = centre + sun * 400.0
+        f = -sun
+        r = np.cross(f, [0.0, 0.0, 1.0])
+        r /= np.linalg.norm(r)
+        u = np.cross(r, f)
+        view = np.eye(4)
+        view[0, :3], view[1, :3], view[2, :3] = r, u, -f
+        view[:3, 3] = -view[:3, :3] @ eye
+        e, near, far = SHADOW_EXTENT_M, 100.0, 700.0
+        proj = np.diag([1 / e, 1 / e, -2 / (far - near), 1.0])
+        proj[2, 3] = -(far + near) / (far - near)
+        return proj @ view
+
+    def _shadow_pass(self, cam: Camera, cells) -> None:
+        """Depth from the sun, shared by the three weathers of a frame."""
+        mgl = self._moderngl
+        key = (tuple(cam.eye.round(6)), tuple(cam.forward.round(6)))
+        if key == self._shadow_key:
+            return
+        self._shadow_key = key
+        self.light_vp = self._light_view_proj(cam)
+        self.shadow_fbo.use()
+        self.ctx.viewport = (0, 0, SHADOW_MAP_PX, SHADOW_MAP_PX)
+        self.ctx.clear(depth=1.0)
+        self.ctx.enable(mgl.DEPTH_TEST)
+        self.ctx.depth_func = "<="
+        self.shadow_prog["u_light_vp"].write(self.light_vp.T.astype("f4").tobytes())
+        self.shadow_prog["u_offset"].value = (0.0, 0.0, 0.0)
+        for first, count in cells:
+            self.cells_shadow_vao.render(mgl.TRIANGLES, vertices=count, first=first)
+
     def render(
         self,
         cam: Camera,
@@ -182,6 +226,10 @@ class Renderer:
         if isinstance(weather, str):
             weather = WEATHER_PRESETS[weather]
         ctx = self.ctx
+        cells = self._visible_cells(cam)
+        shadows = weather.sun_intensity > 0.15
+        if shadows:
+            self._shadow_pass(cam, cells)
         self.fbo.use()
         ctx.viewport = (0, 0, WIDTH, HEIGHT)
         ctx.clear(0.0, 0.0, 0.0, 1.0, depth=1.0)
@@ -195,10 +243,16 @@ class Renderer:
         self._set_weather(prog, weather, cam)
         prog["u_vp"].write(vp)
         prog["u_offset"].value = (0.0, 0.0, 0.0)
-        for first, count in self._visible_cells(cam):
+        prog["u_shadow_on"].value = 1.0 if shadows else 0.0
+        if shadows:
+            prog["u_light_vp"].write(self.light_vp.T.astype("f4").tobytes())
+            self.shadow_tex.use(location=0)
+            prog["u_shadow_map"].value = 0
+        for first, count in cells:
             self.cells_vao.render(mgl.TRIANGLES, vertices=count, first=first)
         self.static_vao.render(mgl.TRIANGLES)
         prog["u_offset"].value = (float(cam.eye[0]), float(cam.eye[1]), 0.0)
+        prog["u_shadow_on"].value = 0.0
         self.hills_vao.render(mgl.TRIANGLES)
         self._set_weather(self.sky_prog, weather, cam)
         self.sky_prog["u_inv_vp"].write(np.linalg.inv(cam.view_proj).T.astype("f4").tobytes())

@@ -92,6 +92,23 @@ SCENE_FS = (
     + """
 in vec3 v_pos; in vec3 v_normal; in vec3 v_color; in vec2 v_uv; flat in int v_mat; in vec4 v_extra;
 out vec4 frag;
+uniform sampler2DShadow u_shadow_map;
+uniform mat4 u_light_vp;
+uniform float u_shadow_on;
+
+float sun_visibility(vec3 n) {
+    if (u_shadow_on < 0.5) return 1.0;
+    vec4 p = u_light_vp * vec4(v_pos + n * 0.08, 1.0);
+    vec3 q = p.xyz / p.w * 0.5 + 0.5;
+    if (any(lessThan(q.xy, vec2(0.0))) || any(greaterThan(q.xy, vec2(1.0)))) return 1.0;
+    float t = 1.0 / 2048.0;
+    float bias = 0.0015;
+    float v = texture(u_shadow_map, vec3(q.xy + vec2(-t, -t), q.z - bias))
+            + texture(u_shadow_map, vec3(q.xy + vec2(t, -t), q.z - bias))
+            + texture(u_shadow_map, vec3(q.xy + vec2(-t, t), q.z - bias))
+            + texture(u_shadow_map, vec3(q.xy + vec2(t, t), q.z - bias));
+    return v * 0.25;
+}
 
 float band(float x, float centre, float half_w) {
     float fw = max(fwidth(x), 1e-4);
@@ -190,6 +207,7 @@ void main() {
     float puddle = smoothstep(0.62, 0.7, fbm(w * 0.18 + 2.0)) * wet * step(0.5, gloss);
     albedo *= mix(1.0, 0.45, wet * clamp(gloss, 0.0, 1.0));
     float diffuse = max(dot(n, u_sun_dir), 0.0);
+    if (diffuse > 0.0 && emissive < 0.5) diffuse *= sun_visibility(n);
     vec3 sun_col = vec3(1.0, 0.96, 0.88) * 2.4 * u_sun;
     vec3 sky_amb = mix(lin(vec3(0.55, 0.65, 0.85)), lin(vec3(0.72, 0.73, 0.75)), u_overcast) * 1.15 * u_ambient;
     vec3 ground_amb = lin(vec3(0.35, 0.33, 0.30)) * u_ambient;
@@ -253,4 +271,17 @@ void main() {
     float ends = smoothstep(0.0, 0.15, v_along) * smoothstep(1.0, 0.85, v_along);
     frag = vec4(u_tint, v_alpha * profile * (0.35 + 0.65 * ends));
 }
+"""
+
+SHADOW_VS = """
+#version 330
+uniform mat4 u_light_vp;
+uniform vec3 u_offset;
+in vec3 in_pos;
+void main() { gl_Position = u_light_vp * vec4(in_pos + u_offset, 1.0); }
+"""
+
+SHADOW_FS = """
+#version 330
+void main() {}
 """
