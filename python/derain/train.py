@@ -74,6 +74,7 @@ class Task:
     metrics: Callable[[torch.Tensor, torch.Tensor], dict[str, torch.Tensor]]
     prepare: Callable[[dict[str, torch.Tensor], torch.device], tuple[torch.Tensor, torch.Tensor]]
     val_loss_metric: str = "mse"
+    metric_names: tuple[str, ...] = ("mse", "psnr", "ssim")
     train_lengths: Sequence[int] = field(default_factory=list)
 
 
@@ -235,7 +236,7 @@ def evaluate(model: nn.Module, task: Task, dataset: Dataset, config: dict, devic
             sums[i] += float(scores[name].double().sum())
         count += x.shape[0]
     if not names:  # this rank had no batch; still join the reduction
-        names = sorted(task.metrics(torch.zeros(1, 3, 16, 16), torch.zeros(1, 3, 16, 16)))
+        names = sorted(task.metric_names)
         sums = [0.0] * len(names)
     totals = _all_sum([*sums, float(count)], device)
     total_count = totals[-1]

@@ -270,6 +270,29 @@ class SteeringFrames(Dataset):
                 self.refs.append(FrameRef(town, weather, int(record.frame)))
                 self.angles.append(float(record.steering_wheel_deg))
 
+        self._frames: list[np.ndarray] | None = None
+
+    def preload(self, progress: bool = False) -> SteeringFrames:
+        """Decode and prepare every frame once (196 KiB each), so epochs cost no PNG decoding."""
+        from torch.utils.data import DataLoader
+
+        loader = DataLoader(
+            _Prepared(self), batch_size=None, num_workers=_default_workers(), collate_fn=lambda x: x
+        )
+        if progress:
+            from tqdm import tqdm
+
+            loader = tqdm(loader, total=len(self), desc="caching frames", unit="frame", leave=False)
+        self._frames = list(loader)
+        return self
+
+    def frame(self, index: int) -> np.ndarray:
+        """The prepared (256, 256, 3) uint8 frame of an item, before augmentation."""
+        if self._frames is not None:
+            return self._frames[index]
+        ref = self.refs[index]
+        return self._contract.prepare_frame(self.recording.load_image(ref.town, ref.weather, ref.frame))
+
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
 
@@ -286,8 +309,7 @@ class SteeringFrames(Dataset):
         return shift, factor
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        ref = self.refs[index]
-        frame = self._contract.prepare_frame(self.recording.load_image(ref.town, ref.weather, ref.frame))
+        frame = self.frame(index)
         shift, factor = self.augmentation(index)
         angle = self.angles[index] + shift * self.shift_correction
         if shift:
@@ -300,6 +322,17 @@ class SteeringFrames(Dataset):
             "steering": torch.tensor([angle], dtype=torch.float32),
             "index": index,
         }
+
+
+class _Prepared(Dataset):
+    def __init__(self, source: SteeringFrames) -> None:
+        self.source = source
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def __getitem__(self, index: int) -> np.ndarray:
+        return self.source.frame(index)
 
 
 def shift_horizontally(frame: np.ndarray, shift: int) -> np.ndarray:

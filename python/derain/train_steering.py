@@ -1,0 +1,153 @@
+"""`derain train-steering`: train PilotNet on the clear frames of the train towns.
+
+PilotNet predicts the recorded steering-wheel angle (degrees) from the contract's YUV road crop. As
+in Bojarski et al. 2016, training frames are augmented with random horizontal shifts, whose label is
+corrected by the steering the recording's controller would add for that change of heading, and with
+random brightness. It validates on the validation town's clear frames and reports test MAE on the
+test town's; the full steering evaluation (segment filter, rainy and derained conditions) is
+``derain experiment steering``. Same run folder, checkpoints, ``--resume`` and torchrun support as
+``derain train`` (it is the same loop).
+
+Defaults: 30 epochs, batch 64, Adam lr 1e-3 (betas 0.9/0.999), MSE loss on degrees, frames in random
+order (the RTRB sampler: PilotNet sees single frames, not pairs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from typing import Any
+
+import torch
+
+from derain.train import Task, add_common_arguments, fit, resolve_config, saved_config
+
+STEERING_DEFAULTS: dict[str, Any] = {
+    "model": "pilotnet",
+    "arch": {},
+    "scheme": "rtrb",
+    "weather": "clear",
+    "epochs": 30,
+    "batch_size": 64,
+    "lr": 1e-3,
+    "beta1": 0.9,
+    "beta2": 0.999,
+    "max_frames_per_town": None,
+    "max_eval_frames_per_town": None,
+    "max_shift": 8,
+    "shift_correction": None,  # resolved from the recording's camera and steering ratio
+    "brightness": [0.6, 1.4],
+    "seed": 0,
+    "cache": "cpu",
+    "workers": None,
+}
+
+# The generator's lane keeping is pure pursuit, road wheel = atan(2 L sin(alpha) / d), with wheelbase
+# L = 2.9 m and look-ahead d = 0.9 v (about 13 m at its ~14 m/s cruise): a gain of 2 L / d per radian
+# of heading error.
+PURE_PURSUIT_GAIN = 2 * 2.9 / 13.0
+
+
+def shift_correction_from_meta(meta: dict[str, Any]) -> float:
+    """Steering-wheel degrees per pixel of horizontal shift of the 256x256 frame.
+
+    A shift of ``dx`` pixels is close to a change of heading of ``dx / f`` radians, ``f`` the focal
+    length in pixels of the contract's square crop resized to 256; the controller answers a heading
+    error with ``PURE_PURSUIT_GAIN`` road-wheel radians per radian, times the steering ratio.
+    """
+    camera = meta.get("camera", {})
+    width, height = float(camera.get("width", 384)), float(camera.get("height", 288))
+    hfov = math.radians(float(camera.get("hfov_deg", 90.0)))
+    side = min(width, height)
+    focal_256 = (256 / 2) / (math.tan(hfov / 2) * side / width)
+    ratio = float(meta.get("steering_ratio", 14.0))
+    return math.degrees(ratio * PURE_PURSUIT_GAIN / focal_256)
+
+
+def steering_metrics(prediction: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
+    error = prediction.float().reshape(-1) - target.float().reshape(-1)
+    return {"mse": error**2, "mae": error.abs()}
+
+
+def _prepare_steering(
+    batch: dict[str, torch.Tensor], device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor]:
+    return batch["yuv"].to(device, non_blocking=True), batch["steering"].to(device, non_blocking=True)
+
+
+def steering_task(config: dict[str, Any], device: torch.device) -> Task:
+    from derain.data.datasets import SteeringFrames, open_recording
+    from derain.train import is_main
+
+    recording = open_recording(config["data"])
+    towns = {s: recording.split_towns(s) for s in ("train", "val", "test")}
+    for split, names in towns.items():
+        if not names:
+            raise ValueError(f"{config['data']}/meta.json names no {split} towns")
+    common = {"root": config["data"], "weather": config["weather"], "seed": config["seed"]}
+    train = SteeringFrames(
+        towns=towns["train"],
+        max_frames_per_town=config["max_frames_per_town"],
+        augment=True,
+        max_shift=config["max_shift"],
+        shift_correction_deg_per_px=config["shift_correction"],
+        brightness=tuple(config["brightness"]),
+        **common,
+    )
+    if config["cache"] != "none":
+        train.preload(progress=is_main())
+    val = SteeringFrames(towns=towns["val"], max_frames_per_town=config["max_eval_frames_per_town"], **common)
+    test = SteeringFrames(
+        towns=towns["test"], max_frames_per_town=config["max_eval_frames_per_town"], **common
+    )
+    return Task(
+        train=train,
+        val=val,
+        test=test,
+        loss=lambda y, t: torch.nn.functional.mse_loss(y.float(), t.float()),
+        metrics=steering_metrics,
+        prepare=_prepare_steering,
+        val_loss_metric="mse",
+        metric_names=("mae", "mse"),
+        train_lengths=[len(train)],
+    )
+
+
+def steering_config(args: dict[str, Any], saved: dict[str, Any] | None) -> dict[str, Any]:
+    from derain.data.datasets import recording_meta
+    from derain.provenance import git_commit, utc_now
+
+    config = resolve_config(args, STEERING_DEFAULTS, saved)
+    if saved is not None:
+        return config
+    if config["cache"] == "device":
+        config["cache"] = "cpu"  # augmentation runs on the CPU; frames stay there
+    config["data_meta"] = recording_meta(config["data"])
+    if config["shift_correction"] is None:
+        config["shift_correction"] = shift_correction_from_meta(config["data_meta"])
+    config["commit"] = git_commit()
+    config["started"] = utc_now()
+    return config
+
+
+def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> None:
+    parser = subparsers.add_parser(name, help=help, description=__doc__.splitlines()[0])
+    add_common_arguments(parser)
+    parser.add_argument("--weather", choices=["clear", "light_rain", "heavy_rain"], help="default clear")
+    parser.add_argument("--max-shift", type=int, help="largest horizontal shift in pixels (default 8)")
+    parser.add_argument(
+        "--shift-correction",
+        type=float,
+        help="steering-wheel degrees per pixel of shift (default: from meta)",
+    )
+    parser.add_argument("--cache", choices=["cpu", "none"], help="decode the train frames once (default cpu)")
+    parser.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    from derain.train import _cli_values
+
+    values = _cli_values(args)
+    config = steering_config(values, saved_config(args))
+    fit(config, steering_task, resume=args.resume)
+    return 0
