@@ -265,6 +265,7 @@ def fit(config: dict[str, Any], make_task: Callable[[dict, torch.device], Task],
     if config.get("workers") is None:
         config["workers"] = min(4, max(0, (os.cpu_count() or 1) // max(1, world_size) - 1))
 
+    task = make_task(config, device)  # may resolve data-dependent arch settings on a fresh run
     torch.manual_seed(config["seed"])
     model = build_model(config["model"], config["arch"]).to(device)
     optimizer = torch.optim.Adam(
@@ -285,8 +286,8 @@ def fit(config: dict[str, Any], make_task: Callable[[dict, torch.device], Task],
     elif is_main():
         run_dir.mkdir(parents=True, exist_ok=True)
     if is_main():
-        flops = flops_per_frame(model.to("cpu").eval()) if config.get("count_flops", True) else None
-        model.to(device)
+        counted = build_model(config["model"], config["arch"])
+        flops = flops_per_frame(counted) if config.get("count_flops", True) else None
         config["parameters"], config["flops_per_frame"] = parameter_count(model), flops
         config["world_size"] = world_size
         run_files.write_json(run_dir / run_files.CONFIG, config)
@@ -296,7 +297,6 @@ def fit(config: dict[str, Any], make_task: Callable[[dict, torch.device], Task],
             + f"; device {device}, world size {world_size}, run folder {run_dir}"
         )
 
-    task = make_task(config, device)
     sampler = SchemeBatchSampler(task.train_lengths, config["scheme"], config["batch_size"], config["seed"])
     train_model: nn.Module = model
     if distributed:

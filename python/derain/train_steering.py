@@ -96,6 +96,9 @@ def steering_task(config: dict[str, Any], device: torch.device) -> Task:
     )
     if config["cache"] != "none":
         train.preload(progress=is_main())
+    if "output_scale" not in config["arch"]:
+        # set once when the run starts (fit builds the model after the task on a fresh run)
+        config["arch"]["output_scale"] = label_spread(train.angles)
     val = SteeringFrames(towns=towns["val"], max_frames_per_town=config["max_eval_frames_per_town"], **common)
     test = SteeringFrames(
         towns=towns["test"], max_frames_per_town=config["max_eval_frames_per_town"], **common
@@ -110,6 +113,13 @@ def steering_task(config: dict[str, Any], device: torch.device) -> Task:
         val_loss_metric="mse",
         metric_names=("mae", "mse"),
         train_lengths=[len(train)],
+    )
+
+
+def label_spread(angles: list[float]) -> float:
+    """The standard deviation of the training labels (at least 1 degree), for PilotNet's output scale."""
+    return (
+        max(1.0, round(float(torch.tensor(angles, dtype=torch.float64).std()), 2)) if len(angles) > 1 else 1.0
     )
 
 

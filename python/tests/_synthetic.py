@@ -15,9 +15,9 @@ class StreakPairs(Dataset):
     """``towns`` sequences of ``frames`` 256x256 frames: a slowly moving gradient scene (clear) and the
     same scene with fresh random streaks each frame (rainy), as uint8 dicts like ``PairedFrames``."""
 
-    def __init__(self, towns: int = 2, frames: int = 6, seed: int = 0) -> None:
+    def __init__(self, towns: int = 2, frames: int = 6, seed: int = 0, size: int = 256) -> None:
         rng = np.random.default_rng(seed)
-        yy, xx = np.mgrid[0:256, 0:256].astype(np.float32) / 255.0
+        yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) / (size - 1)
         self.lengths = [frames] * towns
         self.rainy, self.clear = [], []
         for _ in range(towns):
@@ -27,9 +27,9 @@ class StreakPairs(Dataset):
                     [colour[c] * (0.6 + 0.4 * np.sin(3 * xx + 0.05 * t + c) * yy) for c in range(3)]
                 )
                 rain = scene.copy()
-                for _ in range(40):
-                    r, c = rng.integers(0, 240), rng.integers(0, 255)
-                    rain[:, r : r + 16, c] = 0.9
+                for _ in range(40 * size // 256 + 4):
+                    r, c = rng.integers(0, size - size // 16), rng.integers(0, size)
+                    rain[:, r : r + size // 16, c] = 0.9
                 self.clear.append(torch.from_numpy((scene.clip(0, 1) * 255).round().astype(np.uint8)))
                 self.rainy.append(torch.from_numpy((rain.clip(0, 1) * 255).round().astype(np.uint8)))
 
@@ -46,8 +46,9 @@ class StreakPairs(Dataset):
 def streak_task(config: dict, device: torch.device) -> Task:
     from derain.train import _prepare_images
 
-    train = StreakPairs(towns=2, frames=6, seed=0)
-    val = StreakPairs(towns=1, frames=4, seed=1)
+    size = config.get("synthetic_size", 256)
+    train = StreakPairs(towns=2, frames=6, seed=0, size=size)
+    val = StreakPairs(towns=1, frames=4, seed=1, size=size)
     return Task(
         train=train,
         val=val,
@@ -80,3 +81,43 @@ def streak_config(out: Path, **overrides) -> dict:
     }
     config.update(overrides)
     return config
+
+
+class BarAngles(Dataset):
+    """YUV road crops with one bright vertical bar; the steering angle is the bar's offset from the
+    centre, so PilotNet can learn it in a few steps."""
+
+    def __init__(self, frames: int = 32, seed: int = 0) -> None:
+        rng = np.random.default_rng(seed)
+        self.yuv, self.angle = [], []
+        for _ in range(frames):
+            column = int(rng.integers(10, 190))
+            image = np.full((3, 66, 200), 60.0, np.float32)
+            image[0, :, column : column + 8] = 230.0
+            self.yuv.append(torch.from_numpy(image))
+            self.angle.append(torch.tensor([(column - 100) / 4.0]))
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.yuv)
+
+    def __getitem__(self, index: int) -> dict:
+        return {"yuv": self.yuv[index], "steering": self.angle[index], "index": index}
+
+
+def bar_task(config: dict, device: torch.device) -> Task:
+    from derain.train_steering import _prepare_steering, steering_metrics
+
+    train, val = BarAngles(32, seed=0), BarAngles(8, seed=1)
+    return Task(
+        train=train,
+        val=val,
+        test=val,
+        loss=lambda y, t: torch.nn.functional.mse_loss(y, t),
+        metrics=steering_metrics,
+        prepare=_prepare_steering,
+        metric_names=("mae", "mse"),
+        train_lengths=[len(train)],
+    )

@@ -6,7 +6,7 @@ import json
 
 import pytest
 import torch
-from _synthetic import StreakPairs, streak_config, streak_task
+from _synthetic import StreakPairs, bar_task, streak_config, streak_task
 
 from derain import checkpoint as run_files
 from derain.models import build_model
@@ -92,3 +92,35 @@ def test_image_metrics_clamp_like_the_service():
     scores = image_metrics(over, target)
     expected = ((target.clamp(max=1.0) - (target + 0.5).clamp(max=1.0)) ** 2).mean()
     assert scores["mse"].item() == pytest.approx(expected.item(), rel=1e-5)
+
+
+def test_prenet_trains_through_the_same_loop(tmp_path):
+    config = streak_config(
+        tmp_path / "prenet",
+        model="prenet",
+        arch={},
+        loss="ssim",
+        epochs=2,
+        lr=1e-3,
+        synthetic_size=16,
+        threads=2,
+    )
+    fit(config, streak_task, resume=False)
+    rows = run_files.read_metrics(tmp_path / "prenet")
+    assert rows[-1]["train_loss"] < rows[0]["train_loss"]
+
+
+def test_pilotnet_trains_through_the_same_loop(tmp_path):
+    config = streak_config(
+        tmp_path / "pilotnet",
+        model="pilotnet",
+        arch={"output_scale": 10.0},
+        scheme="rtrb",
+        epochs=4,
+        lr=1e-3,
+        batch_size=8,
+    )
+    fit(config, bar_task, resume=False)
+    rows = run_files.read_metrics(tmp_path / "pilotnet")
+    assert rows[-1]["train_loss"] < 0.8 * rows[0]["train_loss"]
+    assert {"val_mae", "val_mse"} <= set(rows[-1])

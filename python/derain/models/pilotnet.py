@@ -2,7 +2,10 @@
 
 Input is the contract's YUV road crop (N x 3 x 66 x 200, values 0..255); the fixed normalisation layer
 (``x / 127.5 - 1``) is inside the network so that the exported ONNX takes the contract's values
-unchanged. Output is the steering-wheel angle in degrees. The NVIDIA paper names no activation; ReLU is
+unchanged. Output is the steering-wheel angle in degrees. ``output_scale`` is a fixed factor on the last
+layer (the output-side twin of the input normalisation): steering-wheel angles span tens of degrees,
+and a network whose last layer starts near zero needs many Adam steps of ``lr`` size to get there, so
+the trainer sets it to the spread of the training labels. The NVIDIA paper names no activation; ReLU is
 used here (ELU is the other common choice, ``activation="elu"``).
 """
 
@@ -20,12 +23,15 @@ INPUT_SHAPE = (3, 66, 200)
 class PilotNetConfig:
     activation: str = "relu"  # "relu" | "elu"
     dropout: float = 0.0
+    output_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.activation not in ("relu", "elu"):
             raise ValueError(f"PilotNetConfig.activation must be 'relu' or 'elu', got {self.activation!r}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"PilotNetConfig.dropout must be in [0, 1), got {self.dropout}")
+        if not self.output_scale > 0:
+            raise ValueError(f"PilotNetConfig.output_scale must be positive, got {self.output_scale}")
 
 
 class PilotNet(nn.Module):
@@ -61,4 +67,4 @@ class PilotNet(nn.Module):
         )
 
     def forward(self, yuv: torch.Tensor) -> torch.Tensor:
-        return self.regressor(self.features(yuv / 127.5 - 1.0))
+        return self.regressor(self.features(yuv / 127.5 - 1.0)) * self.config.output_scale
