@@ -23,3 +23,13 @@ def contracts() -> dict[str, dict]:
         text = (REPO / "docs" / "contract.md").read_text()
         blocks = [json.loads(b) for b in re.findall(r"```json\n(.*?)```", text, re.S)]
         return {b["kind"]: b for b in blocks if "kind" in b}
+
+
+@pytest.fixture(scope="session")
+def tiny_recording(tmp_path_factory) -> Path:
+    """The generator's ``tiny`` preset (6 frames per town, three weathers), rendered once per session."""
+    from derain.sim.generate import generate
+
+    root = tmp_path_factory.mktemp("recording") / "tiny"
+    generate(root, preset="tiny", workers=2, progress=False)
+    return root

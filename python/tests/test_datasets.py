@@ -1,0 +1,91 @@
+"""Datasets over a real (tiny, generated) recording, through the Rust contract."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from derain.data.datasets import PairedFrames, SteeringFrames, rain_weathers, shift_horizontally
+
+
+def test_paired_frames_follow_the_recording(tiny_recording):
+    from derain import contract
+    from derain.data.layout import Recording
+
+    rec = Recording.open(tiny_recording)
+    towns = rec.split_towns("train")
+    data = PairedFrames(tiny_recording, towns, rain="heavy_rain")
+    assert data.lengths == [len(rec.frames(t)) for t in towns]
+    item = data[7]
+    assert item["rainy"].dtype == torch.uint8 and item["rainy"].shape == (3, 256, 256)
+    ref = data.refs[7]
+    expected = contract.prepare_frame(rec.load_image(ref.town, "clear", ref.frame))
+    assert np.array_equal(item["clear"].permute(1, 2, 0).numpy(), expected)
+    assert not torch.equal(item["rainy"], item["clear"])
+
+
+def test_both_rains_make_two_sequences_per_town(tiny_recording):
+    data = PairedFrames(tiny_recording, ["town01", "town03"], rain="both", max_frames_per_town=4)
+    assert data.lengths == [4, 4, 4, 4]
+    assert [s[0].weather for s in data.sequences] == ["heavy_rain", "heavy_rain", "light_rain", "light_rain"]
+    with pytest.raises(ValueError, match="unknown rain choice"):
+        rain_weathers("drizzle")
+
+
+def test_patches_are_a_pure_function_of_seed_epoch_and_index(tiny_recording):
+    data = PairedFrames(tiny_recording, ["town01"], patch_size=64, seed=5)
+    a = data[2]
+    assert a["rainy"].shape == (3, 64, 64)
+    assert torch.equal(data[2]["rainy"], a["rainy"])
+    origins = set()
+    for epoch in range(6):
+        data.set_epoch(epoch)
+        origins.add(data.crop_origin(2))
+    assert len(origins) > 1
+    full = PairedFrames(tiny_recording, ["town01"])[2]
+    data.set_epoch(0)
+    top, left = data.crop_origin(2)
+    assert torch.equal(a["clear"], full["clear"][:, top : top + 64, left : left + 64])
+
+
+def test_missing_data_folder_is_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope does not exist"):
+        PairedFrames(tmp_path / "nope", ["town01"])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="meta.json is missing"):
+        PairedFrames(tmp_path / "empty", ["town01"])
+
+
+def test_steering_frames_and_their_augmentation(tiny_recording):
+    plain = SteeringFrames(tiny_recording, ["town01"])
+    item = plain[3]
+    assert item["yuv"].shape == (3, 66, 200) and item["yuv"].dtype == torch.float32
+    assert item["steering"].item() == pytest.approx(plain.angles[3])
+    augmented = SteeringFrames(
+        tiny_recording, ["town01"], augment=True, shift_correction_deg_per_px=2.0, seed=1
+    )
+    shifts = []
+    for epoch in range(8):
+        augmented.set_epoch(epoch)
+        shift, factor = augmented.augmentation(3)
+        shifts.append(shift)
+        assert augmented[3]["steering"].item() == pytest.approx(plain.angles[3] + 2.0 * shift, abs=1e-4)
+        assert 0.6 <= factor <= 1.4 and abs(shift) <= 16
+    assert len(set(shifts)) > 1
+
+
+def test_preloaded_steering_frames_equal_the_lazy_ones(tiny_recording):
+    lazy = SteeringFrames(tiny_recording, ["town02"], max_frames_per_town=3)
+    cached = SteeringFrames(tiny_recording, ["town02"], max_frames_per_town=3).preload()
+    for i in range(3):
+        assert torch.equal(lazy[i]["yuv"], cached[i]["yuv"])
+
+
+def test_shift_horizontally_repeats_the_edge():
+    image = np.arange(12, dtype=np.uint8).reshape(1, 4, 3).repeat(2, axis=0)
+    right = shift_horizontally(image, 1)
+    assert right[0, 0].tolist() == image[0, 0].tolist() and right[0, 1:].tolist() == image[0, :3].tolist()
+    left = shift_horizontally(image, -2)
+    assert left[0, :2].tolist() == image[0, 2:].tolist()
+    assert left[0, 2].tolist() == left[0, 3].tolist() == image[0, 3].tolist()

@@ -1,0 +1,78 @@
+#!/usr/bin/env bash
+# Paper-scale training on one GPU machine, everything in one folder:
+#   OUT/data (the recording), OUT/runs/* (checkpoints, metrics), OUT/models/*.onnx, OUT/logs/*.log.
+# Generates the `paper` preset (16,000 training pairs), trains derain_net with each batching scheme,
+# PilotNet and PReNet, and exports every run to ONNX. Re-running continues where it stopped: finished
+# frames are skipped, unfinished runs resume from their last epoch, finished runs are not retrained.
+#
+# Usage: scripts/train_gpu.sh OUT            (from the repository root, with the package installed)
+# Settings (environment): PRESET=paper EPOCHS=100 WIDTH=64 SCHEMES="strb rtrb stsb" SEEDS="0"
+#   RAIN=heavy_rain STEER_EPOCHS=30 PRENET_EPOCHS=10 DEVICE=cuda DERAIN=derain DATA=OUT/data
+# A CPU smoke test of the whole script:
+#   PRESET=tiny EPOCHS=1 WIDTH=4 STEER_EPOCHS=1 PRENET_EPOCHS=1 DEVICE=cpu EXTRA="--patch-size 32" \
+#     scripts/train_gpu.sh /tmp/gpu-smoke
+set -euo pipefail
+
+OUT=${1:?usage: scripts/train_gpu.sh OUT}
+PRESET=${PRESET:-paper}
+EPOCHS=${EPOCHS:-100}
+WIDTH=${WIDTH:-64}
+SCHEMES=${SCHEMES:-"strb rtrb stsb"}
+SEEDS=${SEEDS:-0}
+RAIN=${RAIN:-heavy_rain}
+STEER_EPOCHS=${STEER_EPOCHS:-30}
+PRENET_EPOCHS=${PRENET_EPOCHS:-10}
+DEVICE=${DEVICE:-cuda}
+DERAIN=${DERAIN:-derain}
+DATA=${DATA:-$OUT/data}
+EXTRA=${EXTRA:-}  # extra arguments for the PReNet run, e.g. a smaller --patch-size
+
+mkdir -p "$OUT/runs" "$OUT/models" "$OUT/logs"
+log() { echo "[$(date -u +%H:%M:%S)] $*" | tee -a "$OUT/logs/train_gpu.log"; }
+
+if [[ "$DEVICE" == cuda* ]]; then
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/logs/gpu.txt"
+fi
+
+# Train (or resume, or skip when finished) one run: train_run NAME SUBCOMMAND ARGS...
+train_run() {
+  local name=$1 subcommand=$2
+  shift 2
+  local run="$OUT/runs/$name"
+  if [[ -f "$run/summary.json" ]] && grep -q '"complete": true' "$run/summary.json"; then
+    log "$name: already trained"
+    return
+  fi
+  local resume=()
+  [[ -f "$run/checkpoint.pt" ]] && resume=(--resume)
+  log "$name: $DERAIN $subcommand $* ${resume[*]}"
+  local started=$SECONDS
+  "$DERAIN" "$subcommand" --data "$DATA" --out "$run" --device "$DEVICE" --no-progress "$@" "${resume[@]}" \
+    2>&1 | tee -a "$OUT/logs/$name.log"
+  log "$name: trained in $((SECONDS - started)) s"
+}
+
+log "generating the $PRESET preset into $DATA"
+started=$SECONDS
+"$DERAIN" data generate --preset "$PRESET" --out "$DATA" 2>&1 | tee -a "$OUT/logs/generate.log"
+log "data ready in $((SECONDS - started)) s"
+
+for seed in $SEEDS; do
+  for scheme in $SCHEMES; do
+    name="derain_${scheme}_seed${seed}"
+    train_run "$name" train --scheme "$scheme" --width "$WIDTH" --epochs "$EPOCHS" --seed "$seed" \
+      --rain "$RAIN" --cache device
+    "$DERAIN" export "$OUT/runs/$name" --out "$OUT/models/$name.onnx" | tee -a "$OUT/logs/export.log"
+  done
+done
+first_seed=${SEEDS%% *}
+cp "$OUT/models/derain_strb_seed${first_seed}.onnx" "$OUT/models/derain.onnx" 2>/dev/null || true
+
+train_run pilotnet train-steering --epochs "$STEER_EPOCHS"
+"$DERAIN" export "$OUT/runs/pilotnet" --out "$OUT/models/pilotnet.onnx" | tee -a "$OUT/logs/export.log"
+
+# shellcheck disable=SC2086  # EXTRA is a list of words on purpose
+train_run prenet train --model prenet --epochs "$PRENET_EPOCHS" --rain "$RAIN" --cache device $EXTRA
+"$DERAIN" export "$OUT/runs/prenet" --out "$OUT/models/prenet.onnx" | tee -a "$OUT/logs/export.log"
+
+log "done: models in $OUT/models, runs in $OUT/runs, logs in $OUT/logs"
