@@ -142,7 +142,8 @@ def _parse_frames(path: Path) -> list[FrameRecord]:
         segment = row["segment"]
         if segment not in SEGMENTS:
             raise RecordingError(
-                f"{path}: malformed CSV at line {line_no}: segment {segment!r} is not one of {', '.join(SEGMENTS)}"
+                f"{path}: malformed CSV at line {line_no}: segment {segment!r} is not one of "
+                f"{', '.join(SEGMENTS)}"
             )
         if frame in seen:
             raise RecordingError(f"{path}: malformed CSV at line {line_no}: frame {frame} repeated")

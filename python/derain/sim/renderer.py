@@ -21,6 +21,7 @@ CAMERA_HEIGHT_M = 1.45
 CAMERA_FORWARD_M = 1.9  # from the rear axle to the hood camera
 CAMERA_PITCH_DEG = -6.0
 DRAW_RADIUS_M = 520.0
+SKY_DEPTH = 0.99995  # window depth of the sky quad (NDC z = 0.9999)
 SUN_DIR = np.array([0.5, -0.45, 0.74])  # sunny noon: high sun to the south-east
 SHADOW_MAP_PX = 2048
 SHADOW_EXTENT_M = 100.0  # half-width of the shadowed square around the view
@@ -221,7 +222,8 @@ class Renderer:
         rng: np.random.Generator | None = None,
         want_depth: bool = False,
     ) -> tuple[np.ndarray, np.ndarray | None]:
-        """RGB uint8 (H, W, 3) image, and the scene depth (H, W) float32 in [0, 1] if asked for."""
+        """RGB uint8 (H, W, 3) image, and the scene depth (H, W) float32 if asked for: window depth in
+        [0, 1], with the sky at ``SKY_DEPTH`` (geometry is ``depth < SKY_DEPTH``)."""
         mgl = self._moderngl
         if isinstance(weather, str):
             weather = WEATHER_PRESETS[weather]
@@ -256,12 +258,11 @@ class Renderer:
         self.hills_vao.render(mgl.TRIANGLES)
         self._set_weather(self.sky_prog, weather, cam)
         self.sky_prog["u_inv_vp"].write(np.linalg.inv(cam.view_proj).T.astype("f4").tobytes())
-        ctx.depth_mask = False
+        # the sky lies at depth SKY_DEPTH, behind everything (see ``render``'s depth)
         self.sky_vao.render(mgl.TRIANGLES)
-        ctx.depth_mask = True
         depth = None
         if want_depth:
-            raw = self.fbo.read(attachment=-1, dtype="f4")
+            raw = self.fbo.read(components=1, attachment=-1, dtype="f4")
             depth = np.frombuffer(raw, dtype=np.float32).reshape(HEIGHT, WIDTH)[::-1].copy()
         # rain: streaks tested against the scene's depth, never writing it
         if weather.drops > 0:
@@ -274,7 +275,7 @@ class Renderer:
             self.rain_vbo.write(inst.tobytes())
             ctx.enable(mgl.BLEND)
             ctx.blend_func = mgl.SRC_ALPHA, mgl.ONE_MINUS_SRC_ALPHA
-            ctx.depth_mask = False
+            # streaks are depth-tested against the scene (and against nearer streaks drawn before them)
             rp = self.rain_prog
             rp["u_vp"].write(vp)
             rp["u_viewport"].value = (float(WIDTH), float(HEIGHT))
@@ -282,7 +283,6 @@ class Renderer:
             tint = 0.80 + 0.1 * weather.ambient * (1 - weather.overcast * 0.3)
             rp["u_tint"].value = (tint, tint, min(1.0, tint + 0.02))
             self.rain_vao.render(mgl.TRIANGLES, vertices=6, instances=len(inst))
-            ctx.depth_mask = True
             ctx.disable(mgl.BLEND)
         raw = self.fbo.read(components=3, alignment=1)
         image = np.frombuffer(raw, dtype=np.uint8).reshape(HEIGHT, WIDTH, 3)[::-1].copy()

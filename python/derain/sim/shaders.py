@@ -15,7 +15,8 @@ uniform vec3 u_eye;
 float hash(vec2 p) { return fract(sin(dot(p, vec2(127.1, 311.7))) * 43758.5453); }
 float vnoise(vec2 p) {
     vec2 i = floor(p); vec2 f = fract(p); f = f * f * (3.0 - 2.0 * f);
-    return mix(mix(hash(i), hash(i + vec2(1, 0)), f.x), mix(hash(i + vec2(0, 1)), hash(i + vec2(1, 1)), f.x), f.y);
+    return mix(mix(hash(i), hash(i + vec2(1, 0)), f.x),
+               mix(hash(i + vec2(0, 1)), hash(i + vec2(1, 1)), f.x), f.y);
 }
 float fbm(vec2 p) { return 0.57 * vnoise(p) + 0.29 * vnoise(p * 2.03) + 0.14 * vnoise(p * 4.01); }
 vec3 lin(vec3 c) { return pow(c, vec3(2.2)); }
@@ -128,7 +129,8 @@ void main() {
     float ao = 1.0;
     float wet_surface = step(0.8, n.z);
     vec2 w = v_pos.xy;
-    if (v_mat == 1) {           // road with markings; extra = lanes per side, lane width, centre style, marks on
+    if (v_mat == 1) {           // road with markings
+        // extra = lanes per side, lane width, centre style, markings on
         float g = fbm(w * 0.9);
         albedo *= 0.85 + 0.3 * g;
         albedo *= 1.0 - 0.12 * smoothstep(0.55, 0.8, fbm(w * 0.08 + 11.0));
@@ -150,7 +152,8 @@ void main() {
         albedo = mix(albedo, (paint + ypaint) / max(m, 1e-3), m * 0.95);
         gloss = mix(1.0, 0.5, m);
         spec = 0.1;
-    } else if (v_mat == 2) {    // facade with a window grid; extra = spacing, floor height, window share, glass
+    } else if (v_mat == 2) {    // facade with a window grid
+        // extra = window spacing, floor height, window share, all-glass
         float vert = 1.0 - step(0.5, abs(n.z));
         float fu = fract(v_uv.x / v_extra.x), fv = fract(v_uv.y / v_extra.y);
         float share = sqrt(v_extra.z);
@@ -170,11 +173,13 @@ void main() {
         albedo *= 0.75 + 0.45 * g;
         albedo = mix(albedo, lin(vec3(0.42, 0.36, 0.27)), smoothstep(0.6, 0.85, fbm(w * 0.02 + 5.0)) * 0.6);
         albedo *= 0.9 + 0.2 * g2;
-        if (v_extra.x > 0.5) albedo = mix(albedo, lin(vec3(0.45, 0.43, 0.40)), smoothstep(0.35, 0.9, 1.0 - n.z));
+        if (v_extra.x > 0.5)
+            albedo = mix(albedo, lin(vec3(0.45, 0.43, 0.40)), smoothstep(0.35, 0.9, 1.0 - n.z));
         gloss = 0.05;
     } else if (v_mat == 4) {    // sidewalk slabs
         vec2 t = fract(v_uv / vec2(1.5, 1.5));
-        float joint = max(band(t.x, 0.0, 0.02) + band(t.x, 1.0, 0.02), band(t.y, 0.0, 0.02) + band(t.y, 1.0, 0.02));
+        float joint = max(band(t.x, 0.0, 0.02) + band(t.x, 1.0, 0.02),
+                          band(t.y, 0.0, 0.02) + band(t.y, 1.0, 0.02));
         albedo *= (0.9 + 0.15 * hash(floor(v_uv / 1.5))) * (1.0 - 0.35 * clamp(joint, 0.0, 1.0));
         gloss = 0.6;
     } else if (v_mat == 5) {    // water
@@ -209,7 +214,8 @@ void main() {
     float diffuse = max(dot(n, u_sun_dir), 0.0);
     if (diffuse > 0.0 && emissive < 0.5) diffuse *= sun_visibility(n);
     vec3 sun_col = vec3(1.0, 0.96, 0.88) * 2.4 * u_sun;
-    vec3 sky_amb = mix(lin(vec3(0.55, 0.65, 0.85)), lin(vec3(0.72, 0.73, 0.75)), u_overcast) * 1.15 * u_ambient;
+    vec3 sky_amb = mix(lin(vec3(0.55, 0.65, 0.85)), lin(vec3(0.72, 0.73, 0.75)), u_overcast)
+                   * 1.15 * u_ambient;
     vec3 ground_amb = lin(vec3(0.35, 0.33, 0.30)) * u_ambient;
     vec3 light = sun_col * diffuse + mix(ground_amb, sky_amb, 0.5 + 0.5 * n.z);
     vec3 c = albedo * light * ao;
