@@ -9,6 +9,7 @@ import pytest
 
 pytest.importorskip("moderngl")
 
+from derain.data.layout import RecordingError  # noqa: E402
 from derain.sim.generate import drive_town, generate, rain_rng, render_frame  # noqa: E402
 from derain.sim.rain import WEATHER_PRESETS  # noqa: E402
 from derain.sim.renderer import HEIGHT, SKY_DEPTH, WIDTH, Renderer, RendererUnavailable, camera_for  # noqa: E402
@@ -33,7 +34,7 @@ def _render(renderer, state, weather, drops=True) -> np.ndarray:
     return renderer.render(cam, w, rain_rng(SEED, TOWN, state.frame, weather))[0].astype(np.int16)
 
 
-def test_same_seed_gives_identical_bytes(tmp_path):
+def test_same_seed_gives_identical_bytes_and_resume_renders_only_what_is_missing(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     for root in (a, b):
         generate(root, preset="tiny", towns=[TOWN], frames=2, seed=SEED, workers=1, progress=False)
@@ -41,6 +42,30 @@ def test_same_seed_gives_identical_bytes(tmp_path):
     assert len(files) == 1 + 1 + 3 * 2  # meta.json, frames.csv, 2 frames x 3 weathers
     for rel in files:
         assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+    lost = b / TOWN / "light_rain" / "000001.png"
+    lost.unlink()
+    summary = generate(b, preset="tiny", towns=[TOWN], frames=2, seed=SEED, workers=1, progress=False)
+    assert summary.frames_rendered == 1
+    assert lost.read_bytes() == (a / TOWN / "light_rain" / "000001.png").read_bytes()
+
+
+def test_resuming_with_other_settings_is_refused(tmp_path):
+    generate(tmp_path, preset="tiny", towns=[TOWN], frames=1, seed=SEED, workers=1, progress=False)
+    with pytest.raises(RecordingError, match=f"{tmp_path / 'meta.json'}.*seed"):
+        generate(tmp_path, preset="tiny", towns=[TOWN], frames=1, seed=SEED + 1, workers=1, progress=False)
+
+
+def test_missing_egl_is_reported_by_library_name(monkeypatch):
+    import moderngl
+
+    from derain.sim.renderer import create_context
+
+    def no_egl(**kwargs):
+        raise RuntimeError("libEGL.so.1: cannot open shared object file")
+
+    monkeypatch.setattr(moderngl, "create_standalone_context", no_egl)
+    with pytest.raises(RendererUnavailable, match="libEGL.*Mesa"):
+        create_context()
 
 
 def test_other_seed_gives_other_scene(tmp_path):

@@ -72,6 +72,7 @@ _COMPARED = ("generator", "generator_version", "seed", "dt_s", "steering_ratio",
 def _merge_meta(root: Path, meta: dict) -> dict:
     """Resume only into a recording made with the same settings; add this run's towns to it."""
     path = root / layout.META_FILE
+    meta = json.loads(json.dumps(meta))  # compare as JSON: tuples read back as lists
     if not path.exists():
         return meta
     try:
@@ -212,6 +213,8 @@ def generate(
     # the drive is cheap and deterministic: write every frames.csv first
     tasks = []
     for town_name, n in counts.items():
+        for leftover in (root / town_name).glob("*/.*.tmp"):  # from an interrupted run
+            leftover.unlink(missing_ok=True)
         _, _, records = drive_town(town_name, n, seed, dt, steering_ratio)
         csv_path = root / town_name / layout.FRAMES_FILE
         data = layout.frames_csv_bytes(records)
