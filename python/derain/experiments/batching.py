@@ -1,0 +1,641 @@
+"""`derain experiment batching`: the paper's Table 1 and Figures 8-9 on our data.
+
+STSB, STRB and RTRB each train the deraining network with the same budget over several seeds. Every
+run is an ordinary ``derain train`` run folder (``<runs>/<scheme>-s<seed>/``), so runs are
+resumable: a finished run is skipped, an unfinished one continues from its checkpoint (``--resume``),
+and a larger ``--epochs`` extends finished runs. Then each run's final model is scored on train,
+validation and test frames (MSE, PSNR, SSIM on the contract's clamped output), the scores are
+averaged over seeds, and ``batching.md`` puts them beside the paper's Table 1 with the figures:
+one test frame derained by each scheme (Fig. 8), three consecutive test frames per scheme (Fig. 9),
+and the per-epoch validation loss of each scheme (mean and spread over seeds), which is what shows
+whether a scheme trains stably.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import math
+import statistics
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from derain.experiments import paper
+
+SCHEMES = tuple(paper.TABLE1_MSE)  # stsb, strb, rtrb: the paper's order
+METRICS = ("mse", "psnr", "ssim")
+SPLITS = ("train", "val", "test")
+TRAIN_EVAL_FILE = "experiment_train_eval.json"
+RESULTS_FILE = "batching.json"
+REPORT_FILE = "batching.md"
+FIG_SINGLE = "batching_single_frame.png"
+FIG_CONSECUTIVE = "batching_consecutive_frames.png"
+FIG_CURVES = "batching_val_loss.png"
+
+
+@dataclass
+class Budget:
+    """What every run of the experiment gets; stated in the report."""
+
+    epochs: int = 100
+    width: int = 64
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    schemes: list[str] = field(default_factory=lambda: list(SCHEMES))
+    batch_size: int = 10
+    rain: str = "heavy_rain"
+    max_frames_per_town: int | None = None
+    max_eval_frames_per_town: int | None = None
+    train_eval_frames_per_town: int = 40
+    device: str | None = None
+    threads: int | None = None
+    workers: int | None = None
+
+    def validate(self) -> None:
+        if self.epochs < 1:
+            raise ValueError(f"--epochs must be at least 1, not {self.epochs}")
+        if self.width < 1:
+            raise ValueError(f"--width must be at least 1, not {self.width}")
+        if not self.seeds:
+            raise ValueError("--seeds needs at least one seed")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"--seeds repeats a seed: {self.seeds}")
+        unknown = [s for s in self.schemes if s not in SCHEMES]
+        if unknown or not self.schemes:
+            raise ValueError(f"--schemes must be among {', '.join(SCHEMES)}, not {unknown or 'nothing'}")
+        for name in ("max_frames_per_town", "max_eval_frames_per_town", "train_eval_frames_per_town"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be at least 1, not {value}")
+
+
+# ------------------------------------------------------------------------------------------- the runs
+
+
+def run_name(scheme: str, seed: int) -> str:
+    return f"{scheme}-s{seed}"
+
+
+def wanted_settings(data: Path, scheme: str, seed: int, budget: Budget) -> dict[str, Any]:
+    """The settings a run folder must have been made with to count as this experiment's run."""
+    return {
+        "data": str(Path(data).resolve()),
+        "scheme": scheme,
+        "seed": seed,
+        "arch": {"width": budget.width},
+        "batch_size": budget.batch_size,
+        "rain": budget.rain,
+        "max_frames_per_town": budget.max_frames_per_town,
+        "max_eval_frames_per_town": budget.max_eval_frames_per_town,
+        "model": "derain_net",
+    }
+
+
+def plan_run(run_dir: Path, wanted: dict[str, Any], epochs: int) -> str:
+    """What to do with a run folder: ``"train"`` (nothing there), ``"resume"`` (a checkpoint short of
+    ``epochs`` or without its final test scores) or ``"done"``.
+
+    Refuses a folder made with other settings, or trained for more epochs than asked, because its
+    numbers would not belong to this budget.
+    """
+    from derain import checkpoint
+
+    if not (run_dir / checkpoint.CHECKPOINT).is_file():
+        return "train"
+    config = checkpoint.read_json(run_dir / checkpoint.CONFIG)
+    saved = dict(config)
+    saved["data"] = str(Path(saved.get("data", "")).resolve())
+    different = [
+        f"{key} {saved.get(key)!r} (wanted {value!r})"
+        for key, value in wanted.items()
+        if saved.get(key) != value
+    ]
+    if different:
+        raise ValueError(
+            f"{run_dir} holds a run made with other settings: {', '.join(different)}; "
+            "choose another --runs folder or remove it"
+        )
+    done_epochs = len(checkpoint.read_metrics(run_dir))
+    summary_path = run_dir / checkpoint.SUMMARY
+    summary = checkpoint.read_json(summary_path) if summary_path.is_file() else {}
+    trained = int(summary.get("epochs", done_epochs)) if summary.get("complete") else done_epochs
+    if trained > epochs:
+        raise ValueError(
+            f"{run_dir} was trained for {trained} epochs, more than --epochs {epochs}; "
+            "choose another --runs folder or ask for at least as many epochs"
+        )
+    if summary.get("complete") and trained == epochs:
+        return "done"
+    return "resume"
+
+
+def train_argv(data: Path, run_dir: Path, scheme: str, seed: int, budget: Budget, resume: bool) -> list[str]:
+    """The ``derain train`` command line of one run."""
+    if resume:
+        argv = ["train", "--out", str(run_dir), "--resume", "--epochs", str(budget.epochs)]
+    else:
+        argv = [
+            "train",
+            "--data",
+            str(Path(data).resolve()),
+            "--out",
+            str(run_dir),
+            "--scheme",
+            scheme,
+            "--seed",
+            str(seed),
+            "--epochs",
+            str(budget.epochs),
+            "--width",
+            str(budget.width),
+            "--batch-size",
+            str(budget.batch_size),
+            "--rain",
+            budget.rain,
+        ]
+        if budget.max_frames_per_town is not None:
+            argv += ["--max-frames-per-town", str(budget.max_frames_per_town)]
+        if budget.max_eval_frames_per_town is not None:
+            argv += ["--max-eval-frames-per-town", str(budget.max_eval_frames_per_town)]
+    for flag, value in (
+        ("--device", budget.device),
+        ("--threads", budget.threads),
+        ("--workers", budget.workers),
+    ):
+        if value is not None:
+            argv += [flag, str(value)]
+    return argv
+
+
+def run_trainer(argv: list[str]) -> None:
+    """Run ``derain <argv>`` in this process; a failure raises with the command line."""
+    from derain.cli import main
+
+    code = main(argv)
+    if code != 0:
+        raise RuntimeError(f"`derain {' '.join(argv)}` failed with exit code {code} (its error is above)")
+
+
+def train_all(data: Path, runs: Path, budget: Budget, log=print) -> dict[str, str]:
+    """Train (or resume, or skip) every scheme x seed run; returns {run name: what was done}."""
+    plans = {}
+    for scheme in budget.schemes:
+        for seed in budget.seeds:
+            run_dir = runs / run_name(scheme, seed)
+            plans[run_dir.name] = (
+                scheme,
+                seed,
+                run_dir,
+                plan_run(run_dir, wanted_settings(data, scheme, seed, budget), budget.epochs),
+            )
+    actions = {}
+    for name, (scheme, seed, run_dir, plan) in plans.items():
+        if plan == "done":
+            log(f"{name}: finished ({budget.epochs} epochs), skipped")
+        else:
+            log(f"{name}: {'resuming' if plan == 'resume' else 'training'} to {budget.epochs} epochs")
+            run_trainer(train_argv(data, run_dir, scheme, seed, budget, resume=plan == "resume"))
+            gc.collect()  # the trainer's frame cache goes before the next run builds its own
+        actions[name] = plan
+    return actions
+
+
+# ------------------------------------------------------------------------------------------ scoring
+
+
+def _prepare(batch, device):
+    from derain.data.datasets import to_unit_float
+
+    return to_unit_float(batch["rainy"].to(device)), to_unit_float(batch["clear"].to(device))
+
+
+def score_split(model, dataset, batch_size: int = 10, workers: int = 0) -> dict[str, float]:
+    """Mean MSE, PSNR and SSIM of a model over a ``PairedFrames`` dataset, as the trainer scores."""
+    import torch
+
+    from derain.train import Task, evaluate, image_metrics, make_loss
+
+    task = Task(
+        train=dataset,
+        val=dataset,
+        test=dataset,
+        loss=make_loss("mse"),
+        metrics=image_metrics,
+        prepare=_prepare,
+    )
+    config = {"batch_size": batch_size, "workers": workers, "amp": False}
+    return evaluate(model, task, dataset, config, torch.device("cpu"))
+
+
+def train_split_scores(run_dir: Path, data: Path, budget: Budget) -> dict[str, float]:
+    """The final model's scores on the first frames of every train town (eval mode), cached in the
+    run folder next to the checkpoint they belong to."""
+    from derain import checkpoint
+    from derain.data.datasets import PairedFrames, open_recording
+
+    state_epoch = len(checkpoint.read_metrics(run_dir))
+    limit = budget.train_eval_frames_per_town
+    if budget.max_frames_per_town is not None:
+        limit = min(limit, budget.max_frames_per_town)
+    cache = run_dir / TRAIN_EVAL_FILE
+    if cache.is_file():
+        saved = checkpoint.read_json(cache)
+        if saved.get("epoch") == state_epoch and saved.get("frames_per_town") == limit:
+            return saved["scores"]
+    model, _ = checkpoint.load_model(run_dir)
+    towns = open_recording(data).split_towns("train")
+    dataset = PairedFrames(data, towns, budget.rain, limit)
+    scores = score_split(model, dataset, budget.batch_size)
+    checkpoint.write_json(cache, {"epoch": state_epoch, "frames_per_town": limit, "scores": scores})
+    return scores
+
+
+def collect_run(run_dir: Path, train_scores: dict[str, float]) -> dict[str, Any]:
+    """One run's numbers: scores per split, the per-epoch curves, its cost."""
+    from derain import checkpoint
+
+    rows = checkpoint.read_metrics(run_dir)
+    summary = checkpoint.read_json(run_dir / checkpoint.SUMMARY)
+    config = checkpoint.read_json(run_dir / checkpoint.CONFIG)
+    final = rows[-1]
+    scores = {f"train_{k}": float(train_scores[k]) for k in METRICS}
+    scores.update({f"val_{k}": float(final[f"val_{k}"]) for k in METRICS})
+    scores.update({f"test_{k}": float(summary["test"][f"test_{k}"]) for k in METRICS})
+    scores["train_loss"] = float(final["train_loss"])
+    return {
+        "run": str(run_dir),
+        "scheme": config["scheme"],
+        "seed": int(config["seed"]),
+        "epochs": len(rows),
+        "scores": scores,
+        "curves": {
+            "epoch": [int(r["epoch"]) for r in rows],
+            "train_loss": [float(r["train_loss"]) for r in rows],
+            "val_loss": [float(r["val_loss"]) for r in rows],
+        },
+        "train_seconds": float(sum(float(r.get("epoch_s", 0.0)) for r in rows)),
+        "parameters": config.get("parameters"),
+        "flops_per_frame": config.get("flops_per_frame"),
+        "device": config.get("device") or "auto",
+    }
+
+
+def mean_std(values: list[float]) -> dict[str, Any]:
+    """Mean and sample standard deviation (None for a single value) of a metric over seeds."""
+    clean = [float(v) for v in values]
+    return {
+        "mean": statistics.fmean(clean),
+        "std": statistics.stdev(clean) if len(clean) > 1 else None,
+        "n": len(clean),
+        "values": clean,
+    }
+
+
+def aggregate(runs: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
+    """{scheme: {metric: mean_std}} over the runs' seeds."""
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for scheme in SCHEMES:
+        mine = [r for r in runs if r["scheme"] == scheme]
+        if mine:
+            keys = mine[0]["scores"].keys()
+            out[scheme] = {k: mean_std([r["scores"][k] for r in mine]) for k in keys}
+    return out
+
+
+def ranking(summary: dict[str, dict[str, dict[str, Any]]], metric: str = "test_mse") -> list[str]:
+    """Schemes from best to worst by the mean of ``metric`` (lower is better for MSE and loss)."""
+    higher_better = metric.endswith(("psnr", "ssim"))
+    return sorted(summary, key=lambda s: summary[s][metric]["mean"], reverse=higher_better)
+
+
+def paired_wins(runs: list[dict[str, Any]], a: str, b: str, metric: str = "test_mse") -> tuple[int, int]:
+    """In how many seeds scheme ``a`` had a lower ``metric`` than scheme ``b`` (of the seeds both ran)."""
+    by_seed = {(r["scheme"], r["seed"]): r["scores"][metric] for r in runs}
+    seeds = sorted({s for (sch, s) in by_seed if sch == a} & {s for (sch, s) in by_seed if sch == b})
+    wins = sum(1 for s in seeds if by_seed[(a, s)] < by_seed[(b, s)])
+    return wins, len(seeds)
+
+
+# ---------------------------------------------------------------------------------------------- figures
+
+
+def derain_frames(model, frames: list[np.ndarray]) -> list[np.ndarray]:
+    """A torch model's derained frames (uint8, through the contract's output conversion)."""
+    import torch
+
+    from derain import contract
+
+    x = torch.from_numpy(np.stack([contract.frame_tensor(f) for f in frames]))
+    with torch.no_grad():
+        y = model.eval()(x).numpy()
+    return [contract.output_to_image(out) for out in y]
+
+
+def frame_psnr(a: np.ndarray, b: np.ndarray) -> float:
+    from derain.metrics import psnr
+
+    to_t = lambda im: np.ascontiguousarray(im.transpose(2, 0, 1), dtype=np.float32) / 255.0  # noqa: E731
+    return float(psnr(to_t(a), to_t(b))[0])
+
+
+def figure_frames(runs: dict[str, Path], data: Path, budget: Budget, out: Path) -> dict[str, Any]:
+    """Fig. 8 and Fig. 9 analogues from the first seed's model of each scheme; returns what they show."""
+    from derain import checkpoint
+    from derain.data.datasets import PairedFrames, open_recording
+    from derain.experiments.figures import image_grid
+
+    recording = open_recording(data)
+    town = recording.split_towns("test")[0]
+    dataset = PairedFrames(data, [town], budget.rain, budget.max_eval_frames_per_town)
+    n = len(dataset)
+    middle = n // 2
+    consecutive = [min(max(0, middle - 1) + i, n - 1) for i in range(3)]
+    wanted = sorted(set([middle, *consecutive]))
+    loaded = {i: dataset.load(i) for i in wanted}
+    frames_of = {i: dataset.refs[i].frame for i in wanted}
+    derained = {}
+    for scheme, run_dir in runs.items():
+        model, _ = checkpoint.load_model(run_dir)
+        outs = derain_frames(model, [loaded[i][0] for i in wanted])
+        derained[scheme] = dict(zip(wanted, outs, strict=True))
+        del model
+    schemes = list(runs)
+    rainy, clear = loaded[middle]
+    row = [rainy, clear, *[derained[s][middle] for s in schemes]]
+    titles = ["rainy", "clear", *[s.upper() for s in schemes]]
+    cells = [["", "", *[f"PSNR {frame_psnr(derained[s][middle], clear):.2f} dB" for s in schemes]]]
+    image_grid(
+        [row],
+        out / FIG_SINGLE,
+        column_titles=titles,
+        cell_titles=cells,
+        title=f"One test frame ({town}, frame {frames_of[middle]}) derained by each scheme",
+    )
+    rows = [[loaded[i][0] for i in consecutive], [loaded[i][1] for i in consecutive]]
+    rows += [[derained[s][i] for i in consecutive] for s in schemes]
+    row_titles = ["rainy", "clear", *[s.upper() for s in schemes]]
+    cell_titles = [[""] * 3, [""] * 3] + [
+        [f"PSNR {frame_psnr(derained[s][i], loaded[i][1]):.2f} dB" for i in consecutive] for s in schemes
+    ]
+    image_grid(
+        rows,
+        out / FIG_CONSECUTIVE,
+        column_titles=[f"frame {frames_of[i]}" for i in consecutive],
+        row_titles=row_titles,
+        cell_titles=cell_titles,
+        title=f"Three consecutive test frames ({town}) per scheme",
+    )
+    return {
+        "town": town,
+        "single_frame": frames_of[middle],
+        "consecutive_frames": [frames_of[i] for i in consecutive],
+    }
+
+
+def figure_curves(runs: list[dict[str, Any]], path: Path) -> None:
+    """Validation (solid, band = min..max over seeds) and training loss (dashed) per epoch and scheme."""
+    from derain.experiments.figures import pyplot, save_figure
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    colours = {"stsb": "tab:red", "strb": "tab:green", "rtrb": "tab:blue"}
+    for scheme in SCHEMES:
+        mine = [r for r in runs if r["scheme"] == scheme]
+        if not mine:
+            continue
+        length = min(len(r["curves"]["epoch"]) for r in mine)
+        epochs = np.arange(1, length + 1)
+        val = np.array([r["curves"]["val_loss"][:length] for r in mine])
+        train = np.array([r["curves"]["train_loss"][:length] for r in mine])
+        colour = colours.get(scheme)
+        label = f"{scheme.upper()} validation (mean of {len(mine)} seed{'s' if len(mine) > 1 else ''})"
+        ax.plot(epochs, val.mean(axis=0), color=colour, marker="o", markersize=3, label=label)
+        if len(mine) > 1:
+            ax.fill_between(epochs, val.min(axis=0), val.max(axis=0), color=colour, alpha=0.2)
+        ax.plot(epochs, train.mean(axis=0), color=colour, linestyle="--", label=f"{scheme.upper()} train")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("MSE")
+    ax.set_yscale("log")
+    ax.set_title("Loss per epoch (band: min-max over seeds)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    save_figure(fig, path)
+
+
+# ------------------------------------------------------------------------------------------ the report
+
+
+def _fmt(stat: dict[str, Any], metric: str) -> str:
+    digits = {"mse": ".4f", "loss": ".4f", "psnr": ".2f", "ssim": ".3f"}
+    key = metric.rsplit("_", 1)[-1]
+    spec = digits.get(key, ".4g")
+    if stat["std"] is None:
+        return f"{stat['mean']:{spec}}"
+    return f"{stat['mean']:{spec}} ± {stat['std']:{spec}}"
+
+
+def batching_markdown(results: dict[str, Any]) -> str:
+    """``batching.md`` from the results dict ``run_batching`` writes (also ``batching.json``)."""
+    summary = results["summary"]
+    budget = results["budget"]
+    runs = results["runs"]
+    seeds = budget["seeds"]
+    n_seeds = len(seeds)
+    spread = "mean ± sample standard deviation" if n_seeds > 1 else "one seed, no spread"
+    lines = [
+        "# Batching schemes: Table 1 and Figures 8-9 on our data",
+        "",
+        "Generated by `derain experiment batching`; every number below is measured, none typed.",
+        "",
+        "## Budget",
+        "",
+        f"- Data: `{results['data']}`, preset `{results['data_preset']}` "
+        f"({results['frames']['train']} train pairs from {len(results['towns']['train'])} towns, "
+        f"{results['frames']['val']} validation pairs ({', '.join(results['towns']['val'])}), "
+        f"{results['frames']['test']} test pairs ({', '.join(results['towns']['test'])}); "
+        f"rain `{budget['rain']}`).",
+        f"- Per run: {budget['epochs']} epochs, batch {budget['batch_size']}, "
+        f"derain_net width {budget['width']} "
+        f"({_count(results.get('parameters'))} parameters"
+        + (
+            f", {results['flops_per_frame'] / 1e9:.2f} GFLOPs per frame"
+            if results.get("flops_per_frame")
+            else ""
+        )
+        + "), MSE loss, Adam lr 2e-4, betas (0.5, 0.999) (the paper's optimiser settings).",
+        f"- Seeds {', '.join(str(s) for s in seeds)} for each of {', '.join(s.upper() for s in summary)}: "
+        f"{len(runs)} runs.",
+        f"- Training time: {results['train_seconds'] / 3600:.2f} h in total over all runs (sum of the "
+        "trainer's epoch times, frame caching and evaluation not included); this invocation took "
+        f"{results['wall_seconds'] / 60:.1f} min on {results['machine']}.",
+        "- Train-split scores are measured in eval mode on the first "
+        f"{results['train_eval_frames_per_town']} frames of each train town; validation scores are the "
+        "last epoch's; test scores are the trainer's final test evaluation.",
+        f"- The paper: {paper.SETUP['epochs']} epochs, width {paper.SETUP['width']}, "
+        f"{paper.SETUP['train_pairs']:,} train pairs, {paper.SETUP['data']}, on {paper.SETUP['hardware']}.",
+        "",
+        f"## Table 1: MSE, ours ({spread} over {n_seeds} seed{'s' if n_seeds > 1 else ''}) "
+        "beside the paper's",
+        "",
+        "| Scheme | Train loss (ours) | Train loss (paper) | Validation MSE (ours) | Validation (paper) "
+        "| Test MSE (ours) | Test (paper) |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for scheme, stats in summary.items():
+        p = paper.TABLE1_MSE[scheme]
+        lines.append(
+            f"| {scheme.upper()} | {_fmt(stats['train_loss'], 'train_loss')} | {p['train']:.4f} | "
+            f"{_fmt(stats['val_mse'], 'val_mse')} | {p['val']:.4f} | {_fmt(stats['test_mse'], 'test_mse')} | "
+            f"{p['test']:.4f} |"
+        )
+    lines += [
+        "",
+        "Train loss is the mean training-mode MSE of the last epoch, as the paper reports it.",
+        "",
+        "## All scores (MSE, PSNR in dB, SSIM; contract output clamped to [0, 1])",
+        "",
+        "| Scheme | " + " | ".join(f"{s} {m.upper()}" for s in SPLITS for m in METRICS) + " |",
+        "|---|" + "---:|" * (len(SPLITS) * len(METRICS)),
+    ]
+    for scheme, stats in summary.items():
+        cells = [_fmt(stats[f"{s}_{m}"], f"{s}_{m}") for s in SPLITS for m in METRICS]
+        lines.append(f"| {scheme.upper()} | " + " | ".join(cells) + " |")
+    ours = ranking(summary)
+    lines += [
+        "",
+        "## Ranking by test MSE",
+        "",
+        f"- Ours: {' < '.join(s.upper() for s in ours)} (best first).",
+        f"- Paper: {' < '.join(s.upper() for s in paper.TABLE1_RANKING)}.",
+    ]
+    for a, b in (("strb", "rtrb"), ("strb", "stsb"), ("rtrb", "stsb")):
+        if a in summary and b in summary:
+            wins, total = paired_wins(runs, a, b)
+            lines.append(f"- {a.upper()} had a lower test MSE than {b.upper()} in {wins} of {total} seeds.")
+    lines += [
+        "",
+        "## Per run",
+        "",
+        "| Run | Epochs | Train loss | Val MSE | Test MSE | Test PSNR | Test SSIM | Train time |",
+    ]
+    lines.append("|---|---:|---:|---:|---:|---:|---:|---:|")
+    for r in runs:
+        s = r["scores"]
+        lines.append(
+            f"| {Path(r['run']).name} | {r['epochs']} | {s['train_loss']:.4f} | {s['val_mse']:.4f} | "
+            f"{s['test_mse']:.4f} | {s['test_psnr']:.2f} | {s['test_ssim']:.3f} | "
+            f"{r['train_seconds'] / 60:.1f} min |"
+        )
+    figs = results["figures"]
+    lines += [
+        "",
+        "## Figures",
+        "",
+        f"Fig. 8 analogue: test frame {figs['single_frame']} of {figs['town']}, derained by the "
+        f"seed-{seeds[0]} model of each scheme (PSNR against the clear frame under each).",
+        "",
+        f"![one test frame per scheme]({FIG_SINGLE})",
+        "",
+        f"Fig. 9 analogue: test frames {', '.join(str(f) for f in figs['consecutive_frames'])} "
+        f"of {figs['town']}.",
+        "",
+        f"![three consecutive test frames per scheme]({FIG_CONSECUTIVE})",
+        "",
+        "Loss per epoch: validation MSE (solid; the band spans the seeds) and training loss (dashed). "
+        "A narrow band and a smooth curve mean a scheme trains stably.",
+        "",
+        f"![validation loss per epoch]({FIG_CURVES})",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _count(value: Any) -> str:
+    return f"{value:,}" if isinstance(value, int) else "?"
+
+
+def _frame_counts(data: Path, budget: Budget) -> tuple[dict[str, list[str]], dict[str, int]]:
+    from derain.data.datasets import open_recording
+
+    recording = open_recording(data)
+    towns = {s: recording.split_towns(s) for s in SPLITS}
+    limits = {"train": budget.max_frames_per_town, "val": budget.max_eval_frames_per_town}
+    limits["test"] = budget.max_eval_frames_per_town
+    counts = {}
+    for split, names in towns.items():
+        total = 0
+        for town in names:
+            n = len(recording.frames(town))
+            total += n if limits[split] is None else min(n, limits[split])
+        counts[split] = total * (2 if budget.rain == "both" else 1)
+    return towns, counts
+
+
+def machine_description() -> str:
+    import os
+
+    from derain.experiments.speed import cpu_name
+
+    return f"{cpu_name()} ({os.cpu_count()} logical CPUs)"
+
+
+def run_batching(data: Path, out: Path, runs_root: Path, budget: Budget, log=print) -> dict[str, Any]:
+    """Train every run, score them, write ``batching.json``, ``batching.md`` and the figures."""
+    from derain.data.datasets import open_recording, recording_meta
+
+    budget.validate()
+    data, out, runs_root = Path(data), Path(out), Path(runs_root)
+    open_recording(data)  # a missing or malformed recording fails here, before any training
+    towns, frames = _frame_counts(data, budget)
+    for split in SPLITS:
+        if not towns[split]:
+            raise ValueError(f"{data / 'meta.json'} names no {split} towns present in the recording")
+    started = time.perf_counter()
+    log(
+        f"batching experiment: schemes {', '.join(budget.schemes)} x seeds {budget.seeds}, "
+        f"{budget.epochs} epochs, "
+        f"width {budget.width}, {frames['train']} train pairs; runs in {runs_root}"
+    )
+    actions = train_all(data, runs_root, budget, log=log)
+    collected = []
+    for scheme in budget.schemes:
+        for seed in budget.seeds:
+            run_dir = runs_root / run_name(scheme, seed)
+            log(f"{run_dir.name}: scoring the train split")
+            collected.append(collect_run(run_dir, train_split_scores(run_dir, data, budget)))
+    summary = aggregate(collected)
+    out.mkdir(parents=True, exist_ok=True)
+    log("drawing figures")
+    first_seed = {s: runs_root / run_name(s, budget.seeds[0]) for s in budget.schemes}
+    figures = figure_frames(first_seed, data, budget, out)
+    figure_curves(collected, out / FIG_CURVES)
+    results = {
+        "data": str(data),
+        "data_preset": recording_meta(data).get("preset", "unknown"),
+        "towns": towns,
+        "frames": frames,
+        "budget": asdict(budget),
+        "train_eval_frames_per_town": min(
+            budget.train_eval_frames_per_town, budget.max_frames_per_town or math.inf
+        ),
+        "parameters": collected[0]["parameters"],
+        "flops_per_frame": collected[0]["flops_per_frame"],
+        "runs": collected,
+        "actions": actions,
+        "summary": summary,
+        "ranking_test_mse": ranking(summary),
+        "paper": {"table1": paper.TABLE1_MSE, "ranking_test_mse": paper.TABLE1_RANKING},
+        "train_seconds": sum(r["train_seconds"] for r in collected),
+        "wall_seconds": time.perf_counter() - started,
+        "machine": machine_description(),
+        "figures": {**figures, "single": FIG_SINGLE, "consecutive": FIG_CONSECUTIVE, "curves": FIG_CURVES},
+    }
+    from derain.experiments.figures import write_text
+
+    write_text(out / RESULTS_FILE, json.dumps(results, indent=2, sort_keys=True) + "\n")
+    write_text(out / REPORT_FILE, batching_markdown(results))
+    log(f"wrote {out / REPORT_FILE}")
+    return results

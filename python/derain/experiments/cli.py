@@ -1,0 +1,139 @@
+"""`derain experiment batching|steering|report`: regenerate the paper's tables and figures in reports/.
+
+Importing this module is cheap: the experiments (torch, matplotlib) are imported by the handlers.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+SCHEMES = ("stsb", "strb", "rtrb")
+BACKENDS = ("rust", "onnxruntime", "torch")
+
+
+def register(subparsers: argparse._SubParsersAction, name: str = "experiment", help: str = "") -> None:
+    parser = subparsers.add_parser(name, help=help, description=__doc__.splitlines()[0])
+    commands = parser.add_subparsers(dest="experiment", metavar="EXPERIMENT")
+    parser.set_defaults(func=lambda args: parser.print_help() or 2)
+
+    b = commands.add_parser(
+        "batching",
+        help="Table 1, Figures 8-9: train STSB, STRB and RTRB over seeds and compare",
+        description="Train the deraining network with each batching scheme and the same budget over several "
+        "seeds (resumable `derain train` runs), then write batching.md with the paper's Table 1 beside ours. "
+        "Defaults are the paper's budget; pass smaller --epochs/--width/--max-frames-per-town on a CPU.",
+    )
+    b.add_argument(
+        "--data", type=Path, required=True, help="recording folder (made by `derain data generate`)"
+    )
+    b.add_argument("--out", type=Path, default=Path("reports"), help="report folder (default reports/)")
+    b.add_argument(
+        "--runs",
+        type=Path,
+        default=Path("runs/batching"),
+        help="run folders go here (default runs/batching/)",
+    )
+    b.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds per scheme (default 0 1 2)")
+    b.add_argument("--schemes", nargs="+", choices=SCHEMES, default=list(SCHEMES), help="default all three")
+    b.add_argument("--epochs", type=int, default=100, help="epochs per run (default 100, the paper's)")
+    b.add_argument("--width", type=int, default=64, help="derain_net base width (default 64, the paper's)")
+    b.add_argument("--batch-size", type=int, default=10, help="default 10, the paper's")
+    b.add_argument("--rain", choices=["heavy_rain", "light_rain", "both"], default="heavy_rain")
+    b.add_argument("--max-frames-per-town", type=int, help="train on the first N frames of each train town")
+    b.add_argument("--max-eval-frames-per-town", type=int, help="validate and test on the first N frames")
+    b.add_argument(
+        "--train-eval-frames-per-town",
+        type=int,
+        default=40,
+        help="score the train split on the first N frames of each train town (default 40)",
+    )
+    b.add_argument("--device", help="cpu, cuda, cuda:N (default: cuda when present)")
+    b.add_argument("--threads", type=int, help="torch CPU threads per run")
+    b.add_argument("--workers", type=int, help="data-loader worker processes per run")
+    b.set_defaults(func=_batching)
+
+    s = commands.add_parser(
+        "steering",
+        help="Table 2, Figures 10-16: PilotNet on clear, rainy and derained test frames; speed table",
+        description="Evaluate PilotNet on the test town's lane-following frames (intersections and "
+        "sharp turns left out, as the paper did) for clear, light rain, heavy rain, our derained heavy and "
+        "light rain and PReNet's derained heavy rain; write steering.md, the figures and speed.json.",
+    )
+    s.add_argument("--data", type=Path, required=True, help="recording folder")
+    s.add_argument("--derain", type=Path, default=Path("models/derain.onnx"), help="our deraining model")
+    s.add_argument("--prenet", type=Path, default=Path("models/prenet.onnx"), help="the PReNet baseline")
+    s.add_argument("--pilotnet", type=Path, default=Path("models/pilotnet.onnx"), help="the steering model")
+    s.add_argument("--out", type=Path, default=Path("reports"), help="report folder (default reports/)")
+    s.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="rust",
+        help="engine that runs the models (default rust, the service's; torch takes run folders, not ONNX)",
+    )
+    s.add_argument("--max-frames", type=int, help="evaluate only the first N lane-following test frames")
+    s.add_argument("--jobs", type=int, help="frames evaluated in parallel (default: one per CPU)")
+    s.add_argument(
+        "--speed-seconds",
+        type=float,
+        default=3.0,
+        help="time budget per engine for the speed table (default 3; 0 skips it)",
+    )
+    s.add_argument("--no-progress", action="store_true")
+    s.set_defaults(func=_steering)
+
+    r = commands.add_parser(
+        "report",
+        help="assemble reports/README.md from batching.json, steering.json and speed.json",
+        description="Write README.md in the report folder from the experiments' results files.",
+    )
+    r.add_argument("--out", type=Path, default=Path("reports"), help="report folder (default reports/)")
+    r.set_defaults(func=_report)
+
+
+def _batching(args: argparse.Namespace) -> int:
+    from derain.experiments.batching import Budget, run_batching
+
+    budget = Budget(
+        epochs=args.epochs,
+        width=args.width,
+        seeds=list(args.seeds),
+        schemes=list(dict.fromkeys(args.schemes)),
+        batch_size=args.batch_size,
+        rain=args.rain,
+        max_frames_per_town=args.max_frames_per_town,
+        max_eval_frames_per_town=args.max_eval_frames_per_town,
+        train_eval_frames_per_town=args.train_eval_frames_per_town,
+        device=args.device,
+        threads=args.threads,
+        workers=args.workers,
+    )
+    run_batching(args.data, args.out, args.runs, budget)
+    return 0
+
+
+def _steering(args: argparse.Namespace) -> int:
+    from derain.experiments.steering import run_steering
+
+    # EngineError and RecordingError are RuntimeError / ValueError: `derain` prints them and exits 1.
+    run_steering(
+        args.data,
+        args.derain,
+        args.prenet,
+        args.pilotnet,
+        args.out,
+        backend=args.backend,
+        max_frames=args.max_frames,
+        jobs=args.jobs,
+        speed_seconds=args.speed_seconds,
+        progress=not args.no_progress,
+    )
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from derain.experiments.report import write_readme
+
+    path = write_readme(args.out)
+    print(f"wrote {path}")
+    return 0

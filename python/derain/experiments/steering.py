@@ -1,0 +1,606 @@
+"""`derain experiment steering`: the paper's Table 2 and Figures 10-16 on our data.
+
+PilotNet predicts the steering-wheel angle of every lane-following frame of the test town (the
+paper left out intersections and sharp turns, where PilotNet was never meant to work) for six
+conditions: clear, light rain, heavy rain, our derained heavy and light rain, and PReNet's derained
+heavy rain. Reported: the mean absolute error against the recorded angle (Table 2), the regression
+of the clear-frame predictions on each condition's with its R² (Figures 15-16), the per-frame error
+along the run (Figures 13-14), a rainy / clear / PReNet / ours grid of three scenes (Figures
+10-12), and how close each derained frame is to the clear one (PSNR, SSIM). The models run on the
+engine chosen by ``--backend``: by default the Rust engine the service runs.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import time
+from collections.abc import Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from derain.experiments import paper
+
+#: Segment kinds the evaluation leaves out, as the paper did (PilotNet is a lane follower).
+EXCLUDED_SEGMENTS = ("intersection", "sharp_turn")
+
+#: condition -> its label in tables and plots.
+CONDITIONS: dict[str, str] = {
+    "clear": "Clear",
+    "light_rain": "Light rain",
+    "heavy_rain": "Heavy rain",
+    "derained_heavy": "Derained heavy rain (ours)",
+    "derained_light": "Derained light rain (ours)",
+    "prenet_heavy": "Derained heavy rain (PReNet)",
+}
+#: image -> (its label, the weather it was made from) for the deraining-quality table.
+IMAGES: dict[str, tuple[str, str]] = {
+    "heavy_rain": ("Heavy rain (input)", "heavy_rain"),
+    "prenet_heavy": ("PReNet on heavy rain", "heavy_rain"),
+    "derained_heavy": ("Ours on heavy rain", "heavy_rain"),
+    "light_rain": ("Light rain (input)", "light_rain"),
+    "derained_light": ("Ours on light rain", "light_rain"),
+}
+RESULTS_FILE = "steering.json"
+REPORT_FILE = "steering.md"
+FRAMES_FILE = "steering_frames.csv"
+SPEED_FILE = "speed.json"
+FIG_SCENES = "steering_scenes.png"
+FIG_ERROR_HEAVY = "steering_error_heavy.png"
+FIG_ERROR_LIGHT = "steering_error_light.png"
+FIG_REGRESSION_HEAVY = "steering_regression_heavy.png"
+FIG_REGRESSION_LIGHT = "steering_regression_light.png"
+
+
+def lane_following(records: Iterable, excluded: Sequence[str] = EXCLUDED_SEGMENTS) -> list:
+    """The frames the steering evaluation keeps: every record whose ``segment`` is not excluded."""
+    return [r for r in records if r.segment not in excluded]
+
+
+# ------------------------------------------------------------------------------------------ evaluation
+
+
+@dataclass
+class FrameResult:
+    town: str
+    frame: int
+    segment: str
+    recorded_deg: float
+    predictions: dict[str, float]
+    image_scores: dict[str, dict[str, float]]  # image -> {"psnr", "ssim"} against the clear frame
+    images: dict[str, np.ndarray] | None = None  # kept only for the scene figure
+
+
+def _as_float(image: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(image.transpose(2, 0, 1), dtype=np.float32)[None] / 255.0
+
+
+def image_scores(image: np.ndarray, clear: np.ndarray) -> dict[str, float]:
+    from derain.metrics import psnr, ssim
+
+    a, b = _as_float(image), _as_float(clear)
+    return {"psnr": float(psnr(a, b)[0]), "ssim": float(ssim(a, b)[0])}
+
+
+def evaluate_frame(recording, town: str, record, derainer, prenet, steerer, keep_images: bool) -> FrameResult:
+    """Every condition of one frame: derain, steer, and score the derained images."""
+    from derain import contract
+
+    frames = {
+        w: contract.prepare_frame(recording.load_image(town, w, record.frame))
+        for w in ("clear", "light_rain", "heavy_rain")
+    }
+    frames["derained_heavy"] = derainer.run(frames["heavy_rain"])
+    frames["derained_light"] = derainer.run(frames["light_rain"])
+    frames["prenet_heavy"] = prenet.run(frames["heavy_rain"])
+    predictions = {c: float(steerer.run(frames[c])) for c in CONDITIONS}
+    scores = {name: image_scores(frames[name], frames["clear"]) for name in IMAGES}
+    return FrameResult(
+        town=town,
+        frame=int(record.frame),
+        segment=record.segment,
+        recorded_deg=float(record.steering_wheel_deg),
+        predictions=predictions,
+        image_scores=scores,
+        images=frames if keep_images else None,
+    )
+
+
+def scene_positions(n: int, count: int = 3) -> list[int]:
+    """Evenly spread positions (1/6, 1/2, 5/6 of the run for three) of the scenes to show."""
+    if n <= 0:
+        return []
+    return sorted({min(n - 1, int((2 * i + 1) * n / (2 * count))) for i in range(count)})
+
+
+def steering_summary(frames: Sequence[FrameResult]) -> dict[str, Any]:
+    """MAE per condition, regression of clear predictions on each condition's, image scores."""
+    from derain.metrics import linear_regression, mae
+
+    if not frames:
+        raise ValueError("no frames to evaluate")
+    recorded = np.array([f.recorded_deg for f in frames])
+    preds = {c: np.array([f.predictions[c] for f in frames]) for c in CONDITIONS}
+    errors = {c: preds[c] - recorded for c in CONDITIONS}
+    out: dict[str, Any] = {"frames": len(frames), "mae_deg": {}, "max_abs_error_deg": {}, "regression": {}}
+    for c in CONDITIONS:
+        out["mae_deg"][c] = mae(preds[c], recorded)
+        out["max_abs_error_deg"][c] = float(np.max(np.abs(errors[c])))
+    for c in CONDITIONS:
+        if c == "clear":
+            continue
+        try:
+            fit = linear_regression(preds[c], preds["clear"])
+            out["regression"][c] = {"slope": fit.slope, "intercept": fit.intercept, "r2": fit.r2}
+        except ValueError as exc:  # a condition whose predictions never change has no line
+            out["regression"][c] = {"slope": None, "intercept": None, "r2": None, "why": str(exc)}
+    out["image_scores"] = {
+        name: {
+            metric: float(np.mean([f.image_scores[name][metric] for f in frames]))
+            for metric in ("psnr", "ssim")
+        }
+        for name in IMAGES
+    }
+    return out
+
+
+def evaluate_all(
+    recording, selected: list[tuple[str, Any]], derainer, prenet, steerer, jobs: int, progress: bool
+) -> list[FrameResult]:
+    """Evaluate the frames in driving order on ``jobs`` threads (the engines release the GIL)."""
+    from tqdm import tqdm
+
+    keep = set(scene_positions(len(selected)))
+
+    def one(item):
+        i, (town, record) = item
+        return evaluate_frame(recording, town, record, derainer, prenet, steerer, keep_images=i in keep)
+
+    bar = tqdm(total=len(selected), unit="frame", desc="steering", disable=not progress)
+    results = []
+    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+        for result in pool.map(one, enumerate(selected)):
+            results.append(result)
+            bar.update(1)
+    bar.close()
+    return results
+
+
+# --------------------------------------------------------------------------------------------- figures
+
+
+def _run_axis(frames: Sequence[FrameResult]) -> tuple[np.ndarray, str]:
+    """x positions of the frames along the run: frame numbers, NaN-free, and the axis label."""
+    towns = {f.town for f in frames}
+    if len(towns) == 1:
+        return np.array([f.frame for f in frames], dtype=float), f"frame of {next(iter(towns))}"
+    return np.arange(len(frames), dtype=float), "test frame (driving order)"
+
+
+def _break_gaps(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Insert NaN where frames were skipped, so the line does not bridge excluded segments."""
+    if len(x) < 2:
+        return x, y
+    gaps = np.where(np.diff(x) > 1)[0]
+    return np.insert(x, gaps + 1, np.nan), np.insert(y, gaps + 1, np.nan)
+
+
+def figure_error_along_run(
+    frames: Sequence[FrameResult], conditions: Sequence[str], path: Path, title: str
+) -> None:
+    from derain.experiments.figures import pyplot, save_figure
+
+    plt = pyplot()
+    x, xlabel = _run_axis(frames)
+    recorded = np.array([f.recorded_deg for f in frames])
+    fig, ax = plt.subplots(figsize=(9, 3.8))
+    turning = np.array([f.segment == "gradual_turn" for f in frames])
+    if turning.any():
+        for i in np.where(turning)[0]:
+            ax.axvspan(x[i] - 0.5, x[i] + 0.5, color="0.9", lw=0)
+        ax.plot([], [], color="0.85", lw=6, label="gradual turn")
+    styles = {
+        "clear": ("black", "-"),
+        "heavy_rain": ("tab:red", "-"),
+        "light_rain": ("tab:orange", "-"),
+        "derained_heavy": ("tab:green", "-"),
+        "derained_light": ("tab:green", "-"),
+        "prenet_heavy": ("tab:purple", ":"),
+    }
+    for c in conditions:
+        error = np.array([f.predictions[c] for f in frames]) - recorded
+        colour, style = styles[c]
+        xs, ys = _break_gaps(x, error)
+        ax.plot(xs, ys, color=colour, linestyle=style, lw=1.2, label=CONDITIONS[c])
+    ax.axhline(0.0, color="0.5", lw=0.8)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("predicted - recorded (steering-wheel deg)")
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, ncol=3)
+    save_figure(fig, path)
+
+
+def figure_regression(
+    frames: Sequence[FrameResult], summary: dict[str, Any], conditions: Sequence[str], path: Path, title: str
+) -> None:
+    from derain.experiments.figures import pyplot, save_figure
+
+    plt = pyplot()
+    clear = np.array([f.predictions["clear"] for f in frames])
+    fig, axes = plt.subplots(1, len(conditions), figsize=(4.2 * len(conditions), 4.2), squeeze=False)
+    for ax, c in zip(axes[0], conditions, strict=True):
+        x = np.array([f.predictions[c] for f in frames])
+        ax.scatter(x, clear, s=8, alpha=0.6)
+        lo = float(min(x.min(), clear.min()))
+        hi = float(max(x.max(), clear.max()))
+        span = np.linspace(lo, hi, 2)
+        ax.plot(span, span, color="0.6", linestyle="--", lw=0.8, label="y = x")
+        fit = summary["regression"][c]
+        if fit["slope"] is not None:
+            r2 = "n/a" if fit["r2"] is None or math.isnan(fit["r2"]) else f"{fit['r2']:.3f}"
+            ax.plot(
+                span,
+                fit["slope"] * span + fit["intercept"],
+                color="tab:red",
+                label=f"y = {fit['slope']:.3f} x + {fit['intercept']:.3f}, R² = {r2}",
+            )
+        ax.set_xlabel(f"{CONDITIONS[c]}: predicted (deg)")
+        ax.set_ylabel("Clear: predicted (deg)")
+        ax.set_title(f"Clear vs {CONDITIONS[c]}", fontsize=9)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def figure_scenes(frames: Sequence[FrameResult], path: Path) -> list[dict[str, Any]]:
+    from derain.experiments.figures import image_grid
+
+    shown = [f for f in frames if f.images is not None]
+    rows, cells, row_titles, scenes = [], [], [], []
+    for n, f in enumerate(shown, 1):
+        rows.append([f.images[k] for k in ("heavy_rain", "clear", "prenet_heavy", "derained_heavy")])
+        s = f.image_scores
+        cells.append(
+            [
+                f"PSNR {s['heavy_rain']['psnr']:.1f} dB",
+                "",
+                f"PSNR {s['prenet_heavy']['psnr']:.1f} dB, SSIM {s['prenet_heavy']['ssim']:.2f}",
+                f"PSNR {s['derained_heavy']['psnr']:.1f} dB, SSIM {s['derained_heavy']['ssim']:.2f}",
+            ]
+        )
+        row_titles.append(f"scene {n}: {f.town} frame {f.frame}")
+        scenes.append({"town": f.town, "frame": f.frame, "segment": f.segment})
+    if rows:
+        image_grid(
+            rows,
+            path,
+            column_titles=["heavy rain", "clear (ground truth)", "PReNet", "ours"],
+            row_titles=row_titles,
+            cell_titles=cells,
+            title="Three test scenes: rainy / clear / PReNet / ours (Figures 10-12 analogue)",
+            cell_inches=2.6,
+        )
+    return scenes
+
+
+# ---------------------------------------------------------------------------------------------- report
+
+
+def frames_csv(frames: Sequence[FrameResult]) -> str:
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(["town", "frame", "segment", "recorded_deg", *CONDITIONS, *(f"{n}_psnr" for n in IMAGES)])
+    for f in frames:
+        writer.writerow(
+            [f.town, f.frame, f.segment, f"{f.recorded_deg:.4f}"]
+            + [f"{f.predictions[c]:.4f}" for c in CONDITIONS]
+            + [f"{f.image_scores[n]['psnr']:.3f}" for n in IMAGES]
+        )
+    return buf.getvalue()
+
+
+def _model_line(role: str, info: dict[str, Any]) -> str:
+    prov = info.get("provenance", {})
+    metrics = prov.get("metrics") or {}
+    shown = ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if isinstance(v, int | float))
+    data = prov.get("data") or {}
+    parts = [
+        f"`{info['path']}`",
+        str(prov.get("model", "?")),
+        f"arch {prov.get('arch')}",
+        f"scheme {prov['scheme']}" if prov.get("scheme") else "",
+        f"{prov['epochs']} epochs" if prov.get("epochs") is not None else "",
+        f"data preset {data.get('preset')}" if isinstance(data, dict) and data.get("preset") else "",
+        f"its own test metrics: {shown}" if shown else "",
+    ]
+    return f"- {role}: " + ", ".join(p for p in parts if p)
+
+
+def steering_findings(results: dict[str, Any]) -> list[str]:
+    """Factual sentences comparing our steering numbers with the paper's, derived from the numbers."""
+    mae = results["summary"]["mae_deg"]
+    p = paper.TABLE2_MAE_DEG
+    facts = []
+    ours_order = sorted(p, key=lambda c: mae[c])
+    paper_order = sorted(p, key=lambda c: p[c])
+    label = lambda c: CONDITIONS[c].replace(" (ours)", "")  # noqa: E731
+    facts.append(
+        "MAE order, lowest first: ours "
+        + " < ".join(label(c) for c in ours_order)
+        + "; paper "
+        + " < ".join(label(c) for c in paper_order)
+        + (" (the same order)." if ours_order == paper_order else " (a different order).")
+    )
+    if mae["heavy_rain"] > 0:
+        ours_cut = 1 - mae["derained_heavy"] / mae["heavy_rain"]
+        paper_cut = 1 - p["derained_heavy"] / p["heavy_rain"]
+        facts.append(
+            f"Deraining heavy rain {_change(ours_cut, 'PilotNet')} "
+            f"({mae['heavy_rain']:.3f}° → {mae['derained_heavy']:.3f}°); the paper: {paper_cut:.0%} "
+            f"({p['heavy_rain']:.3f}° → {p['derained_heavy']:.3f}°)."
+        )
+        prenet_cut = 1 - mae["prenet_heavy"] / mae["heavy_rain"]
+        effect = _change(prenet_cut)
+        facts.append(
+            f"PReNet's derained heavy rain {effect} ({mae['prenet_heavy']:.3f}°); "
+            "the paper reports no steering number for PReNet."
+        )
+    facts.append(
+        f"Clear-frame MAE (PilotNet's inherent error): ours {mae['clear']:.3f}°, paper {p['clear']:.3f}°."
+    )
+    if mae["light_rain"] > 0:
+        ratio = mae["heavy_rain"] / mae["light_rain"]
+        facts.append(
+            f"Heavy-rain MAE is {ratio:.2f}× the light-rain MAE "
+            f"(paper: {p['heavy_rain'] / p['light_rain']:.2f}×)."
+        )
+    reg = results["summary"]["regression"]
+    for c, paper_r2 in paper.REGRESSION_R2.items():
+        ours = reg[c]["r2"]
+        ours_text = "undefined (constant predictions)" if ours is None or math.isnan(ours) else f"{ours:.3f}"
+        facts.append(
+            f"R² of clear vs {label(c).lower()} predictions: ours {ours_text}, paper {paper_r2:.3f}."
+        )
+    heavy = reg["heavy_rain"]["r2"]
+    if heavy is not None and not math.isnan(heavy):
+        facts.append(
+            f"R² of clear vs heavy rain predictions: ours {heavy:.3f}; the paper gives no number "
+            '("nearly no correlation").'
+        )
+    return facts
+
+
+def _change(cut: float, whose: str = "") -> str:
+    """'lowered X's MAE by 12%', 'raised ...' or 'left ... unchanged' for a relative reduction ``cut``."""
+    subject = f"{whose}'s MAE" if whose else "it"
+    if abs(cut) < 0.005:
+        return f"left {subject} unchanged"
+    return f"{'lowered' if cut > 0 else 'raised'} {subject} by {abs(cut):.0%}"
+
+
+def _r2_text(value: float | None) -> str:
+    return "n/a" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.3f}"
+
+
+def steering_markdown(results: dict[str, Any]) -> str:
+    s = results["summary"]
+    excluded = results["excluded_by_segment"]
+    lines = [
+        "# Steering: Table 2 and Figures 10-16 on our data",
+        "",
+        "Generated by `derain experiment steering`; every number below is measured, none typed.",
+        "",
+        "## Set-up",
+        "",
+        f"- Data: `{results['data']}` (preset `{results['data_preset']}`), test town(s) "
+        f"{', '.join(results['towns'])}: {s['frames']} lane-following frames evaluated "
+        f"(of {results['frames_total']}; left out as the paper did: "
+        + (", ".join(f"{n} {k}" for k, n in sorted(excluded.items())) or "none")
+        + (f"; capped at the first {results['max_frames']}" if results.get("max_frames") else "")
+        + ").",
+        f"- Engine: `--backend {results['backend']}`"
+        + (" (the Rust core the service runs, through the bindings)" if results["backend"] == "rust" else "")
+        + f"; {results['jobs']} frames in parallel; {results['seconds']:.0f} s.",
+        _model_line("Deraining model (ours)", results["models"]["derain"]),
+        _model_line("PReNet", results["models"]["prenet"]),
+        _model_line("PilotNet", results["models"]["pilotnet"]),
+        "- Error = PilotNet's predicted steering-wheel angle minus the recorded one, in degrees.",
+        "",
+        "## Table 2: mean absolute steering error (degrees)",
+        "",
+        "| Condition | Ours | Paper | Max abs error (ours) |",
+        "|---|---:|---:|---:|",
+    ]
+    for c, label in CONDITIONS.items():
+        p = paper.TABLE2_MAE_DEG.get(c)
+        lines.append(
+            f"| {label} | {s['mae_deg'][c]:.3f} | {f'{p:.3f}' if p is not None else '—'} | "
+            f"{s['max_abs_error_deg'][c]:.2f} |"
+        )
+    lines += [
+        "",
+        'The paper\'s "Derained" row is derained heavy rain; '
+        "it has no row for derained light rain or PReNet.",
+        "",
+        "## Regression of clear-frame predictions on each condition's (Figures 15-16)",
+        "",
+        "| Condition (x) | Slope | Intercept (deg) | R² ours | R² paper |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for c, fit in s["regression"].items():
+        p = paper.REGRESSION_R2.get(c)
+        slope = "—" if fit["slope"] is None else f"{fit['slope']:.3f}"
+        intercept = "—" if fit["intercept"] is None else f"{fit['intercept']:.3f}"
+        paper_r2 = f"{p:.3f}" if p else "—"
+        lines.append(f"| {CONDITIONS[c]} | {slope} | {intercept} | {_r2_text(fit['r2'])} | {paper_r2} |")
+    lines += [
+        "",
+        "## How close the derained frames are to the clear ones (mean over the evaluated frames)",
+        "",
+        "| Image | PSNR (dB) | SSIM |",
+        "|---|---:|---:|",
+    ]
+    for name, (label, _) in IMAGES.items():
+        sc = s["image_scores"][name]
+        lines.append(f"| {label} | {sc['psnr']:.2f} | {sc['ssim']:.3f} |")
+    lines += ["", "## Findings beside the paper", ""]
+    lines += [f"- {fact}" for fact in steering_findings(results)]
+    scenes = results["scenes"]
+    lines += [
+        "",
+        "## Figures",
+        "",
+        "Figures 10-12 analogue: "
+        + "; ".join(
+            f"scene {i}: {sc['town']} frame {sc['frame']} ({sc['segment']})" for i, sc in enumerate(scenes, 1)
+        )
+        + ".",
+        "",
+        f"![rainy, clear, PReNet and ours for three scenes]({FIG_SCENES})",
+        "",
+        "Figures 13-14 analogue: error along the run (grey bands: gradual turns).",
+        "",
+        f"![steering error along the run, heavy rain]({FIG_ERROR_HEAVY})",
+        "",
+        f"![steering error along the run, light rain]({FIG_ERROR_LIGHT})",
+        "",
+        "Figures 15-16 analogue: clear-frame predictions (y) against each condition's (x).",
+        "",
+        f"![regression, heavy rain]({FIG_REGRESSION_HEAVY})",
+        "",
+        f"![regression, light rain]({FIG_REGRESSION_LIGHT})",
+        "",
+        f"Per-frame predictions: [{FRAMES_FILE}]({FRAMES_FILE}).",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _model_info(engine) -> dict[str, Any]:
+    return {"path": str(engine.source), "backend": engine.backend, "provenance": engine.provenance}
+
+
+def run_steering(
+    data: Path,
+    derain_model: Path,
+    prenet_model: Path,
+    pilotnet_model: Path,
+    out: Path,
+    backend: str = "rust",
+    max_frames: int | None = None,
+    jobs: int | None = None,
+    speed_seconds: float = 3.0,
+    progress: bool = True,
+    log=print,
+) -> dict[str, Any]:
+    """Evaluate, draw, and write ``steering.json``, ``steering.md``, the per-frame CSV, the figures
+    and ``speed.json``."""
+    from derain.data.datasets import open_recording, recording_meta
+    from derain.experiments import engines, speed
+    from derain.experiments.figures import write_text
+
+    if max_frames is not None and max_frames < 1:
+        raise ValueError(f"--max-frames must be at least 1, not {max_frames}")
+    started = time.perf_counter()
+    data, out = Path(data), Path(out)
+    recording = open_recording(data)
+    towns = recording.split_towns("test")
+    if not towns:
+        raise ValueError(f"{data / 'meta.json'} names no test town present in the recording")
+    derainer = engines.load(derain_model, "derain", backend)
+    prenet = engines.load(prenet_model, "derain", backend)
+    steerer = engines.load(pilotnet_model, "steering", backend)
+    all_records = [(t, r) for t in towns for r in recording.frames(t)]
+    kept = [(t, r) for t in towns for r in lane_following(recording.frames(t))]
+    excluded: dict[str, int] = {}
+    for _, r in all_records:
+        if r.segment in EXCLUDED_SEGMENTS:
+            excluded[r.segment] = excluded.get(r.segment, 0) + 1
+    if max_frames is not None:
+        kept = kept[:max_frames]
+    if not kept:
+        raise ValueError(f"{data}: the test town(s) {', '.join(towns)} have no lane-following frames")
+    jobs = jobs or os.cpu_count() or 1
+    if backend == "torch":
+        import torch
+
+        torch.set_num_threads(1)  # the frames run in parallel instead
+    log(
+        f"steering: {len(kept)} lane-following frames of {', '.join(towns)} "
+        f"on --backend {backend}, {jobs} jobs"
+    )
+    frames = evaluate_all(recording, kept, derainer, prenet, steerer, jobs, progress)
+    summary = steering_summary(frames)
+    out.mkdir(parents=True, exist_ok=True)
+    log("drawing figures")
+    scenes = figure_scenes(frames, out / FIG_SCENES)
+    figure_error_along_run(
+        frames,
+        ["clear", "heavy_rain", "derained_heavy", "prenet_heavy"],
+        out / FIG_ERROR_HEAVY,
+        "Steering error along the test run: heavy rain (Figure 13 analogue)",
+    )
+    figure_error_along_run(
+        frames,
+        ["clear", "light_rain", "derained_light"],
+        out / FIG_ERROR_LIGHT,
+        "Steering error along the test run: light rain (Figure 14 analogue)",
+    )
+    figure_regression(
+        frames,
+        summary,
+        ["derained_heavy", "heavy_rain", "prenet_heavy"],
+        out / FIG_REGRESSION_HEAVY,
+        "Clear vs derained and heavy rain (Figure 15 analogue)",
+    )
+    figure_regression(
+        frames,
+        summary,
+        ["derained_light", "light_rain"],
+        out / FIG_REGRESSION_LIGHT,
+        "Clear vs derained and light rain (Figure 16 analogue)",
+    )
+    results = {
+        "data": str(data),
+        "data_preset": recording_meta(data).get("preset", "unknown"),
+        "towns": towns,
+        "frames_total": len(all_records),
+        "excluded_by_segment": excluded,
+        "max_frames": max_frames,
+        "backend": backend,
+        "jobs": jobs,
+        "models": {
+            "derain": _model_info(derainer),
+            "prenet": _model_info(prenet),
+            "pilotnet": _model_info(steerer),
+        },
+        "summary": summary,
+        "paper": {"table2": paper.TABLE2_MAE_DEG, "r2": paper.REGRESSION_R2},
+        "scenes": scenes,
+        "seconds": time.perf_counter() - started,
+    }
+    results["findings"] = steering_findings(results)
+    write_text(out / FRAMES_FILE, frames_csv(frames))
+    write_text(out / RESULTS_FILE, json.dumps(results, indent=2, sort_keys=True) + "\n")
+    write_text(out / REPORT_FILE, steering_markdown(results))
+    log(f"wrote {out / REPORT_FILE}")
+    if speed_seconds > 0:
+        speed_model = derain_model if Path(derain_model).is_file() else None
+        if speed_model is None:
+            log("speed table skipped: it times an ONNX file, and --derain is a run folder")
+        else:
+            log("timing the deraining model on tract, onnxruntime and PyTorch")
+            table = speed.measure_derain_speed(speed_model, seconds=speed_seconds)
+            write_text(out / SPEED_FILE, json.dumps(table, indent=2, sort_keys=True) + "\n")
+            results["speed"] = table
+    return results

@@ -1,0 +1,400 @@
+"""The experiments that regenerate the paper's tables: the frame filter, the table writers on fixed
+numbers, and smoke runs of `derain experiment batching|steering|report` on the tiny recording."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from derain import checkpoint as run_files
+from derain.cli import main
+from derain.data.layout import SEGMENTS, FrameRecord
+from derain.experiments import batching, paper, report, steering
+
+torch.set_num_threads(2)
+
+
+def record(frame: int, segment: str, angle: float = 0.0) -> FrameRecord:
+    return FrameRecord(frame, frame * 0.1, 0.0, 0.0, 0.0, angle / 14, angle, 0.0, segment)
+
+
+# ------------------------------------------------------------------------------------------ the filter
+
+
+def test_lane_following_drops_intersections_and_sharp_turns_only():
+    records = [record(i, SEGMENTS[i % len(SEGMENTS)]) for i in range(12)]
+    kept = steering.lane_following(records)
+    assert [r.frame for r in kept] == [0, 1, 4, 5, 8, 9]
+    assert {r.segment for r in kept} == {"straight", "gradual_turn"}
+    assert steering.lane_following([]) == []
+    assert steering.lane_following(records, excluded=()) == records
+
+
+def test_scene_positions_spread_over_the_run():
+    assert steering.scene_positions(60) == [10, 30, 50]
+    assert steering.scene_positions(2) == [0, 1]
+    assert steering.scene_positions(0) == []
+
+
+# ------------------------------------------------------------------------------ batching numbers, fixed
+
+
+def fake_run(scheme: str, seed: int, test_mse: float, val: list[float]) -> dict:
+    values = dict(zip(batching.METRICS, (test_mse, 20.0, 0.5), strict=True))
+    scores = {f"{s}_{m}": v for s in batching.SPLITS for m, v in values.items()}
+    scores["test_mse"] = test_mse
+    scores["val_mse"] = val[-1]
+    scores["train_loss"] = test_mse / 2
+    return {
+        "run": f"runs/{scheme}-s{seed}",
+        "scheme": scheme,
+        "seed": seed,
+        "epochs": len(val),
+        "scores": scores,
+        "curves": {"epoch": list(range(1, len(val) + 1)), "train_loss": val, "val_loss": val},
+        "train_seconds": 60.0,
+        "parameters": 1000,
+        "flops_per_frame": 2e9,
+    }
+
+
+def fake_batching_results(test_mse: dict[str, list[float]]) -> dict:
+    runs = [
+        fake_run(scheme, seed, mse, [0.05, 0.02, mse + 0.001])
+        for scheme, values in test_mse.items()
+        for seed, mse in enumerate(values)
+    ]
+    summary = batching.aggregate(runs)
+    seeds = list(range(len(next(iter(test_mse.values())))))
+    return {
+        "data": "data",
+        "data_preset": "cpu",
+        "towns": {"train": ["town01", "town03"], "val": ["town02"], "test": ["town05"]},
+        "frames": {"train": 800, "val": 200, "test": 250},
+        "budget": {"epochs": 3, "width": 16, "seeds": seeds, "batch_size": 10, "rain": "heavy_rain"},
+        "train_eval_frames_per_town": 40,
+        "parameters": 1000,
+        "flops_per_frame": 2e9,
+        "runs": runs,
+        "summary": summary,
+        "ranking_test_mse": batching.ranking(summary),
+        "train_seconds": 540.0,
+        "wall_seconds": 600.0,
+        "machine": "test CPU (2 logical CPUs)",
+        "figures": {
+            "town": "town05",
+            "single_frame": 3,
+            "consecutive_frames": [2, 3, 4],
+            "single": batching.FIG_SINGLE,
+            "consecutive": batching.FIG_CONSECUTIVE,
+            "curves": batching.FIG_CURVES,
+        },
+    }
+
+
+def test_mean_std_ranking_and_paired_wins_on_fixed_numbers():
+    stat = batching.mean_std([0.010, 0.012, 0.014])
+    assert stat["mean"] == pytest.approx(0.012) and stat["std"] == pytest.approx(0.002) and stat["n"] == 3
+    assert batching.mean_std([0.5])["std"] is None
+    results = fake_batching_results({"stsb": [0.03, 0.031], "strb": [0.010, 0.013], "rtrb": [0.012, 0.011]})
+    assert results["ranking_test_mse"] == ["strb", "rtrb", "stsb"]
+    assert batching.paired_wins(results["runs"], "strb", "rtrb") == (1, 2)
+    assert batching.paired_wins(results["runs"], "rtrb", "stsb") == (2, 2)
+
+
+def test_batching_markdown_puts_the_paper_beside_mean_and_std():
+    results = fake_batching_results({"stsb": [0.03, 0.032], "strb": [0.010, 0.012], "rtrb": [0.012, 0.014]})
+    text = batching.batching_markdown(results)
+    assert "| STRB | 0.0055 ± 0.0007 | 0.0012 | 0.0120 ± 0.0014 | 0.0130 | 0.0110 ± 0.0014 | 0.0106 |" in text
+    assert "| STSB |" in text and "0.0821" in text  # the paper's STSB validation loss
+    assert "Ours: STRB < RTRB < STSB" in text and "Paper: STRB < RTRB < STSB" in text
+    assert "STRB had a lower test MSE than RTRB in 2 of 2 seeds." in text
+    assert "3 epochs, batch 10, derain_net width 16" in text and "800 train pairs" in text
+    for figure in (batching.FIG_SINGLE, batching.FIG_CONSECUTIVE, batching.FIG_CURVES):
+        assert f"({figure})" in text
+
+
+def test_batching_differences_follow_the_numbers():
+    agree = fake_batching_results({"stsb": [0.03, 0.031], "strb": [0.010, 0.0101], "rtrb": [0.020, 0.0201]})
+    text = " ".join(report.batching_differences(agree))
+    assert "ours matches the paper's (STRB < RTRB < STSB)" in text
+    assert "STRB beats RTRB in mean test MSE" in text
+    close = fake_batching_results({"stsb": [0.011, 0.030], "strb": [0.020, 0.010], "rtrb": [0.014, 0.015]})
+    text = " ".join(report.batching_differences(close))
+    assert "Ranking by test MSE differs: ours RTRB < STRB < STSB" in text
+    assert "our runs do not separate them" in text
+    assert "widest for STSB" in text
+
+
+def test_plan_run_trains_resumes_skips_and_refuses(tmp_path):
+    budget = batching.Budget(epochs=2, width=4, seeds=[0])
+    wanted = batching.wanted_settings(tmp_path / "data", "strb", 0, budget)
+    run = tmp_path / "strb-s0"
+    assert batching.plan_run(run, wanted, 2) == "train"
+    run.mkdir()
+    (run / run_files.CHECKPOINT).write_bytes(b"x")
+    run_files.write_json(run / run_files.CONFIG, {**wanted, "data": str(tmp_path / "data"), "epochs": 2})
+    run_files.append_metrics(run, {"epoch": 1, "train_loss": 0.1})
+    assert batching.plan_run(run, wanted, 2) == "resume"  # one epoch short
+    run_files.append_metrics(run, {"epoch": 2, "train_loss": 0.1})
+    assert batching.plan_run(run, wanted, 2) == "resume"  # all epochs, but no final test scores yet
+    run_files.write_json(run / run_files.SUMMARY, {"complete": True, "epochs": 2})
+    assert batching.plan_run(run, wanted, 2) == "done"
+    assert batching.plan_run(run, wanted, 3) == "resume"  # extend a finished run
+    with pytest.raises(ValueError, match="trained for 2 epochs, more than --epochs 1"):
+        batching.plan_run(run, wanted, 1)
+    with pytest.raises(ValueError, match=r"other settings: arch \{'width': 4\} \(wanted \{'width': 8\}\)"):
+        batching.plan_run(run, {**wanted, "arch": {"width": 8}}, 2)
+
+
+def test_budget_refuses_nonsense():
+    with pytest.raises(ValueError, match="--epochs"):
+        batching.Budget(epochs=0).validate()
+    with pytest.raises(ValueError, match="repeats a seed"):
+        batching.Budget(seeds=[1, 1]).validate()
+    with pytest.raises(ValueError, match="--schemes"):
+        batching.Budget(schemes=["sgd"]).validate()
+
+
+# ------------------------------------------------------------------------------ steering numbers, fixed
+
+
+def fixed_frames() -> list[steering.FrameResult]:
+    """Recorded angles 0..4; clear predictions off by +0.5; heavy rain always 0; derained heavy off by -1."""
+    frames = []
+    for i in range(5):
+        truth = float(i)
+        preds = {
+            "clear": truth + 0.5,
+            "light_rain": truth * 0.5,
+            "heavy_rain": 0.0,
+            "derained_heavy": truth - 1.0,
+            "derained_light": truth,
+            "prenet_heavy": 2.0 * truth,
+        }
+        scores = {name: {"psnr": 20.0 + i, "ssim": 0.5} for name in steering.IMAGES}
+        frames.append(steering.FrameResult("town05", i, "straight", truth, preds, scores))
+    return frames
+
+
+def fixed_steering_results() -> dict:
+    frames = fixed_frames()
+    results = {
+        "data": "data",
+        "data_preset": "cpu",
+        "towns": ["town05"],
+        "frames_total": 8,
+        "excluded_by_segment": {"intersection": 2, "sharp_turn": 1},
+        "max_frames": None,
+        "backend": "rust",
+        "jobs": 2,
+        "seconds": 12.0,
+        "models": {
+            k: {"path": f"models/{k}.onnx", "backend": "rust", "provenance": {"model": k, "epochs": 5}}
+            for k in ("derain", "prenet", "pilotnet")
+        },
+        "summary": steering.steering_summary(frames),
+        "scenes": [{"town": "town05", "frame": 2, "segment": "straight"}],
+    }
+    return results
+
+
+def test_steering_summary_matches_hand_computed_values():
+    s = steering.steering_summary(fixed_frames())
+    assert s["frames"] == 5
+    assert s["mae_deg"]["clear"] == pytest.approx(0.5)
+    assert s["mae_deg"]["heavy_rain"] == pytest.approx(2.0)  # mean of 0..4
+    assert s["mae_deg"]["derained_heavy"] == pytest.approx(1.0)
+    assert s["mae_deg"]["light_rain"] == pytest.approx(1.0)  # mean of i/2
+    assert s["max_abs_error_deg"]["prenet_heavy"] == pytest.approx(4.0)
+    # clear = derained_heavy + 1.5 exactly: slope 1, intercept 1.5, R² 1
+    fit = s["regression"]["derained_heavy"]
+    assert (fit["slope"], fit["intercept"], fit["r2"]) == pytest.approx((1.0, 1.5, 1.0))
+    assert s["regression"]["light_rain"]["slope"] == pytest.approx(2.0)
+    assert s["regression"]["heavy_rain"]["slope"] is None  # constant predictions have no line
+    assert s["image_scores"]["derained_heavy"]["psnr"] == pytest.approx(22.0)
+
+
+def test_steering_markdown_and_findings_on_fixed_numbers():
+    results = fixed_steering_results()
+    text = steering.steering_markdown(results)
+    assert "| Clear | 0.500 | 0.356 | 0.50 |" in text
+    assert "| Heavy rain | 2.000 | 1.204 |" in text
+    assert "| Derained light rain (ours) | 0.000 | — |" in text
+    assert "| Derained heavy rain (ours) | 1.000 | 1.500 | 1.000 | 0.956 |" in text
+    assert (
+        "5 lane-following frames evaluated (of 8; left out as the paper did: 2 intersection, 1 sharp_turn)"
+        in text
+    )
+    findings = " ".join(steering.steering_findings(results))
+    assert "Deraining heavy rain lowered PilotNet's MAE by 50% (2.000° → 1.000°); the paper: 58%" in findings
+    assert "PReNet's derained heavy rain left it unchanged (2.000°)" in findings
+    assert "Heavy-rain MAE is 2.00× the light-rain MAE" in findings
+
+
+def test_readme_says_what_has_not_run_and_assembles_what_has(tmp_path):
+    text = report.readme_markdown(None, None, None)
+    assert "Not run yet: `derain experiment batching" in text and "No experiment has been run yet." in text
+    b = fake_batching_results({"stsb": [0.03, 0.032], "strb": [0.010, 0.012], "rtrb": [0.012, 0.014]})
+    text = report.readme_markdown(b, fixed_steering_results(), None)
+    assert "| STRB | 0.0055 ± 0.0007 | 0.0012 |" in text
+    assert "| Heavy rain | 2.000 | 1.204 | n/a | — |" in text
+    assert (
+        "## Where and why we differ from the paper" in text and "Budget: each of our runs trained 3" in text
+    )
+    with pytest.raises(FileNotFoundError, match="holds no results"):
+        report.write_readme(tmp_path)
+
+
+# ---------------------------------------------------------------------------------------- smoke runs
+
+
+@pytest.fixture(scope="module")
+def batching_run(tiny_recording, tmp_path_factory):
+    root = tmp_path_factory.mktemp("batching")
+    argv = [
+        "experiment", "batching", "--data", str(tiny_recording), "--out", str(root / "reports"),
+        "--runs", str(root / "runs"), "--seeds", "0", "--epochs", "1", "--width", "4",
+        "--max-frames-per-town", "4", "--train-eval-frames-per-town", "2", "--threads", "2",
+        "--workers", "0", "--device", "cpu",
+    ]  # fmt: skip
+    assert main(argv) == 0
+    return root, argv
+
+
+def test_batching_smoke_trains_each_scheme_and_writes_report_and_figures(batching_run):
+    root, _ = batching_run
+    reports = root / "reports"
+    results = json.loads((reports / batching.RESULTS_FILE).read_text())
+    assert set(results["summary"]) == {"stsb", "strb", "rtrb"}
+    assert results["actions"] == {"stsb-s0": "train", "strb-s0": "train", "rtrb-s0": "train"}
+    for run in results["runs"]:
+        assert run["epochs"] == 1 and all(math.isfinite(v) for v in run["scores"].values())
+        assert json.loads((Path(run["run"]) / "summary.json").read_text())["complete"]
+    assert results["frames"]["train"] == 5 * 4
+    text = (reports / batching.REPORT_FILE).read_text()
+    assert "| STRB |" in text and "1 epochs, batch 10, derain_net width 4" in text
+    for name in (batching.FIG_SINGLE, batching.FIG_CONSECUTIVE, batching.FIG_CURVES):
+        png = (reports / name).read_bytes()
+        assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000, name
+
+
+def test_batching_rerun_skips_finished_runs(batching_run):
+    root, argv = batching_run
+    checkpoint = root / "runs" / "strb-s0" / run_files.CHECKPOINT
+    before = checkpoint.stat().st_mtime_ns
+    assert main(argv) == 0
+    results = json.loads((root / "reports" / batching.RESULTS_FILE).read_text())
+    assert set(results["actions"].values()) == {"done"}
+    assert checkpoint.stat().st_mtime_ns == before
+
+
+def test_batching_refuses_a_run_folder_made_with_another_width(batching_run, capsys):
+    root, argv = batching_run
+    changed = [*argv]
+    changed[changed.index("--width") + 1] = "8"
+    assert main(changed) == 1
+    assert "holds a run made with other settings: arch" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def tiny_models(tmp_path_factory, contracts):
+    from derain.export import export_onnx
+    from derain.models import build_model
+
+    root = tmp_path_factory.mktemp("models")
+    torch.manual_seed(0)
+    specs = {
+        "derain": ("derain_net", {"width": 4}, "derain"),
+        "prenet": ("prenet", {"stages": 1, "residual_blocks": 1, "channels": 4}, "derain"),
+        "pilotnet": ("pilotnet", {}, "steering"),
+    }
+    paths = {}
+    for role, (name, arch, kind) in specs.items():
+        paths[role] = root / f"{role}.onnx"
+        export_onnx(build_model(name, arch), kind, paths[role], {"epochs": 0}, contract=contracts[kind])
+    return paths
+
+
+@pytest.mark.parametrize("backend", ["rust", "onnxruntime"])
+def test_steering_smoke_writes_table_figures_and_speed(tiny_recording, tiny_models, tmp_path, backend):
+    out = tmp_path / "reports"
+    argv = [
+        "experiment", "steering", "--data", str(tiny_recording), "--derain", str(tiny_models["derain"]),
+        "--prenet", str(tiny_models["prenet"]), "--pilotnet", str(tiny_models["pilotnet"]),
+        "--out", str(out), "--backend", backend, "--jobs", "2", "--no-progress",
+        "--speed-seconds", "0.05" if backend == "rust" else "0",
+    ]  # fmt: skip
+    assert main(argv) == 0
+    results = json.loads((out / steering.RESULTS_FILE).read_text())
+    s = results["summary"]
+    assert s["frames"] >= 3 and set(s["mae_deg"]) == set(steering.CONDITIONS)
+    assert all(math.isfinite(v) for v in s["mae_deg"].values())
+    rows = (out / steering.FRAMES_FILE).read_text().splitlines()
+    assert len(rows) == s["frames"] + 1
+    text = (out / steering.REPORT_FILE).read_text()
+    assert "## Table 2" in text and "0.356" in text and f"--backend {backend}" in text
+    for name in (
+        steering.FIG_SCENES,
+        steering.FIG_ERROR_HEAVY,
+        steering.FIG_ERROR_LIGHT,
+        steering.FIG_REGRESSION_HEAVY,
+        steering.FIG_REGRESSION_LIGHT,
+    ):
+        png = (out / name).read_bytes()
+        assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000, name
+    if backend == "rust":
+        speed = json.loads((out / steering.SPEED_FILE).read_text())
+        measured = {(r["engine"], r["measures"]): r for r in speed["rows"]}
+        assert len(measured) == 4 and all(r.get("median_ms", 0) > 0 for r in measured.values()), measured
+        assert main(["experiment", "report", "--out", str(out)]) == 0
+        readme = (out / "README.md").read_text()
+        assert "| Heavy rain |" in readme and "tract (Rust bindings)" in readme
+        assert "Not run yet: `derain experiment batching" in readme
+    else:
+        assert not (out / steering.SPEED_FILE).exists()
+
+
+def test_backends_agree_on_the_same_model(batching_run, tiny_recording, tmp_path):
+    """The torch backend (run folder) and onnxruntime and rust (its export) derain a frame alike."""
+    from derain import contract
+    from derain.data.layout import Recording
+    from derain.experiments import engines
+    from derain.export import export_run
+
+    run = batching_run[0] / "runs" / "strb-s0"
+    onnx_path = tmp_path / "strb.onnx"
+    export_run(run, onnx_path)
+    frame = contract.prepare_frame(Recording.open(tiny_recording).load_image("town05", "heavy_rain", 0))
+    outputs = {
+        b: engines.load(onnx_path if b != "torch" else run, "derain", b).run(frame) for b in engines.BACKENDS
+    }
+    for backend, image in outputs.items():
+        assert image.shape == (256, 256, 3) and image.dtype == np.uint8
+        diff = np.abs(image.astype(int) - outputs["torch"].astype(int)).max()
+        assert diff <= 1, f"{backend} differs from torch by {diff} levels"
+
+
+def test_steering_refuses_wrong_models_with_the_file_named(tiny_recording, tiny_models, tmp_path, capsys):
+    base = [
+        "experiment", "steering", "--data", str(tiny_recording), "--prenet", str(tiny_models["prenet"]),
+        "--pilotnet", str(tiny_models["pilotnet"]), "--out", str(tmp_path), "--backend", "onnxruntime",
+    ]  # fmt: skip
+    assert main([*base, "--derain", str(tiny_models["pilotnet"])]) == 1
+    err = capsys.readouterr().err
+    assert f"{tiny_models['pilotnet']}: its contract is for a 'steering' model" in err
+    assert main([*base, "--derain", str(tmp_path / "missing.onnx")]) == 1
+    assert "missing.onnx: no such model file" in capsys.readouterr().err
+    assert main([*base, "--derain", str(tiny_models["derain"]), "--backend", "torch"]) == 1
+    assert "--backend torch needs a training run folder" in capsys.readouterr().err
+    assert not (tmp_path / steering.RESULTS_FILE).exists()
+
+
+def test_paper_numbers_are_the_published_ones():
+    assert paper.TABLE1_RANKING == ["strb", "rtrb", "stsb"]
+    assert paper.TABLE2_MAE_DEG["derained_heavy"] == 0.508 and paper.REGRESSION_R2["derained_heavy"] == 0.956
