@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import math
 import os
 import time
@@ -125,6 +126,7 @@ def derain_task(config: dict[str, Any], device: torch.device) -> Task:
     if config["cache"] != "none":
         cache_device = device if config["cache"] == "device" else torch.device("cpu")
         train = CachedPairs(train, cache_device, progress=is_main())
+        val = CachedPairs(val, "cpu", progress=is_main())  # evaluated every epoch
     return Task(
         train=train,
         val=val,
@@ -429,12 +431,12 @@ def resolve_config(args: dict[str, Any], defaults: dict[str, Any], saved: dict[s
         ]
         if conflicts:
             raise ValueError(f"cannot change a resumed run's settings: {', '.join(conflicts)}")
-        config = dict(saved)
+        config = copy.deepcopy(saved)
         for k in machine | {"epochs"}:
             if args.get(k) is not None:
                 config[k] = args[k]
         return config
-    config = dict(defaults)
+    config = copy.deepcopy(defaults)
     config.update({k: v for k, v in args.items() if v is not None})
     return config
 
