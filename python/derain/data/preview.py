@@ -38,11 +38,13 @@ def contact_sheet(
                     (max(1, int(im.width * scale)), max(1, int(im.height * scale))), Image.BILINEAR
                 )
                 draw = ImageDraw.Draw(im)
-                label = f"{town} #{r.frame} {weather}"
+                lines = [f"{town} #{r.frame} {weather}"]
                 if weather == "clear":
-                    label += f"  steer {r.steering_wheel_deg:+.0f} deg {r.segment}"
-                draw.rectangle((0, 0, 7 * len(label) + 4, 12), fill=(0, 0, 0))
-                draw.text((2, 0), label, fill=(255, 255, 255))
+                    lines.append(f"steer {r.steering_wheel_deg:+.0f} deg, {r.segment}")
+                for k, line in enumerate(lines):
+                    box = draw.textbbox((2, 1 + 11 * k), line)
+                    draw.rectangle((0, box[1] - 1, box[2] + 2, box[3] + 1), fill=(0, 0, 0))
+                    draw.text((2, 1 + 11 * k), line, fill=(255, 255, 255))
                 tiles.append(np.asarray(im))
             rows.append(np.concatenate(tiles, axis=1))
     if not rows:
