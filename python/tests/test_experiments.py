@@ -237,6 +237,11 @@ def test_steering_markdown_and_findings_on_fixed_numbers():
     assert "Heavy-rain MAE is 2.00× the light-rain MAE" in findings
 
 
+def test_order_text_marks_ties():
+    assert steering.order_text({"a": 1.0, "b": 1.0001, "c": 0.5}, str.upper) == "C < A = B"
+    assert steering.order_text({"a": 2.0, "b": 1.0}, str.upper) == "B < A"
+
+
 def test_readme_says_what_has_not_run_and_assembles_what_has(tmp_path):
     text = report.readme_markdown(None, None, None)
     assert "Not run yet: `derain experiment batching" in text and "No experiment has been run yet." in text
@@ -278,7 +283,7 @@ def test_batching_smoke_trains_each_scheme_and_writes_report_and_figures(batchin
         assert json.loads((Path(run["run"]) / "summary.json").read_text())["complete"]
     assert results["frames"]["train"] == 5 * 4
     text = (reports / batching.REPORT_FILE).read_text()
-    assert "| STRB |" in text and "1 epochs, batch 10, derain_net width 4" in text
+    assert "| STRB |" in text and "1 epoch, batch 10, derain_net width 4" in text
     for name in (batching.FIG_SINGLE, batching.FIG_CONSECUTIVE, batching.FIG_CURVES):
         png = (reports / name).read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000, name

@@ -53,6 +53,7 @@ class Budget:
     device: str | None = None
     threads: int | None = None
     workers: int | None = None
+    cache: str | None = None
 
     def validate(self) -> None:
         if self.epochs < 1:
@@ -164,6 +165,7 @@ def train_argv(data: Path, run_dir: Path, scheme: str, seed: int, budget: Budget
         ("--device", budget.device),
         ("--threads", budget.threads),
         ("--workers", budget.workers),
+        ("--cache", budget.cache),
     ):
         if value is not None:
             argv += [flag, str(value)]
@@ -212,11 +214,9 @@ def _prepare(batch, device):
     return to_unit_float(batch["rainy"].to(device)), to_unit_float(batch["clear"].to(device))
 
 
-def score_split(model, dataset, batch_size: int = 10, workers: int = 0) -> dict[str, float]:
+def score_split(model, dataset, batch_size: int = 10, device: str | None = None) -> dict[str, float]:
     """Mean MSE, PSNR and SSIM of a model over a ``PairedFrames`` dataset, as the trainer scores."""
-    import torch
-
-    from derain.train import Task, evaluate, image_metrics, make_loss
+    from derain.train import Task, evaluate, image_metrics, make_loss, select_device
 
     task = Task(
         train=dataset,
@@ -226,8 +226,9 @@ def score_split(model, dataset, batch_size: int = 10, workers: int = 0) -> dict[
         metrics=image_metrics,
         prepare=_prepare,
     )
-    config = {"batch_size": batch_size, "workers": workers, "amp": False}
-    return evaluate(model, task, dataset, config, torch.device("cpu"))
+    config = {"batch_size": batch_size, "workers": 0, "amp": False}
+    where = select_device(device)
+    return evaluate(model.to(where), task, dataset, config, where)
 
 
 def train_split_scores(run_dir: Path, data: Path, budget: Budget) -> dict[str, float]:
@@ -248,7 +249,7 @@ def train_split_scores(run_dir: Path, data: Path, budget: Budget) -> dict[str, f
     model, _ = checkpoint.load_model(run_dir)
     towns = open_recording(data).split_towns("train")
     dataset = PairedFrames(data, towns, budget.rain, limit)
-    scores = score_split(model, dataset, budget.batch_size)
+    scores = score_split(model, dataset, budget.batch_size, budget.device)
     checkpoint.write_json(cache, {"epoch": state_epoch, "frames_per_town": limit, "scores": scores})
     return scores
 
@@ -396,7 +397,8 @@ def figure_frames(runs: dict[str, Path], data: Path, budget: Budget, out: Path) 
 
 
 def figure_curves(runs: list[dict[str, Any]], path: Path) -> None:
-    """Validation (solid, band = min..max over seeds) and training loss (dashed) per epoch and scheme."""
+    """Validation (solid, band = ± one standard deviation over seeds) and training loss (dashed) per
+    epoch and scheme."""
     from derain.experiments.figures import pyplot, save_figure
 
     plt = pyplot()
@@ -412,14 +414,26 @@ def figure_curves(runs: list[dict[str, Any]], path: Path) -> None:
         train = np.array([r["curves"]["train_loss"][:length] for r in mine])
         colour = colours.get(scheme)
         label = f"{scheme.upper()} validation (mean of {len(mine)} seed{'s' if len(mine) > 1 else ''})"
-        ax.plot(epochs, val.mean(axis=0), color=colour, marker="o", markersize=3, label=label)
+        mean = val.mean(axis=0)
+        ax.plot(epochs, mean, color=colour, marker="o", markersize=3, label=label)
         if len(mine) > 1:
-            ax.fill_between(epochs, val.min(axis=0), val.max(axis=0), color=colour, alpha=0.2)
-        ax.plot(epochs, train.mean(axis=0), color=colour, linestyle="--", label=f"{scheme.upper()} train")
+            std = val.std(axis=0, ddof=1)
+            ax.fill_between(epochs, mean - std, mean + std, color=colour, alpha=0.2, lw=0)
+        ax.plot(
+            epochs,
+            train.mean(axis=0),
+            color=colour,
+            linestyle="--",
+            marker=".",
+            label=f"{scheme.upper()} train",
+        )
     ax.set_xlabel("epoch")
     ax.set_ylabel("MSE")
     ax.set_yscale("log")
-    ax.set_title("Loss per epoch (band: min-max over seeds)")
+    ax.set_title("Loss per epoch (band: ± one standard deviation over seeds)")
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
     save_figure(fig, path)
@@ -444,7 +458,9 @@ def batching_markdown(results: dict[str, Any]) -> str:
     runs = results["runs"]
     seeds = budget["seeds"]
     n_seeds = len(seeds)
-    spread = "mean ± sample standard deviation" if n_seeds > 1 else "one seed, no spread"
+    spread = (
+        f"mean ± sample standard deviation over {n_seeds} seeds" if n_seeds > 1 else "one seed, so no spread"
+    )
     lines = [
         "# Batching schemes: Table 1 and Figures 8-9 on our data",
         "",
@@ -457,7 +473,7 @@ def batching_markdown(results: dict[str, Any]) -> str:
         f"{results['frames']['val']} validation pairs ({', '.join(results['towns']['val'])}), "
         f"{results['frames']['test']} test pairs ({', '.join(results['towns']['test'])}); "
         f"rain `{budget['rain']}`).",
-        f"- Per run: {budget['epochs']} epochs, batch {budget['batch_size']}, "
+        f"- Per run: {_plural(budget['epochs'], 'epoch')}, batch {budget['batch_size']}, "
         f"derain_net width {budget['width']} "
         f"({_count(results.get('parameters'))} parameters"
         + (
@@ -477,8 +493,7 @@ def batching_markdown(results: dict[str, Any]) -> str:
         f"- The paper: {paper.SETUP['epochs']} epochs, width {paper.SETUP['width']}, "
         f"{paper.SETUP['train_pairs']:,} train pairs, {paper.SETUP['data']}, on {paper.SETUP['hardware']}.",
         "",
-        f"## Table 1: MSE, ours ({spread} over {n_seeds} seed{'s' if n_seeds > 1 else ''}) "
-        "beside the paper's",
+        f"## Table 1: MSE, ours ({spread}) beside the paper's",
         "",
         "| Scheme | Train loss (ours) | Train loss (paper) | Validation MSE (ours) | Validation (paper) "
         "| Test MSE (ours) | Test (paper) |",
@@ -544,13 +559,18 @@ def batching_markdown(results: dict[str, Any]) -> str:
         "",
         f"![three consecutive test frames per scheme]({FIG_CONSECUTIVE})",
         "",
-        "Loss per epoch: validation MSE (solid; the band spans the seeds) and training loss (dashed). "
+        "Loss per epoch: validation MSE (solid; the band is ± one standard deviation over the seeds) and "
+        "training loss (dashed). "
         "A narrow band and a smooth curve mean a scheme trains stably.",
         "",
         f"![validation loss per epoch]({FIG_CURVES})",
         "",
     ]
     return "\n".join(lines)
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}{'' if n == 1 else 's'}"
 
 
 def _count(value: Any) -> str:

@@ -51,6 +51,9 @@ def register(subparsers: argparse._SubParsersAction, name: str = "experiment", h
     b.add_argument("--device", help="cpu, cuda, cuda:N (default: cuda when present)")
     b.add_argument("--threads", type=int, help="torch CPU threads per run")
     b.add_argument("--workers", type=int, help="data-loader worker processes per run")
+    b.add_argument(
+        "--cache", choices=["auto", "none", "cpu", "device"], help="the trainer's frame cache (default auto)"
+    )
     b.set_defaults(func=_batching)
 
     s = commands.add_parser(
@@ -107,6 +110,7 @@ def _batching(args: argparse.Namespace) -> int:
         device=args.device,
         threads=args.threads,
         workers=args.workers,
+        cache=args.cache,
     )
     run_batching(args.data, args.out, args.runs, budget)
     return 0

@@ -139,15 +139,18 @@ def steering_differences(s: dict[str, Any]) -> list[str]:
     mae = s["summary"]["mae_deg"]
     pilot = s["models"]["pilotnet"]["provenance"]
     epochs = pilot.get("epochs")
-    epochs_text = str(epochs) if epochs is not None else "?"
-    data = pilot.get("data") or {}
-    preset = data.get("preset", "?") if isinstance(data, dict) else "?"
+    data = pilot.get("data") if isinstance(pilot.get("data"), dict) else {}
+    how = []
+    if epochs is not None:
+        how.append(f"for {epochs} epochs")
+    if data.get("preset"):
+        how.append(f"on preset {data['preset']} data")
+    trained = f"; it was trained {' '.join(how)}" if how else ""
     if mae["clear"] > paper.TABLE2_MAE_DEG["clear"]:
         facts.append(
             f"Our PilotNet's error on clear frames ({mae['clear']:.3f}°) is above the paper's "
-            f"({paper.TABLE2_MAE_DEG['clear']:.3f}°); it was trained for {epochs_text} epochs on preset "
-            f"{preset} data. Every other "
-            "condition's error includes this inherent error."
+            f"({paper.TABLE2_MAE_DEG['clear']:.3f}°){trained}. Every other condition's error includes "
+            "this inherent error."
         )
     else:
         facts.append(

@@ -331,14 +331,10 @@ def steering_findings(results: dict[str, Any]) -> list[str]:
     mae = results["summary"]["mae_deg"]
     p = paper.TABLE2_MAE_DEG
     facts = []
-    ours_order = sorted(p, key=lambda c: mae[c])
-    paper_order = sorted(p, key=lambda c: p[c])
     label = lambda c: CONDITIONS[c].replace(" (ours)", "")  # noqa: E731
+    ours_order, paper_order = order_text({c: mae[c] for c in p}, label), order_text(p, label)
     facts.append(
-        "MAE order, lowest first: ours "
-        + " < ".join(label(c) for c in ours_order)
-        + "; paper "
-        + " < ".join(label(c) for c in paper_order)
+        f"MAE order, lowest first: ours {ours_order}; paper {paper_order}"
         + (" (the same order)." if ours_order == paper_order else " (a different order).")
     )
     if mae["heavy_rain"] > 0:
@@ -378,6 +374,16 @@ def steering_findings(results: dict[str, Any]) -> list[str]:
             '("nearly no correlation").'
         )
     return facts
+
+
+def order_text(values: dict[str, float], label, digits: int = 3) -> str:
+    """'A < B = C < D': keys sorted by value, '=' between values equal to ``digits`` decimals."""
+    keys = sorted(values, key=lambda k: values[k])
+    text = label(keys[0])
+    for prev, key in zip(keys, keys[1:], strict=False):
+        same = round(values[prev], digits) == round(values[key], digits)
+        text += (" = " if same else " < ") + label(key)
+    return text
 
 
 def _change(cut: float, whose: str = "") -> str:
