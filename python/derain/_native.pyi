@@ -1,0 +1,134 @@
+"""Type stubs for ``derain._native``, the Rust engine (derain-core) built by maturin.
+
+Import it through the package (``from derain import Pipeline``); the native module is private.
+
+Frames are numpy ``uint8`` arrays of shape (H, W) grey, (H, W, 1), (H, W, 3) RGB or (H, W, 4)
+RGBA (alpha dropped), of any size whose short side is at least 256 (the contract's frame). OpenCV
+frames are BGR: convert them with ``cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)`` first. Strided views
+are accepted (gathered into a copy); results own their buffers.
+
+Every call copies its input while holding the GIL, then runs the engine with the GIL released, so
+Python threads run inference in parallel. Objects are immutable and safe to share across threads;
+nothing keeps global state, so forked workers (PyTorch DataLoader) are safe.
+
+Exceptions (all carry the core's message and a stable ``kind`` string, e.g. ``"image_too_small"``)::
+
+    RuntimeError
+     └── DerainError           anything the engine refuses or fails at
+          ├── ModelError       model file missing/unreadable/not ONNX/wrong kind for its role
+          │    └── ContractError   derain.contract missing, malformed, or disagreeing with the graph
+          ├── InputError       a frame or tensor of the wrong type, dtype or shape
+          │    └── ImageError  too small for the crop, too many pixels, corrupt, unsupported format
+          └── InferenceError   tract failed while running the network
+"""
+
+import os
+from typing import Any, Literal, TypedDict
+
+import numpy as np
+import numpy.typing as npt
+
+Frame = npt.NDArray[np.uint8]
+Tensor = npt.NDArray[np.float32]
+StrPath = str | os.PathLike[str]
+
+class DerainError(RuntimeError):
+    kind: str
+
+class ModelError(DerainError): ...
+class ContractError(ModelError): ...
+class InputError(DerainError): ...
+class ImageError(InputError): ...
+class InferenceError(DerainError): ...
+
+def default_contract_json(kind: Literal["derain", "steering"]) -> str:
+    """The canonical contract (docs/contract.md) as the JSON the exporter embeds.
+
+    Raises InputError for an unknown kind."""
+
+def validate_contract_json(json: str) -> str:
+    """Parses and validates contract JSON with the core's rules; returns its canonical JSON.
+
+    Raises ContractError naming the problem."""
+
+def prepare_frame(frame: Frame) -> Frame:
+    """Centre crop to a square and triangle resize to (256, 256, 3) uint8 RGB.
+
+    Raises ImageError if the short side is below 256 or the frame exceeds the default pixel
+    limit, InputError for a non-uint8 array or an unsupported shape."""
+
+def steering_input(frame256: Frame) -> Tensor:
+    """PilotNet's input for a prepared (256, 256, 3) frame: road crop rows 100..228, resize to
+    66x200, full-range BT.601 YUV on 0..255; float32 of shape (3, 66, 200)."""
+
+def frame_tensor(frame256: Frame) -> Tensor:
+    """The deraining network's input for a prepared frame: float32 (3, 256, 256), RGB / 255."""
+
+def output_to_image(output: Tensor) -> Frame:
+    """A deraining output, (3, 256, 256) or (1, 3, 256, 256) float32, as (256, 256, 3) uint8:
+    round(clamp(y, 0, 1) * 255)."""
+
+class ModelInfo(TypedDict):
+    name: str
+    path: str
+    kind: Literal["derain", "steering"]
+    input_name: str
+    input_shape: list[int]
+    output_name: str
+    output_shape: list[int]
+    contract: dict[str, Any]
+    provenance: Any
+
+class Timings(TypedDict):
+    preprocess: float
+    derain: float
+    steer_derained: float
+    steer_raw: float
+    total: float
+
+class PipelineResult(TypedDict):
+    derained: Frame
+    steering_derained_deg: float
+    steering_raw_deg: float
+    timings: Timings
+
+class Derainer:
+    """A deraining ONNX model (derain_net or PReNet) loaded with tract and checked against its
+    contract. Raises ModelError/ContractError at load time; a steering model is refused."""
+
+    def __init__(self, path: StrPath, *, max_pixels: int | None = None) -> None: ...
+    @property
+    def path(self) -> str: ...
+    def derain(self, frame: Frame) -> Frame:
+        """Any frame in, the derained (256, 256, 3) uint8 frame out."""
+    def prepare(self, frame: Frame) -> Frame:
+        """The contract's crop and resize under this model's pixel limit."""
+    def run_tensor(self, tensor: Tensor) -> Tensor:
+        """The raw network: (1, 3, 256, 256) (or (3, 256, 256)) float32 in, (1, 3, 256, 256) out."""
+    def info(self) -> ModelInfo: ...
+
+class Steerer:
+    """A steering ONNX model (PilotNet); a deraining model is refused."""
+
+    def __init__(self, path: StrPath, *, max_pixels: int | None = None) -> None: ...
+    @property
+    def path(self) -> str: ...
+    def steer(self, frame: Frame) -> float:
+        """The steering-wheel angle in degrees (positive = right) for any frame."""
+    def run_tensor(self, tensor: Tensor) -> Tensor:
+        """The raw network: (1, 3, 66, 200) (or (3, 66, 200)) YUV float32 in, (1, 1) out."""
+    def info(self) -> ModelInfo: ...
+
+class Pipeline:
+    """Derain, then steer on the derained frame and on the raw frame.
+
+    Raises ContractError if the two models' frames do not fit together."""
+
+    def __init__(self, derainer: Derainer, steerer: Steerer) -> None: ...
+    @staticmethod
+    def load(model: StrPath, steering_model: StrPath, *, max_pixels: int | None = None) -> Pipeline: ...
+    @property
+    def derainer(self) -> Derainer: ...
+    @property
+    def steerer(self) -> Steerer: ...
+    def run(self, frame: Frame) -> PipelineResult: ...
