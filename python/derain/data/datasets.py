@@ -36,19 +36,24 @@ def rain_weathers(rain: str) -> tuple[str, ...]:
 
 def open_recording(root: str | Path):
     """Open a recording folder with a clear error when it is missing or not a recording."""
+    from derain.data.layout import Recording
+
+    return Recording.open(require_recording_folder(root))
+
+
+def require_recording_folder(root: str | Path) -> Path:
+    """``root`` if it looks like a recording, else an error that says what is missing."""
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"data folder {root} does not exist (make one with `derain data generate`)")
     if not (root / "meta.json").is_file():
         raise FileNotFoundError(f"{root} is not a recording: {root / 'meta.json'} is missing")
-    from derain.data.layout import Recording
-
-    return Recording.open(root)
+    return root
 
 
 def recording_meta(root: str | Path) -> dict[str, Any]:
     """The recording's meta.json (generator, version, preset, ...), for provenance."""
-    path = Path(root) / "meta.json"
+    path = require_recording_folder(root) / "meta.json"
     try:
         return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:

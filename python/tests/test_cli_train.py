@@ -1,0 +1,126 @@
+"""The training and export commands end to end on the tiny recording, and their errors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from derain.cli import main
+from derain.export import read_metadata
+
+torch.set_num_threads(1)
+
+FAST = ["--epochs", "1", "--batch-size", "4", "--threads", "1", "--workers", "0", "--no-progress"]
+
+
+def test_train_then_export_derain_net(tiny_recording, tmp_path, contracts):
+    run = tmp_path / "runs" / "strb"
+    args = ["train", "--data", str(tiny_recording), "--out", str(run), "--width", "4", "--scheme", "strb"]
+    assert main([*args, *FAST, "--max-frames-per-town", "4", "--max-eval-frames-per-town", "2"]) == 0
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["complete"] and {"test_mse", "test_psnr", "test_ssim"} == set(summary["test"])
+    config = json.loads((run / "config.json").read_text())
+    assert (config["lr"], config["beta1"], config["beta2"], config["loss"]) == (2e-4, 0.5, 0.999, "mse")
+
+    onnx_path = tmp_path / "models" / "derain.onnx"
+    assert main(["export", str(run), "--out", str(onnx_path)]) == 0
+    meta = read_metadata(onnx_path)
+    assert meta["contract"] == contracts["derain"]
+    prov = meta["provenance"]
+    assert (prov["model"], prov["scheme"], prov["epochs"], prov["arch"]) == (
+        "derain_net",
+        "strb",
+        1,
+        {"width": 4},
+    )
+    assert prov["data"]["preset"] == "tiny" and prov["data"]["generator_version"]
+    assert prov["metrics"]["test_mse"] == pytest.approx(summary["test"]["test_mse"])
+
+
+def test_resume_extends_a_run_and_refuses_changes(tiny_recording, tmp_path, capsys):
+    run = tmp_path / "run"
+    base = [
+        "train",
+        "--data",
+        str(tiny_recording),
+        "--out",
+        str(run),
+        "--width",
+        "4",
+        "--max-frames-per-town",
+        "2",
+    ]
+    base += ["--max-eval-frames-per-town", "1"]
+    assert main([*base, *FAST]) == 0
+    assert main([*base, *FAST]) == 1
+    assert "already holds a run; pass --resume" in capsys.readouterr().err
+    assert main(["train", "--out", str(run), "--resume", "--scheme", "rtrb", "--epochs", "2"]) == 1
+    assert "cannot change a resumed run's settings: --scheme rtrb" in capsys.readouterr().err
+    assert (
+        main(["train", "--out", str(run), "--resume", "--epochs", "2", "--no-progress", "--workers", "0"])
+        == 0
+    )
+    rows = (run / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(r)["epoch"] for r in rows] == [1, 2]
+
+
+def test_train_steering_then_export(tiny_recording, tmp_path, contracts):
+    run = tmp_path / "pilotnet"
+    assert main(["train-steering", "--data", str(tiny_recording), "--out", str(run), *FAST]) == 0
+    config = json.loads((run / "config.json").read_text())
+    assert config["arch"]["output_scale"] >= 1.0 and config["shift_correction"] > 0
+    onnx_path = tmp_path / "pilotnet.onnx"
+    assert main(["export", str(run), "--out", str(onnx_path)]) == 0
+    assert read_metadata(onnx_path)["contract"] == contracts["steering"]
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["train", "--data", "{tmp}/nope", "--out", "{tmp}/run"], "nope does not exist"),
+        (["train", "--out", "{tmp}/run"], "--data is required"),
+        (["train", "--out", "{tmp}/run", "--resume"], "checkpoint.pt does not exist"),
+        (["train", "--data", "{tmp}", "--out", "{tmp}/run"], "meta.json is missing"),
+        (["export", "{tmp}/missing", "--out", "{tmp}/m.onnx"], "missing does not exist"),
+    ],
+)
+def test_bad_input_is_a_clear_error(tmp_path, capsys, argv, message):
+    assert main([a.replace("{tmp}", str(tmp_path)) for a in argv]) == 1
+    assert message in capsys.readouterr().err
+
+
+def test_prenet_rejects_a_width(tiny_recording, tmp_path, capsys):
+    argv = [
+        "train",
+        "--model",
+        "prenet",
+        "--width",
+        "8",
+        "--data",
+        str(tiny_recording),
+        "--out",
+        str(tmp_path / "p"),
+    ]
+    assert main(argv) == 1
+    assert "--width applies to derain_net only" in capsys.readouterr().err
+
+
+def test_export_refuses_an_unfinished_run(tiny_recording, tmp_path, capsys):
+    run = tmp_path / "run"
+    args = [
+        "train",
+        "--data",
+        str(tiny_recording),
+        "--out",
+        str(run),
+        "--width",
+        "4",
+        "--max-frames-per-town",
+        "2",
+    ]
+    assert main([*args, "--max-eval-frames-per-town", "1", *FAST]) == 0
+    (run / "summary.json").unlink()
+    assert main(["export", str(run), "--out", str(tmp_path / "m.onnx")]) == 1
+    assert "has not finished training" in capsys.readouterr().err
