@@ -134,12 +134,12 @@ def render_frame(renderer, state, seed: int, town_name: str, want_depth: bool = 
     from derain.sim.renderer import camera_for
 
     cam = camera_for(state.x, state.y, state.yaw_deg, state.speed)
-    images, depths = {}, {}
-    for weather in layout.WEATHERS:
-        images[weather], depths[weather] = renderer.render(
-            cam, weather, rain_rng(seed, town_name, state.frame, weather), want_depth=want_depth
-        )
-    return images, depths
+    out = renderer.render_weathers(
+        cam,
+        {w: (w, rain_rng(seed, town_name, state.frame, w)) for w in layout.WEATHERS},
+        want_depth=want_depth,
+    )
+    return {w: image for w, (image, _) in out.items()}, {w: depth for w, (_, depth) in out.items()}
 
 
 def _frame_done(root: Path, town: str, frame: int) -> bool:

@@ -98,8 +98,8 @@ class Renderer:
         self.ctx = ctx if ctx is not None else create_context()
         ctx = self.ctx
         self.town = town
-        self.scene_prog = ctx.program(vertex_shader=shaders.SCENE_VS, fragment_shader=shaders.SCENE_FS)
-        self.sky_prog = ctx.program(vertex_shader=shaders.SKY_VS, fragment_shader=shaders.SKY_FS)
+        self.scene_prog = ctx.program(vertex_shader=shaders.SCENE_VS, fragment_shader=shaders.GBUFFER_FS)
+        self.light_prog = ctx.program(vertex_shader=shaders.SKY_VS, fragment_shader=shaders.LIGHT_FS)
         self.rain_prog = ctx.program(vertex_shader=shaders.RAIN_VS, fragment_shader=shaders.RAIN_FS)
         self.shadow_prog = ctx.program(vertex_shader=shaders.SHADOW_VS, fragment_shader=shaders.SHADOW_FS)
         layout = "3f 3f 3f 2f 1f 4f"
@@ -120,12 +120,22 @@ class Renderer:
         self.hills_vbo = ctx.buffer(town.hills.astype("f4").tobytes())
         self.hills_vao = ctx.vertex_array(self.scene_prog, [(self.hills_vbo, layout, *attrs)])
         sky_quad = np.array([-1, -1, 3, -1, -1, 3], dtype="f4")
-        self.sky_vao = ctx.vertex_array(self.sky_prog, [(ctx.buffer(sky_quad.tobytes()), "2f", "in_xy")])
+        self.screen_vbo = ctx.buffer(sky_quad.tobytes())
+        self.light_vao = ctx.vertex_array(self.light_prog, [(self.screen_vbo, "2f", "in_xy")])
         corners = np.array([[0, -1], [1, -1], [1, 1], [0, -1], [1, 1], [0, 1]], dtype="f4")
         self.corner_vbo = ctx.buffer(corners.tobytes())
         self.rain_capacity = 0
         self.rain_vbo = None
         self.rain_vao = None
+        # geometry pass targets: surface data in float32, so that lighting sees exact values
+        self.gbuffer = [ctx.texture((WIDTH, HEIGHT), 4, dtype="f4") for _ in range(4)]
+        for tex in self.gbuffer:
+            tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        self.gdepth = ctx.depth_texture((WIDTH, HEIGHT))
+        self.gdepth.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        self.gdepth.compare_func = ""  # read as plain depth values, not as a shadow comparison
+        self.gbuffer_fbo = ctx.framebuffer(color_attachments=self.gbuffer, depth_attachment=self.gdepth)
+        # per-weather targets: the lit image, and a depth buffer the lighting pass refills each time
         self.color_rb = ctx.renderbuffer((WIDTH, HEIGHT), components=4)
         self.depth_tex = ctx.depth_texture((WIDTH, HEIGHT))
         self.fbo = ctx.framebuffer(color_attachments=[self.color_rb], depth_attachment=self.depth_tex)
@@ -224,26 +234,45 @@ class Renderer:
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """RGB uint8 (H, W, 3) image, and the scene depth (H, W) float32 if asked for: window depth in
         [0, 1], with the sky at ``SKY_DEPTH`` (geometry is ``depth < SKY_DEPTH``)."""
-        mgl = self._moderngl
-        if isinstance(weather, str):
-            weather = WEATHER_PRESETS[weather]
-        ctx = self.ctx
+        name = weather if isinstance(weather, str) else weather.name
+        out = self.render_weathers(cam, {name: (weather, rng)}, want_depth=want_depth)
+        return out[name]
+
+    def render_weathers(
+        self,
+        cam: Camera,
+        weathers: dict[str, tuple[Weather | str, np.random.Generator | None]],
+        want_depth: bool = False,
+    ) -> dict[str, tuple[np.ndarray, np.ndarray | None]]:
+        """Render one pose in several weathers from a single geometry pass: {name: (image, depth)}."""
+        resolved = {
+            name: (WEATHER_PRESETS[w] if isinstance(w, str) else w, rng)
+            for name, (w, rng) in weathers.items()
+        }
+        for name, (w, rng) in resolved.items():
+            if w.drops > 0 and rng is None:
+                raise ValueError(f"{name}: rain needs a random generator for its drops")
         cells = self._visible_cells(cam)
-        shadows = weather.sun_intensity > 0.15
+        shadows = any(w.sun_intensity > 0.15 for w, _ in resolved.values())
         if shadows:
             self._shadow_pass(cam, cells)
-        self.fbo.use()
+        self._geometry_pass(cam, cells, shadows)
+        return {name: self._weather_pass(cam, w, rng, want_depth) for name, (w, rng) in resolved.items()}
+
+    def _geometry_pass(self, cam: Camera, cells, shadows: bool) -> None:
+        """Surface data of every pixel. Near cells first, then the ground, then the skyline, so that
+        hidden pixels are rejected by the depth test before their (costly) material shading."""
+        mgl = self._moderngl
+        ctx = self.ctx
+        self.gbuffer_fbo.use()
         ctx.viewport = (0, 0, WIDTH, HEIGHT)
-        ctx.clear(0.0, 0.0, 0.0, 1.0, depth=1.0)
-        vp = cam.view_proj.T.astype("f4").tobytes()
-        # scene near to far, then the ground, then the sky behind it all, so that hidden pixels
-        # are rejected by the depth test before their (costly) shading
+        ctx.clear(0.0, 0.0, 0.0, -1.0, depth=1.0)  # alpha -1 in the position target marks the sky
         ctx.enable(mgl.DEPTH_TEST)
         ctx.disable(mgl.BLEND)
         ctx.depth_func = "<="
         prog = self.scene_prog
-        self._set_weather(prog, weather, cam)
-        prog["u_vp"].write(vp)
+        self._set_weather(prog, WEATHER_PRESETS["clear"], cam)
+        prog["u_vp"].write(cam.view_proj.T.astype("f4").tobytes())
         prog["u_offset"].value = (0.0, 0.0, 0.0)
         prog["u_shadow_on"].value = 1.0 if shadows else 0.0
         if shadows:
@@ -256,18 +285,29 @@ class Renderer:
         prog["u_offset"].value = (float(cam.eye[0]), float(cam.eye[1]), 0.0)
         prog["u_shadow_on"].value = 0.0
         self.hills_vao.render(mgl.TRIANGLES)
-        self._set_weather(self.sky_prog, weather, cam)
-        self.sky_prog["u_inv_vp"].write(np.linalg.inv(cam.view_proj).T.astype("f4").tobytes())
-        # the sky lies at depth SKY_DEPTH, behind everything (see ``render``'s depth)
-        self.sky_vao.render(mgl.TRIANGLES)
+
+    def _weather_pass(self, cam: Camera, weather: Weather, rng, want_depth: bool):
+        mgl = self._moderngl
+        ctx = self.ctx
+        self.fbo.use()
+        ctx.viewport = (0, 0, WIDTH, HEIGHT)
+        # lighting (and sky) for every pixel; it also rewrites the depth buffer from the geometry pass
+        ctx.depth_func = "1"  # always
+        lp = self.light_prog
+        self._set_weather(lp, weather, cam)
+        lp["u_shadow_on"].value = 1.0 if weather.sun_intensity > 0.15 else 0.0
+        lp["u_inv_vp"].write(np.linalg.inv(cam.view_proj).T.astype("f4").tobytes())
+        for unit, tex in enumerate([*self.gbuffer, self.gdepth], start=1):
+            tex.use(location=unit)
+        for unit, name in enumerate(("u_g0", "u_g1", "u_g2", "u_g3", "u_gdepth"), start=1):
+            lp[name].value = unit
+        self.light_vao.render(mgl.TRIANGLES)
+        ctx.depth_func = "<="
         depth = None
         if want_depth:
             raw = self.fbo.read(components=1, attachment=-1, dtype="f4")
             depth = np.frombuffer(raw, dtype=np.float32).reshape(HEIGHT, WIDTH)[::-1].copy()
-        # rain: streaks tested against the scene's depth, never writing it
         if weather.drops > 0:
-            if rng is None:
-                raise ValueError("rain needs a random generator for its drops")
             inst = sample_streaks(
                 weather, rng, cam.eye, cam.forward, cam.right, cam.up, tan_half_fov(), cam.velocity
             )
@@ -277,7 +317,7 @@ class Renderer:
             ctx.blend_func = mgl.SRC_ALPHA, mgl.ONE_MINUS_SRC_ALPHA
             # streaks are depth-tested against the scene (and against nearer streaks drawn before them)
             rp = self.rain_prog
-            rp["u_vp"].write(vp)
+            rp["u_vp"].write(cam.view_proj.T.astype("f4").tobytes())
             rp["u_viewport"].value = (float(WIDTH), float(HEIGHT))
             rp["u_focal"].value = float(focal_px())
             tint = 0.80 + 0.1 * weather.ambient * (1 - weather.overcast * 0.3)
@@ -298,6 +338,11 @@ class Renderer:
             self.hills_vbo,
             self.fbo,
             self.color_rb,
+            self.gbuffer_fbo,
+            self.gdepth,
+            *self.gbuffer,
+            self.light_vao,
+            self.screen_vbo,
             self.depth_tex,
         ):
             obj.release()

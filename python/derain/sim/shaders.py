@@ -1,4 +1,9 @@
-"""GLSL for the renderer: sky, lit scene with procedural materials, and rain streaks."""
+"""GLSL for the renderer.
+
+A deferred pipeline: the geometry pass writes weather-independent surface data (materials, normals,
+sun visibility) once per frame; a full-screen pass lights it (and draws the sky) once per weather;
+rain streaks are drawn over that, tested against the scene depth.
+"""
 
 COMMON = """
 #version 330
@@ -59,22 +64,6 @@ out vec2 v_xy;
 void main() { v_xy = in_xy; gl_Position = vec4(in_xy, 0.9999, 1.0); }
 """
 
-SKY_FS = (
-    COMMON
-    + """
-uniform mat4 u_inv_vp;
-in vec2 v_xy;
-out vec4 frag;
-void main() {
-    vec4 p = u_inv_vp * vec4(v_xy, 1.0, 1.0);
-    vec3 d = normalize(p.xyz / p.w - u_eye);
-    vec3 c = sky(d) * (1.0 + 0.0 * u_sun);
-    c = mix(c, fog_colour(), (1.0 - smoothstep(0.0, 0.25, d.z)) * 0.8 * u_overcast);
-    frag = vec4(finish(c), 1.0);
-}
-"""
-)
-
 SCENE_VS = """
 #version 330
 uniform mat4 u_vp;
@@ -88,14 +77,17 @@ void main() {
 }
 """
 
-SCENE_FS = (
-    COMMON.replace("#version 330", "#version 330\n#define DUMMY 0")
+GBUFFER_FS = (
+    COMMON
     + """
 in vec3 v_pos; in vec3 v_normal; in vec3 v_color; in vec2 v_uv; flat in int v_mat; in vec4 v_extra;
-out vec4 frag;
+layout(location = 0) out vec4 g_albedo_gloss;
+layout(location = 1) out vec4 g_normal_spec;
+layout(location = 2) out vec4 g_pos_emissive;
+layout(location = 3) out vec4 g_ao_wet_puddle_sun;
 uniform sampler2DShadow u_shadow_map;
 uniform mat4 u_light_vp;
-uniform float u_shadow_on;
+uniform float u_shadow_on;  // 0 for the camera-centred skyline
 
 float sun_visibility(vec3 n) {
     if (u_shadow_on < 0.5) return 1.0;
@@ -207,12 +199,62 @@ void main() {
         gloss = 0.4;
     }
 
+    // weather-independent parts of the wet look and of the sunlight, finished per weather
+    float puddle_mask = smoothstep(0.62, 0.7, fbm(w * 0.18 + 2.0));
+    float sun_vis = 1.0;
+    if (max(dot(n, u_sun_dir), 0.0) > 0.0 && emissive < 0.5) sun_vis = sun_visibility(n);
+    g_albedo_gloss = vec4(albedo, gloss);
+    g_normal_spec = vec4(n, spec);
+    g_pos_emissive = vec4(v_pos, emissive);
+    g_ao_wet_puddle_sun = vec4(ao, wet_surface, puddle_mask, sun_vis);
+}
+"""
+)
+
+LIGHT_FS = (
+    COMMON
+    + """
+uniform mat4 u_inv_vp;
+uniform float u_shadow_on;
+uniform sampler2D u_g0;
+uniform sampler2D u_g1;
+uniform sampler2D u_g2;
+uniform sampler2D u_g3;
+uniform sampler2D u_gdepth;
+in vec2 v_xy;
+out vec4 frag;
+
+vec3 sky_pixel() {
+    vec4 p = u_inv_vp * vec4(v_xy, 1.0, 1.0);
+    vec3 d = normalize(p.xyz / p.w - u_eye);
+    vec3 c = sky(d) * (1.0 + 0.0 * u_sun);
+    c = mix(c, fog_colour(), (1.0 - smoothstep(0.0, 0.25, d.z)) * 0.8 * u_overcast);
+    return finish(c);
+}
+
+void main() {
+    ivec2 px = ivec2(gl_FragCoord.xy);
+    vec4 g2 = texelFetch(u_g2, px, 0);
+    if (g2.w < -0.5) {  // no geometry: sky, at the depth the sky always had
+        frag = vec4(sky_pixel(), 1.0);
+        gl_FragDepth = 0.99995;
+        return;
+    }
+    vec4 g0 = texelFetch(u_g0, px, 0), g1 = texelFetch(u_g1, px, 0), g3 = texelFetch(u_g3, px, 0);
+    vec3 albedo = g0.rgb;
+    float gloss = g0.a;
+    vec3 n = g1.xyz;
+    float spec = g1.w;
+    vec3 v_pos = g2.xyz;
+    float emissive = g2.w;
+    float ao = g3.x, wet_surface = g3.y, puddle_mask = g3.z, sun_vis = g3.w;
+    vec3 V = normalize(u_eye - v_pos);
     float wet = u_wet * wet_surface;
     // wet porous surfaces get darker; puddles form where the surface is low
-    float puddle = smoothstep(0.62, 0.7, fbm(w * 0.18 + 2.0)) * wet * step(0.5, gloss);
+    float puddle = puddle_mask * wet * step(0.5, gloss);
     albedo *= mix(1.0, 0.45, wet * clamp(gloss, 0.0, 1.0));
     float diffuse = max(dot(n, u_sun_dir), 0.0);
-    if (diffuse > 0.0 && emissive < 0.5) diffuse *= sun_visibility(n);
+    if (diffuse > 0.0 && emissive < 0.5 && u_shadow_on > 0.5) diffuse *= sun_vis;
     vec3 sun_col = vec3(1.0, 0.96, 0.88) * 2.4 * u_sun;
     vec3 sky_amb = mix(lin(vec3(0.55, 0.65, 0.85)), lin(vec3(0.72, 0.73, 0.75)), u_overcast)
                    * 1.15 * u_ambient;
@@ -231,6 +273,7 @@ void main() {
     float f = 1.0 - exp(-u_fog * dist);
     c = mix(c, fog_colour(), f);
     frag = vec4(finish(c), 1.0);
+    gl_FragDepth = texelFetch(u_gdepth, px, 0).r;
 }
 """
 )
