@@ -11,7 +11,7 @@ import torch
 from derain.export import PARITY_ATOL, ExportError, export_onnx, read_metadata
 from derain.models import build_model
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)
 
 
 @pytest.mark.parametrize(

@@ -15,7 +15,7 @@ from derain.models import (
     parameter_count,
 )
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)
 
 
 @pytest.mark.parametrize("width", [4, 8, 16])

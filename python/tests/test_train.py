@@ -103,7 +103,7 @@ def test_prenet_trains_through_the_same_loop(tmp_path):
         epochs=2,
         lr=1e-3,
         synthetic_size=16,
-        threads=2,
+        threads=1,
     )
     fit(config, streak_task, resume=False)
     rows = run_files.read_metrics(tmp_path / "prenet")
