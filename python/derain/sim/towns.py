@@ -600,10 +600,10 @@ class _SceneBuilder:
             left = np.stack([cx - hw * nx, cy - hw * ny], 1)
             right = np.stack([cx + hw * nx, cy + hw * ny], 1)
             centre = {"double_yellow": 1.0, "dashed_white": 0.0, "none": 3.0}[road.centre]
-            # markings only outside the main road's box
-            marks = (np.abs(tt) > self.half[self.route.index_at(inter.s)] + 3.0 + inter.island_radius).astype(
-                float
-            )
+            # markings and sidewalks only outside the main road: across a junction the route runs through
+            # the crossing's centre; around a roundabout it passes beside the island
+            clear_of_route = np.abs(tt) if not inter.roundabout else self._distance_to_route(cx, cy, inter.s)
+            marks = (clear_of_route > self.half[self.route.index_at(inter.s)] + 3.0).astype(float)
             extra = np.stack(
                 [
                     np.full(len(tt), road.lanes_per_side),
@@ -626,7 +626,7 @@ class _SceneBuilder:
             self.cells.add_per_triangle(v)
             self.clear.add_road(np.stack([cx, cy], 1), hw + road.sidewalk_width)
             if road.sidewalk_width > 0:
-                far = np.abs(tt) > self.half[self.route.index_at(inter.s)] + road.sidewalk_width + 0.5
+                far = clear_of_route > self.half[self.route.index_at(inter.s)] + road.sidewalk_width + 0.5
                 for seg in _runs(far):
                     if len(seg) < 2:
                         continue
@@ -695,6 +695,13 @@ class _SceneBuilder:
             self.clear.add_road(np.array([[inter.x, inter.y]]), inter.island_radius + 1.0)
         else:
             self._traffic_light(inter)
+
+    def _distance_to_route(self, x: np.ndarray, y: np.ndarray, s: float, span: float = 90.0) -> np.ndarray:
+        """Distance from each point to the route's centreline within ``span`` metres of ``s``."""
+        r = self.route
+        lo, hi = r.index_at(s - span), r.index_at(s + span)
+        d2 = (x[:, None] - r.x[None, lo : hi + 1]) ** 2 + (y[:, None] - r.y[None, lo : hi + 1]) ** 2
+        return np.sqrt(d2.min(axis=1))
 
     def _traffic_light(self, inter: Intersection) -> None:
         r = self.route
