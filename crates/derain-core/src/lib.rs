@@ -1,1 +1,40 @@
-//! The derain engine (being built: see issue 5).
+//! The derain engine: a camera frame in, a rain-free frame and a steering angle out, on a plain
+//! CPU, with tract.
+//!
+//! The HTTP server and the Python bindings are thin layers over this crate; the preprocessing
+//! contract ([`Contract`]) is defined here once and read from every model's ONNX metadata.
+//!
+//! ```
+//! use derain_core::{Contract, ErrorKind};
+//! use image::{DynamicImage, RgbImage};
+//!
+//! let steering = Contract::default_steering();
+//! let frame = steering.prepare_frame(&DynamicImage::ImageRgb8(RgbImage::new(400, 300)))?;
+//! let yuv = steering.steering_input(&frame)?; // 1x3x66x200, what PilotNet reads
+//! assert_eq!(yuv.len(), 3 * 66 * 200);
+//!
+//! let tiny = DynamicImage::ImageRgb8(RgbImage::new(100, 100));
+//! let err = steering.prepare_frame(&tiny).unwrap_err();
+//! assert_eq!(err.kind(), ErrorKind::ImageTooSmall);
+//! # Ok::<(), derain_core::Error>(())
+//! ```
+
+pub mod contract;
+mod derain;
+mod error;
+mod image_io;
+mod model;
+mod optimize;
+mod pipeline;
+mod steer;
+
+pub use contract::{Contract, ContractKind, FrameSpec, RoadCrop};
+pub use derain::Derainer;
+pub use error::{Error, ErrorKind, Result};
+pub use image_io::{decode_image, Limits};
+pub use model::ModelInfo;
+pub use pipeline::{Pipeline, PipelineOutput, Timings};
+pub use steer::Steerer;
+
+/// Re-exported so callers name the same image types the API takes.
+pub use image;

@@ -1,0 +1,76 @@
+//! The deraining role: a camera frame in, the derained 8-bit frame out.
+
+use std::path::Path;
+
+use image::{DynamicImage, RgbImage};
+
+use crate::contract::{Contract, ContractKind};
+use crate::error::Result;
+use crate::image_io::Limits;
+use crate::model::{LoadedModel, ModelInfo};
+
+/// A loaded deraining model (derain_net or PReNet).
+///
+/// One `Derainer` holds one optimised plan and is `Send + Sync`: share it (e.g. in an `Arc`)
+/// across threads; every call runs with its own fresh state, and no call uses a global thread
+/// pool, so throughput scales with the threads the caller chooses.
+///
+/// ```no_run
+/// use derain_core::{Derainer, Limits};
+///
+/// let derainer = Derainer::load("models/derain.onnx", Limits::default())?;
+/// let rainy = image::open("frame.png").expect("a test frame");
+/// let clear = derainer.derain(&rainy)?; // 256x256 RGB
+/// clear.save("clear.png").expect("writable");
+/// # Ok::<(), derain_core::Error>(())
+/// ```
+#[derive(Debug, Clone)]
+pub struct Derainer {
+    model: LoadedModel,
+    limits: Limits,
+}
+
+impl Derainer {
+    /// Loads and checks a deraining model; a steering model here is refused as the wrong kind.
+    pub fn load(path: impl AsRef<Path>, limits: Limits) -> Result<Derainer> {
+        let model = LoadedModel::load(path.as_ref(), ContractKind::Derain)?;
+        Ok(Derainer { model, limits })
+    }
+
+    /// Derains any RGB, RGBA or grey frame (centre-cropped and resized by the contract).
+    pub fn derain(&self, image: &DynamicImage) -> Result<RgbImage> {
+        let frame = self.prepare(image)?;
+        self.derain_frame(&frame)
+    }
+
+    /// Derains a frame already prepared by [`Derainer::prepare`] (the contract's size).
+    pub fn derain_frame(&self, frame: &RgbImage) -> Result<RgbImage> {
+        let contract = self.contract();
+        let output = self.model.run(&contract.frame_tensor(frame)?)?;
+        contract.output_to_image(&output)
+    }
+
+    /// The contract's crop and resize under this derainer's limits.
+    pub fn prepare(&self, image: &DynamicImage) -> Result<RgbImage> {
+        self.contract()
+            .prepare_frame_with_limits(image, &self.limits)
+    }
+
+    /// Runs the raw network: the contract's input tensor in, its output tensor out (for parity
+    /// tests against onnxruntime and PyTorch).
+    pub fn run_tensor(&self, input: &[f32]) -> Result<Vec<f32>> {
+        self.model.run(input)
+    }
+
+    pub fn info(&self) -> &ModelInfo {
+        self.model.info()
+    }
+
+    pub fn contract(&self) -> &Contract {
+        self.model.contract()
+    }
+
+    pub fn limits(&self) -> &Limits {
+        &self.limits
+    }
+}

@@ -1,0 +1,349 @@
+//! Loading and checking one ONNX model: its contract from `metadata_props`, its graph against the
+//! contract, and one optimised tract plan with a concrete input shape.
+//!
+//! The shape is always made concrete from the contract before optimisation: tract 0.23 plans a
+//! symbolic batch dimension several times slower.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use serde::Serialize;
+use tract_onnx::pb;
+use tract_onnx::prelude::*;
+
+use crate::contract::{Contract, ContractKind, CONTRACT_KEY, PROVENANCE_KEY};
+use crate::error::{Error, Result};
+
+/// What a loaded model is, for logs, `GET /models` and the Python side.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ModelInfo {
+    /// The file stem, e.g. `derain` for `models/derain.onnx`.
+    pub name: String,
+    pub path: PathBuf,
+    pub kind: ContractKind,
+    pub input_name: String,
+    pub input_shape: Vec<usize>,
+    pub output_name: String,
+    pub output_shape: Vec<usize>,
+    pub contract: Contract,
+    /// The `derain.provenance` JSON; `null` when the model has none, a string when it is not
+    /// JSON (shown as is rather than refusing a model over free-form metadata).
+    pub provenance: serde_json::Value,
+}
+
+/// A checked model and its plan. The plan is immutable and shared; every run spawns its own
+/// state, so one `LoadedModel` serves any number of threads.
+#[derive(Debug, Clone)]
+pub(crate) struct LoadedModel {
+    info: ModelInfo,
+    plan: Arc<TypedRunnableModel>,
+}
+
+impl LoadedModel {
+    /// Loads `path` for the role `expected` (a derainer needs a derain model, and so on).
+    pub(crate) fn load(path: &Path, expected: ContractKind) -> Result<LoadedModel> {
+        let bytes = read_model_file(path)?;
+        let framework = tract_onnx::onnx();
+        let proto = framework
+            .proto_model_for_read(&mut bytes.as_slice())
+            .map_err(|e| not_onnx(path, format!("not an ONNX protobuf ({e})")))?;
+        // Protobuf decoding is lenient (an empty file decodes to an empty message), so insist on
+        // the parts a model must have before reading its metadata.
+        let Some(graph) = proto.graph.as_ref().filter(|g| !g.node.is_empty()) else {
+            return Err(not_onnx(path, "it holds no graph".into()));
+        };
+
+        let contract_json =
+            metadata(&proto, CONTRACT_KEY).ok_or_else(|| Error::MissingContract {
+                path: path.to_path_buf(),
+            })?;
+        let contract = Contract::from_json(contract_json).map_err(|e| e.with_origin(path))?;
+        if contract.kind != expected {
+            return Err(Error::WrongModelKind {
+                path: path.to_path_buf(),
+                expected,
+                actual: contract.kind,
+            });
+        }
+        check_graph_against_contract(path, graph, &contract)?;
+
+        let provenance = match metadata(&proto, PROVENANCE_KEY) {
+            None => serde_json::Value::Null,
+            Some(raw) => serde_json::from_str(raw)
+                .unwrap_or_else(|_| serde_json::Value::String(raw.to_string())),
+        };
+
+        let model_dir = path.parent().and_then(|p| p.to_str());
+        let parsed = framework
+            .parse(&proto, model_dir)
+            .map_err(|e| not_onnx(path, format!("tract cannot read the graph: {e:#}")))?;
+        if !parsed.unresolved_inputs.is_empty() {
+            return Err(not_onnx(
+                path,
+                format!("unresolved graph inputs {:?}", parsed.unresolved_inputs),
+            ));
+        }
+        let plan = build_plan(path, parsed.model, &contract)?;
+
+        let info = ModelInfo {
+            name: path
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            path: path.to_path_buf(),
+            kind: contract.kind,
+            input_name: contract.input.name.clone(),
+            input_shape: contract.input.shape.clone(),
+            output_name: contract.output.name.clone(),
+            output_shape: contract.output.shape.clone(),
+            contract,
+            provenance,
+        };
+        Ok(LoadedModel { info, plan })
+    }
+
+    pub(crate) fn info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    pub(crate) fn contract(&self) -> &Contract {
+        &self.info.contract
+    }
+
+    /// Runs the network on one input tensor (the contract's shape, flattened).
+    pub(crate) fn run(&self, input: &[f32]) -> Result<Vec<f32>> {
+        let contract = &self.info.contract;
+        if input.len() != contract.input_len() {
+            return Err(Error::invalid_input(format!(
+                "{} takes {} values (shape {:?}), got {}",
+                self.info.name,
+                contract.input_len(),
+                contract.input.shape,
+                input.len()
+            )));
+        }
+        let failed = |e: TractError| Error::Inference {
+            model: self.info.name.clone(),
+            reason: format!("{e:#}"),
+        };
+        let tensor = Tensor::from_shape(&contract.input.shape, input).map_err(failed)?;
+        let outputs = self.plan.run(tvec!(tensor.into_tvalue())).map_err(failed)?;
+        let output = outputs.first().ok_or_else(|| Error::Inference {
+            model: self.info.name.clone(),
+            reason: "the network returned no output".into(),
+        })?;
+        let values = output
+            .try_as_plain_ram()
+            .and_then(|view| view.as_slice::<f32>().map(|s| s.to_vec()))
+            .map_err(failed)?;
+        if values.len() != contract.output_len() {
+            return Err(Error::Inference {
+                model: self.info.name.clone(),
+                reason: format!(
+                    "the network returned {} values, the contract promises shape {:?}",
+                    values.len(),
+                    contract.output.shape
+                ),
+            });
+        }
+        Ok(values)
+    }
+}
+
+fn read_model_file(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|source| match source.kind() {
+        std::io::ErrorKind::NotFound => Error::ModelNotFound {
+            path: path.to_path_buf(),
+        },
+        _ => Error::ModelUnreadable {
+            path: path.to_path_buf(),
+            source,
+        },
+    })
+}
+
+fn not_onnx(path: &Path, reason: String) -> Error {
+    Error::NotOnnx {
+        path: path.to_path_buf(),
+        reason,
+    }
+}
+
+fn mismatch(path: &Path, reason: String) -> Error {
+    Error::ContractMismatch {
+        path: path.to_path_buf(),
+        reason,
+    }
+}
+
+fn metadata<'a>(proto: &'a pb::ModelProto, key: &str) -> Option<&'a str> {
+    proto
+        .metadata_props
+        .iter()
+        .find(|entry| entry.key == key)
+        .map(|entry| entry.value.as_str())
+}
+
+/// ONNX's code for float32 in `TensorProto.DataType`.
+const ONNX_FLOAT: i32 = 1;
+
+/// Compares the graph's declared input and output with the contract, so a model exported with
+/// one contract and a different graph is refused with the difference spelled out. Symbolic
+/// dimensions (a dynamic batch) are accepted: the contract's concrete shape replaces them.
+fn check_graph_against_contract(
+    path: &Path,
+    graph: &pb::GraphProto,
+    contract: &Contract,
+) -> Result<()> {
+    let initializers: std::collections::HashSet<&str> =
+        graph.initializer.iter().map(|t| t.name.as_str()).collect();
+    let inputs: Vec<&pb::ValueInfoProto> = graph
+        .input
+        .iter()
+        .filter(|i| !initializers.contains(i.name.as_str()))
+        .collect();
+    let [input] = inputs.as_slice() else {
+        return Err(mismatch(
+            path,
+            format!(
+                "the contract describes one input, the graph has {} ({:?})",
+                inputs.len(),
+                inputs.iter().map(|i| i.name.as_str()).collect::<Vec<_>>()
+            ),
+        ));
+    };
+    check_value(
+        path,
+        "input",
+        input,
+        &contract.input.name,
+        &contract.input.shape,
+    )?;
+
+    let Some(output) = graph.output.iter().find(|o| o.name == contract.output.name) else {
+        return Err(mismatch(
+            path,
+            format!(
+                "the contract's output {:?} is not among the graph's outputs {:?}",
+                contract.output.name,
+                graph
+                    .output
+                    .iter()
+                    .map(|o| o.name.as_str())
+                    .collect::<Vec<_>>()
+            ),
+        ));
+    };
+    check_value(
+        path,
+        "output",
+        output,
+        &contract.output.name,
+        &contract.output.shape,
+    )
+}
+
+fn check_value(
+    path: &Path,
+    role: &str,
+    value: &pb::ValueInfoProto,
+    name: &str,
+    shape: &[usize],
+) -> Result<()> {
+    if value.name != name {
+        return Err(mismatch(
+            path,
+            format!(
+                "the graph's {role} is named {:?}, the contract says {name:?}",
+                value.name
+            ),
+        ));
+    }
+    let Some(pb::type_proto::Value::TensorType(tensor)) =
+        value.r#type.as_ref().and_then(|t| t.value.as_ref())
+    else {
+        // No declared type: tract's shape inference will check it after the input is fixed.
+        return Ok(());
+    };
+    if tensor.elem_type != ONNX_FLOAT {
+        return Err(mismatch(
+            path,
+            format!(
+                "the graph's {role} {name:?} has ONNX element type {}, the contract needs float32 (1)",
+                tensor.elem_type
+            ),
+        ));
+    }
+    let Some(declared) = tensor.shape.as_ref() else {
+        return Ok(());
+    };
+    use pb::tensor_shape_proto::dimension::Value as Dim;
+    let declared_text: Vec<String> = declared
+        .dim
+        .iter()
+        .map(|d| match &d.value {
+            Some(Dim::DimValue(v)) => v.to_string(),
+            Some(Dim::DimParam(p)) => p.clone(),
+            None => "?".into(),
+        })
+        .collect();
+    let agrees = declared.dim.len() == shape.len()
+        && declared
+            .dim
+            .iter()
+            .zip(shape)
+            .all(|(d, &want)| match &d.value {
+                Some(Dim::DimValue(v)) => *v == want as i64,
+                _ => true,
+            });
+    if !agrees {
+        return Err(mismatch(
+            path,
+            format!(
+                "the graph's {role} {name:?} has shape [{}], the contract says {shape:?}",
+                declared_text.join(", ")
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Fixes the input to the contract's concrete shape, checks the inferred output shape, and
+/// optimises.
+fn build_plan(
+    path: &Path,
+    model: InferenceModel,
+    contract: &Contract,
+) -> Result<Arc<TypedRunnableModel>> {
+    let tract_failed = |stage: &str, e: TractError| not_onnx(path, format!("{stage}: {e:#}"));
+    let mut model = model
+        .with_input_fact(0, f32::fact(&contract.input.shape).into())
+        .map_err(|e| tract_failed("cannot fix the input shape", e))?;
+    model
+        .select_outputs_by_name([contract.output.name.as_str()])
+        .map_err(|e| tract_failed("cannot select the contract's output", e))?;
+    let typed = model
+        .into_typed()
+        .map_err(|e| tract_failed("shape inference failed", e))?;
+    let fact = typed
+        .output_fact(0)
+        .map_err(|e| tract_failed("no output", e))?;
+    let inferred: Option<Vec<usize>> = fact.shape.as_concrete().map(|s| s.to_vec());
+    if inferred.as_deref() != Some(contract.output.shape.as_slice())
+        || fact.datum_type != f32::datum_type()
+    {
+        return Err(mismatch(
+            path,
+            format!(
+                "for the input shape {:?} the graph computes a {:?} output of shape {:?}, the \
+                 contract says float32 {:?}",
+                contract.input.shape, fact.datum_type, fact.shape, contract.output.shape
+            ),
+        ));
+    }
+    let optimized =
+        crate::optimize::optimize(typed).map_err(|e| tract_failed("optimisation failed", e))?;
+    optimized
+        .into_runnable()
+        .map_err(|e| tract_failed("cannot make a plan", e))
+}
