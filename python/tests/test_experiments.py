@@ -307,6 +307,18 @@ def test_batching_refuses_a_run_folder_made_with_another_width(batching_run, cap
     assert "holds a run made with other settings: arch" in capsys.readouterr().err
 
 
+def test_batching_extends_finished_runs_by_resuming_them(batching_run):
+    root, argv = batching_run
+    longer = [*argv, "--schemes", "strb"]
+    longer[longer.index("--epochs") + 1] = "2"
+    assert main(longer) == 0
+    results = json.loads((root / "reports" / batching.RESULTS_FILE).read_text())
+    assert results["actions"] == {"strb-s0": "resume"} and set(results["summary"]) == {"strb"}
+    rows = run_files.read_metrics(root / "runs" / "strb-s0")
+    assert [r["epoch"] for r in rows] == [1, 2]
+    assert len(results["runs"][0]["curves"]["val_loss"]) == 2
+
+
 @pytest.fixture(scope="module")
 def tiny_models(tmp_path_factory, contracts):
     from derain.export import export_onnx
