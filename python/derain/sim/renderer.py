@@ -5,6 +5,7 @@ On a machine without a GPU, Mesa's llvmpipe runs the same shaders on the CPU.
 
 from __future__ import annotations
 
+import importlib.util
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,12 +32,21 @@ class RendererUnavailable(RuntimeError):
     """No OpenGL context could be made (EGL or Mesa missing)."""
 
 
+def _load_triton_first() -> None:
+    """Mesa's llvmpipe and triton (pulled in by torch's FLOP counter) each bring their own LLVM.
+    A process that loads triton after llvmpipe has started crashes with a segmentation fault;
+    the other order works. So when triton is installed, load it before the first context."""
+    if importlib.util.find_spec("triton") is not None:
+        import triton  # noqa: F401
+
+
 def create_context():
     """An offscreen OpenGL 3.3 context on EGL, or an error naming the missing system library."""
     try:
         import moderngl
     except ImportError as exc:  # pragma: no cover - moderngl is a hard dependency
         raise RendererUnavailable(f"the moderngl package is not installed ({exc})") from exc
+    _load_triton_first()
     try:
         return moderngl.create_standalone_context(backend="egl", require=330)
     except Exception as exc:
