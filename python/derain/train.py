@@ -125,8 +125,9 @@ def derain_task(config: dict[str, Any], device: torch.device) -> Task:
     test = pairs("test", config["max_eval_frames_per_town"], None)
     if config["cache"] != "none":
         cache_device = device if config["cache"] == "device" else torch.device("cpu")
-        train = CachedPairs(train, cache_device, progress=is_main())
-        val = CachedPairs(val, "cpu", progress=is_main())  # evaluated every epoch
+        progress = is_main() and config.get("progress", True) is not False
+        train = CachedPairs(train, cache_device, progress=progress)
+        val = CachedPairs(val, "cpu", progress=progress)  # evaluated every epoch
     return Task(
         train=train,
         val=val,

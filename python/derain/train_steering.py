@@ -38,6 +38,7 @@ STEERING_DEFAULTS: dict[str, Any] = {
     "shift_correction": None,  # resolved from the recording's camera and steering ratio
     "brightness": [0.6, 1.4],
     "seed": 0,
+    "segments": None,  # all segment kinds
     "cache": "cpu",
     "workers": None,
 }
@@ -92,10 +93,11 @@ def steering_task(config: dict[str, Any], device: torch.device) -> Task:
         max_shift=config["max_shift"],
         shift_correction_deg_per_px=config["shift_correction"],
         brightness=tuple(config["brightness"]),
+        segments=config["segments"],
         **common,
     )
     if config["cache"] != "none":
-        train.preload(progress=is_main())
+        train.preload(progress=is_main() and config.get("progress", True) is not False)
     if "output_scale" not in config["arch"]:
         # set once when the run starts (fit builds the model after the task on a fresh run)
         config["arch"]["output_scale"] = label_spread(train.angles)
@@ -149,6 +151,11 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
         "--shift-correction",
         type=float,
         help="steering-wheel degrees per pixel of shift (default: from meta)",
+    )
+    parser.add_argument(
+        "--segments",
+        type=lambda text: [s for s in text.split(",") if s],
+        help="train only on these segment kinds, comma-separated (default: all), e.g. straight,gradual_turn",
     )
     parser.add_argument("--cache", choices=["cpu", "none"], help="decode the train frames once (default cpu)")
     parser.set_defaults(func=_main)

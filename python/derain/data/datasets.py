@@ -234,7 +234,9 @@ class SteeringFrames(Dataset):
     256x256 frame, with the label corrected by ``shift_correction_deg_per_px`` per pixel (a scene
     shifted right means the car points left of its path, so it must steer right, i.e. positive), and
     its brightness scaled by a factor in ``brightness``; the draw is a pure function of
-    ``(seed, epoch, index)``. Items: ``{"yuv": float32 (3, 66, 200), "steering": float32 (1,)}``.
+    ``(seed, epoch, index)``. ``segments`` keeps only frames of those segment kinds (e.g. lane
+    following: straight and gradual_turn). Items: ``{"yuv": float32 (3, 66, 200), "steering": float32
+    (1,)}``.
     """
 
     def __init__(
@@ -248,14 +250,19 @@ class SteeringFrames(Dataset):
         shift_correction_deg_per_px: float = 0.5,
         brightness: tuple[float, float] = (0.6, 1.4),
         seed: int = 0,
+        segments: Sequence[str] | None = None,
     ) -> None:
         from derain import contract
+        from derain.data.layout import SEGMENTS
 
         self._contract = contract
         self.root = Path(root)
         self.recording = open_recording(self.root)
         if not towns:
             raise ValueError(f"no towns given for {self.root}")
+        unknown = sorted(set(segments or ()) - set(SEGMENTS))
+        if unknown:
+            raise ValueError(f"unknown segment kinds {unknown}; choose from {list(SEGMENTS)}")
         self.weather = weather
         self.augment = augment
         self.max_shift = max_shift
@@ -269,8 +276,12 @@ class SteeringFrames(Dataset):
             records = self.recording.frames(town)
             if max_frames_per_town is not None:
                 records = records[:max_frames_per_town]
+            if segments is not None:
+                records = [r for r in records if r.segment in segments]
             if not records:
-                raise ValueError(f"{self.root / town} has no frames")
+                raise ValueError(
+                    f"{self.root / town} has no frames" + (f" of {list(segments)}" if segments else "")
+                )
             for record in records:
                 self.refs.append(FrameRef(town, weather, int(record.frame)))
                 self.angles.append(float(record.steering_wheel_deg))
