@@ -345,7 +345,7 @@ def test_steering_smoke_writes_table_figures_and_speed(tiny_recording, tiny_mode
         "experiment", "steering", "--data", str(tiny_recording), "--derain", str(tiny_models["derain"]),
         "--prenet", str(tiny_models["prenet"]), "--pilotnet", str(tiny_models["pilotnet"]),
         "--out", str(out), "--backend", backend, "--jobs", "2", "--no-progress",
-        "--speed-seconds", "0.05" if backend == "rust" else "0",
+        "--speed-seconds", "0.05" if backend == "rust" else "0", "--every", "1" if backend == "rust" else "2",
     ]  # fmt: skip
     assert main(argv) == 0
     results = json.loads((out / steering.RESULTS_FILE).read_text())
@@ -375,6 +375,7 @@ def test_steering_smoke_writes_table_figures_and_speed(tiny_recording, tiny_mode
         assert "Not run yet: `derain experiment batching" in readme
     else:
         assert not (out / steering.SPEED_FILE).exists()
+        assert s["frames"] == 3 and "one in every 2 of them" in text  # the tiny test town has 6 frames
 
 
 def test_backends_agree_on_the_same_model(batching_run, tiny_recording, tmp_path):

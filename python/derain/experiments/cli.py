@@ -74,7 +74,10 @@ def register(subparsers: argparse._SubParsersAction, name: str = "experiment", h
         default="rust",
         help="engine that runs the models (default rust, the service's; torch takes run folders, not ONNX)",
     )
-    s.add_argument("--max-frames", type=int, help="evaluate only the first N lane-following test frames")
+    s.add_argument(
+        "--every", type=int, default=1, help="evaluate every K-th lane-following test frame (default 1: all)"
+    )
+    s.add_argument("--max-frames", type=int, help="then evaluate only the first N of them")
     s.add_argument("--jobs", type=int, help="frames evaluated in parallel (default: one per CPU)")
     s.add_argument(
         "--speed-seconds",
@@ -128,6 +131,7 @@ def _steering(args: argparse.Namespace) -> int:
         args.out,
         backend=args.backend,
         max_frames=args.max_frames,
+        every=args.every,
         jobs=args.jobs,
         speed_seconds=args.speed_seconds,
         progress=not args.no_progress,

@@ -164,6 +164,8 @@ def steering_differences(s: dict[str, Any]) -> list[str]:
         f"{quality['heavy_rain']['psnr']:.2f} dB / {quality['heavy_rain']['ssim']:.3f}; PReNet: "
         f"{quality['prenet_heavy']['psnr']:.2f} dB / {quality['prenet_heavy']['ssim']:.3f})."
     )
+    if s.get("every", 1) > 1:
+        facts.append(f"Only one in every {s['every']} lane-following test frames was evaluated (`--every`).")
     if s.get("max_frames"):
         facts.append(
             f"Only the first {s['max_frames']} lane-following test frames were evaluated (`--max-frames`)."

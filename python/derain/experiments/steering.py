@@ -184,16 +184,16 @@ def _run_axis(frames: Sequence[FrameResult]) -> tuple[np.ndarray, str]:
     return np.arange(len(frames), dtype=float), "test frame (driving order)"
 
 
-def _break_gaps(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Insert NaN where frames were skipped, so the line does not bridge excluded segments."""
+def _break_gaps(x: np.ndarray, y: np.ndarray, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Insert NaN where more than ``step`` frames apart, so a line does not bridge excluded segments."""
     if len(x) < 2:
         return x, y
-    gaps = np.where(np.diff(x) > 1)[0]
+    gaps = np.where(np.diff(x) > step)[0]
     return np.insert(x, gaps + 1, np.nan), np.insert(y, gaps + 1, np.nan)
 
 
 def figure_error_along_run(
-    frames: Sequence[FrameResult], conditions: Sequence[str], path: Path, title: str
+    frames: Sequence[FrameResult], conditions: Sequence[str], path: Path, title: str, step: int = 1
 ) -> None:
     from derain.experiments.figures import pyplot, save_figure
 
@@ -217,7 +217,7 @@ def figure_error_along_run(
     for c in conditions:
         error = np.array([f.predictions[c] for f in frames]) - recorded
         colour, style = styles[c]
-        xs, ys = _break_gaps(x, error)
+        xs, ys = _break_gaps(x, error, step)
         ax.plot(xs, ys, color=colour, linestyle=style, lw=1.2, label=CONDITIONS[c])
     ax.axhline(0.0, color="0.5", lw=0.8)
     ax.set_xlabel(xlabel)
@@ -412,6 +412,7 @@ def steering_markdown(results: dict[str, Any]) -> str:
         f"{', '.join(results['towns'])}: {s['frames']} lane-following frames evaluated "
         f"(of {results['frames_total']}; left out as the paper did: "
         + (", ".join(f"{n} {k}" for k, n in sorted(excluded.items())) or "none")
+        + (f"; one in every {results['every']} of them" if results.get("every", 1) > 1 else "")
         + (f"; capped at the first {results['max_frames']}" if results.get("max_frames") else "")
         + ").",
         f"- Engine: `--backend {results['backend']}`"
@@ -504,6 +505,7 @@ def run_steering(
     out: Path,
     backend: str = "rust",
     max_frames: int | None = None,
+    every: int = 1,
     jobs: int | None = None,
     speed_seconds: float = 3.0,
     progress: bool = True,
@@ -517,6 +519,8 @@ def run_steering(
 
     if max_frames is not None and max_frames < 1:
         raise ValueError(f"--max-frames must be at least 1, not {max_frames}")
+    if every < 1:
+        raise ValueError(f"--every must be at least 1, not {every}")
     started = time.perf_counter()
     data, out = Path(data), Path(out)
     recording = open_recording(data)
@@ -532,6 +536,7 @@ def run_steering(
     for _, r in all_records:
         if r.segment in EXCLUDED_SEGMENTS:
             excluded[r.segment] = excluded.get(r.segment, 0) + 1
+    kept = kept[::every]
     if max_frames is not None:
         kept = kept[:max_frames]
     if not kept:
@@ -555,12 +560,14 @@ def run_steering(
         ["clear", "heavy_rain", "derained_heavy", "prenet_heavy"],
         out / FIG_ERROR_HEAVY,
         "Steering error along the test run: heavy rain (Figure 13 analogue)",
+        step=every,
     )
     figure_error_along_run(
         frames,
         ["clear", "light_rain", "derained_light"],
         out / FIG_ERROR_LIGHT,
         "Steering error along the test run: light rain (Figure 14 analogue)",
+        step=every,
     )
     figure_regression(
         frames,
@@ -583,6 +590,7 @@ def run_steering(
         "frames_total": len(all_records),
         "excluded_by_segment": excluded,
         "max_frames": max_frames,
+        "every": every,
         "backend": backend,
         "jobs": jobs,
         "models": {
