@@ -52,6 +52,15 @@ train_run() {
   log "$name: trained in $((SECONDS - started)) s"
 }
 
+# Export a run unless its ONNX file is already newer than its checkpoint: export_run RUN FILE
+export_run() {
+  if [[ -f "$2" && "$2" -nt "$OUT/runs/$1/checkpoint.pt" ]]; then
+    log "$1: $2 is up to date"
+    return
+  fi
+  "$DERAIN" export "$OUT/runs/$1" --out "$2" | tee -a "$OUT/logs/export.log"
+}
+
 log "generating the $PRESET preset into $DATA"
 started=$SECONDS
 "$DERAIN" data generate --preset "$PRESET" --out "$DATA" 2>&1 | tee -a "$OUT/logs/generate.log"
@@ -62,17 +71,17 @@ for seed in $SEEDS; do
     name="derain_${scheme}_seed${seed}"
     train_run "$name" train --scheme "$scheme" --width "$WIDTH" --epochs "$EPOCHS" --seed "$seed" \
       --rain "$RAIN" --cache device
-    "$DERAIN" export "$OUT/runs/$name" --out "$OUT/models/$name.onnx" | tee -a "$OUT/logs/export.log"
+    export_run "$name" "$OUT/models/$name.onnx"
   done
 done
 first_seed=${SEEDS%% *}
 cp "$OUT/models/derain_strb_seed${first_seed}.onnx" "$OUT/models/derain.onnx" 2>/dev/null || true
 
 train_run pilotnet train-steering --epochs "$STEER_EPOCHS"
-"$DERAIN" export "$OUT/runs/pilotnet" --out "$OUT/models/pilotnet.onnx" | tee -a "$OUT/logs/export.log"
+export_run pilotnet "$OUT/models/pilotnet.onnx"
 
 # shellcheck disable=SC2086  # EXTRA is a list of words on purpose
 train_run prenet train --model prenet --epochs "$PRENET_EPOCHS" --rain "$RAIN" --cache device $EXTRA
-"$DERAIN" export "$OUT/runs/prenet" --out "$OUT/models/prenet.onnx" | tee -a "$OUT/logs/export.log"
+export_run prenet "$OUT/models/prenet.onnx"
 
 log "done: models in $OUT/models, runs in $OUT/runs, logs in $OUT/logs"

@@ -130,7 +130,7 @@ def export_onnx(
 
     max_diff = None
     if check:
-        max_diff = _parity(model, data, kind, shape, input_name, parity_inputs)
+        max_diff = _parity(model, data, kind, shape, input_name, parity_inputs, (example, reference_out))
         if max_diff > PARITY_ATOL:
             raise ExportError(
                 f"onnxruntime disagrees with PyTorch by {max_diff:.3g} (limit {PARITY_ATOL}); "
@@ -141,20 +141,31 @@ def export_onnx(
 
 
 def _parity(
-    model: nn.Module, data: bytes, kind: str, shape: tuple[int, ...], input_name: str, n: int
+    model: nn.Module,
+    data: bytes,
+    kind: str,
+    shape: tuple[int, ...],
+    input_name: str,
+    n: int,
+    first: tuple[torch.Tensor, torch.Tensor],
 ) -> float:
+    """Largest absolute difference between onnxruntime and PyTorch over ``n`` random inputs, the
+    first of them the export's example (whose PyTorch output is already known)."""
     import onnxruntime as ort
 
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1
     session = ort.InferenceSession(data, options, providers=["CPUExecutionProvider"])
     worst = 0.0
-    for seed in range(1, n + 1):
-        x = _example_input(kind, shape, seed=seed)
-        with torch.no_grad():
-            expected = model(x).numpy()
+    for seed in range(max(1, n)):
+        if seed == 0:
+            x, expected = first
+        else:
+            x = _example_input(kind, shape, seed=seed)
+            with torch.no_grad():
+                expected = model(x)
         (got,) = session.run(None, {input_name: x.numpy()})
-        worst = max(worst, float(np.max(np.abs(got - expected))))
+        worst = max(worst, float(np.max(np.abs(got - expected.numpy()))))
     return worst
 
 
