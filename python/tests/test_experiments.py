@@ -16,7 +16,7 @@ from derain.cli import main
 from derain.data.layout import SEGMENTS, FrameRecord
 from derain.experiments import batching, paper, report, steering
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # two threads on the shared 2 cores spin far slower under load
 
 
 def record(frame: int, segment: str, angle: float = 0.0) -> FrameRecord:
@@ -265,7 +265,7 @@ def batching_run(tiny_recording, tmp_path_factory):
     argv = [
         "experiment", "batching", "--data", str(tiny_recording), "--out", str(root / "reports"),
         "--runs", str(root / "runs"), "--seeds", "0", "--epochs", "1", "--width", "4",
-        "--max-frames-per-town", "4", "--train-eval-frames-per-town", "2", "--threads", "2",
+        "--max-frames-per-town", "4", "--train-eval-frames-per-town", "2", "--threads", "1",
         "--workers", "0", "--device", "cpu",
     ]  # fmt: skip
     assert main(argv) == 0
@@ -371,7 +371,7 @@ def test_steering_smoke_writes_table_figures_and_speed(tiny_recording, tiny_mode
         assert len(measured) == 4 and all(r.get("median_ms", 0) > 0 for r in measured.values()), measured
         assert main(["experiment", "report", "--out", str(out)]) == 0
         readme = (out / "README.md").read_text()
-        assert "| Heavy rain |" in readme and "tract (Rust bindings)" in readme
+        assert "| Heavy rain |" in readme and "tract (bindings, as built)" in readme
         assert "Not run yet: `derain experiment batching" in readme
     else:
         assert not (out / steering.SPEED_FILE).exists()
@@ -411,6 +411,29 @@ def test_steering_refuses_wrong_models_with_the_file_named(tiny_recording, tiny_
     assert main([*base, "--derain", str(tiny_models["derain"]), "--backend", "torch"]) == 1
     assert "--backend torch needs a training run folder" in capsys.readouterr().err
     assert not (tmp_path / steering.RESULTS_FILE).exists()
+
+
+def test_speed_table_and_its_difference_line_on_fixed_rows():
+    from derain.experiments.speed import speed_markdown
+
+    table = {
+        "model": "m.onnx", "model_name": "derain_net", "arch": {"width": 16}, "parameters": 1234,
+        "cpu": "Test CPU", "logical_cpus": 2, "seconds_per_engine": 3.0,
+        "rows": [
+            {"engine": "onnxruntime (1 thread)", "measures": "network", "median_ms": 40.0, "min_ms": 38.0,
+             "iterations": 50},
+            {"engine": "tract (release, cargo bench)", "measures": "network", "median_ms": 50.0,
+             "min_ms": None, "iterations": None},
+            {"engine": "PyTorch eager (1 thread)", "measures": "network", "error": "RuntimeError: no"},
+        ],
+    }  # fmt: skip
+    text = speed_markdown(table)
+    assert "| onnxruntime (1 thread) | network | 40.00 | 38.00 | 25.0 | 50 |" in text
+    assert "| tract (release, cargo bench) | network | 50.00 | — | 20.0 | criterion |" in text
+    assert "| PyTorch eager (1 thread) | network | not measured: RuntimeError: no |" in text
+    (line,) = report.speed_differences(table)
+    assert "onnxruntime (1 thread) 40.0 ms, tract (release, cargo bench) 50.0 ms" in line
+    assert "fastest: onnxruntime (1 thread)" in line
 
 
 def test_paper_numbers_are_the_published_ones():

@@ -85,6 +85,11 @@ def register(subparsers: argparse._SubParsersAction, name: str = "experiment", h
         default=3.0,
         help="time budget per engine for the speed table (default 3; 0 skips it)",
     )
+    s.add_argument(
+        "--bench-core",
+        action="store_true",
+        help="also time tract's release build with scripts/bench_core.py (cargo bench; slow to build)",
+    )
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(func=_steering)
 
@@ -134,6 +139,7 @@ def _steering(args: argparse.Namespace) -> int:
         every=args.every,
         jobs=args.jobs,
         speed_seconds=args.speed_seconds,
+        bench_core=args.bench_core,
         progress=not args.no_progress,
     )
     return 0

@@ -52,11 +52,14 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
-def measure_derain_speed(model_path: str | os.PathLike, seconds: float = 3.0) -> dict[str, Any]:
+def measure_derain_speed(
+    model_path: str | os.PathLike, seconds: float = 3.0, bench_core_steering: Path | None = None
+) -> dict[str, Any]:
     """ms/frame of the deraining model at ``model_path`` on tract, onnxruntime and PyTorch.
 
     An engine that cannot run here (the bindings not built, say) is reported with its error rather
-    than failing the whole table.
+    than failing the whole table. With ``bench_core_steering`` (a PilotNet ONNX file), tract's release
+    build is timed too, through ``scripts/bench_core.py``.
     """
     import torch
 
@@ -113,12 +116,17 @@ def measure_derain_speed(model_path: str | os.PathLike, seconds: float = 3.0) ->
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        add("tract (Rust bindings)", "network", tract_network)
+        add("tract (bindings, as built)", "network", tract_network)
         add("onnxruntime (1 thread)", "network", onnxruntime_network)
         add("PyTorch eager (1 thread)", "network", torch_network)
-        add("tract (Rust bindings)", "frame to frame", tract_frame)
+        add("tract (bindings, as built)", "frame to frame", tract_frame)
     finally:
         torch.set_num_threads(threads)
+    if bench_core_steering is not None:
+        try:
+            rows += bench_core_rows(path, Path(bench_core_steering))
+        except Exception as exc:  # a failed cargo bench leaves the in-process table standing
+            rows.append({"engine": "tract (release, cargo bench)", "measures": "network", "error": str(exc)})
     from derain.models import build_model, parameter_count
 
     model = build_model(provenance["model"], provenance.get("arch") or {})
@@ -134,6 +142,42 @@ def measure_derain_speed(model_path: str | os.PathLike, seconds: float = 3.0) ->
         "seconds_per_engine": seconds,
         "rows": rows,
     }
+
+
+#: The criterion benchmarks of ``scripts/bench_core.py`` reported beside the in-process rows.
+BENCH_CORE_ROWS = {
+    "derain/network": "network",
+    "derain/frame_640x480": "frame to frame (640x480 in)",
+    "pipeline/frame_640x480": "pipeline: derain + steer twice (640x480 in)",
+}
+
+
+def bench_core_rows(derain_model: Path, steering_model: Path) -> list[dict[str, Any]]:
+    """tract in a release build, timed by the core engineer's ``scripts/bench_core.py`` (criterion,
+    ``cargo bench``), for the same ONNX files: rows for the speed table.
+
+    The in-process tract rows time the bindings as they were built (``maturin develop`` builds the
+    crate in its dev profile), so the release numbers are what the service gets.
+    """
+    import importlib.util
+    import subprocess
+    import sys
+
+    script = Path(__file__).resolve().parents[3] / "scripts" / "bench_core.py"
+    if not script.is_file():
+        raise FileNotFoundError(f"{script} does not exist (it ships with the repository, not the package)")
+    spec = importlib.util.spec_from_file_location("bench_core", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    cmd = [sys.executable, str(script), "--derain", str(derain_model), "--steering", str(steering_model)]
+    subprocess.run(cmd, check=True)
+    means = module.criterion_means(list(BENCH_CORE_ROWS))
+    return [
+        {"engine": "tract (release, cargo bench)", "measures": what, "median_ms": means[name], "min_ms": None,
+         "mean_ms": None, "iterations": None}
+        for name, what in BENCH_CORE_ROWS.items()
+        if name in means
+    ]  # fmt: skip
 
 
 def _version(module: str) -> str:
@@ -159,8 +203,9 @@ def speed_markdown(speed: dict[str, Any]) -> str:
             lines.append(f"| {row['engine']} | {row['measures']} | not measured: {row['error']} | | | |")
             continue
         fps = 1000.0 / row["median_ms"] if row["median_ms"] > 0 else float("inf")
+        low = f"{row['min_ms']:.2f}" if row.get("min_ms") is not None else "—"
+        calls = row["iterations"] if row.get("iterations") is not None else "criterion"
         lines.append(
-            f"| {row['engine']} | {row['measures']} | {row['median_ms']:.2f} | {row['min_ms']:.2f} | "
-            f"{fps:.1f} | {row['iterations']} |"
+            f"| {row['engine']} | {row['measures']} | {row['median_ms']:.2f} | {low} | {fps:.1f} | {calls} |"
         )
     return "\n".join(lines) + "\n"

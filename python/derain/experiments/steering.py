@@ -508,6 +508,7 @@ def run_steering(
     every: int = 1,
     jobs: int | None = None,
     speed_seconds: float = 3.0,
+    bench_core: bool = False,
     progress: bool = True,
     log=print,
 ) -> dict[str, Any]:
@@ -614,7 +615,9 @@ def run_steering(
             log("speed table skipped: it times an ONNX file, and --derain is a run folder")
         else:
             log("timing the deraining model on tract, onnxruntime and PyTorch")
-            table = speed.measure_derain_speed(speed_model, seconds=speed_seconds)
+            table = speed.measure_derain_speed(
+                speed_model, seconds=speed_seconds, bench_core_steering=pilotnet_model if bench_core else None
+            )
             write_text(out / SPEED_FILE, json.dumps(table, indent=2, sort_keys=True) + "\n")
             results["speed"] = table
     return results
