@@ -89,3 +89,34 @@ def test_shift_horizontally_repeats_the_edge():
     left = shift_horizontally(image, -2)
     assert left[0, :2].tolist() == image[0, 2:].tolist()
     assert left[0, 2].tolist() == left[0, 3].tolist() == image[0, 3].tolist()
+
+
+def test_steering_frames_keep_only_the_asked_segments(tiny_recording, tmp_path):
+    import csv
+    import json
+
+    # a one-town copy of the recording (images linked) whose odd frames are gradual turns
+    meta = json.loads((tiny_recording / "meta.json").read_text())
+    meta["towns"] = {"town01": meta["towns"]["town01"]}
+    meta["splits"] = {"train": ["town01"], "val": [], "test": []}
+    (tmp_path / "meta.json").write_text(json.dumps(meta))
+    (tmp_path / "town01").mkdir()
+    for weather in ("clear", "light_rain", "heavy_rain"):
+        (tmp_path / "town01" / weather).symlink_to(tiny_recording / "town01" / weather)
+    with open(tiny_recording / "town01" / "frames.csv") as f:
+        rows = list(csv.DictReader(f))
+    for row in rows:
+        row["segment"] = "gradual_turn" if int(row["frame"]) % 2 else "straight"
+    with open(tmp_path / "town01" / "frames.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+    turns = SteeringFrames(tmp_path, ["town01"], segments=["gradual_turn"])
+    assert [ref.frame for ref in turns.refs] == [int(r["frame"]) for r in rows if int(r["frame"]) % 2]
+    both = SteeringFrames(tmp_path, ["town01"], segments=["straight", "gradual_turn"])
+    assert len(both) == len(rows)
+    with pytest.raises(ValueError, match="has no frames of"):
+        SteeringFrames(tmp_path, ["town01"], segments=["sharp_turn"])
+    with pytest.raises(ValueError, match="unknown segment kinds"):
+        SteeringFrames(tmp_path, ["town01"], segments=["roundabout"])
