@@ -13,7 +13,7 @@ from derain.sim.vehicle import drive
 def _town_on(pieces: list[Piece], spec_name: str = "town02") -> Town:
     route = integrate(pieces)
     empty = np.zeros((0, 16), np.float32)
-    return Town(TOWN_SPECS[spec_name], route, route.district, {}, empty, empty)
+    return Town(TOWN_SPECS[spec_name], route, {}, empty, empty)
 
 
 @pytest.mark.parametrize("sign", [1.0, -1.0])

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from derain.sim import meshes as M
-from derain.sim.road import SAMPLE_STEP_M, Intersection, Piece, RoadStyle, Route, integrate
+from derain.sim.road import Intersection, Piece, RoadStyle, Route, integrate
 
 TOWNS = ("town01", "town02", "town03", "town04", "town05", "town07", "town10")
 
@@ -237,7 +237,6 @@ class Town:
 
     spec: TownSpec
     route: Route
-    district_of_sample: np.ndarray
     cells: dict[tuple[int, int], np.ndarray]
     static: np.ndarray  # drawn every frame: ground, sea
     hills: np.ndarray  # drawn around the camera: the distant skyline
@@ -764,7 +763,7 @@ class _SceneBuilder:
 
     # -- roadside
     def roadside(self) -> None:
-        r, rng = self.route, self.rng
+        r = self.route
         self.clear.freeze()
         for d_i, district in enumerate(self.spec.districts):
             mask = r.district == d_i
@@ -785,7 +784,6 @@ class _SceneBuilder:
                     self._metro(district, s0, s1)
                 if district.water_side:
                     self._water(district, run)
-        _ = rng
 
     def _ok(self, pts: np.ndarray, need: float) -> bool:
         return self.clear.margin(pts) >= need
@@ -1223,7 +1221,6 @@ def build_town(name: str, seed: int, route_length: float) -> Town:
     return Town(
         spec=spec,
         route=route,
-        district_of_sample=route.district,
         cells=builder.cells.cells(),
         static=np.ascontiguousarray(static),
         hills=np.ascontiguousarray(hills),
@@ -1235,6 +1232,3 @@ def route_length_for(name: str, frames: int, dt: float) -> float:
     spec = TOWN_SPECS[name]
     top = max(d.speed for d in spec.districts)
     return frames * dt * top * 1.05 + 100.0
-
-
-_ = SAMPLE_STEP_M
