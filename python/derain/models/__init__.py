@@ -89,13 +89,16 @@ def parameter_count(model: nn.Module) -> int:
 
 def flops_per_frame(model: nn.Module, shape: tuple[int, ...] | None = None) -> int:
     """Floating-point operations (a multiply-add counts as 2) of one forward pass on one frame,
-    counted by torch's FlopCounterMode (convolutions and matmuls; elementwise ops are not counted)."""
+    counted by torch's FlopCounterMode (convolutions and matmuls; elementwise ops are not counted).
+
+    Counted on a copy on the ``meta`` device, so nothing is computed (PReNet's 128 GFLOPs would take
+    seconds on a CPU)."""
+    name = model_name(model)
     if shape is None:
-        shape = input_shape(model_kind(model_name(model)))
-    was_training = model.training
-    model.eval()
+        shape = input_shape(model_kind(name))
+    with torch.device("meta"):
+        copy = build_model(name, model_config(model)).eval()
     counter = FlopCounterMode(display=False)
     with torch.no_grad(), counter:
-        model(torch.zeros((1, *shape)))
-    model.train(was_training)
+        copy(torch.zeros((1, *shape), device="meta"))
     return int(counter.get_total_flops())
