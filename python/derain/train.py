@@ -436,10 +436,27 @@ def resolve_config(args: dict[str, Any], defaults: dict[str, Any], saved: dict[s
         for k in machine | {"epochs"}:
             if args.get(k) is not None:
                 config[k] = args[k]
-        return config
-    config = copy.deepcopy(defaults)
-    config.update({k: v for k, v in args.items() if v is not None})
+    else:
+        config = copy.deepcopy(defaults)
+        config.update({k: v for k, v in args.items() if v is not None})
+    check_ranges(config)
     return config
+
+
+def check_ranges(config: dict[str, Any]) -> None:
+    """Refuse settings no run can use, naming the option."""
+    minimum = {"epochs": 1, "batch_size": 2, "max_frames_per_town": 1, "max_eval_frames_per_town": 1}
+    minimum |= {"width": 1, "patch_size": 11, "workers": 0, "threads": 1, "seed": 0, "max_shift": 0}
+    for key, low in minimum.items():
+        value = config.get(key)
+        if value is not None and value < low:
+            raise ValueError(f"--{key.replace('_', '-')} must be at least {low}, got {value}")
+    if config.get("patch_size") is not None and config["patch_size"] > 256:
+        raise ValueError(
+            f"--patch-size must be at most 256 (the contract's frame), got {config['patch_size']}"
+        )
+    if config.get("lr") is not None and not config["lr"] > 0:
+        raise ValueError(f"--lr must be positive, got {config['lr']}")
 
 
 def derain_config(args: dict[str, Any], saved: dict[str, Any] | None) -> dict[str, Any]:
@@ -449,6 +466,10 @@ def derain_config(args: dict[str, Any], saved: dict[str, Any] | None) -> dict[st
     if config["scheme"] not in SCHEMES:
         raise ValueError(f"unknown scheme {config['scheme']!r}; choose one of {list(SCHEMES)}")
     if config["model"] == "derain_net":
+        if config["patch_size"] not in (None, 256):
+            raise ValueError(
+                "--patch-size applies to prenet only: derain_net's 1x1 code needs the whole 256x256 frame"
+            )
         config["arch"] = {"width": int(config["width"])}
         config["loss"] = config["loss"] or "mse"
     elif config["model"] == "prenet":

@@ -84,6 +84,16 @@ def test_train_steering_then_export(tiny_recording, tmp_path, contracts):
         (["train", "--out", "{tmp}/run", "--resume"], "checkpoint.pt does not exist"),
         (["train", "--data", "{tmp}", "--out", "{tmp}/run"], "meta.json is missing"),
         (["export", "{tmp}/missing", "--out", "{tmp}/m.onnx"], "missing does not exist"),
+        (["train", "--data", "{tmp}", "--out", "{tmp}/run", "--epochs", "0"], "--epochs must be at least 1"),
+        (
+            ["train", "--data", "{tmp}", "--out", "{tmp}/r", "--patch-size", "4"],
+            "--patch-size must be at least 11",
+        ),
+        (
+            ["train", "--data", "{tmp}", "--out", "{tmp}/r", "--patch-size", "64"],
+            "--patch-size applies to prenet",
+        ),
+        (["train-steering", "--data", "{tmp}", "--out", "{tmp}/r", "--lr", "0"], "--lr must be positive"),
     ],
 )
 def test_bad_input_is_a_clear_error(tmp_path, capsys, argv, message):
