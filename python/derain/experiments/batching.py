@@ -635,6 +635,7 @@ def run_batching(data: Path, out: Path, runs_root: Path, budget: Budget, log=pri
     results = {
         "data": str(data),
         "data_preset": recording_meta(data).get("preset", "unknown"),
+        "data_generator": recording_meta(data).get("generator", "unknown"),
         "towns": towns,
         "frames": frames,
         "budget": asdict(budget),

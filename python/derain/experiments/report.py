@@ -56,11 +56,11 @@ def batching_differences(b: dict[str, Any]) -> list[str]:
     facts.append(
         f"Data: our frames come from `{b['data']}` (preset {b['data_preset']}), "
         + (
-            "rendered by derain's own scene generator, not CARLA: its rain, light and towns differ from the "
-            "paper's modified CARLA, so absolute MSE values are not comparable across the two datasets; "
-            "rankings and ratios are."
-            if "carla" not in str(b["data_preset"]).lower()
-            else "a CARLA recording."
+            "rendered by derain's own scene generator (derain.sim), not CARLA: its rain, light and towns "
+            "differ from the paper's modified CARLA, so absolute MSE values are not comparable across the "
+            "two datasets; rankings and ratios are."
+            if b.get("data_generator", "derain.sim") == "derain.sim"
+            else f"made by {b['data_generator']}."
         )
     )
     ours = b["ranking_test_mse"]
