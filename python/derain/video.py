@@ -1,0 +1,480 @@
+"""`derain video`: a dashcam video in, the derained video with both steering angles out.
+
+Every frame runs through the Rust ``Pipeline`` (the service's engine, through the bindings): the
+contract's centre crop and resize, deraining, and PilotNet on the derained and on the raw frame.
+Frames are processed by ``--workers`` threads (the engine releases the GIL) and written in order.
+Output: the video at the input's frame rate (``--layout side-by-side``: the original frame with the
+contract's crop marked beside the derained frame; ``--layout derained``: the derained frame only),
+a gauge with both angles on each frame, and a CSV with one row per frame.
+
+Inputs: any file OpenCV decodes (MP4/H.264, AVI/MJPEG, ...), a folder of images, or a glob.
+Outputs: ``.mp4`` (mp4v), ``.avi`` (MJPEG), ``.mkv`` (FFV1, lossless) or ``.gif`` (short clips;
+frames are kept in memory until the end). Ctrl-C stops reading, writes what is in flight and closes
+the file properly, so what was written plays.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import glob
+import math
+import os
+import sys
+import time
+from collections import deque
+from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+LAYOUTS = ("side-by-side", "derained")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+#: Output container -> OpenCV fourcc ("gif" is written with Pillow).
+CODECS = {".mp4": "mp4v", ".avi": "MJPG", ".mkv": "FFV1", ".gif": None}
+CSV_COLUMNS = ("frame", "timestamp_s", "steering_raw_deg", "steering_derained_deg", "latency_ms", "derain_ms")
+
+RAW_COLOUR = (0, 140, 255)  # BGR orange: the raw frame's angle
+DERAINED_COLOUR = (80, 220, 80)  # BGR green: the derained frame's angle
+CROP_COLOUR = (0, 230, 255)  # BGR yellow: the contract's square crop
+ROAD_COLOUR = (255, 200, 0)  # BGR cyan-blue: PilotNet's road crop
+
+
+class VideoError(ValueError):
+    """An input that cannot be read or an output that cannot be written; the message names it."""
+
+
+# --- reading ---------------------------------------------------------------------------------
+
+
+@dataclass
+class FrameSource:
+    """Frames of a video file or of an image sequence, as RGB arrays with their timestamps."""
+
+    name: str
+    fps: float
+    count: int | None
+    first: Any  # the first frame (RGB), read while validating the input
+    _capture: Any = None
+    _images: list[Path] | None = None
+
+    def frames(self) -> Iterator[tuple[int, float, Any]]:
+        """(index, timestamp in seconds, RGB uint8 frame); the timestamp is index / fps."""
+        import cv2
+
+        yield 0, 0.0, self.first
+        index = 1
+        if self._images is not None:
+            for path in self._images[1:]:
+                yield index, index / self.fps, _read_image(path)
+                index += 1
+            return
+        while True:
+            ok, bgr = self._capture.read()
+            if not ok:
+                return
+            yield index, index / self.fps, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            index += 1
+
+    def close(self) -> None:
+        if self._capture is not None:
+            self._capture.release()
+
+
+def open_source(input: str | os.PathLike[str], fps: float | None = None) -> FrameSource:
+    """Opens a video file, an image folder or a glob, and reads its first frame, so that a bad
+    input fails here with its name rather than after the models have loaded."""
+    import cv2
+
+    text = os.fspath(input)
+    path = Path(text)
+    if path.is_dir() or (not path.exists() and glob.has_magic(text)):
+        if path.is_dir():
+            images = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        else:
+            images = sorted(Path(p) for p in glob.glob(text) if Path(p).suffix.lower() in IMAGE_SUFFIXES)
+        if not images:
+            raise VideoError(f"{text} has no frames (no {'/'.join(IMAGE_SUFFIXES)} images)")
+        rate = fps or 10.0
+        return FrameSource(text, rate, len(images), _read_image(images[0]), _images=images)
+    if not path.exists():
+        raise FileNotFoundError(f"input video {text} does not exist")
+    if not path.is_file():
+        raise VideoError(f"input {text} is not a file, a folder or a glob")
+    capture = cv2.VideoCapture(text)
+    if not capture.isOpened():
+        raise VideoError(f"OpenCV cannot open {text} as a video (unknown container or codec)")
+    ok, bgr = capture.read()
+    if not ok or bgr is None:
+        capture.release()
+        raise VideoError(f"{text} has no frames (OpenCV opened it but decoded none)")
+    rate = fps or capture.get(cv2.CAP_PROP_FPS)
+    if not rate or not math.isfinite(rate) or rate <= 0:
+        rate = 30.0  # some containers do not say; the CSV's timestamps then assume 30 fps
+    count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) or None
+    return FrameSource(text, float(rate), count, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), _capture=capture)
+
+
+def _read_image(path: Path) -> Any:
+    import cv2
+
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise VideoError(f"cannot read image {path}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+# --- writing ---------------------------------------------------------------------------------
+
+
+class FrameSink:
+    """Writes BGR frames of one size to a video file (OpenCV) or a GIF (Pillow)."""
+
+    def __init__(self, path: Path, fps: float, size: tuple[int, int]) -> None:
+        self.path, self.fps, self.size = path, fps, size
+        self.written = 0
+        self._gif_frames: list[Any] | None = None
+        self._writer = None
+        fourcc = CODECS[path.suffix.lower()]
+        if fourcc is None:
+            self._gif_frames = []
+            return
+        import cv2
+
+        self._writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, size)
+        if not self._writer.isOpened():
+            raise VideoError(f"OpenCV cannot write {path} with codec {fourcc}")
+
+    def write(self, bgr: Any) -> None:
+        if self._gif_frames is not None:
+            import cv2
+
+            self._gif_frames.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+        else:
+            self._writer.write(bgr)
+        self.written += 1
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.release()
+            self._writer = None
+        if self._gif_frames:
+            from PIL import Image
+
+            images = [Image.fromarray(f) for f in self._gif_frames]
+            duration = max(20, round(1000 / self.fps))
+            images[0].save(self.path, save_all=True, append_images=images[1:], duration=duration, loop=0)
+            self._gif_frames = None
+
+
+def check_output(path: Path, input: str, what: str = "output") -> None:
+    """Refuses an output that cannot be written, before any work starts."""
+    if what == "output" and path.suffix.lower() not in CODECS:
+        raise VideoError(
+            f"output {path}: unsupported container {path.suffix!r}; use one of {', '.join(CODECS)}"
+        )
+    if path.is_dir():
+        raise VideoError(f"{what} {path} is a folder")
+    try:
+        if path.resolve() == Path(input).resolve():
+            raise VideoError(f"{what} {path} would overwrite the input")
+    except OSError:
+        pass
+    parent = path.parent
+    if not parent.is_dir():
+        raise VideoError(f"cannot write {what} {path}: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise VideoError(f"cannot write {what} {path}: folder {parent} is not writable")
+
+
+# --- drawing ---------------------------------------------------------------------------------
+
+
+def crop_regions(width: int, height: int, frame_contract: dict, road_crop: dict) -> dict[str, tuple]:
+    """The contract's square crop and PilotNet's road crop in the original frame's pixels, for
+    display: ``(left, top, right, bottom)``. The square follows docs/contract.md's integer-division
+    rule (a test checks it against ``prepare_frame``); the road crop is mapped back through the
+    resize."""
+    side = min(width, height)
+    left, top = (width - side) // 2, (height - side) // 2
+    scale = side / frame_contract["size"]
+    road = (
+        left + road_crop["left"] * scale,
+        top + road_crop["top"] * scale,
+        left + (road_crop["left"] + road_crop["width"]) * scale,
+        top + (road_crop["top"] + road_crop["height"]) * scale,
+    )
+    return {"square": (left, top, left + side, top + side), "road": road}
+
+
+def draw_gauge(bgr: Any, raw_deg: float, derained_deg: float, full_scale: float) -> None:
+    """A half-dial at the bottom centre with a needle per angle, and both numbers beneath it."""
+    import cv2
+
+    height, width = bgr.shape[:2]
+    radius = max(24, min(width, height) // 7)
+    centre = (width // 2, height - radius // 2 - 18)
+    overlay = bgr.copy()
+    cv2.ellipse(overlay, centre, (radius + 6, radius + 6), 0, 180, 360, (30, 30, 30), -1)
+    cv2.addWeighted(overlay, 0.55, bgr, 0.45, 0, dst=bgr)
+    cv2.ellipse(bgr, centre, (radius, radius), 0, 180, 360, (220, 220, 220), 1, cv2.LINE_AA)
+    for tick in (-1.0, -0.5, 0.0, 0.5, 1.0):
+        a = math.radians(90 * tick)
+        inner = (centre[0] + (radius - 5) * math.sin(a), centre[1] - (radius - 5) * math.cos(a))
+        outer = (centre[0] + radius * math.sin(a), centre[1] - radius * math.cos(a))
+        cv2.line(bgr, _pt(inner), _pt(outer), (220, 220, 220), 1, cv2.LINE_AA)
+    for value, colour, thickness in ((raw_deg, RAW_COLOUR, 2), (derained_deg, DERAINED_COLOUR, 3)):
+        if not math.isfinite(value):
+            continue
+        a = math.radians(90 * max(-1.0, min(1.0, value / full_scale)))
+        tip = (centre[0] + (radius - 3) * math.sin(a), centre[1] - (radius - 3) * math.cos(a))
+        cv2.line(bgr, centre, _pt(tip), colour, thickness, cv2.LINE_AA)
+    scale = max(0.35, radius / 90)
+    text_y = min(height - 4, centre[1] + 16)
+    for label, value, colour, dx in (
+        ("raw", raw_deg, RAW_COLOUR, -1),
+        ("derained", derained_deg, DERAINED_COLOUR, 1),
+    ):
+        text = f"{label} {value:+.1f} deg"
+        (tw, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+        x = centre[0] + 6 if dx > 0 else centre[0] - 6 - tw
+        cv2.putText(bgr, text, (x, text_y), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
+
+
+def _pt(xy: tuple[float, float]) -> tuple[int, int]:
+    return round(xy[0]), round(xy[1])
+
+
+class Composer:
+    """Lays out one output frame: the derained frame alone, or the original beside it."""
+
+    def __init__(self, layout: str, first_rgb: Any, overlay: bool, full_scale: float) -> None:
+        from derain import contract
+
+        self.layout, self.overlay, self.full_scale = layout, overlay, full_scale
+        height, width = first_rgb.shape[:2]
+        self.source_size = (width, height)
+        derain_contract = contract.default_contract("derain")
+        steering = contract.default_contract("steering")
+        size = derain_contract["frame"]["size"]
+        if layout == "derained":
+            self.panel = size
+            self.left_size = (0, 0)
+        else:
+            # Both panels share a height between the network's 256 and 512 (even, for codecs).
+            self.panel = max(size, min(2 * size, height - height % 2))
+            left_width = round(width * self.panel / height)
+            self.left_size = (left_width + left_width % 2, self.panel)
+        self.regions = crop_regions(width, height, derain_contract["frame"], steering["road_crop"])
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return (self.left_size[0] + self.panel, self.panel)
+
+    def compose(self, rgb: Any, result: dict) -> Any:
+        import cv2
+        import numpy as np
+
+        derained = cv2.cvtColor(result["derained"], cv2.COLOR_RGB2BGR)
+        if derained.shape[0] != self.panel:
+            derained = cv2.resize(derained, (self.panel, self.panel), interpolation=cv2.INTER_LINEAR)
+        if self.layout == "derained":
+            out = np.ascontiguousarray(derained)
+        else:
+            original = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+            if (original.shape[1], original.shape[0]) != self.source_size:
+                original = cv2.resize(original, self.source_size, interpolation=cv2.INTER_AREA)
+            left = cv2.resize(original, self.left_size, interpolation=cv2.INTER_AREA)
+            sx = self.left_size[0] / self.source_size[0]
+            sy = self.left_size[1] / self.source_size[1]
+            for name, colour in (("square", CROP_COLOUR), ("road", ROAD_COLOUR)):
+                x0, y0, x1, y1 = self.regions[name]
+                cv2.rectangle(left, _pt((x0 * sx, y0 * sy)), _pt((x1 * sx - 1, y1 * sy - 1)), colour, 2)
+            cv2.putText(left, "input (crop marked)", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, CROP_COLOUR, 1)
+            cv2.putText(derained, "derained", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, DERAINED_COLOUR, 1)
+            out = np.concatenate([left, derained], axis=1)
+        if self.overlay:
+            draw_gauge(out, result["steering_raw_deg"], result["steering_derained_deg"], self.full_scale)
+        return out
+
+
+# --- the run ---------------------------------------------------------------------------------
+
+
+def derain_video(
+    input: str | os.PathLike[str],
+    output: str | os.PathLike[str],
+    model: str | os.PathLike[str] = "models/derain.onnx",
+    steering_model: str | os.PathLike[str] = "models/pilotnet.onnx",
+    layout: str = "side-by-side",
+    csv_path: str | os.PathLike[str] | None = None,
+    workers: int | None = None,
+    fps: float | None = None,
+    max_frames: int | None = None,
+    overlay: bool = True,
+    gauge_deg: float = 90.0,
+    progress: bool = True,
+    pipeline: Any = None,
+) -> dict[str, Any]:
+    """Derains ``input`` into ``output`` and writes the per-frame CSV (default: beside the output).
+
+    Everything that can be refused is checked before the first frame is processed: the input opens
+    and has a frame, the output and the CSV can be written, the models load. Returns a summary
+    (frames written, fps, whether it was interrupted)."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from derain import _native
+
+    if layout not in LAYOUTS:
+        raise VideoError(f"unknown layout {layout!r}; choose one of {', '.join(LAYOUTS)}")
+    output = Path(output)
+    csv_path = Path(csv_path) if csv_path is not None else output.with_suffix(".csv")
+    check_output(output, os.fspath(input))
+    check_output(csv_path, os.fspath(input), what="CSV")
+    if csv_path.resolve() == output.resolve():
+        raise VideoError(f"the CSV and the video would both be written to {output}")
+    source = open_source(input, fps)
+    try:
+        if pipeline is None:
+            pipeline = _native.Pipeline.load(model, steering_model)
+        # A frame the contract refuses (too small, too many pixels) fails here, not mid-file.
+        pipeline.derainer.prepare(source.first)
+        composer = Composer(layout, source.first, overlay, gauge_deg)
+        workers = workers or (os.cpu_count() or 1)
+        sink = FrameSink(output, source.fps, composer.size)
+        csv_file = open(csv_path, "w", newline="")  # noqa: SIM115 - closed in the finally below
+    except BaseException:
+        source.close()
+        raise
+
+    def process(rgb: Any) -> tuple[dict, float]:
+        started = time.perf_counter()
+        result = pipeline.run(rgb)
+        return result, time.perf_counter() - started
+
+    interrupted = False
+    total = source.count if max_frames is None else min(source.count or max_frames, max_frames)
+    bar = tqdm(total=total, unit="frame", desc="derain video", disable=not progress, dynamic_ncols=True)
+    pending: deque[tuple[int, float, Any, Future]] = deque()
+    started = time.perf_counter()
+    try:
+        writer = csv.writer(csv_file)
+        writer.writerow(CSV_COLUMNS)
+
+        def write_oldest() -> None:
+            index, timestamp, rgb, future = pending.popleft()
+            result, latency = future.result()
+            sink.write(composer.compose(rgb, result))
+            writer.writerow(
+                [
+                    index,
+                    f"{timestamp:.6f}",
+                    repr(float(result["steering_raw_deg"])),
+                    repr(float(result["steering_derained_deg"])),
+                    f"{latency * 1000:.3f}",
+                    f"{result['timings']['derain'] * 1000:.3f}",
+                ]
+            )
+            bar.update()
+
+        with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="derain-video") as pool:
+            try:
+                for index, timestamp, rgb in source.frames():
+                    if max_frames is not None and index >= max_frames:
+                        break
+                    pending.append((index, timestamp, rgb, pool.submit(process, np.ascontiguousarray(rgb))))
+                    # Keep every worker busy while bounding memory: at most two frames per worker
+                    # are decoded ahead of the writer.
+                    while len(pending) >= 2 * workers:
+                        write_oldest()
+            except KeyboardInterrupt:
+                interrupted = True
+            # Frames already submitted are finished and written, in order, also after Ctrl-C (a
+            # second Ctrl-C abandons them; the file is still closed properly below).
+            while pending:
+                write_oldest()
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+        csv_file.close()
+        sink.close()
+        source.close()
+    elapsed = time.perf_counter() - started
+    return {
+        "input": os.fspath(input),
+        "output": os.fspath(output),
+        "csv": os.fspath(csv_path),
+        "frames": sink.written,
+        "fps_in": source.fps,
+        "size": composer.size,
+        "seconds": elapsed,
+        "frames_per_second": sink.written / elapsed if elapsed > 0 else float("nan"),
+        "workers": workers,
+        "interrupted": interrupted,
+    }
+
+
+def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> None:
+    parser = subparsers.add_parser(
+        name,
+        help=help,
+        description=__doc__.splitlines()[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("input", help="video file, image folder, or a quoted glob such as 'frames/*.png'")
+    parser.add_argument("--out", required=True, type=Path, help="output video: .mp4, .avi, .mkv or .gif")
+    parser.add_argument("--model", type=Path, default=Path("models/derain.onnx"), help="deraining ONNX model")
+    parser.add_argument(
+        "--steering-model", type=Path, default=Path("models/pilotnet.onnx"), help="steering ONNX model"
+    )
+    parser.add_argument("--layout", choices=LAYOUTS, default="side-by-side")
+    parser.add_argument("--csv", type=Path, help="per-frame CSV (default: the output's name with .csv)")
+    parser.add_argument("--workers", type=int, help="frames processed in parallel (default: all cores)")
+    parser.add_argument("--fps", type=float, help="frame rate of an image sequence (default 10), or override")
+    parser.add_argument("--max-frames", type=int, help="stop after this many frames")
+    parser.add_argument(
+        "--gauge-deg", type=float, default=90.0, help="steering angle at the gauge's end stop"
+    )
+    parser.add_argument("--no-overlay", action="store_true", help="no steering gauge on the frames")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    from derain import DerainError
+
+    for flag, value in (("--workers", args.workers), ("--max-frames", args.max_frames)):
+        if value is not None and value < 1:
+            raise VideoError(f"{flag} must be at least 1, got {value}")
+    if args.fps is not None and not args.fps > 0:
+        raise VideoError(f"--fps must be positive, got {args.fps}")
+    if not args.gauge_deg > 0:
+        raise VideoError(f"--gauge-deg must be positive, got {args.gauge_deg}")
+    try:
+        summary = derain_video(
+            args.input,
+            args.out,
+            model=args.model,
+            steering_model=args.steering_model,
+            layout=args.layout,
+            csv_path=args.csv,
+            workers=args.workers,
+            fps=args.fps,
+            max_frames=args.max_frames,
+            overlay=not args.no_overlay,
+            gauge_deg=args.gauge_deg,
+            progress=not args.no_progress,
+        )
+    except DerainError as exc:  # a model or a frame the engine refused; the message names it
+        raise VideoError(str(exc)) from exc
+    print(
+        f"wrote {summary['frames']} frames to {summary['output']} and {summary['csv']} "
+        f"({summary['frames_per_second']:.1f} frames/s, {summary['workers']} workers)"
+    )
+    if summary["interrupted"]:
+        print("interrupted: the output is complete up to the last frame written", file=sys.stderr)
+        return 130
+    return 0

@@ -1,0 +1,135 @@
+"""`derain eval` through each engine on a tiny recording."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from _native_models import export_tiny
+
+from derain import contract
+from derain.checkpoint import save_checkpoint
+from derain.cli import main
+from derain.data.layout import Recording
+from derain.engines import EngineError, make_engine
+from derain.evaluate import evaluate
+from derain.models import model_config, model_name
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A tiny derain_net as an ONNX file and as the run folder it came from."""
+    directory = tmp_path_factory.mktemp("eval_models")
+    model = export_tiny(directory, "derain_net", seed=3)
+    run = directory / "run"
+    state = {
+        "model": model_name(model.module),
+        "arch": model_config(model.module),
+        "state_dict": model.module.state_dict(),
+        "epoch": 1,
+    }
+    save_checkpoint(run, state)
+    return model.path, run
+
+
+def test_backends_agree_and_metrics_are_the_ones_of_the_frames(tiny_recording, tiny):
+    onnx_path, run = tiny
+    torch.set_num_threads(1)
+    reports = {
+        "rust": evaluate(onnx_path, tiny_recording, "test", backend="rust", limit=2, progress=False),
+        "onnxruntime": evaluate(
+            onnx_path, tiny_recording, "test", backend="onnxruntime", limit=2, progress=False
+        ),
+        "torch": evaluate(run, tiny_recording, "test", backend="torch", limit=2, progress=False),
+    }
+    towns = Recording.open(tiny_recording).split_towns("test")
+    for report in reports.values():
+        assert report["frames"] == 2 * len(towns)
+        assert set(report["groups"]) == {f"{town}/heavy_rain" for town in towns}
+    rust = reports["rust"]["overall"]
+    for other in ("onnxruntime", "torch"):
+        theirs = reports[other]["overall"]
+        # The engines agree within one grey level per pixel, so their scores nearly coincide.
+        assert theirs["derained"]["psnr"] == pytest.approx(rust["derained"]["psnr"], abs=0.05)
+        assert theirs["derained"]["ssim"] == pytest.approx(rust["derained"]["ssim"], abs=2e-3)
+        assert theirs["rainy"] == rust["rainy"]
+
+    # Recompute one frame's PSNR by hand from the engine's output.
+    recording = Recording.open(tiny_recording)
+    town = towns[0]
+    record = recording.frames(town)[0]
+    engine = make_engine("rust", onnx_path)
+    derained = engine.derain(recording.load_image(town, "heavy_rain", record.frame))
+    clear = contract.prepare_frame(recording.load_image(town, "clear", record.frame))
+    mse = np.mean((derained / 255.0 - clear / 255.0) ** 2)
+    by_hand = 10 * np.log10(1 / mse)
+    one = evaluate(onnx_path, tiny_recording, "test", backend="rust", limit=1, progress=False)
+    assert one["groups"][f"{town}/heavy_rain"]["derained"]["psnr"] == pytest.approx(by_hand, abs=1e-3)
+
+
+def test_cli_prints_a_table_and_writes_json(tiny_recording, tiny, tmp_path, capsys):
+    onnx_path, _ = tiny
+    out = tmp_path / "report.json"
+    code = main(
+        [
+            "eval",
+            "--model",
+            str(onnx_path),
+            "--data",
+            str(tiny_recording),
+            "--split",
+            "test",
+            "--limit",
+            "1",
+            "--rain",
+            "both",
+            "--json",
+            str(out),
+            "--no-progress",
+        ]
+    )
+    assert code == 0
+    text = capsys.readouterr().out
+    assert "overall" in text and "PSNR" in text and "backend rust" in text
+    report = json.loads(out.read_text())
+    assert {g.split("/")[1] for g in report["groups"]} == {"heavy_rain", "light_rain"}
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--model", "{missing}"], "not found"),
+        (["--data", "{missing}"], "does not exist"),
+        (["--backend", "torch"], "run folder"),
+        (["--backend", "rust", "--model", "{run}"], "is a folder"),
+        (["--limit", "0"], "--limit"),
+    ],
+)
+def test_cli_errors_name_the_problem(tiny_recording, tiny, tmp_path, capsys, args, message):
+    onnx_path, run = tiny
+    base = {"--model": str(onnx_path), "--data": str(tiny_recording)}
+    it = iter(args)
+    for flag, value in zip(it, it, strict=True):
+        base[flag] = value.format(missing=tmp_path / "nope", run=run)
+    argv = ["eval", "--no-progress"] + [x for kv in base.items() for x in kv]
+    assert main(argv) == 1
+    assert message in capsys.readouterr().err
+
+
+def test_engine_refuses_a_non_default_contract(tiny, tmp_path):
+    import onnx
+
+    onnx_path, _ = tiny
+    proto = onnx.load(onnx_path)
+    for prop in proto.metadata_props:
+        if prop.key == contract.CONTRACT_KEY:
+            edited = json.loads(prop.value)
+            edited["frame"]["filter"] = "nearest"
+            prop.value = json.dumps(edited)
+    other = tmp_path / "nearest.onnx"
+    onnx.save(proto, other)
+    with pytest.raises(EngineError, match="non-default"):
+        make_engine("onnxruntime", other)
+    make_engine("rust", other)  # the Rust engine applies whatever valid contract the file has

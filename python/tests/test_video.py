@@ -1,0 +1,219 @@
+"""`derain video` on a short video made on the fly from the generator's test-town frames."""
+
+from __future__ import annotations
+
+import csv
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+from _native_models import export_tiny
+
+import derain
+from derain import contract
+from derain.cli import main
+from derain.data.layout import Recording
+from derain.video import FrameSource, crop_regions, derain_video
+
+FPS = 12.0
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("video_models")
+    return export_tiny(directory, "derain_net", seed=5).path, export_tiny(directory, "pilotnet", seed=6).path
+
+
+@pytest.fixture(scope="module")
+def rainy_frames(tiny_recording):
+    recording = Recording.open(tiny_recording)
+    town = recording.split_towns("test")[0]
+    return [recording.load_image(town, "heavy_rain", r.frame) for r in recording.frames(town)]
+
+
+@pytest.fixture(scope="module")
+def rainy_video(rainy_frames, tmp_path_factory):
+    """The rainy test-town frames as a lossless (FFV1) video, so decoded frames equal the PNGs."""
+    path = tmp_path_factory.mktemp("video_in") / "rainy.mkv"
+    height, width = rainy_frames[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), FPS, (width, height))
+    assert writer.isOpened()
+    for frame in rainy_frames:
+        writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    writer.release()
+    return path
+
+
+def read_video(path):
+    capture = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, bgr = capture.read()
+        if not ok:
+            break
+        frames.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+    fps = capture.get(cv2.CAP_PROP_FPS)
+    capture.release()
+    return frames, fps
+
+
+def read_csv(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def run(models, source, out, **kwargs):
+    model, steering = models
+    return derain_video(source, out, model=model, steering_model=steering, progress=False, **kwargs)
+
+
+def test_derained_output_equals_the_pipeline(models, rainy_video, rainy_frames, tmp_path):
+    out = tmp_path / "derained.mkv"
+    summary = run(models, rainy_video, out, layout="derained", overlay=False, workers=2)
+    assert summary["frames"] == len(rainy_frames) and not summary["interrupted"]
+    frames, fps = read_video(out)
+    assert len(frames) == len(rainy_frames)
+    assert fps == pytest.approx(FPS)
+    rows = read_csv(tmp_path / "derained.csv")
+    assert [int(r["frame"]) for r in rows] == list(range(len(rainy_frames)))
+    pipeline = derain.Pipeline.load(*models)
+    for i, (written, rainy) in enumerate(zip(frames, rainy_frames, strict=True)):
+        expected = pipeline.run(rainy)
+        np.testing.assert_array_equal(written, expected["derained"])
+        assert float(rows[i]["steering_raw_deg"]) == pytest.approx(expected["steering_raw_deg"], abs=1e-6)
+        assert float(rows[i]["steering_derained_deg"]) == pytest.approx(expected["steering_derained_deg"], abs=1e-6)
+        assert float(rows[i]["timestamp_s"]) == pytest.approx(i / FPS, abs=1e-6)
+        assert float(rows[i]["latency_ms"]) > 0
+
+
+def test_side_by_side_mp4_keeps_count_and_rate_and_shows_the_crop(models, rainy_video, rainy_frames, tmp_path):
+    out = tmp_path / "demo.mp4"
+    summary = run(models, rainy_video, out, workers=3)
+    frames, fps = read_video(out)
+    assert len(frames) == len(rainy_frames) == len(read_csv(tmp_path / "demo.csv"))
+    assert fps == pytest.approx(FPS)
+    height, width = rainy_frames[0].shape[:2]
+    panel = max(256, min(512, height - height % 2))
+    assert frames[0].shape[0] == panel == summary["size"][1]
+    assert frames[0].shape[1] == summary["size"][0] > panel  # the original sits left of the derained
+
+
+def test_workers_do_not_change_the_order(models, rainy_video, tmp_path):
+    one = run(models, rainy_video, tmp_path / "one.mkv", workers=1)
+    three = run(models, rainy_video, tmp_path / "three.mkv", workers=3)
+    assert one["frames"] == three["frames"]
+    for a, b in zip(read_video(tmp_path / "one.mkv")[0], read_video(tmp_path / "three.mkv")[0], strict=True):
+        np.testing.assert_array_equal(a, b)
+    rows_one, rows_three = read_csv(tmp_path / "one.csv"), read_csv(tmp_path / "three.csv")
+    for a, b in zip(rows_one, rows_three, strict=True):
+        assert a["steering_derained_deg"] == b["steering_derained_deg"]
+
+
+def test_ctrl_c_finishes_the_file(models, rainy_video, tmp_path, monkeypatch):
+    frames_of = FrameSource.frames
+
+    def interrupted_after_three(self):
+        for item in frames_of(self):
+            if item[0] == 3:
+                raise KeyboardInterrupt
+            yield item
+
+    monkeypatch.setattr(FrameSource, "frames", interrupted_after_three)
+    out = tmp_path / "cut.mp4"
+    summary = run(models, rainy_video, out, workers=2)
+    assert summary["interrupted"] and summary["frames"] == 3
+    frames, fps = read_video(out)  # the container was closed properly: it plays
+    assert len(frames) == 3 == len(read_csv(tmp_path / "cut.csv"))
+
+
+def test_image_folders_and_globs_are_videos_too(models, rainy_frames, tmp_path):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, frame in enumerate(rainy_frames[:3]):
+        cv2.imwrite(str(folder / f"{i:06d}.png"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    (folder / "notes.txt").write_text("not a frame")
+    summary = run(models, folder, tmp_path / "folder.mkv", fps=5, layout="derained")
+    assert summary["frames"] == 3 and summary["fps_in"] == 5
+    summary = run(models, str(folder / "00000[01].png"), tmp_path / "glob.gif")
+    assert summary["frames"] == 2
+    from PIL import Image
+
+    with Image.open(tmp_path / "glob.gif") as gif:
+        assert gif.n_frames == 2
+
+
+def test_crop_regions_are_the_contract_crop():
+    frame = np.random.default_rng(0).integers(0, 256, size=(301, 517, 3), dtype=np.uint8)
+    regions = crop_regions(517, 301, contract.default_contract("derain")["frame"],
+                           contract.default_contract("steering")["road_crop"])  # fmt: skip
+    left, top, right, bottom = regions["square"]
+    assert right - left == bottom - top == 301
+    np.testing.assert_array_equal(
+        contract.prepare_frame(frame[top:bottom, left:right]), contract.prepare_frame(frame)
+    )
+    x0, y0, x1, y1 = regions["road"]
+    assert (x0, x1) == (left, right) and y0 == pytest.approx(100 * 301 / 256) and y1 < bottom
+
+
+# --- bad input -------------------------------------------------------------------------------
+
+
+def cli(models, *args):
+    model, steering = models
+    return main(["video", *map(str, args), "--model", str(model), "--steering-model", str(steering),
+                 "--no-progress"])  # fmt: skip
+
+
+def test_missing_input(models, tmp_path, capsys):
+    assert cli(models, tmp_path / "nope.mp4", "--out", tmp_path / "o.mp4") == 1
+    assert "nope.mp4 does not exist" in capsys.readouterr().err
+    assert not (tmp_path / "o.mp4").exists()
+
+
+def test_input_opencv_cannot_open(models, tmp_path, capsys):
+    bogus = tmp_path / "bogus.mp4"
+    bogus.write_bytes(b"definitely not a video" * 10)
+    assert cli(models, bogus, "--out", tmp_path / "o.mp4") == 1
+    err = capsys.readouterr().err
+    assert "bogus.mp4" in err and ("cannot open" in err or "no frames" in err)
+    assert not (tmp_path / "o.mp4").exists()
+
+
+def test_input_without_frames(models, tmp_path, capsys):
+    empty_video = tmp_path / "empty.avi"
+    writer = cv2.VideoWriter(str(empty_video), cv2.VideoWriter_fourcc(*"MJPG"), FPS, (320, 240))
+    writer.release()
+    empty_folder = tmp_path / "empty"
+    empty_folder.mkdir()
+    for source in (empty_video, empty_folder):
+        assert cli(models, source, "--out", tmp_path / "o.mp4") == 1
+        err = capsys.readouterr().err
+        assert str(source) in err and ("no frames" in err or "cannot open" in err)
+    assert not (tmp_path / "o.mp4").exists()
+
+
+@pytest.mark.parametrize("target", ["missing_dir/out.mp4", "a_file/out.mp4", "out.webm", "out_dir"])
+def test_unwritable_output_is_refused_before_work(models, rainy_video, tmp_path, capsys, target, monkeypatch):
+    (tmp_path / "a_file").write_text("a file, not a folder")
+    (tmp_path / "out_dir").mkdir()
+    calls = []
+    monkeypatch.setattr(FrameSource, "frames", lambda self: calls.append(1) or iter(()))
+    assert cli(models, rainy_video, "--out", tmp_path / target) == 1
+    assert str(tmp_path / target) in capsys.readouterr().err
+    assert not calls  # refused before a frame was read
+
+
+def test_bad_model_and_small_frames_fail_before_writing(models, rainy_video, tmp_path, capsys):
+    model, steering = models
+    code = main(["video", str(rainy_video), "--out", str(tmp_path / "o.mp4"), "--model",
+                 str(tmp_path / "none.onnx"), "--steering-model", str(steering), "--no-progress"])  # fmt: skip
+    assert code == 1 and "none.onnx" in capsys.readouterr().err
+    small = tmp_path / "small.mkv"
+    writer = cv2.VideoWriter(str(small), cv2.VideoWriter_fourcc(*"FFV1"), FPS, (320, 200))
+    writer.write(np.zeros((200, 320, 3), np.uint8))
+    writer.release()
+    assert cli(models, small, "--out", tmp_path / "o2.mp4") == 1
+    assert "too small" in capsys.readouterr().err
+    assert not (tmp_path / "o.mp4").exists() and not (tmp_path / "o2.mp4").exists()
+    shutil.rmtree(tmp_path, ignore_errors=True)
