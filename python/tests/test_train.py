@@ -27,9 +27,10 @@ def test_a_few_steps_lower_the_loss(tmp_path):
     assert rows[0]["steps"] == 3  # 12 frames, batches of 4
     model, _ = run_files.load_model(tmp_path / "run")
     after = evaluate(model, task, task.train, {**config, "amp": False}, torch.device("cpu"))["mse"]
-    # Training-mode loss falls fast; eval mode lags while BatchNorm's running statistics catch up.
     assert rows[-1]["train_loss"] < 0.85 * rows[0]["train_loss"]
-    assert after < before
+    # eval mode follows because BatchNorm statistics are re-estimated after every epoch
+    assert after < 0.85 * before, (before, after)
+    assert rows[0]["bn_batches"] == 3
     assert summary["complete"] and set(summary["test"]) == {"test_mse", "test_psnr", "test_ssim"}
 
 
@@ -124,3 +125,19 @@ def test_pilotnet_trains_through_the_same_loop(tmp_path):
     rows = run_files.read_metrics(tmp_path / "pilotnet")
     assert rows[-1]["train_loss"] < 0.8 * rows[0]["train_loss"]
     assert {"val_mae", "val_mse"} <= set(rows[-1])
+
+
+def test_batchnorm_recalibration_makes_eval_mode_follow_training(tmp_path):
+    """Without recalibration the running statistics trail the weights and eval-mode output is worse
+    than the training loss says; with it, eval-mode MSE on the training frames is close to it."""
+    scores = {}
+    for bn_batches in (0, 3):
+        run = tmp_path / f"bn{bn_batches}"
+        config = streak_config(run, epochs=2, lr=1e-3, bn_batches=bn_batches)
+        fit(config, streak_task, resume=False)
+        model, _ = run_files.load_model(run)
+        task = streak_task(config, torch.device("cpu"))
+        scores[bn_batches] = evaluate(model, task, task.train, {**config, "amp": False}, torch.device("cpu"))[
+            "mse"
+        ]
+    assert scores[3] < 0.9 * scores[0], scores
