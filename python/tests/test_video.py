@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import shutil
 
 import cv2
 import numpy as np
@@ -81,13 +80,13 @@ def test_derained_output_equals_the_pipeline(models, rainy_video, rainy_frames, 
     for i, (written, rainy) in enumerate(zip(frames, rainy_frames, strict=True)):
         expected = pipeline.run(rainy)
         np.testing.assert_array_equal(written, expected["derained"])
-        assert float(rows[i]["steering_raw_deg"]) == pytest.approx(expected["steering_raw_deg"], abs=1e-6)
-        assert float(rows[i]["steering_derained_deg"]) == pytest.approx(expected["steering_derained_deg"], abs=1e-6)
+        for column in ("steering_raw_deg", "steering_derained_deg"):
+            assert float(rows[i][column]) == pytest.approx(expected[column], abs=1e-6)
         assert float(rows[i]["timestamp_s"]) == pytest.approx(i / FPS, abs=1e-6)
         assert float(rows[i]["latency_ms"]) > 0
 
 
-def test_side_by_side_mp4_keeps_count_and_rate_and_shows_the_crop(models, rainy_video, rainy_frames, tmp_path):
+def test_side_by_side_mp4_keeps_count_and_rate(models, rainy_video, rainy_frames, tmp_path):
     out = tmp_path / "demo.mp4"
     summary = run(models, rainy_video, out, workers=3)
     frames, fps = read_video(out)
@@ -206,8 +205,8 @@ def test_unwritable_output_is_refused_before_work(models, rainy_video, tmp_path,
 
 def test_bad_model_and_small_frames_fail_before_writing(models, rainy_video, tmp_path, capsys):
     model, steering = models
-    code = main(["video", str(rainy_video), "--out", str(tmp_path / "o.mp4"), "--model",
-                 str(tmp_path / "none.onnx"), "--steering-model", str(steering), "--no-progress"])  # fmt: skip
+    args = ["--model", tmp_path / "none.onnx", "--steering-model", steering, "--no-progress"]
+    code = main(["video", str(rainy_video), "--out", str(tmp_path / "o.mp4"), *map(str, args)])
     assert code == 1 and "none.onnx" in capsys.readouterr().err
     small = tmp_path / "small.mkv"
     writer = cv2.VideoWriter(str(small), cv2.VideoWriter_fourcc(*"FFV1"), FPS, (320, 200))
@@ -216,4 +215,3 @@ def test_bad_model_and_small_frames_fail_before_writing(models, rainy_video, tmp
     assert cli(models, small, "--out", tmp_path / "o2.mp4") == 1
     assert "too small" in capsys.readouterr().err
     assert not (tmp_path / "o.mp4").exists() and not (tmp_path / "o2.mp4").exists()
-    shutil.rmtree(tmp_path, ignore_errors=True)
