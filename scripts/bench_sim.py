@@ -32,6 +32,7 @@ def main() -> None:
     render_frame(renderer, states[0], DEFAULT_SEED, args.town)  # compile shaders
     build_s = time.perf_counter() - t0
     render_s = encode_s = 0.0
+    cpu0 = time.process_time()
     for state in states[1 : 1 + args.frames]:
         t = time.perf_counter()
         images, _ = render_frame(renderer, state, DEFAULT_SEED, args.town)
@@ -40,15 +41,20 @@ def main() -> None:
         for image in images.values():
             encode_png(image)
         encode_s += time.perf_counter() - t
+    cpu_per_frame = (time.process_time() - cpu0) / args.frames
     per_frame = (render_s + encode_s) / args.frames
     cores = os.cpu_count() or 1
-    fps = cores / per_frame
+    # CPU time is what a core spends on a frame; on a shared machine it is the fairer measure
+    fps = cores / cpu_per_frame
     print(f"{args.town}: town build + first frame {build_s:.1f} s")
     print(
         f"per frame (clear + light_rain + heavy_rain): render {1e3 * render_s / args.frames:.0f} ms, "
-        f"PNG {1e3 * encode_s / args.frames:.0f} ms -> {1 / per_frame:.2f} frames/s per worker"
+        f"PNG {1e3 * encode_s / args.frames:.0f} ms of wall-clock time; {1e3 * cpu_per_frame:.0f} ms of CPU time"
     )
-    print(f"projected with {cores} workers: {fps:.2f} frames/s")
+    print(
+        f"one worker: {1 / per_frame:.2f} frames/s by the wall clock, {1 / cpu_per_frame:.2f} by CPU time"
+    )
+    print(f"projected with {cores} workers on otherwise idle cores: {fps:.2f} frames/s")
     for preset, counts in PRESETS.items():
         total = sum(counts[s] * len(t) for s, t in SPLITS.items())
         print(
