@@ -6,7 +6,9 @@ epoch (JSONL and CSV), an atomic checkpoint every epoch (``--resume`` continues 
 end test MSE, PSNR and SSIM in ``summary.json``. Under ``torchrun`` it trains with DDP (gloo on CPU,
 nccl on GPU); each rank takes a disjoint share of every epoch's batches. On CUDA it uses bfloat16
 autocast (float16 with loss scaling where bfloat16 is missing). On the CPU a run is deterministic for
-a given seed and thread count, and ``--resume`` continues it exactly.
+a given seed and thread count, and ``--resume`` continues it exactly. After each epoch BatchNorm's
+statistics are re-estimated on training batches (``--bn-batches``), so that validation and test
+scores of short runs measure the weights, not lagging running averages.
 
 The loop in ``fit`` is shared with ``derain train-steering`` through a small ``Task`` that says which
 dataset keys are input and target, the loss, and the evaluation metrics.
