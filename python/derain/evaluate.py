@@ -35,7 +35,7 @@ def evaluate(
 
     from derain import contract
     from derain.data.datasets import open_recording, rain_weathers
-    from derain.engines import make_engine
+    from derain.experiments.engines import load
 
     recording = open_recording(data)
     towns = recording.split_towns(split)
@@ -51,17 +51,17 @@ def evaluate(
     if not jobs:
         raise ValueError(f"{data}: the {split!r} split has no {rain} frame pairs")
 
-    engine = make_engine(backend, model)
-    workers = workers or (os.cpu_count() or 1)
-    if not engine.thread_parallel:
-        workers = 1
+    engine = load(model, "derain", backend)
+    # The rust and onnxruntime engines release the GIL; torch runs its own intra-op threads, and
+    # Python threads on top of it would only contend.
+    workers = 1 if backend == "torch" else (workers or (os.cpu_count() or 1))
 
     def score(job: tuple[str, str, int]) -> tuple[str, str, np.ndarray]:
         town, weather, frame = job
         rainy_raw = recording.load_image(town, weather, frame)
         clear = contract.prepare_frame(recording.load_image(town, "clear", frame))
-        derained = engine.derain(rainy_raw)
         rainy = contract.prepare_frame(rainy_raw)
+        derained = engine.run(rainy)
         return town, weather, _metrics(np.stack([derained, rainy]), np.stack([clear, clear]))
 
     rows: list[tuple[str, str, np.ndarray]] = []
@@ -129,7 +129,7 @@ def format_report(report: dict[str, Any]) -> str:
 
 
 def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> None:
-    from derain.engines import BACKENDS
+    from derain.experiments.engines import BACKENDS
 
     parser = subparsers.add_parser(name, help=help, description=__doc__.splitlines()[0])
     parser.add_argument(

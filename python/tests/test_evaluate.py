@@ -9,11 +9,11 @@ import pytest
 import torch
 from _native_models import export_tiny
 
+import derain
 from derain import contract
 from derain.checkpoint import save_checkpoint
 from derain.cli import main
 from derain.data.layout import Recording
-from derain.engines import EngineError, make_engine
 from derain.evaluate import evaluate
 from derain.models import model_config, model_name
 
@@ -60,8 +60,8 @@ def test_backends_agree_and_metrics_are_the_ones_of_the_frames(tiny_recording, t
     recording = Recording.open(tiny_recording)
     town = towns[0]
     record = recording.frames(town)[0]
-    engine = make_engine("rust", onnx_path)
-    derained = engine.derain(recording.load_image(town, "heavy_rain", record.frame))
+    derainer = derain.Derainer(onnx_path)
+    derained = derainer.derain(recording.load_image(town, "heavy_rain", record.frame))
     clear = contract.prepare_frame(recording.load_image(town, "clear", record.frame))
     mse = np.mean((derained / 255.0 - clear / 255.0) ** 2)
     by_hand = 10 * np.log10(1 / mse)
@@ -100,10 +100,11 @@ def test_cli_prints_a_table_and_writes_json(tiny_recording, tiny, tmp_path, caps
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--model", "{missing}"], "not found"),
+        (["--model", "{missing}"], "no such model file"),
         (["--data", "{missing}"], "does not exist"),
         (["--backend", "torch"], "run folder"),
         (["--backend", "rust", "--model", "{run}"], "is a folder"),
+        (["--backend", "onnxruntime", "--model", "{run}"], "is a folder"),
         (["--limit", "0"], "--limit"),
     ],
 )
@@ -116,20 +117,3 @@ def test_cli_errors_name_the_problem(tiny_recording, tiny, tmp_path, capsys, arg
     argv = ["eval", "--no-progress"] + [x for kv in base.items() for x in kv]
     assert main(argv) == 1
     assert message in capsys.readouterr().err
-
-
-def test_engine_refuses_a_non_default_contract(tiny, tmp_path):
-    import onnx
-
-    onnx_path, _ = tiny
-    proto = onnx.load(onnx_path)
-    for prop in proto.metadata_props:
-        if prop.key == contract.CONTRACT_KEY:
-            edited = json.loads(prop.value)
-            edited["frame"]["filter"] = "nearest"
-            prop.value = json.dumps(edited)
-    other = tmp_path / "nearest.onnx"
-    onnx.save(proto, other)
-    with pytest.raises(EngineError, match="non-default"):
-        make_engine("onnxruntime", other)
-    make_engine("rust", other)  # the Rust engine applies whatever valid contract the file has
