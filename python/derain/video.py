@@ -209,12 +209,13 @@ def crop_regions(width: int, height: int, frame_contract: dict, road_crop: dict)
 
 
 def draw_gauge(bgr: Any, raw_deg: float, derained_deg: float, full_scale: float) -> None:
-    """A half-dial at the bottom centre with a needle per angle, and both numbers beneath it."""
+    """A half-dial in the bottom-right corner with a needle per angle (straight up = 0, the end
+    stops = +-``full_scale``), and both numbers in the bottom-left corner."""
     import cv2
 
     height, width = bgr.shape[:2]
-    radius = max(24, min(width, height) // 7)
-    centre = (width // 2, height - radius // 2 - 18)
+    radius = max(24, min(width, height) // 6)
+    centre = (width - radius - 10, height - 10)
     overlay = bgr.copy()
     cv2.ellipse(overlay, centre, (radius + 6, radius + 6), 0, 180, 360, (30, 30, 30), -1)
     cv2.addWeighted(overlay, 0.55, bgr, 0.45, 0, dst=bgr)
@@ -230,16 +231,15 @@ def draw_gauge(bgr: Any, raw_deg: float, derained_deg: float, full_scale: float)
         a = math.radians(90 * max(-1.0, min(1.0, value / full_scale)))
         tip = (centre[0] + (radius - 3) * math.sin(a), centre[1] - (radius - 3) * math.cos(a))
         cv2.line(bgr, centre, _pt(tip), colour, thickness, cv2.LINE_AA)
-    scale = max(0.35, radius / 90)
-    text_y = min(height - 4, centre[1] + 16)
-    for label, value, colour, dx in (
-        ("raw", raw_deg, RAW_COLOUR, -1),
-        ("derained", derained_deg, DERAINED_COLOUR, 1),
+    scale = max(0.4, min(0.7, height / 600))
+    line = round(28 * scale) + 4
+    for row, (label, value, colour) in enumerate(
+        (("derained", derained_deg, DERAINED_COLOUR), ("raw", raw_deg, RAW_COLOUR))
     ):
+        origin = (8, height - 8 - row * line)
         text = f"{label} {value:+.1f} deg"
-        (tw, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
-        x = centre[0] + 6 if dx > 0 else centre[0] - 6 - tw
-        cv2.putText(bgr, text, (x, text_y), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
+        cv2.putText(bgr, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(bgr, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
 
 
 def _pt(xy: tuple[float, float]) -> tuple[int, int]:
@@ -279,24 +279,23 @@ class Composer:
         derained = cv2.cvtColor(result["derained"], cv2.COLOR_RGB2BGR)
         if derained.shape[0] != self.panel:
             derained = cv2.resize(derained, (self.panel, self.panel), interpolation=cv2.INTER_LINEAR)
-        if self.layout == "derained":
-            out = np.ascontiguousarray(derained)
-        else:
-            original = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
-            if (original.shape[1], original.shape[0]) != self.source_size:
-                original = cv2.resize(original, self.source_size, interpolation=cv2.INTER_AREA)
-            left = cv2.resize(original, self.left_size, interpolation=cv2.INTER_AREA)
-            sx = self.left_size[0] / self.source_size[0]
-            sy = self.left_size[1] / self.source_size[1]
-            for name, colour in (("square", CROP_COLOUR), ("road", ROAD_COLOUR)):
-                x0, y0, x1, y1 = self.regions[name]
-                cv2.rectangle(left, _pt((x0 * sx, y0 * sy)), _pt((x1 * sx - 1, y1 * sy - 1)), colour, 2)
-            cv2.putText(left, "input (crop marked)", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, CROP_COLOUR, 1)
-            cv2.putText(derained, "derained", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, DERAINED_COLOUR, 1)
-            out = np.concatenate([left, derained], axis=1)
+        derained = np.ascontiguousarray(derained)
         if self.overlay:
-            draw_gauge(out, result["steering_raw_deg"], result["steering_derained_deg"], self.full_scale)
-        return out
+            draw_gauge(derained, result["steering_raw_deg"], result["steering_derained_deg"], self.full_scale)
+        if self.layout == "derained":
+            return derained
+        original = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+        if (original.shape[1], original.shape[0]) != self.source_size:
+            original = cv2.resize(original, self.source_size, interpolation=cv2.INTER_AREA)
+        left = cv2.resize(original, self.left_size, interpolation=cv2.INTER_AREA)
+        sx = self.left_size[0] / self.source_size[0]
+        sy = self.left_size[1] / self.source_size[1]
+        for name, colour in (("square", CROP_COLOUR), ("road", ROAD_COLOUR)):
+            x0, y0, x1, y1 = self.regions[name]
+            cv2.rectangle(left, _pt((x0 * sx, y0 * sy)), _pt((x1 * sx - 1, y1 * sy - 1)), colour, 2)
+        cv2.putText(left, "input, crop marked", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, CROP_COLOUR, 1)
+        cv2.putText(derained, "derained", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, DERAINED_COLOUR, 1)
+        return np.concatenate([left, derained], axis=1)
 
 
 # --- the run ---------------------------------------------------------------------------------
