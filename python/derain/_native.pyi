@@ -23,6 +23,7 @@ Exceptions (all carry the core's message and a stable ``kind`` string, e.g. ``"i
 """
 
 import os
+from pathlib import Path
 from typing import Any, Literal, TypedDict
 
 import numpy as np
@@ -98,7 +99,7 @@ class Derainer:
 
     def __init__(self, path: StrPath, *, max_pixels: int | None = None) -> None: ...
     @property
-    def path(self) -> str: ...
+    def path(self) -> Path: ...
     def derain(self, frame: Frame) -> Frame:
         """Any frame in, the derained (256, 256, 3) uint8 frame out."""
     def prepare(self, frame: Frame) -> Frame:
@@ -112,7 +113,7 @@ class Steerer:
 
     def __init__(self, path: StrPath, *, max_pixels: int | None = None) -> None: ...
     @property
-    def path(self) -> str: ...
+    def path(self) -> Path: ...
     def steer(self, frame: Frame) -> float:
         """The steering-wheel angle in degrees (positive = right) for any frame."""
     def run_tensor(self, tensor: Tensor) -> Tensor:

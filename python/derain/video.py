@@ -236,10 +236,15 @@ def draw_gauge(bgr: Any, raw_deg: float, derained_deg: float, full_scale: float)
     for row, (label, value, colour) in enumerate(
         (("derained", derained_deg, DERAINED_COLOUR), ("raw", raw_deg, RAW_COLOUR))
     ):
-        origin = (8, height - 8 - row * line)
-        text = f"{label} {value:+.1f} deg"
-        cv2.putText(bgr, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(bgr, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
+        _label(bgr, f"{label} {value:+.1f} deg", (8, height - 8 - row * line), colour, scale)
+
+
+def _label(bgr: Any, text: str, origin: tuple[int, int], colour: tuple[int, int, int], scale: float) -> None:
+    """Text with a dark outline, readable on sky and road alike."""
+    import cv2
+
+    cv2.putText(bgr, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(bgr, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
 
 
 def _pt(xy: tuple[float, float]) -> tuple[int, int]:
@@ -293,8 +298,8 @@ class Composer:
         for name, colour in (("square", CROP_COLOUR), ("road", ROAD_COLOUR)):
             x0, y0, x1, y1 = self.regions[name]
             cv2.rectangle(left, _pt((x0 * sx, y0 * sy)), _pt((x1 * sx - 1, y1 * sy - 1)), colour, 2)
-        cv2.putText(left, "input, crop marked", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, CROP_COLOUR, 1)
-        cv2.putText(derained, "derained", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, DERAINED_COLOUR, 1)
+        _label(left, "input, crop marked", (8, 20), CROP_COLOUR, 0.5)
+        _label(derained, "derained", (8, 20), DERAINED_COLOUR, 0.5)
         return np.concatenate([left, derained], axis=1)
 
 
