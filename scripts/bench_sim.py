@@ -51,9 +51,7 @@ def main() -> None:
         f"per frame (clear + light_rain + heavy_rain): render {1e3 * render_s / args.frames:.0f} ms, "
         f"PNG {1e3 * encode_s / args.frames:.0f} ms of wall-clock time; {1e3 * cpu_per_frame:.0f} ms of CPU time"
     )
-    print(
-        f"one worker: {1 / per_frame:.2f} frames/s by the wall clock, {1 / cpu_per_frame:.2f} by CPU time"
-    )
+    print(f"one worker: {1 / per_frame:.2f} frames/s by the wall clock, {1 / cpu_per_frame:.2f} by CPU time")
     print(f"projected with {cores} workers on otherwise idle cores: {fps:.2f} frames/s")
     for preset, counts in PRESETS.items():
         total = sum(counts[s] * len(t) for s, t in SPLITS.items())

@@ -14,10 +14,11 @@ import argparse
 import time
 
 import torch
+from torch.utils.data import DataLoader
+
 from derain.data.datasets import PairedFrames, open_recording, to_unit_float
 from derain.data.samplers import SchemeBatchSampler
 from derain.models import build_model, flops_per_frame, parameter_count
-from torch.utils.data import DataLoader
 
 
 def model_table(widths: list[int]) -> None:
@@ -29,15 +30,11 @@ def model_table(widths: list[int]) -> None:
     ]:
         model = build_model(name, arch)
         label = f"{name} width {arch['width']}" if arch else name
-        print(
-            f"| {label} | {parameter_count(model):,} | {flops_per_frame(model) / 1e9:.2f} |"
-        )
+        print(f"| {label} | {parameter_count(model):,} | {flops_per_frame(model) / 1e9:.2f} |")
 
 
 def loader_rate(data: PairedFrames, batch: int, workers: int, batches: int) -> float:
-    sampler = SchemeBatchSampler(
-        data.lengths, "strb", batch, seed=0, rank=0, world_size=1
-    )
+    sampler = SchemeBatchSampler(data.lengths, "strb", batch, seed=0, rank=0, world_size=1)
     loader = DataLoader(data, batch_sampler=sampler, num_workers=workers)
     frames, started = 0, None
     for i, item in enumerate(loader):

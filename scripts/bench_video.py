@@ -22,17 +22,13 @@ import time
 from pathlib import Path
 
 
-def synthetic_video(
-    path: Path, width: int, height: int, frames: int, fps: float = 30.0
-) -> None:
+def synthetic_video(path: Path, width: int, height: int, frames: int, fps: float = 30.0) -> None:
     import cv2
     import numpy as np
 
     rng = np.random.default_rng(0)
     yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
-    writer = cv2.VideoWriter(
-        str(path), cv2.VideoWriter_fourcc(*"FFV1"), fps, (width, height)
-    )
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), fps, (width, height))
     for t in range(frames):
         scene = np.stack(
             [90 + 60 * np.sin(xx / 40 + t / 10 + c) * (yy / height) for c in range(3)],
@@ -67,17 +63,14 @@ def thread_scaling(pipeline, frame, calls: int) -> tuple[float, float]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=Path("models/derain.onnx"))
-    parser.add_argument(
-        "--steering-model", type=Path, default=Path("models/pilotnet.onnx")
-    )
+    parser.add_argument("--steering-model", type=Path, default=Path("models/pilotnet.onnx"))
     parser.add_argument("--frames", type=int, default=60)
-    parser.add_argument(
-        "--workers", type=int, nargs="+", default=[1, os.cpu_count() or 1]
-    )
+    parser.add_argument("--workers", type=int, nargs="+", default=[1, os.cpu_count() or 1])
     args = parser.parse_args()
 
-    import derain
     import numpy as np
+
+    import derain
     from derain.video import derain_video
 
     pipeline = derain.Pipeline.load(args.model, args.steering_model)
@@ -98,9 +91,7 @@ def main() -> int:
                 print(
                     f"{width}x{height:<5} {workers:>7} {summary['frames']:>6} {summary['frames_per_second']:>9.1f}"
                 )
-    frame = np.random.default_rng(1).integers(
-        0, 256, size=(720, 1280, 3), dtype=np.uint8
-    )
+    frame = np.random.default_rng(1).integers(0, 256, size=(720, 1280, 3), dtype=np.uint8)
     calls = max(4, args.frames // 4)
     one, two = thread_scaling(pipeline, frame, calls)
     print(

@@ -18,8 +18,8 @@ step "rust: tests"
 cargo test
 
 step "python: ruff"
-.venv/bin/ruff check python tests
-.venv/bin/ruff format --check python tests
+.venv/bin/ruff check python tests scripts
+.venv/bin/ruff format --check python tests scripts
 
 step "python: tests"
 # pytest exits 5 when it collects nothing: that is a failure here too (set -e).
