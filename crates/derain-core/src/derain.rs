@@ -7,7 +7,7 @@ use image::{DynamicImage, RgbImage};
 use crate::contract::{Contract, ContractKind};
 use crate::error::Result;
 use crate::image_io::Limits;
-use crate::model::{LoadedModel, ModelInfo};
+use crate::model::{LoadOptions, LoadedModel, ModelInfo};
 
 /// A loaded deraining model (derain_net or PReNet).
 ///
@@ -34,6 +34,16 @@ impl Derainer {
     /// Loads and checks a deraining model; a steering model here is refused as the wrong kind.
     pub fn load(path: impl AsRef<Path>, limits: Limits) -> Result<Derainer> {
         let model = LoadedModel::load(path.as_ref(), ContractKind::Derain)?;
+        Ok(Derainer { model, limits })
+    }
+
+    /// [`Derainer::load`] with non-default plan choices (for measuring them).
+    pub fn load_with(
+        path: impl AsRef<Path>,
+        limits: Limits,
+        options: &LoadOptions,
+    ) -> Result<Derainer> {
+        let model = LoadedModel::load_with(path.as_ref(), ContractKind::Derain, options)?;
         Ok(Derainer { model, limits })
     }
 

@@ -26,13 +26,14 @@ mod image_io;
 mod model;
 mod optimize;
 mod pipeline;
+pub mod profile;
 mod steer;
 
 pub use contract::{Contract, ContractKind, FrameSpec, RoadCrop};
 pub use derain::Derainer;
 pub use error::{Error, ErrorKind, Result};
 pub use image_io::{decode_image, Limits};
-pub use model::ModelInfo;
+pub use model::{LoadOptions, ModelInfo};
 pub use pipeline::{Pipeline, PipelineOutput, Timings};
 pub use steer::Steerer;
 

@@ -31,6 +31,22 @@ pub struct ModelInfo {
     pub provenance: serde_json::Value,
 }
 
+/// Choices in how a model is turned into a plan; the defaults are the fast, tested ones.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LoadOptions {
+    /// Rewrite eligible `ConvTranspose` nodes as per-phase convolutions (see `optimize.rs`).
+    /// Off only to measure what the rewrite buys.
+    pub subpixel_conv_transpose: bool,
+}
+
+impl Default for LoadOptions {
+    fn default() -> Self {
+        LoadOptions {
+            subpixel_conv_transpose: true,
+        }
+    }
+}
+
 /// A checked model and its plan. The plan is immutable and shared; every run spawns its own
 /// state, so one `LoadedModel` serves any number of threads.
 #[derive(Debug, Clone)]
@@ -42,9 +58,17 @@ pub(crate) struct LoadedModel {
 impl LoadedModel {
     /// Loads `path` for the role `expected` (a derainer needs a derain model, and so on).
     pub(crate) fn load(path: &Path, expected: ContractKind) -> Result<LoadedModel> {
+        Self::load_with(path, expected, &LoadOptions::default())
+    }
+
+    pub(crate) fn load_with(
+        path: &Path,
+        expected: ContractKind,
+        options: &LoadOptions,
+    ) -> Result<LoadedModel> {
         let bytes = read_model_file(path)?;
         let framework = tract_onnx::onnx();
-        let proto = framework
+        let mut proto = framework
             .proto_model_for_read(&mut bytes.as_slice())
             .map_err(|e| not_onnx(path, format!("not an ONNX protobuf ({e})")))?;
         // Protobuf decoding is lenient (an empty file decodes to an empty message), so insist on
@@ -73,17 +97,32 @@ impl LoadedModel {
                 .unwrap_or_else(|_| serde_json::Value::String(raw.to_string())),
         };
 
-        let model_dir = path.parent().and_then(|p| p.to_str());
-        let parsed = framework
-            .parse(&proto, model_dir)
-            .map_err(|e| not_onnx(path, format!("tract cannot read the graph: {e:#}")))?;
-        if !parsed.unresolved_inputs.is_empty() {
-            return Err(not_onnx(
-                path,
-                format!("unresolved graph inputs {:?}", parsed.unresolved_inputs),
-            ));
+        if options.subpixel_conv_transpose {
+            crate::optimize::rewrite_conv_transposes(&mut proto);
         }
-        let plan = build_plan(path, parsed.model, &contract)?;
+        // tract has a few `unimplemented!`s for exotic tensor types; a hostile file must not take
+        // the process down, so a panic while building the plan becomes a refusal.
+        let plan = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            let model_dir = path.parent().and_then(|p| p.to_str());
+            let parsed = framework
+                .parse(&proto, model_dir)
+                .map_err(|e| not_onnx(path, format!("tract cannot read the graph: {e:#}")))?;
+            if !parsed.unresolved_inputs.is_empty() {
+                return Err(not_onnx(
+                    path,
+                    format!("unresolved graph inputs {:?}", parsed.unresolved_inputs),
+                ));
+            }
+            build_plan(path, parsed.model, &contract)
+        }))
+        .unwrap_or_else(|panic| {
+            let what = panic
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "unknown panic".into());
+            Err(not_onnx(path, format!("tract failed on the graph: {what}")))
+        })?;
 
         let info = ModelInfo {
             name: path
@@ -108,6 +147,10 @@ impl LoadedModel {
 
     pub(crate) fn contract(&self) -> &Contract {
         &self.info.contract
+    }
+
+    pub(crate) fn plan(&self) -> &Arc<TypedRunnableModel> {
+        &self.plan
     }
 
     /// Runs the network on one input tensor (the contract's shape, flattened).
@@ -317,7 +360,7 @@ fn build_plan(
 ) -> Result<Arc<TypedRunnableModel>> {
     let tract_failed = |stage: &str, e: TractError| not_onnx(path, format!("{stage}: {e:#}"));
     let mut model = model
-        .with_input_fact(0, f32::fact(&contract.input.shape).into())
+        .with_input_fact(0, f32::fact(contract.input.shape.clone()).into())
         .map_err(|e| tract_failed("cannot fix the input shape", e))?;
     model
         .select_outputs_by_name([contract.output.name.as_str()])

@@ -1,0 +1,181 @@
+//! The engine computes what PyTorch and onnxruntime compute, on the real architectures (tiny
+//! random-initialised fixtures made by tests/fixtures/make_fixtures.py).
+
+mod common;
+
+use common::{fixture, manifest, max_abs_diff, read_f32, Fixture};
+use derain_core::{decode_image, Derainer, Limits, Steerer};
+
+fn network_input(entry: &Fixture, contract: &derain_core::Contract) -> Vec<f32> {
+    match (&entry.frame, &entry.input) {
+        (Some(frame), _) => {
+            let bytes = std::fs::read(fixture(frame)).unwrap();
+            let image = decode_image(&bytes, &Limits::default()).unwrap();
+            let frame = contract.prepare_frame(&image).unwrap();
+            contract.frame_tensor(&frame).unwrap()
+        }
+        (None, Some(input)) => read_f32(input),
+        (None, None) => panic!("{} has no input", entry.name),
+    }
+}
+
+fn check(entry: &Fixture, tolerance: f32) {
+    let path = fixture(&entry.model);
+    let (contract, output) = match entry.kind.as_str() {
+        "derain" => {
+            let derainer = Derainer::load(&path, Limits::default()).unwrap();
+            let input = network_input(entry, derainer.contract());
+            (
+                derainer.contract().clone(),
+                derainer.run_tensor(&input).unwrap(),
+            )
+        }
+        "steering" => {
+            let steerer = Steerer::load(&path, Limits::default()).unwrap();
+            let input = network_input(entry, steerer.contract());
+            (
+                steerer.contract().clone(),
+                steerer.run_tensor(&input).unwrap(),
+            )
+        }
+        other => panic!("unknown fixture kind {other}"),
+    };
+    assert_eq!(contract.input.shape, entry.input_shape);
+    assert_eq!(contract.output.shape, entry.output_shape);
+    for (reference, file) in [
+        ("torch", &entry.outputs.torch),
+        ("onnxruntime", &entry.outputs.onnxruntime),
+    ] {
+        let expected = read_f32(file);
+        let diff = max_abs_diff(&output, &expected);
+        assert!(
+            diff <= tolerance,
+            "{}: tract differs from {reference} by {diff:e} (tolerance {tolerance:e})",
+            entry.name
+        );
+    }
+}
+
+#[test]
+fn every_fixture_matches_torch_and_onnxruntime() {
+    let manifest = manifest();
+    let names: Vec<&str> = manifest.fixtures.iter().map(|f| f.name.as_str()).collect();
+    assert_eq!(names, ["derain_net", "prenet", "pilotnet"]);
+    for entry in &manifest.fixtures {
+        check(entry, manifest.tolerance);
+    }
+}
+
+/// The whole frame path (decode, contract, network, 8-bit conversion) lands within one grey
+/// level of PyTorch's output converted the same way.
+#[test]
+fn derained_frames_are_within_one_grey_level_of_torch() {
+    let manifest = manifest();
+    for entry in manifest.fixtures.iter().filter(|f| f.kind == "derain") {
+        let derainer = Derainer::load(fixture(&entry.model), Limits::default()).unwrap();
+        let bytes = std::fs::read(fixture(entry.frame.as_ref().unwrap())).unwrap();
+        let derained = derainer
+            .derain(&decode_image(&bytes, &Limits::default()).unwrap())
+            .unwrap();
+        let torch = derainer
+            .contract()
+            .output_to_image(&read_f32(&entry.outputs.torch))
+            .unwrap();
+        let worst = derained
+            .as_raw()
+            .iter()
+            .zip(torch.as_raw())
+            .map(|(a, b)| a.abs_diff(*b))
+            .max()
+            .unwrap();
+        assert!(worst <= 1, "{}: {worst} grey levels from torch", entry.name);
+    }
+}
+
+#[test]
+fn model_info_reports_the_contract_and_provenance() {
+    let derainer = Derainer::load(fixture("derain_net.onnx"), Limits::default()).unwrap();
+    let info = derainer.info();
+    assert_eq!(info.name, "derain_net");
+    assert_eq!(info.input_name, "rainy");
+    assert_eq!(info.input_shape, [1, 3, 256, 256]);
+    assert_eq!(info.output_name, "derained");
+    assert_eq!(info.contract, derain_core::Contract::default_derain());
+    assert_eq!(info.provenance["model"], "derain_net");
+    assert_eq!(info.provenance["arch"]["width"], 4);
+    let json = serde_json::to_value(info).unwrap();
+    assert_eq!(json["kind"], "derain");
+}
+
+#[test]
+fn one_plan_serves_many_threads_with_identical_results() {
+    fn assert_send_sync<T: Send + Sync>() {}
+    assert_send_sync::<Derainer>();
+    assert_send_sync::<Steerer>();
+    assert_send_sync::<derain_core::Pipeline>();
+
+    let steerer =
+        std::sync::Arc::new(Steerer::load(fixture("pilotnet.onnx"), Limits::default()).unwrap());
+    let input = read_f32("pilotnet_input.f32");
+    let alone = steerer.run_tensor(&input).unwrap();
+    let handles: Vec<_> = (0..4)
+        .map(|_| {
+            let steerer = steerer.clone();
+            let input = input.clone();
+            std::thread::spawn(move || {
+                (0..3)
+                    .map(|_| steerer.run_tensor(&input).unwrap())
+                    .collect::<Vec<_>>()
+            })
+        })
+        .collect();
+    for handle in handles {
+        for out in handle.join().unwrap() {
+            assert_eq!(out, alone);
+        }
+    }
+}
+
+#[test]
+fn the_contract_files_the_fixture_script_embeds_are_the_cores_defaults() {
+    for (file, contract) in [
+        (
+            "contracts/derain.json",
+            derain_core::Contract::default_derain(),
+        ),
+        (
+            "contracts/steering.json",
+            derain_core::Contract::default_steering(),
+        ),
+    ] {
+        let text = std::fs::read_to_string(fixture(file)).unwrap();
+        assert_eq!(
+            text.trim_end(),
+            contract.to_json(),
+            "{file} drifted from the core"
+        );
+    }
+}
+
+/// The sub-pixel rewrite of ConvTranspose (on by default) computes what tract's own lowering does.
+#[test]
+fn the_conv_transpose_rewrite_changes_nothing_but_speed() {
+    let fast = Derainer::load(fixture("derain_net.onnx"), Limits::default()).unwrap();
+    let plain_options = derain_core::LoadOptions {
+        subpixel_conv_transpose: false,
+    };
+    let plain = Derainer::load_with(
+        fixture("derain_net.onnx"),
+        Limits::default(),
+        &plain_options,
+    )
+    .unwrap();
+    let input: Vec<f32> = (0..3 * 256 * 256)
+        .map(|i| ((i * 7919) % 1000) as f32 / 1000.0)
+        .collect();
+    let diff = max_abs_diff(
+        &fast.run_tensor(&input).unwrap(),
+        &plain.run_tensor(&input).unwrap(),
+    );
+    assert!(diff <= 1e-5, "rewrite moved the output by {diff:e}");
+}
