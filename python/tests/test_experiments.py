@@ -232,7 +232,10 @@ def test_steering_markdown_and_findings_on_fixed_numbers():
         in text
     )
     findings = " ".join(steering.steering_findings(results))
-    assert "Deraining heavy rain lowered PilotNet's MAE by 50% (2.000° → 1.000°); the paper: 58%" in findings
+    assert (
+        "Deraining heavy rain lowered PilotNet's MAE by 50% (2.000° → 1.000°); in the paper it lowered it by 58%"
+        in findings
+    )
     assert "PReNet's derained heavy rain left it unchanged (2.000°)" in findings
     assert "Heavy-rain MAE is 2.00× the light-rain MAE" in findings
 

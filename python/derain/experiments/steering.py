@@ -342,7 +342,7 @@ def steering_findings(results: dict[str, Any]) -> list[str]:
         paper_cut = 1 - p["derained_heavy"] / p["heavy_rain"]
         facts.append(
             f"Deraining heavy rain {_change(ours_cut, 'PilotNet')} "
-            f"({mae['heavy_rain']:.3f}° → {mae['derained_heavy']:.3f}°); the paper: {paper_cut:.0%} "
+            f"({mae['heavy_rain']:.3f}° → {mae['derained_heavy']:.3f}°); in the paper it {_change(paper_cut)} "
             f"({p['heavy_rain']:.3f}° → {p['derained_heavy']:.3f}°)."
         )
         prenet_cut = 1 - mae["prenet_heavy"] / mae["heavy_rain"]
