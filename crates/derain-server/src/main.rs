@@ -1,1 +1,131 @@
-fn main() {}
+//! `derain-server --model models/derain.onnx`: load the models, then serve until SIGINT/SIGTERM.
+
+use std::io::IsTerminal;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::Parser;
+use derain_core::{Derainer, Limits, Pipeline, Steerer};
+use derain_server::{serve, AppState, Settings};
+use tracing_subscriber::EnvFilter;
+
+/// An HTTP service that derains camera frames and steers on them, on the CPU.
+#[derive(Debug, Parser)]
+#[command(version, about)]
+struct Args {
+    /// The deraining ONNX model (with a derain.contract in its metadata).
+    #[arg(long)]
+    model: PathBuf,
+    /// The steering (PilotNet) ONNX model [default: pilotnet.onnx beside --model].
+    #[arg(long)]
+    steering_model: Option<PathBuf>,
+    /// Address to listen on.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    addr: SocketAddr,
+    /// Inference worker threads [default: the number of cores].
+    #[arg(long, value_parser = clap::value_parser!(u16).range(1..))]
+    workers: Option<u16>,
+    /// Frames that may wait for a worker; beyond this, requests get 503 with Retry-After.
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u16).range(1..))]
+    queue: u16,
+    /// Largest request body in bytes (and largest WebSocket message).
+    #[arg(long, default_value_t = 16 * 1024 * 1024)]
+    max_body: usize,
+    /// Largest image in pixels (width × height), checked before decoding.
+    #[arg(long, default_value_t = Limits::DEFAULT_MAX_PIXELS)]
+    max_pixels: u64,
+    /// Seconds a request may take (reading its body: 408 past it; processing: 503).
+    #[arg(long, default_value_t = 30.0)]
+    timeout: f64,
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    // Logs go to stderr, colourless unless a person is watching.
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_env_filter(
+            EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info")),
+        )
+        .init();
+    let args = Args::parse();
+    anyhow::ensure!(
+        args.timeout.is_finite() && args.timeout > 0.0,
+        "--timeout must be a positive number of seconds, got {}",
+        args.timeout
+    );
+
+    let limits = Limits {
+        max_pixels: args.max_pixels,
+        max_bytes: args.max_body,
+    };
+    let steering_model = args
+        .steering_model
+        .clone()
+        .unwrap_or_else(|| args.model.with_file_name("pilotnet.onnx"));
+    // Models load before the port opens: a bad model is a start-up failure, never a 500 later.
+    let derainer = Derainer::load(&args.model, limits).context("loading the deraining model")?;
+    let steerer = Steerer::load(&steering_model, limits).context("loading the steering model")?;
+    let models = serde_json::json!({
+        "derain": derainer.info(),
+        "steering": steerer.info(),
+    });
+    let pipeline = Pipeline::new(derainer, steerer)?;
+
+    let workers = args.workers.map_or_else(
+        || std::thread::available_parallelism().map_or(1, |n| n.get()),
+        usize::from,
+    );
+    let settings = Settings {
+        workers,
+        queue: usize::from(args.queue),
+        max_body: args.max_body,
+        limits,
+        timeout: Duration::from_secs_f64(args.timeout),
+    };
+    let state = AppState::new(Arc::new(pipeline), models, settings)?;
+    let listener = tokio::net::TcpListener::bind(args.addr)
+        .await
+        .with_context(|| format!("binding {}", args.addr))?;
+    tracing::info!(
+        addr = %listener.local_addr()?,
+        workers,
+        queue = args.queue,
+        "derain-server listening"
+    );
+    serve(listener, state, shutdown_signal()).await?;
+    tracing::info!("derain-server stopped");
+    Ok(())
+}
+
+/// Resolves on SIGINT (Ctrl-C) or SIGTERM (what `docker stop` and systemd send).
+async fn shutdown_signal() {
+    let interrupt = async {
+        if let Err(err) = tokio::signal::ctrl_c().await {
+            tracing::error!(%err, "cannot listen for SIGINT");
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut signal) => {
+                signal.recv().await;
+            }
+            Err(err) => {
+                tracing::error!(%err, "cannot listen for SIGTERM");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! {
+        () = interrupt => {}
+        () = terminate => {}
+    }
+}

@@ -1,0 +1,480 @@
+//! `derain-loadgen`: a bounded load generator for derain-server, in one run.
+//!
+//! Starts the server in-process on an ephemeral 127.0.0.1 port (real TCP, real HTTP and
+//! WebSocket clients), then runs the same synthetic frames through:
+//! the core directly (1 thread, and one thread per worker), sequential HTTP `POST /derain`,
+//! 1/2/8 (see `--streams`) concurrent WebSocket streams, and 2/8 concurrent HTTP clients. Each
+//! stage is bounded by `--frames` per client and `--stage-secs`. It prints frames/s, p50/p99
+//! latency, errors, counted 503s and the process's resident memory after each stage.
+//! `--soak-secs 300` then keeps `--soak-streams` streams busy and prints memory every 10 s.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use clap::Parser;
+use derain_core::image::{DynamicImage, ImageFormat, Rgb, RgbImage};
+use derain_core::{decode_image, Derainer, Limits, Pipeline, Steerer};
+use derain_server::{serve, AppState, Settings};
+use futures_util::{SinkExt, StreamExt};
+use tokio_tungstenite::tungstenite::Message;
+
+#[derive(Debug, Parser)]
+#[command(about = "Load-test derain-server against the core, with the same frames")]
+struct Args {
+    #[arg(long)]
+    model: PathBuf,
+    /// [default: pilotnet.onnx beside --model]
+    #[arg(long)]
+    steering_model: Option<PathBuf>,
+    /// Frames per client per stage.
+    #[arg(long, default_value_t = 64)]
+    frames: usize,
+    /// Upper bound on each stage's wall time.
+    #[arg(long, default_value_t = 60.0)]
+    stage_secs: f64,
+    /// Concurrent WebSocket streams to test, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,2,8")]
+    streams: Vec<usize>,
+    /// Concurrent HTTP clients to test, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,2,8")]
+    http_clients: Vec<usize>,
+    /// Side of the square synthetic frames (PNG).
+    #[arg(long, default_value_t = 256)]
+    size: u32,
+    /// Server workers [default: the number of cores].
+    #[arg(long)]
+    workers: Option<usize>,
+    #[arg(long, default_value_t = 16)]
+    queue: usize,
+    /// After the stages, keep streams busy this long, printing memory every 10 s (0: no soak).
+    #[arg(long, default_value_t = 0.0)]
+    soak_secs: f64,
+    #[arg(long, default_value_t = 8)]
+    soak_streams: usize,
+}
+
+/// One stage's measurements.
+struct Stage {
+    name: String,
+    frames: usize,
+    elapsed: Duration,
+    latencies: Vec<Duration>,
+    errors: usize,
+    refused_503: usize,
+}
+
+impl Stage {
+    fn fps(&self) -> f64 {
+        self.frames as f64 / self.elapsed.as_secs_f64()
+    }
+
+    fn percentile(&self, p: f64) -> f64 {
+        if self.latencies.is_empty() {
+            return f64::NAN;
+        }
+        let mut sorted = self.latencies.clone();
+        sorted.sort();
+        let index = ((sorted.len() - 1) as f64 * p).round() as usize;
+        sorted[index].as_secs_f64() * 1e3
+    }
+}
+
+fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    runtime.block_on(run(args))
+}
+
+async fn run(args: Args) -> anyhow::Result<()> {
+    let steering_model = args
+        .steering_model
+        .clone()
+        .unwrap_or_else(|| args.model.with_file_name("pilotnet.onnx"));
+    let limits = Limits::default();
+    let derainer = Derainer::load(&args.model, limits).context("loading the deraining model")?;
+    let steerer = Steerer::load(&steering_model, limits).context("loading the steering model")?;
+    let models = serde_json::json!({"derain": derainer.info(), "steering": steerer.info()});
+    let pipeline = Arc::new(Pipeline::new(derainer, steerer)?);
+    let workers = args
+        .workers
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let frames = Arc::new(synthetic_frames(args.size, 16));
+    let stage_cap = Duration::from_secs_f64(args.stage_secs);
+    println!(
+        "derain-loadgen: model {}, {}x{} PNG frames, {workers} workers, queue {}, {} frames per client, stages capped at {:.0} s",
+        args.model.display(),
+        args.size,
+        args.size,
+        args.queue,
+        args.frames,
+        args.stage_secs
+    );
+
+    let mut stages = vec![
+        core_stage(&pipeline, &frames, 1, args.frames, stage_cap).await?,
+        core_stage(&pipeline, &frames, workers, args.frames, stage_cap).await?,
+    ];
+    print_rss("after the core stages");
+
+    let settings = Settings {
+        workers,
+        queue: args.queue,
+        max_body: 16 * 1024 * 1024,
+        limits,
+        timeout: Duration::from_secs(30),
+    };
+    let state = AppState::new(pipeline.clone(), models, settings)?;
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let addr = listener.local_addr()?;
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(serve(listener, state, async move {
+        let _ = stopped.await;
+    }));
+
+    for &clients in &args.http_clients {
+        stages.push(http_stage(addr, &frames, clients, args.frames, stage_cap).await?);
+        print_rss(&format!("after http x{clients}"));
+    }
+    for &streams in &args.streams {
+        stages.push(ws_stage(addr, &frames, streams, args.frames, stage_cap).await?);
+        print_rss(&format!("after ws x{streams}"));
+    }
+    print_table(&stages, workers);
+
+    if args.soak_secs > 0.0 {
+        soak(
+            addr,
+            &frames,
+            args.soak_streams,
+            Duration::from_secs_f64(args.soak_secs),
+        )
+        .await?;
+    }
+    let _ = stop.send(());
+    server.await??;
+    Ok(())
+}
+
+/// Distinct frames (rain-like streaks over a gradient), PNG-encoded once up front.
+fn synthetic_frames(size: u32, count: u32) -> Vec<Vec<u8>> {
+    (0..count)
+        .map(|seed| {
+            let image = RgbImage::from_fn(size, size, |x, y| {
+                if (x * 3 + y * 7 + seed * 11) % 53 < 4 {
+                    Rgb([220, 220, 230])
+                } else {
+                    Rgb([(x % 256) as u8, (y % 256) as u8, (seed * 16 % 256) as u8])
+                }
+            });
+            let mut png = Vec::new();
+            DynamicImage::ImageRgb8(image)
+                .write_to(&mut std::io::Cursor::new(&mut png), ImageFormat::Png)
+                .map(|()| png)
+                .unwrap_or_default()
+        })
+        .collect()
+}
+
+/// The core alone: decode + pipeline on `threads` OS threads, each sequential.
+async fn core_stage(
+    pipeline: &Arc<Pipeline>,
+    frames: &Arc<Vec<Vec<u8>>>,
+    threads: usize,
+    per_thread: usize,
+    cap: Duration,
+) -> anyhow::Result<Stage> {
+    let started = Instant::now();
+    let handles: Vec<_> = (0..threads)
+        .map(|thread| {
+            let pipeline = Arc::clone(pipeline);
+            let frames = Arc::clone(frames);
+            std::thread::spawn(move || -> anyhow::Result<Vec<Duration>> {
+                let mut latencies = Vec::new();
+                for i in 0..per_thread {
+                    if started.elapsed() > cap {
+                        break;
+                    }
+                    let t0 = Instant::now();
+                    let image =
+                        decode_image(&frames[(i + thread) % frames.len()], &Limits::default())?;
+                    pipeline.run(&image)?;
+                    latencies.push(t0.elapsed());
+                }
+                Ok(latencies)
+            })
+        })
+        .collect();
+    let mut latencies = Vec::new();
+    for handle in handles {
+        match handle.join() {
+            Ok(result) => latencies.extend(result?),
+            Err(_) => bail!("a core thread panicked"),
+        }
+    }
+    Ok(Stage {
+        name: format!("core, {threads} thread(s)"),
+        frames: latencies.len(),
+        elapsed: started.elapsed(),
+        latencies,
+        errors: 0,
+        refused_503: 0,
+    })
+}
+
+/// `clients` concurrent HTTP clients, each posting frames one after another (keep-alive).
+async fn http_stage(
+    addr: SocketAddr,
+    frames: &Arc<Vec<Vec<u8>>>,
+    clients: usize,
+    per_client: usize,
+    cap: Duration,
+) -> anyhow::Result<Stage> {
+    let started = Instant::now();
+    let url = format!("http://{addr}/derain");
+    let tasks: Vec<_> = (0..clients)
+        .map(|client_index| {
+            let frames = Arc::clone(frames);
+            let url = url.clone();
+            tokio::spawn(async move {
+                let client = reqwest::Client::new();
+                let (mut latencies, mut errors, mut refused) = (Vec::new(), 0, 0);
+                for i in 0..per_client {
+                    if started.elapsed() > cap {
+                        break;
+                    }
+                    let t0 = Instant::now();
+                    let sent = client
+                        .post(&url)
+                        .header("content-type", "image/png")
+                        .body(frames[(i + client_index) % frames.len()].clone())
+                        .send()
+                        .await;
+                    match sent {
+                        Ok(response) if response.status().is_success() => {
+                            if response.bytes().await.is_ok() {
+                                latencies.push(t0.elapsed());
+                            } else {
+                                errors += 1;
+                            }
+                        }
+                        Ok(response) if response.status() == 503 => {
+                            refused += 1;
+                            // Honour Retry-After loosely: back off one frame's time, not a second,
+                            // so the stage measures the server rather than the wait.
+                            tokio::time::sleep(Duration::from_millis(20)).await;
+                        }
+                        Ok(_) | Err(_) => errors += 1,
+                    }
+                }
+                (latencies, errors, refused)
+            })
+        })
+        .collect();
+    let mut stage = Stage {
+        name: format!("HTTP POST, {clients} client(s)"),
+        frames: 0,
+        elapsed: Duration::ZERO,
+        latencies: Vec::new(),
+        errors: 0,
+        refused_503: 0,
+    };
+    for task in tasks {
+        let (latencies, errors, refused) = task.await?;
+        stage.latencies.extend(latencies);
+        stage.errors += errors;
+        stage.refused_503 += refused;
+    }
+    stage.elapsed = started.elapsed();
+    stage.frames = stage.latencies.len();
+    Ok(stage)
+}
+
+/// `streams` concurrent WebSocket streams (policy `all`), each sending its frames as fast as
+/// the server's back-pressure allows while reading results; latency is send → result.
+async fn ws_stage(
+    addr: SocketAddr,
+    frames: &Arc<Vec<Vec<u8>>>,
+    streams: usize,
+    per_stream: usize,
+    cap: Duration,
+) -> anyhow::Result<Stage> {
+    let started = Instant::now();
+    let tasks: Vec<_> = (0..streams)
+        .map(|stream_index| {
+            let frames = Arc::clone(frames);
+            tokio::spawn(async move {
+                run_ws_stream(addr, frames, stream_index, per_stream, started, cap).await
+            })
+        })
+        .collect();
+    let mut stage = Stage {
+        name: format!("WebSocket, {streams} stream(s)"),
+        frames: 0,
+        elapsed: Duration::ZERO,
+        latencies: Vec::new(),
+        errors: 0,
+        refused_503: 0,
+    };
+    for task in tasks {
+        let (latencies, errors) = task.await??;
+        stage.latencies.extend(latencies);
+        stage.errors += errors;
+    }
+    stage.elapsed = started.elapsed();
+    stage.frames = stage.latencies.len();
+    Ok(stage)
+}
+
+async fn run_ws_stream(
+    addr: SocketAddr,
+    frames: Arc<Vec<Vec<u8>>>,
+    offset: usize,
+    count: usize,
+    started: Instant,
+    cap: Duration,
+) -> anyhow::Result<(Vec<Duration>, usize)> {
+    let (socket, _) =
+        tokio_tungstenite::connect_async(format!("ws://{addr}/stream?policy=all")).await?;
+    let (mut sink, mut source) = socket.split();
+    let sent_at = Arc::new(std::sync::Mutex::new(Vec::with_capacity(count.min(4096))));
+    let sender = {
+        let sent_at = Arc::clone(&sent_at);
+        tokio::spawn(async move {
+            for i in 0..count {
+                if started.elapsed() > cap {
+                    break;
+                }
+                let frame = frames[(i + offset) % frames.len()].clone();
+                sent_at.lock().map(|mut v| v.push(Instant::now())).ok();
+                if sink.send(Message::binary(frame)).await.is_err() {
+                    break;
+                }
+            }
+            sink
+        })
+    };
+    let (mut latencies, mut errors) = (Vec::new(), 0usize);
+    let mut expected = 0usize;
+    while expected < count {
+        let deadline = cap.saturating_sub(started.elapsed()) + Duration::from_secs(5);
+        let Ok(Some(message)) = tokio::time::timeout(deadline, source.next()).await else {
+            break;
+        };
+        match message? {
+            Message::Text(text) => {
+                let value: serde_json::Value = serde_json::from_str(&text)?;
+                if value.get("error").is_some() {
+                    errors += 1;
+                    expected += 1;
+                } else if value["frame"].as_u64() != Some(expected as u64) {
+                    bail!(
+                        "out of order: got frame {} expecting {expected}",
+                        value["frame"]
+                    );
+                }
+            }
+            Message::Binary(_) => {
+                let sent = sent_at.lock().ok().and_then(|v| v.get(expected).copied());
+                if let Some(sent) = sent {
+                    latencies.push(sent.elapsed());
+                }
+                expected += 1;
+            }
+            _ => {}
+        }
+        if started.elapsed() > cap && sent_at.lock().map_or(0, |v| v.len()) <= expected {
+            break;
+        }
+    }
+    let mut sink = sender.await?;
+    let _ = sink.send(Message::Close(None)).await;
+    Ok((latencies, errors))
+}
+
+/// Keeps `streams` streams busy for `duration`, printing resident memory every 10 s.
+async fn soak(
+    addr: SocketAddr,
+    frames: &Arc<Vec<Vec<u8>>>,
+    streams: usize,
+    duration: Duration,
+) -> anyhow::Result<()> {
+    println!(
+        "\nsoak: {streams} streams for {:.0} s",
+        duration.as_secs_f64()
+    );
+    let started = Instant::now();
+    let mut total = 0usize;
+    let mut errors = 0usize;
+    print_rss("soak start");
+    while started.elapsed() < duration {
+        let round = Duration::from_secs(10).min(duration.saturating_sub(started.elapsed()));
+        let stage = ws_stage(addr, frames, streams, usize::MAX / 2, round).await?;
+        total += stage.frames;
+        errors += stage.errors;
+        print_rss(&format!(
+            "soak t={:>4.0} s, {:>6} frames, {:.1} frames/s this round",
+            started.elapsed().as_secs_f64(),
+            total,
+            stage.fps()
+        ));
+    }
+    println!("soak done: {total} frames, {errors} errors");
+    Ok(())
+}
+
+fn print_table(stages: &[Stage], workers: usize) {
+    let core_1 = stages.first().map(Stage::percentile_p50);
+    let core_n_fps = stages.get(1).map(Stage::fps);
+    println!(
+        "\n| stage | frames | frames/s | p50 ms | p99 ms | errors | 503s | overhead vs core |"
+    );
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|");
+    for stage in stages {
+        // Sequential HTTP is compared with the core's one-thread latency; parallel stages with
+        // the core's throughput on every worker.
+        let overhead = if stage.name.starts_with("HTTP POST, 1 ") {
+            core_1.map(|p50| format!("{:+.1}% (p50)", (stage.percentile(0.5) / p50 - 1.0) * 100.0))
+        } else if stage.name.starts_with("core") {
+            None
+        } else {
+            core_n_fps.map(|fps| format!("{:+.1}% (time/frame)", (fps / stage.fps() - 1.0) * 100.0))
+        };
+        println!(
+            "| {} | {} | {:.1} | {:.1} | {:.1} | {} | {} | {} |",
+            stage.name,
+            stage.frames,
+            stage.fps(),
+            stage.percentile(0.5),
+            stage.percentile(0.99),
+            stage.errors,
+            stage.refused_503,
+            overhead.unwrap_or_else(|| "-".to_owned())
+        );
+    }
+    println!("(core with {workers} thread(s) is the throughput reference for the parallel stages)");
+}
+
+impl Stage {
+    fn percentile_p50(&self) -> f64 {
+        self.percentile(0.5)
+    }
+}
+
+/// Resident memory of this process (server and clients together), from /proc on Linux.
+fn print_rss(label: &str) {
+    let rss = std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|status| {
+            status
+                .lines()
+                .find(|line| line.starts_with("VmRSS:"))
+                .map(|line| line.trim_start_matches("VmRSS:").trim().to_owned())
+        })
+        .unwrap_or_else(|| "unknown".to_owned());
+    println!("  rss {label}: {rss}");
+}

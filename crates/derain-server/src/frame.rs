@@ -1,0 +1,179 @@
+//! One processed frame as the HTTP layer sees it: the encoded derained image, both steering
+//! angles and where the time went.
+
+use std::io::Cursor;
+use std::time::Duration;
+
+use axum::body::Bytes;
+use image::codecs::jpeg::JpegEncoder;
+use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+use image::{ExtendedColorType, ImageEncoder, RgbImage};
+use serde::Serialize;
+
+use crate::error::ApiError;
+
+/// JPEG quality for derained frames: visually lossless for the 256×256 output, a few times
+/// smaller than PNG.
+const JPEG_QUALITY: u8 = 90;
+
+/// The encoding of the derained image sent back.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ImageFormat {
+    Png,
+    Jpeg,
+}
+
+impl ImageFormat {
+    pub fn content_type(self) -> &'static str {
+        match self {
+            ImageFormat::Png => "image/png",
+            ImageFormat::Jpeg => "image/jpeg",
+        }
+    }
+
+    /// Encodes the derained frame. PNG uses the fast compression level: a live feed cannot
+    /// spend more time squeezing bytes than the network spent deraining them.
+    pub fn encode(self, image: &RgbImage) -> Result<Bytes, ApiError> {
+        let mut buffer = Cursor::new(Vec::with_capacity(image.as_raw().len() / 2));
+        let (width, height) = image.dimensions();
+        let result = match self {
+            ImageFormat::Png => {
+                PngEncoder::new_with_quality(&mut buffer, CompressionType::Fast, FilterType::Sub)
+                    .write_image(image.as_raw(), width, height, ExtendedColorType::Rgb8)
+            }
+            ImageFormat::Jpeg => JpegEncoder::new_with_quality(&mut buffer, JPEG_QUALITY)
+                .write_image(image.as_raw(), width, height, ExtendedColorType::Rgb8),
+        };
+        result.map_err(|err| ApiError::Internal {
+            reason: format!(
+                "encoding the derained frame as {}: {err}",
+                self.content_type()
+            ),
+        })?;
+        Ok(Bytes::from(buffer.into_inner()))
+    }
+}
+
+/// Where one frame's time went, from entering the queue to the encoded reply.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct FrameTimings {
+    pub queue: Duration,
+    pub decode: Duration,
+    pub preprocess: Duration,
+    pub derain: Duration,
+    pub steer_derained: Duration,
+    pub steer_raw: Duration,
+    pub encode: Duration,
+}
+
+impl FrameTimings {
+    /// The stages in order, with the names used in metrics, `Server-Timing` and JSON.
+    pub fn stages(&self) -> [(&'static str, Duration); 7] {
+        [
+            ("queue", self.queue),
+            ("decode", self.decode),
+            ("preprocess", self.preprocess),
+            ("derain", self.derain),
+            ("steer_derained", self.steer_derained),
+            ("steer_raw", self.steer_raw),
+            ("encode", self.encode),
+        ]
+    }
+
+    /// The `Server-Timing` header value (milliseconds), readable in browser dev tools and curl.
+    pub fn server_timing(&self) -> String {
+        self.stages()
+            .iter()
+            .map(|(name, duration)| format!("{name};dur={:.3}", duration.as_secs_f64() * 1e3))
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+
+    /// Stage times in milliseconds for JSON replies.
+    pub fn as_millis(&self) -> TimingsMs {
+        let ms = |d: Duration| d.as_secs_f64() * 1e3;
+        TimingsMs {
+            queue: ms(self.queue),
+            decode: ms(self.decode),
+            preprocess: ms(self.preprocess),
+            derain: ms(self.derain),
+            steer_derained: ms(self.steer_derained),
+            steer_raw: ms(self.steer_raw),
+            encode: ms(self.encode),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct TimingsMs {
+    pub queue: f64,
+    pub decode: f64,
+    pub preprocess: f64,
+    pub derain: f64,
+    pub steer_derained: f64,
+    pub steer_raw: f64,
+    pub encode: f64,
+}
+
+/// A frame through the pipeline, ready to send.
+#[derive(Debug, Clone)]
+pub struct FrameResult {
+    pub image: Bytes,
+    pub format: ImageFormat,
+    pub width: u32,
+    pub height: u32,
+    pub steering_derained_deg: f32,
+    pub steering_raw_deg: f32,
+    pub timings: FrameTimings,
+}
+
+/// The JSON form of a result (`Accept: application/json`, NDJSON lines, WebSocket messages).
+#[derive(Debug, Serialize)]
+pub struct FrameSummary {
+    pub steering_derained_deg: f32,
+    pub steering_raw_deg: f32,
+    pub width: u32,
+    pub height: u32,
+    pub timings_ms: TimingsMs,
+}
+
+impl FrameResult {
+    pub fn summary(&self) -> FrameSummary {
+        FrameSummary {
+            steering_derained_deg: self.steering_derained_deg,
+            steering_raw_deg: self.steering_raw_deg,
+            width: self.width,
+            height: self.height,
+            timings_ms: self.timings.as_millis(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn encodes_decodable_png_and_jpeg() {
+        let image = RgbImage::from_fn(32, 16, |x, y| image::Rgb([x as u8 * 8, y as u8 * 16, 128]));
+        for format in [ImageFormat::Png, ImageFormat::Jpeg] {
+            let bytes = format.encode(&image).unwrap();
+            let decoded = image::load_from_memory(&bytes).unwrap();
+            assert_eq!((decoded.width(), decoded.height()), (32, 16));
+        }
+        let png = image::load_from_memory(&ImageFormat::Png.encode(&image).unwrap()).unwrap();
+        assert_eq!(png.to_rgb8(), image, "PNG is lossless");
+    }
+
+    #[test]
+    fn server_timing_lists_every_stage() {
+        let timings = FrameTimings {
+            derain: Duration::from_micros(41_500),
+            ..FrameTimings::default()
+        };
+        let header = timings.server_timing();
+        assert!(header.starts_with("queue;dur=0.000, decode;dur=0.000"));
+        assert!(header.contains("derain;dur=41.500"));
+        assert_eq!(header.split(", ").count(), 7);
+    }
+}

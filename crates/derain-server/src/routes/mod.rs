@@ -1,0 +1,5 @@
+//! The handlers, one file per endpoint group.
+
+pub mod derain;
+pub mod ops;
+pub mod stream;

@@ -1,0 +1,267 @@
+//! `GET /stream`: a WebSocket live feed.
+//!
+//! Binary messages in are frames, numbered from 0 in arrival order. For each processed frame
+//! the server sends a JSON text message (frame number, both angles, latency, frames dropped so
+//! far) and then the derained image as a binary message, in frame order. A frame that fails
+//! gets a JSON text message with an `error` object instead, and the stream goes on.
+//!
+//! Up to [`Pool::stream_window`](crate::pool::Pool::stream_window) frames of one stream are in
+//! the workers at once, so one stream uses every core. Beyond that, the policy decides:
+//! `latest` keeps only the newest waiting frame and drops (counts and reports) older ones, so a
+//! live feed never falls behind; `all` stops reading the socket until a frame finishes, so TCP
+//! slows the sender down and no frame is lost.
+
+use std::collections::VecDeque;
+use std::time::Instant;
+
+use axum::body::Bytes;
+use axum::extract::rejection::QueryRejection;
+use axum::extract::ws::rejection::WebSocketUpgradeRejection;
+use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
+use axum::extract::{Query, State};
+use axum::response::{IntoResponse, Response};
+use futures_util::stream::FuturesOrdered;
+use futures_util::{SinkExt, StreamExt};
+use serde::{Deserialize, Serialize};
+
+use crate::app::AppState;
+use crate::error::{ApiError, ErrorDetail};
+use crate::frame::{FrameResult, ImageFormat, TimingsMs};
+
+/// WebSocket close code 1001: the server is going away.
+const CLOSE_GOING_AWAY: u16 = 1001;
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Policy {
+    #[default]
+    Latest,
+    All,
+}
+
+#[derive(Debug, Clone, Copy, Default, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StreamFormat {
+    #[default]
+    Png,
+    Jpeg,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StreamQuery {
+    #[serde(default)]
+    policy: Policy,
+    #[serde(default)]
+    format: StreamFormat,
+}
+
+pub async fn stream(
+    State(state): State<AppState>,
+    query: Result<Query<StreamQuery>, QueryRejection>,
+    upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
+) -> Response {
+    let query = match query {
+        Ok(Query(query)) => query,
+        Err(rejection) => {
+            return ApiError::BadQuery {
+                reason: format!(
+                    "{} (policy is latest or all, format is png or jpeg)",
+                    rejection.body_text()
+                ),
+            }
+            .into_response()
+        }
+    };
+    let upgrade = match upgrade {
+        Ok(upgrade) => upgrade,
+        Err(rejection) => {
+            return ApiError::UpgradeRequired {
+                reason: rejection.body_text(),
+            }
+            .into_response()
+        }
+    };
+    if state.is_draining() {
+        return ApiError::ShuttingDown.into_response();
+    }
+    let format = match query.format {
+        StreamFormat::Png => ImageFormat::Png,
+        StreamFormat::Jpeg => ImageFormat::Jpeg,
+    };
+    upgrade
+        .max_message_size(state.max_body)
+        .max_frame_size(state.max_body)
+        .on_upgrade(move |socket| run(socket, state, query.policy, format))
+}
+
+/// The text message sent before each derained image.
+#[derive(Serialize)]
+struct FrameMessage {
+    frame: u64,
+    steering_derained_deg: f32,
+    steering_raw_deg: f32,
+    /// From the frame's arrival to its result being sent, in milliseconds.
+    latency_ms: f64,
+    /// Frames this stream has dropped so far (`latest` policy).
+    dropped: u64,
+    timings_ms: TimingsMs,
+}
+
+/// The text message sent instead, when a frame fails or a message is not a frame.
+#[derive(Serialize)]
+struct FailureMessage {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    frame: Option<u64>,
+    status: u16,
+    dropped: u64,
+    error: ErrorDetail,
+}
+
+struct Waiting {
+    number: u64,
+    arrived: Instant,
+    bytes: Bytes,
+}
+
+struct Done {
+    number: u64,
+    arrived: Instant,
+    result: Result<FrameResult, ApiError>,
+}
+
+async fn run(socket: WebSocket, state: AppState, policy: Policy, format: ImageFormat) {
+    let _open = state.open_stream();
+    let (mut sink, mut source) = socket.split();
+    let window = state.pool.stream_window();
+    let mut waiting: VecDeque<Waiting> = VecDeque::new();
+    let mut in_flight = FuturesOrdered::new();
+    let mut next_number = 0u64;
+    let mut dropped = 0u64;
+    let mut reading = true;
+    let mut draining = false;
+    let shutdown = state.drained();
+    tokio::pin!(shutdown);
+
+    loop {
+        if !reading && waiting.is_empty() && in_flight.is_empty() {
+            break;
+        }
+        let room = in_flight.len() < window;
+        let can_read = reading
+            && match policy {
+                Policy::Latest => true,
+                // Stop reading (TCP back-pressure) once the window and one spare frame are full.
+                Policy::All => waiting.len() + in_flight.len() < window + 1,
+            };
+        let next_bytes = waiting.front().filter(|_| room).map(|w| w.bytes.clone());
+        let submit = {
+            let pool = &state.pool;
+            async move {
+                match next_bytes {
+                    Some(bytes) => pool.submit(bytes, format).await,
+                    None => std::future::pending().await,
+                }
+            }
+        };
+
+        tokio::select! {
+            // Finished frames first: delivering results is what keeps latency down.
+            biased;
+            Some(done) = in_flight.next(), if !in_flight.is_empty() => {
+                if send_result(&mut sink, done, dropped).await.is_err() {
+                    return;
+                }
+            }
+            submitted = submit => {
+                let Some(frame) = waiting.pop_front() else { continue };
+                match submitted {
+                    Ok(ticket) => in_flight.push_back(async move {
+                        Done { number: frame.number, arrived: frame.arrived, result: ticket.result().await }
+                    }),
+                    Err(err) => {
+                        let done = Done { number: frame.number, arrived: frame.arrived, result: Err(err) };
+                        if send_result(&mut sink, done, dropped).await.is_err() {
+                            return;
+                        }
+                    }
+                }
+            }
+            message = source.next(), if can_read => match message {
+                Some(Ok(Message::Binary(bytes))) => {
+                    state.metrics.stream_frames.inc();
+                    if policy == Policy::Latest && !waiting.is_empty() {
+                        // A newer frame makes the waiting one stale: drop it rather than fall behind.
+                        dropped += waiting.len() as u64;
+                        state.metrics.stream_dropped.inc_by(waiting.len() as u64);
+                        waiting.clear();
+                    }
+                    waiting.push_back(Waiting { number: next_number, arrived: Instant::now(), bytes });
+                    next_number += 1;
+                }
+                Some(Ok(Message::Text(_))) => {
+                    let err = ApiError::UnsupportedMediaType {
+                        content_type: "text message".to_owned(),
+                    };
+                    if send_failure(&mut sink, None, &err, dropped).await.is_err() {
+                        return;
+                    }
+                }
+                // Pings are answered by the WebSocket layer itself.
+                Some(Ok(Message::Ping(_) | Message::Pong(_))) => {}
+                // The client closed or vanished: nobody is left to receive results.
+                Some(Ok(Message::Close(_)) | Err(_)) | None => return,
+            },
+            () = &mut shutdown, if !draining => {
+                // Stop taking frames, finish the ones already received, then say goodbye.
+                draining = true;
+                reading = false;
+            }
+        }
+    }
+    if draining {
+        let _ = sink
+            .send(Message::Close(Some(CloseFrame {
+                code: CLOSE_GOING_AWAY,
+                reason: "server shutting down".into(),
+            })))
+            .await;
+    }
+}
+
+type Sink = futures_util::stream::SplitSink<WebSocket, Message>;
+
+async fn send_result(sink: &mut Sink, done: Done, dropped: u64) -> Result<(), axum::Error> {
+    match done.result {
+        Ok(result) => {
+            let message = FrameMessage {
+                frame: done.number,
+                steering_derained_deg: result.steering_derained_deg,
+                steering_raw_deg: result.steering_raw_deg,
+                latency_ms: done.arrived.elapsed().as_secs_f64() * 1e3,
+                dropped,
+                timings_ms: result.timings.as_millis(),
+            };
+            let text = serde_json::to_string(&message).unwrap_or_default();
+            sink.send(Message::Text(text.into())).await?;
+            sink.send(Message::Binary(result.image)).await
+        }
+        Err(err) => send_failure(sink, Some(done.number), &err, dropped).await,
+    }
+}
+
+async fn send_failure(
+    sink: &mut Sink,
+    frame: Option<u64>,
+    err: &ApiError,
+    dropped: u64,
+) -> Result<(), axum::Error> {
+    let message = FailureMessage {
+        frame,
+        status: err.status_and_code().0.as_u16(),
+        dropped,
+        error: err.body().error,
+    };
+    let text = serde_json::to_string(&message).unwrap_or_default();
+    sink.send(Message::Text(text.into())).await
+}

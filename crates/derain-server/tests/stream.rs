@@ -1,0 +1,186 @@
+//! `GET /stream` over a real WebSocket on 127.0.0.1: every frame answered in order under
+//! `all`, stale frames dropped and reported under `latest`, bad frames answered with an error
+//! message while the stream goes on, and shutdown flushing what was received.
+
+mod common;
+
+use common::*;
+use derain_server::Settings;
+use futures_util::{SinkExt, StreamExt};
+use serde_json::Value;
+use tokio_tungstenite::tungstenite::Message;
+use tokio_tungstenite::{connect_async, MaybeTlsStream, WebSocketStream};
+
+type Socket = WebSocketStream<MaybeTlsStream<tokio::net::TcpStream>>;
+
+async fn connect(server: &TestServer, query: &str) -> Socket {
+    let (socket, _) = connect_async(format!("ws://{}/stream{query}", server.addr))
+        .await
+        .unwrap();
+    socket
+}
+
+async fn next_message(socket: &mut Socket) -> Message {
+    tokio::time::timeout(PATIENCE, socket.next())
+        .await
+        .expect("no message from the server")
+        .expect("stream ended")
+        .unwrap()
+}
+
+async fn next_json(socket: &mut Socket) -> Value {
+    match next_message(socket).await {
+        Message::Text(text) => serde_json::from_str(&text).unwrap(),
+        other => panic!("expected a text message, got {other:?}"),
+    }
+}
+
+async fn next_image(socket: &mut Socket) -> derain_core::image::RgbImage {
+    match next_message(socket).await {
+        Message::Binary(bytes) => derain_core::image::load_from_memory(&bytes)
+            .unwrap()
+            .to_rgb8(),
+        other => panic!("expected a binary message, got {other:?}"),
+    }
+}
+
+#[tokio::test]
+async fn policy_all_answers_every_frame_in_order() {
+    let server = TestServer::plain().await;
+    let mut socket = connect(&server, "?policy=all").await;
+    let frames: Vec<Vec<u8>> = (0..8).map(|seed| png(256, 256, 30 + seed)).collect();
+    // Send them all before reading anything: several are in the workers at once.
+    for frame in &frames {
+        socket.send(Message::binary(frame.clone())).await.unwrap();
+    }
+    for (number, frame) in frames.iter().enumerate() {
+        let want = expected(frame);
+        let message = next_json(&mut socket).await;
+        assert_eq!(message["frame"], number, "{message}");
+        assert_eq!(message["dropped"], 0);
+        assert_eq!(
+            message["steering_derained_deg"].as_f64().unwrap() as f32,
+            want.steering_derained_deg
+        );
+        assert_eq!(
+            message["steering_raw_deg"].as_f64().unwrap() as f32,
+            want.steering_raw_deg
+        );
+        assert!(message["latency_ms"].as_f64().unwrap() > 0.0);
+        assert_eq!(next_image(&mut socket).await, want.derained);
+    }
+    socket.close(None).await.unwrap();
+}
+
+#[tokio::test]
+async fn bad_frames_get_an_error_message_and_the_stream_goes_on() {
+    let server = TestServer::plain().await;
+    let mut socket = connect(&server, "?policy=all&format=jpeg").await;
+    socket
+        .send(Message::binary(b"not an image".to_vec()))
+        .await
+        .unwrap();
+    socket.send(Message::text("hello")).await.unwrap();
+    socket
+        .send(Message::binary(png(256, 256, 1)))
+        .await
+        .unwrap();
+
+    let failure = next_json(&mut socket).await;
+    assert_eq!(failure["frame"], 0);
+    assert_eq!(failure["status"], 415);
+    assert_eq!(failure["error"]["code"], "unsupported_format");
+    let text_refused = next_json(&mut socket).await;
+    assert!(text_refused.get("frame").is_none());
+    assert_eq!(text_refused["error"]["code"], "unsupported_media_type");
+    let result = next_json(&mut socket).await;
+    assert_eq!(result["frame"], 1);
+    match next_message(&mut socket).await {
+        Message::Binary(bytes) => assert!(bytes.starts_with(&[0xff, 0xd8]), "a JPEG"),
+        other => panic!("expected the derained JPEG, got {other:?}"),
+    }
+}
+
+#[tokio::test]
+async fn policy_latest_drops_stale_frames_and_says_so() {
+    let gate = Gate::closed();
+    let server = TestServer::start(
+        gate.clone(),
+        Settings {
+            workers: 1,
+            ..settings()
+        },
+    )
+    .await;
+    let mut socket = connect(&server, "?policy=latest").await;
+    // One worker: the stream keeps two frames in flight (0 runs, 1 waits in the queue); of the
+    // frames arriving meanwhile only the newest is kept.
+    for seed in 0..6 {
+        socket
+            .send(Message::binary(png(256, 256, seed)))
+            .await
+            .unwrap();
+    }
+    gate.wait_entered(1).await;
+    eventually(|| async { server.metric("derain_stream_frames_total").await >= 6.0 }).await;
+    gate.open();
+
+    let mut numbers = Vec::new();
+    let mut last_dropped = 0;
+    for _ in 0..3 {
+        let message = next_json(&mut socket).await;
+        numbers.push(message["frame"].as_u64().unwrap());
+        last_dropped = message["dropped"].as_u64().unwrap();
+        next_image(&mut socket).await;
+    }
+    assert_eq!(numbers, [0, 1, 5], "the two in flight, then the newest");
+    assert_eq!(last_dropped, 3, "frames 2, 3 and 4 were overtaken");
+    assert_eq!(
+        server.metric("derain_stream_dropped_frames_total").await,
+        3.0
+    );
+}
+
+#[tokio::test]
+async fn bad_queries_and_plain_gets_are_refused() {
+    let server = TestServer::plain().await;
+    let response = reqwest::get(server.url("/stream?policy=sometimes"))
+        .await
+        .unwrap();
+    assert_eq!(response.status(), 400);
+    let body: Value = response.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "bad_query");
+
+    let response = reqwest::get(server.url("/stream")).await.unwrap();
+    assert_eq!(response.status(), 426);
+    let body: Value = response.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "upgrade_required");
+}
+
+#[tokio::test]
+async fn shutdown_flushes_received_frames_then_closes_with_1001() {
+    let gate = Gate::closed();
+    let mut server = TestServer::start(gate.clone(), settings()).await;
+    let mut socket = connect(&server, "?policy=all").await;
+    for seed in 0..2 {
+        socket
+            .send(Message::binary(png(256, 256, seed)))
+            .await
+            .unwrap();
+    }
+    gate.wait_entered(2).await;
+    server.signal_shutdown();
+    let addr = server.addr;
+    eventually(|| async move { tokio::net::TcpStream::connect(addr).await.is_err() }).await;
+    gate.open();
+
+    for number in 0..2 {
+        assert_eq!(next_json(&mut socket).await["frame"], number);
+        next_image(&mut socket).await;
+    }
+    match next_message(&mut socket).await {
+        Message::Close(Some(frame)) => assert_eq!(u16::from(frame.code), 1001),
+        other => panic!("expected a close frame, got {other:?}"),
+    }
+    server.stopped().await.unwrap();
+}
