@@ -108,11 +108,28 @@ fn a_contract_that_disagrees_with_the_graph() {
     ));
     assert_eq!(err.kind(), ErrorKind::ContractMismatch);
 
-    // A graph whose declared input shape was erased: tract's own shape inference still catches a
-    // contract promising the wrong output shape.
+    // A graph declaring a symbolic input size and no output type passes the declared-shape check;
+    // tract's own shape inference still catches a contract promising the wrong output shape.
     let mut proto = load_proto("prenet.onnx");
     let graph = proto.graph.as_mut().unwrap();
-    for value in graph.input.iter_mut().chain(graph.output.iter_mut()) {
+    use tract_onnx::pb::tensor_shape_proto::dimension::Value as Dim;
+    for value in graph.input.iter_mut() {
+        if let Some(tract_onnx::pb::type_proto::Value::TensorType(t)) =
+            value.r#type.as_mut().and_then(|t| t.value.as_mut())
+        {
+            for (dim, name) in t
+                .shape
+                .as_mut()
+                .unwrap()
+                .dim
+                .iter_mut()
+                .zip(["n", "c", "h", "w"])
+            {
+                dim.value = Some(Dim::DimParam(name.into()));
+            }
+        }
+    }
+    for value in graph.output.iter_mut() {
         value.r#type = None;
     }
     let mut lying = Contract::from_json(&contract_of("prenet.onnx")).unwrap();
@@ -160,10 +177,10 @@ fn images_too_small_too_large_corrupt_or_unsupported() {
     };
     let derainer = Derainer::load(fixture("derain_net.onnx"), limits).unwrap();
 
-    let small = DynamicImage::ImageRgb8(RgbImage::new(1000, 200));
+    let small = DynamicImage::ImageRgb8(RgbImage::new(280, 200));
     let err = derainer.derain(&small).unwrap_err();
     assert_eq!(err.kind(), ErrorKind::ImageTooSmall);
-    assert!(err.to_string().contains("1000x200"), "{err}");
+    assert!(err.to_string().contains("280x200"), "{err}");
 
     let large = DynamicImage::ImageRgb8(RgbImage::new(301, 300));
     assert_eq!(
