@@ -46,14 +46,14 @@ fn benches(c: &mut Criterion) {
         c.bench_function("derain/frame_640x480", |b| {
             b.iter(|| derainer.derain(&frame).unwrap())
         });
-        // tract's own ConvTranspose lowering, to show what the sub-pixel rewrite buys.
+        // The optional sub-pixel ConvTranspose rewrite, measured beside tract's own lowering.
         let path = derainer.info().path.clone();
         let plain = LoadOptions {
-            subpixel_conv_transpose: false,
+            subpixel_conv_transpose: true,
         };
-        let plain = Derainer::load_with(path, Limits::default(), &plain)
-            .expect("loads without the rewrite");
-        c.bench_function("derain/network_tract_deconv", |b| {
+        let plain =
+            Derainer::load_with(path, Limits::default(), &plain).expect("loads with the rewrite");
+        c.bench_function("derain/network_subpixel_rewrite", |b| {
             b.iter(|| plain.run_tensor(&input).unwrap())
         });
     }

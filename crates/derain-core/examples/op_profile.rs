@@ -16,9 +16,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         Some(other) => return Err(format!("unknown kind {other:?}").into()),
     };
     let runs: usize = args.next().map(|r| r.parse()).transpose()?.unwrap_or(10);
-    // DERAIN_NO_SUBPIXEL=1 profiles tract's own ConvTranspose lowering, for comparison.
+    // DERAIN_SUBPIXEL=1 profiles the optional ConvTranspose rewrite, for comparison.
     let options = LoadOptions {
-        subpixel_conv_transpose: std::env::var_os("DERAIN_NO_SUBPIXEL").is_none(),
+        subpixel_conv_transpose: std::env::var_os("DERAIN_SUBPIXEL").is_some(),
     };
     let ops = op_profile(&path, kind, &options, runs)?;
     let total: f64 = ops.iter().map(|o| o.per_run.as_secs_f64()).sum();

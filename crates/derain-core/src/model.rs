@@ -35,14 +35,14 @@ pub struct ModelInfo {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct LoadOptions {
     /// Rewrite eligible `ConvTranspose` nodes as per-phase convolutions (see `optimize.rs`).
-    /// Off only to measure what the rewrite buys.
+    /// Off by default: measured slower than tract 0.23.10's own lowering on derain_net.
     pub subpixel_conv_transpose: bool,
 }
 
 impl Default for LoadOptions {
     fn default() -> Self {
         LoadOptions {
-            subpixel_conv_transpose: true,
+            subpixel_conv_transpose: false,
         }
     }
 }

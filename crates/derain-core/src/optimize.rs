@@ -1,16 +1,19 @@
-//! How a checked ONNX graph becomes the plan we run, and the graph rewrite that makes tract fast
-//! on derain_net.
+//! How a checked ONNX graph becomes the plan we run, and an optional ConvTranspose rewrite.
 //!
 //! tract 0.23 lowers `ConvTranspose` to a matrix product producing every (output channel, kernel
 //! tap, input pixel) triple, followed by `DeconvSum`, a scatter-add of those products into the
-//! output. For derain_net's 4×4 stride-2 decoder that intermediate is 16× the input and the
-//! scatter dominated the profile. A stride-`s` transposed convolution whose kernel is `s·t` wide
-//! and whose padding makes the output exactly `s×` the input is the same as `s²` ordinary
-//! convolutions with `t×t` kernels, one per output phase, interleaved ("sub-pixel convolution"):
-//! each output pixel of phase `(a, b)` sees exactly the kernel taps congruent to it. tract runs
-//! those as its well-optimised `Conv`, and `DepthToSpace` interleaves the phases. The multiply-adds
-//! are the same; the scatter is gone. The numbers are in the crate's README-level report
-//! (scripts/bench_core.py; `examples/op_profile.rs` shows the per-op split).
+//! output. A stride-`s` transposed convolution whose kernel is `s·t` wide and whose padding makes
+//! the output exactly `s×` the input is the same as `s²` ordinary convolutions with `t×t` kernels,
+//! one per output phase, interleaved ("sub-pixel convolution"): each output pixel of phase
+//! `(a, b)` sees exactly the kernel taps congruent to it; `DepthToSpace` interleaves the phases.
+//! The multiply-adds are the same and the scatter is gone.
+//!
+//! Measured with tract 0.23.10 on derain_net width 32 (`examples/op_profile.rs`, dev profile, on
+//! the loaded shared 2-core machine) the rewrite is *slower*: about 180-210 ms a frame against
+//! 140-165 ms for tract's own lowering. `DeconvSum` is only ~9% of the plain plan, and the four
+//! small `Conv`s add eager `Im2col`, `Pad` and `MoveAxis` work and run their matrix products less
+//! efficiently than one large one. So it is off by default ([`crate::LoadOptions`]), and kept,
+//! tested equal to the plain plan, for re-measuring on other tract versions and machines.
 
 use tract_onnx::pb;
 use tract_onnx::prelude::*;

@@ -157,12 +157,12 @@ fn the_contract_files_the_fixture_script_embeds_are_the_cores_defaults() {
     }
 }
 
-/// The sub-pixel rewrite of ConvTranspose (on by default) computes what tract's own lowering does.
+/// The optional sub-pixel rewrite of ConvTranspose computes what tract's own lowering does.
 #[test]
 fn the_conv_transpose_rewrite_changes_nothing_but_speed() {
     let fast = Derainer::load(fixture("derain_net.onnx"), Limits::default()).unwrap();
     let plain_options = derain_core::LoadOptions {
-        subpixel_conv_transpose: false,
+        subpixel_conv_transpose: true,
     };
     let plain = Derainer::load_with(
         fixture("derain_net.onnx"),
