@@ -32,19 +32,11 @@ pub struct ModelInfo {
 }
 
 /// Choices in how a model is turned into a plan; the defaults are the fast, tested ones.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct LoadOptions {
     /// Rewrite eligible `ConvTranspose` nodes as per-phase convolutions (see `optimize.rs`).
     /// Off by default: measured slower than tract 0.23.10's own lowering on derain_net.
     pub subpixel_conv_transpose: bool,
-}
-
-impl Default for LoadOptions {
-    fn default() -> Self {
-        LoadOptions {
-            subpixel_conv_transpose: false,
-        }
-    }
 }
 
 /// A checked model and its plan. The plan is immutable and shared; every run spawns its own

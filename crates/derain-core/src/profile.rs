@@ -66,7 +66,7 @@ pub fn op_profile(
             per_run: total / runs as u32,
         })
         .collect();
-    ops.sort_by(|a, b| b.per_run.cmp(&a.per_run));
+    ops.sort_by_key(|op| std::cmp::Reverse(op.per_run));
     Ok(ops)
 }
 
