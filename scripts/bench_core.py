@@ -67,11 +67,13 @@ def time_onnxruntime(path: Path, runs: int) -> float:
 
 
 def criterion_means(names: list[str]) -> dict[str, float]:
+    """Median ms of each criterion benchmark; criterion stores "a/b" under the folder "a_b"."""
     out = {}
     for name in names:
-        estimates = ROOT / "target" / "criterion" / name / "new" / "estimates.json"
-        if estimates.exists():
-            data = json.loads(estimates.read_text())
+        folder = ROOT / "target" / "criterion" / name.replace("/", "_")
+        found = sorted(folder.glob("**/new/estimates.json"))
+        if found:
+            data = json.loads(found[0].read_text())
             out[name] = data["median"]["point_estimate"] / 1e6
     return out
 
@@ -113,6 +115,7 @@ def main() -> int:
         rust_ms = criterion_means(
             [
                 "derain/network",
+                "derain/network_subpixel_rewrite",
                 "derain/frame_640x480",
                 "steer/network",
                 "steer/frame_640x480",
@@ -125,12 +128,16 @@ def main() -> int:
     print("|---|---:|---:|---:|")
     for name in (
         "derain/network",
+        "derain/network_subpixel_rewrite",
         "steer/network",
         "derain/frame_640x480",
         "steer/frame_640x480",
         "pipeline/frame_640x480",
     ):
-        ort_key = "pipeline/networks" if name.startswith("pipeline") else name
+        ort_key = {
+            "pipeline/frame_640x480": "pipeline/networks",
+            "derain/network_subpixel_rewrite": "derain/network",
+        }.get(name, name)
         ours, theirs = rust_ms.get(name), ort_ms.get(ort_key)
         ratio = f"{ours / theirs:.2f}" if ours and theirs else ""
         print(f"| {name} | {ours or float('nan'):.2f} | {theirs if theirs else float('nan'):.2f} | {ratio} |")
