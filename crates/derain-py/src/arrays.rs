@@ -5,7 +5,7 @@
 //! core's buffers, so nothing is copied on the way out.
 
 use image::{DynamicImage, GrayImage, RgbImage, RgbaImage};
-use numpy::ndarray::{Array1, Array3, ArrayD, IxDyn};
+use numpy::ndarray::{Array3, ArrayD, IxDyn};
 use numpy::{
     PyArray1, PyArray3, PyArrayDyn, PyArrayMethods, PyUntypedArray, PyUntypedArrayMethods,
 };
@@ -105,12 +105,6 @@ pub(crate) fn tensor_to_array<'py>(
         ))
     })?;
     Ok(PyArrayDyn::from_owned_array(py, array))
-}
-
-/// A flat vector as a 1-D array (used where the caller reshapes).
-#[allow(dead_code)]
-pub(crate) fn vec_to_array1<'py>(py: Python<'py>, values: Vec<f32>) -> Bound<'py, PyArray1<f32>> {
-    PyArray1::from_owned_array(py, Array1::from_vec(values))
 }
 
 fn checked_array<'a, 'py>(
