@@ -6,9 +6,7 @@
 
 use image::{DynamicImage, GrayImage, RgbImage, RgbaImage};
 use numpy::ndarray::{Array3, ArrayD, IxDyn};
-use numpy::{
-    PyArray1, PyArray3, PyArrayDyn, PyArrayMethods, PyUntypedArray, PyUntypedArrayMethods,
-};
+use numpy::{PyArray3, PyArrayDyn, PyArrayMethods, PyUntypedArray, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 
 use crate::errors::invalid_input;
