@@ -76,23 +76,25 @@ async fn policy_all_answers_every_frame_in_order() {
 async fn bad_frames_get_an_error_message_and_the_stream_goes_on() {
     let server = TestServer::plain().await;
     let mut socket = connect(&server, "?policy=all&format=jpeg").await;
+    // One at a time: a refused text message is answered at once, a frame when a worker is done.
     socket
         .send(Message::binary(b"not an image".to_vec()))
         .await
         .unwrap();
-    socket.send(Message::text("hello")).await.unwrap();
-    socket
-        .send(Message::binary(png(256, 256, 1)))
-        .await
-        .unwrap();
-
     let failure = next_json(&mut socket).await;
     assert_eq!(failure["frame"], 0);
     assert_eq!(failure["status"], 415);
     assert_eq!(failure["error"]["code"], "unsupported_format");
+
+    socket.send(Message::text("hello")).await.unwrap();
     let text_refused = next_json(&mut socket).await;
     assert!(text_refused.get("frame").is_none());
     assert_eq!(text_refused["error"]["code"], "unsupported_media_type");
+
+    socket
+        .send(Message::binary(png(256, 256, 1)))
+        .await
+        .unwrap();
     let result = next_json(&mut socket).await;
     assert_eq!(result["frame"], 1);
     match next_message(&mut socket).await {
