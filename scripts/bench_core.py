@@ -115,7 +115,7 @@ def main() -> int:
         rust_ms = criterion_means(
             [
                 "derain/network",
-                "derain/network_subpixel_rewrite",
+                "derain/network_tract_defaults",
                 "derain/frame_640x480",
                 "steer/network",
                 "steer/frame_640x480",
@@ -128,7 +128,7 @@ def main() -> int:
     print("|---|---:|---:|---:|")
     for name in (
         "derain/network",
-        "derain/network_subpixel_rewrite",
+        "derain/network_tract_defaults",
         "steer/network",
         "derain/frame_640x480",
         "steer/frame_640x480",
@@ -136,7 +136,7 @@ def main() -> int:
     ):
         ort_key = {
             "pipeline/frame_640x480": "pipeline/networks",
-            "derain/network_subpixel_rewrite": "derain/network",
+            "derain/network_tract_defaults": "derain/network",
         }.get(name, name)
         ours, theirs = rust_ms.get(name), ort_ms.get(ort_key)
         ratio = f"{ours / theirs:.2f}" if ours and theirs else ""

@@ -46,14 +46,11 @@ fn benches(c: &mut Criterion) {
         c.bench_function("derain/frame_640x480", |b| {
             b.iter(|| derainer.derain(&frame).unwrap())
         });
-        // The optional sub-pixel ConvTranspose rewrite, measured beside tract's own lowering.
+        // tract's own lowering, the baseline the default plan's choices are measured against.
         let path = derainer.info().path.clone();
-        let plain = LoadOptions {
-            subpixel_conv_transpose: true,
-        };
-        let plain =
-            Derainer::load_with(path, Limits::default(), &plain).expect("loads with the rewrite");
-        c.bench_function("derain/network_subpixel_rewrite", |b| {
+        let plain = Derainer::load_with(path, Limits::default(), &LoadOptions::tract_defaults())
+            .expect("loads with tract's defaults");
+        c.bench_function("derain/network_tract_defaults", |b| {
             b.iter(|| plain.run_tensor(&input).unwrap())
         });
     }

@@ -1,8 +1,11 @@
 //! Prints where a model's time goes, op by op, in the optimised tract plan.
 //!
 //! `cargo run --release -p derain-core --example op_profile -- MODEL.onnx [derain|steering] [RUNS]`
+//!
+//! With `DERAIN_PROFILE_NODES=1` it lists every node in plan order instead of totals per op.
+//! `DERAIN_TRACT_DEFAULTS=1` profiles tract's own lowering instead of the crate's default plan.
 
-use derain_core::profile::op_profile;
+use derain_core::profile::{node_profile, op_profile};
 use derain_core::{ContractKind, LoadOptions};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -16,10 +19,27 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         Some(other) => return Err(format!("unknown kind {other:?}").into()),
     };
     let runs: usize = args.next().map(|r| r.parse()).transpose()?.unwrap_or(10);
-    // DERAIN_SUBPIXEL=1 profiles the optional ConvTranspose rewrite, for comparison.
-    let options = LoadOptions {
-        subpixel_conv_transpose: std::env::var_os("DERAIN_SUBPIXEL").is_some(),
+    // DERAIN_TRACT_DEFAULTS=1 profiles tract's own lowering, the baseline of `optimize.rs`;
+    // DERAIN_NO_SUBPIXEL=1 or DERAIN_NO_IM2COL=1 turn off one of the crate's choices.
+    let flag = |name: &str| std::env::var_os(name).is_some();
+    let options = if flag("DERAIN_TRACT_DEFAULTS") {
+        LoadOptions::tract_defaults()
+    } else {
+        LoadOptions {
+            subpixel_conv_transpose: !flag("DERAIN_NO_SUBPIXEL"),
+            prefer_im2col: !flag("DERAIN_NO_IM2COL"),
+        }
     };
+    if std::env::var_os("DERAIN_PROFILE_NODES").is_some() {
+        let nodes = node_profile(&path, kind, &options, runs)?;
+        let total: f64 = nodes.iter().map(|n| n.per_run.as_secs_f64()).sum();
+        println!("{path}: {:.2} ms per run over {runs} runs", total * 1e3);
+        for node in nodes {
+            let ms = node.per_run.as_secs_f64() * 1e3;
+            println!("{ms:8.3} ms  {:<22} {}", node.op, node.name);
+        }
+        return Ok(());
+    }
     let ops = op_profile(&path, kind, &options, runs)?;
     let total: f64 = ops.iter().map(|o| o.per_run.as_secs_f64()).sum();
     println!("{path}: {:.2} ms per run over {runs} runs", total * 1e3);

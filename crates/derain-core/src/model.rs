@@ -31,12 +31,36 @@ pub struct ModelInfo {
     pub provenance: serde_json::Value,
 }
 
-/// Choices in how a model is turned into a plan; the defaults are the fast, tested ones.
-#[derive(Debug, Clone, Default, PartialEq, Eq)]
+/// Choices in how a model is turned into a plan; the defaults are the fast, tested ones (see
+/// `optimize.rs` for what each does and what it was measured to gain). Every combination
+/// computes the same outputs; turning one off is for measuring it.
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct LoadOptions {
-    /// Rewrite eligible `ConvTranspose` nodes as per-phase convolutions (see `optimize.rs`).
-    /// Off by default: measured slower than tract 0.23.10's own lowering on derain_net.
+    /// Rewrite eligible `ConvTranspose` nodes as one convolution over all output phases.
     pub subpixel_conv_transpose: bool,
+    /// Lower convolutions to im2col and a matrix product, lazily packed for 2×2 kernels too,
+    /// rather than tract's direct spatial convolution.
+    pub prefer_im2col: bool,
+}
+
+impl Default for LoadOptions {
+    fn default() -> Self {
+        LoadOptions {
+            subpixel_conv_transpose: true,
+            prefer_im2col: true,
+        }
+    }
+}
+
+impl LoadOptions {
+    /// tract's own lowering, with none of this crate's choices: the baseline they are measured
+    /// against.
+    pub fn tract_defaults() -> Self {
+        LoadOptions {
+            subpixel_conv_transpose: false,
+            prefer_im2col: false,
+        }
+    }
 }
 
 /// A checked model and its plan. The plan is immutable and shared; every run spawns its own
@@ -105,7 +129,7 @@ impl LoadedModel {
                     format!("unresolved graph inputs {:?}", parsed.unresolved_inputs),
                 ));
             }
-            build_plan(path, parsed.model, &contract)
+            build_plan(path, parsed.model, &contract, options)
         }))
         .unwrap_or_else(|panic| {
             let what = panic
@@ -349,6 +373,7 @@ fn build_plan(
     path: &Path,
     model: InferenceModel,
     contract: &Contract,
+    options: &LoadOptions,
 ) -> Result<Arc<TypedRunnableModel>> {
     let tract_failed = |stage: &str, e: TractError| not_onnx(path, format!("{stage}: {e:#}"));
     let mut model = model
@@ -376,9 +401,5 @@ fn build_plan(
             ),
         ));
     }
-    let optimized =
-        crate::optimize::optimize(typed).map_err(|e| tract_failed("optimisation failed", e))?;
-    optimized
-        .into_runnable()
-        .map_err(|e| tract_failed("cannot make a plan", e))
+    crate::optimize::optimize(typed, options).map_err(|e| tract_failed("optimisation failed", e))
 }

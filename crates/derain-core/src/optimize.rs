@@ -1,34 +1,77 @@
-//! How a checked ONNX graph becomes the plan we run, and an optional ConvTranspose rewrite.
+//! How a checked ONNX graph becomes the plan we run: a ConvTranspose rewrite on the ONNX graph
+//! and two of tract's lowering choices, each measured on this project's networks.
 //!
-//! tract 0.23 lowers `ConvTranspose` to a matrix product producing every (output channel, kernel
-//! tap, input pixel) triple, followed by `DeconvSum`, a scatter-add of those products into the
-//! output. A stride-`s` transposed convolution whose kernel is `s·t` wide and whose padding makes
-//! the output exactly `s×` the input is the same as `s²` ordinary convolutions with `t×t` kernels,
-//! one per output phase, interleaved ("sub-pixel convolution"): each output pixel of phase
-//! `(a, b)` sees exactly the kernel taps congruent to it; `DepthToSpace` interleaves the phases.
-//! The multiply-adds are the same and the scatter is gone.
+//! **ConvTranspose as one convolution.** tract 0.23 lowers `ConvTranspose` to a matrix product
+//! producing every (output channel, kernel tap, input pixel) triple, then `DeconvSum`, a
+//! scatter-add of those products into the output (with a slow element-by-element path for
+//! inputs narrower than 16 pixels). A stride-`s` transposed convolution whose kernel is `s·t`
+//! wide and whose padding makes the output exactly `s×` the input is `s²` ordinary `t×t`
+//! convolutions, one per output phase (each output pixel of phase `(a, b)` sees exactly the
+//! kernel taps congruent to it). All phases are computed by *one* convolution over the union of
+//! their windows, with `s²·Cout` output channels; `DepthToSpace` interleaves them and one `Slice`
+//! aligns them (the phases are placed among DepthToSpace's slots so that a constant shift
+//! does it, see [`axis_placement`]). The multiply-adds are the same, the scatter is gone, and an
+//! inference-mode `BatchNormalization` after the node is folded into the new weights.
 //!
-//! Measured with tract 0.23.10 on derain_net width 32 (`examples/op_profile.rs`, dev profile, on
-//! the loaded shared 2-core machine) the rewrite is *slower*: about 180-210 ms a frame against
-//! 140-165 ms for tract's own lowering. `DeconvSum` is only ~9% of the plain plan, and the four
-//! small `Conv`s add eager `Im2col`, `Pad` and `MoveAxis` work and run their matrix products less
-//! efficiently than one large one. So it is off by default ([`crate::LoadOptions`]), and kept,
-//! tested equal to the plain plan, for re-measuring on other tract versions and machines.
+//! **Lowering knobs.** tract picks a direct spatial convolution for the 3-channel input layer and
+//! eager im2col for 2×2 kernels; im2col with a lazily packed matrix product is faster for both
+//! here.
+//!
+//! Measured with tract 0.23.10, release profile, one thread pinned to one core of the 2-core
+//! AMD EPYC machine (`examples/op_profile.rs`, per-op times summed): derain_net width 16 went from
+//! 26.4 to 24.0 ms a frame (onnxruntime 18.5 ms), width 32 from 80.3 to 73.4 ms (onnxruntime
+//! 62.3 ms). An earlier form of the rewrite, four separate convolutions and a `Concat`, was
+//! slower than tract's own lowering. [`crate::LoadOptions`] turns each choice off, for
+//! re-measuring on other tract versions and machines.
 
 use tract_onnx::pb;
 use tract_onnx::prelude::*;
 
-/// Declutters and optimises `model` for a single-threaded CPU run.
-pub(crate) fn optimize(model: TypedModel) -> TractResult<TypedModel> {
-    model.into_optimized()
+use crate::model::LoadOptions;
+
+/// Declutters, optimises and plans `model` for a single-threaded CPU run.
+pub(crate) fn optimize(
+    model: TypedModel,
+    options: &LoadOptions,
+) -> TractResult<Arc<TypedRunnableModel>> {
+    let plan = || model.into_optimized()?.into_runnable();
+    if !options.prefer_im2col {
+        return plan();
+    }
+    // Scoped to this model's planning: other models and threads keep tract's defaults.
+    tract_onnx::tract_core::knobs::KnobScope::new([
+        ("TRACT_DISABLE_DIRECT_SPATIAL", "true"),
+        ("TRACT_LAZY_IM2COL_MIN_KERNEL", "4"),
+    ])?
+    .enter(plan)
 }
 
-/// ONNX's `TensorProto.DataType` code for float32.
-const FLOAT: i32 = 1;
+/// The fewest output channels (phases × Cout) worth one convolution: below it the matrix product
+/// has too few rows to fill its tiles. Measured on derain_net's 3-channel output layer (12 phase
+/// channels): 2.3 ms rewritten against 1.8 ms in tract's own lowering; every layer with 64 or
+/// more phase channels was faster rewritten.
+const MIN_PHASE_CHANNELS: usize = 16;
 
-/// Rewrites every eligible `ConvTranspose` of `proto` into per-phase `Conv`s, a `Concat` and a
-/// `DepthToSpace`; returns how many were rewritten. Nodes that do not fit the pattern exactly
-/// (groups, dilation, output padding, non-constant weights, uneven strides...) are left alone.
+/// ONNX's `TensorProto.DataType` codes for float32 and int64.
+const FLOAT: i32 = 1;
+const INT64: i32 = 7;
+
+/// `Cout` of a `ConvTranspose` with constant weights (`[Cin, Cout, kh, kw]`, group 1).
+fn conv_transpose_output_channels(graph: &pb::GraphProto, node: &pb::NodeProto) -> Option<usize> {
+    if node.op_type != "ConvTranspose" {
+        return None;
+    }
+    let weight = graph
+        .initializer
+        .iter()
+        .find(|t| Some(&t.name) == node.input.get(1))?;
+    weight.dims.get(1).map(|&c| c as usize)
+}
+
+/// Rewrites every eligible `ConvTranspose` of `proto` into one all-phase `Conv`, a
+/// `DepthToSpace` and a `Slice`; returns how many were rewritten. Nodes that do not fit the
+/// pattern exactly (groups, dilation, output padding, non-constant weights, uneven strides, fewer
+/// than [`MIN_PHASE_CHANNELS`] phase channels...) are left alone.
 pub(crate) fn rewrite_conv_transposes(proto: &mut pb::ModelProto) -> usize {
     let Some(graph) = proto.graph.as_mut() else {
         return 0;
@@ -36,10 +79,18 @@ pub(crate) fn rewrite_conv_transposes(proto: &mut pb::ModelProto) -> usize {
     let mut rewritten = 0;
     let mut index = 0;
     while index < graph.node.len() {
-        let replacement = subpixel_nodes(graph, &graph.node[index]);
+        let node = &graph.node[index];
+        let fold = conv_transpose_output_channels(graph, node)
+            .and_then(|channels| foldable_batch_norm(graph, node, channels))
+            // Nodes are topologically sorted, so a reader comes after what it reads.
+            .filter(|bn| bn.index > index);
+        let replacement = subpixel_nodes(graph, node, fold.as_ref());
         match replacement {
             Some((nodes, initializers)) => {
                 let count = nodes.len();
+                if let Some(bn) = &fold {
+                    graph.node.remove(bn.index);
+                }
                 graph.node.splice(index..=index, nodes);
                 graph.initializer.extend(initializers);
                 index += count;
@@ -93,6 +144,26 @@ fn axis_phases(k: usize, s: usize, p: usize) -> Option<Vec<Phase>> {
     Some(phases)
 }
 
+/// Where each phase goes among DepthToSpace's `s` slots so that the interleaved windows are
+/// the output shifted by a constant: phase `r`'s window for output `m` is window `m + off_r`,
+/// which lands at `s·(m + off_r) + slot_r`; that is `s·m + r + shift` for every `r` when
+/// `slot_r = r + shift − s·off_r`. Returns the slots and the shift, or `None` when no shift makes
+/// the slots a permutation of `0..s`.
+fn axis_placement(offsets: &[usize], s: usize) -> Option<(Vec<usize>, usize)> {
+    (0..s).find_map(|shift| {
+        let slots: Vec<usize> = offsets
+            .iter()
+            .enumerate()
+            .map(|(r, &off)| (r + shift).checked_sub(s * off).filter(|&slot| slot < s))
+            .collect::<Option<_>>()?;
+        let mut seen = vec![false; s];
+        slots
+            .iter()
+            .all(|&slot| !std::mem::replace(&mut seen[slot], true))
+            .then_some((slots, shift))
+    })
+}
+
 fn attribute<'a>(node: &'a pb::NodeProto, name: &str) -> Option<&'a pb::AttributeProto> {
     node.attribute.iter().find(|a| a.name == name)
 }
@@ -128,7 +199,11 @@ fn float_values(tensor: &pb::TensorProto) -> Option<Vec<f32>> {
 type Replacement = (Vec<pb::NodeProto>, Vec<pb::TensorProto>);
 
 /// The replacement of one node, or `None` when it is not an eligible `ConvTranspose`.
-fn subpixel_nodes(graph: &pb::GraphProto, node: &pb::NodeProto) -> Option<Replacement> {
+fn subpixel_nodes(
+    graph: &pb::GraphProto,
+    node: &pb::NodeProto,
+    fold: Option<&FoldedBatchNorm>,
+) -> Option<Replacement> {
     if node.op_type != "ConvTranspose" || !(node.domain.is_empty() || node.domain == "ai.onnx") {
         return None;
     }
@@ -190,77 +265,125 @@ fn subpixel_nodes(graph: &pb::GraphProto, node: &pb::NodeProto) -> Option<Replac
     let rows = axis_phases(kh, s, pt as usize)?;
     let cols = axis_phases(kw, s, pl as usize)?;
     let (th, tw) = (rows[0].taps.len(), cols[0].taps.len());
+    if s * s * cout < MIN_PHASE_CHANNELS {
+        return None;
+    }
 
+    // One convolution computes every phase: its window is the union of the phases' windows
+    // (all `t` taps wide, padded by the widest pad on each side), so phase `r` of output `m`
+    // sits at window position `m + offset_r`. Its output channels are the phases in
+    // DepthToSpace "DCR" order: channel (a·s + b)·Cout + c is output pixel (s·i + a, s·j + b).
+    let offset = |phases: &[Phase]| -> Vec<usize> {
+        let widest = phases.iter().map(|p| p.pad_before).max().unwrap_or(0);
+        phases.iter().map(|p| widest - p.pad_before).collect()
+    };
+    let (row_offsets, col_offsets) = (offset(&rows), offset(&cols));
+    let (row_slots, row_shift) = axis_placement(&row_offsets, s)?;
+    let (col_slots, col_shift) = axis_placement(&col_offsets, s)?;
+    let pads = [
+        rows.iter().map(|p| p.pad_before).max().unwrap_or(0),
+        cols.iter().map(|p| p.pad_before).max().unwrap_or(0),
+        rows.iter().map(|p| p.pad_after).max().unwrap_or(0),
+        cols.iter().map(|p| p.pad_after).max().unwrap_or(0),
+    ];
+    let phases = s * s;
+    let mut weight = Vec::with_capacity(phases * cout * cin * th * tw);
+    // DepthToSpace slot `a'` of each axis holds the phase placed there.
+    let by_slot = |slots: &[usize]| -> Vec<usize> {
+        let mut phases = vec![0; slots.len()];
+        for (phase, &slot) in slots.iter().enumerate() {
+            phases[slot] = phase;
+        }
+        phases
+    };
+    let (row_phases, col_phases) = (by_slot(&row_slots), by_slot(&col_slots));
+    for row in row_phases.iter().map(|&r| &rows[r]) {
+        for col in col_phases.iter().map(|&c| &cols[c]) {
+            // ConvTranspose weights are [Cin, Cout, kh, kw]; Conv weights are [Cout, Cin, t, t].
+            for co in 0..cout {
+                let scale = fold.map_or(1.0, |bn| bn.scale[co]);
+                for ci in 0..cin {
+                    for &ty in &row.taps {
+                        for &tx in &col.taps {
+                            weight.push(values[((ci * cout + co) * kh + ty) * kw + tx] * scale);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let bias_values = match bias {
+        None => None,
+        Some(name) => Some(float_values(
+            graph.initializer.iter().find(|t| &t.name == name)?,
+        )?)
+        .filter(|b| b.len() == cout),
+    };
+    if bias.is_some() && bias_values.is_none() {
+        return None;
+    }
+    let phase_bias: Option<Vec<f32>> = match (fold, &bias_values) {
+        (None, None) => None,
+        (fold, bias) => Some(
+            (0..phases * cout)
+                .map(|i| {
+                    let co = i % cout;
+                    let b = bias.as_ref().map_or(0.0, |b| b[co]);
+                    fold.map_or(b, |bn| b * bn.scale[co] + bn.shift[co])
+                })
+                .collect(),
+        ),
+    };
+
+    let output = fold.map_or(output, |bn| &bn.output);
     let prefix = if node.name.is_empty() {
         output.clone()
     } else {
         node.name.clone()
     };
-    let mut nodes = Vec::with_capacity(s * s + 2);
-    let mut initializers = Vec::with_capacity(s * s);
-    let mut phase_outputs = Vec::with_capacity(s * s);
-    // DepthToSpace "DCR" reads channel (a·s + b)·C + c as output pixel (s·i + a, s·j + b).
-    for (a, row) in rows.iter().enumerate() {
-        for (b, col) in cols.iter().enumerate() {
-            // ConvTranspose weights are [Cin, Cout, kh, kw]; Conv weights are [Cout, Cin, t, t].
-            let mut phase_weight = Vec::with_capacity(cout * cin * th * tw);
-            for co in 0..cout {
-                for ci in 0..cin {
-                    for &ty in &row.taps {
-                        for &tx in &col.taps {
-                            phase_weight.push(values[((ci * cout + co) * kh + ty) * kw + tx]);
-                        }
-                    }
-                }
-            }
-            let weight_name = format!("{prefix}.subpixel_{a}{b}.weight");
-            initializers.push(pb::TensorProto {
-                name: weight_name.clone(),
-                dims: vec![cout as i64, cin as i64, th as i64, tw as i64],
-                data_type: FLOAT,
-                raw_data: phase_weight.iter().flat_map(|v| v.to_le_bytes()).collect(),
-                ..Default::default()
-            });
-            let phase_output = format!("{prefix}.subpixel_{a}{b}");
-            let mut inputs = vec![x.clone(), weight_name];
-            inputs.extend(bias.cloned());
-            nodes.push(pb::NodeProto {
-                name: phase_output.clone(),
-                op_type: "Conv".into(),
-                input: inputs,
-                output: vec![phase_output.clone()],
-                attribute: vec![
-                    ints_attribute("kernel_shape", vec![th as i64, tw as i64]),
-                    ints_attribute("strides", vec![1, 1]),
-                    ints_attribute(
-                        "pads",
-                        vec![
-                            row.pad_before as i64,
-                            col.pad_before as i64,
-                            row.pad_after as i64,
-                            col.pad_after as i64,
-                        ],
-                    ),
-                ],
-                ..Default::default()
-            });
-            phase_outputs.push(phase_output);
-        }
-    }
-    let concat_output = format!("{prefix}.subpixel_phases");
-    nodes.push(pb::NodeProto {
-        name: concat_output.clone(),
-        op_type: "Concat".into(),
-        input: phase_outputs,
-        output: vec![concat_output.clone()],
-        attribute: vec![int_attribute("axis", 1)],
+    let tensor = |name: String, dims: Vec<i64>, values: &[f32]| pb::TensorProto {
+        name,
+        dims,
+        data_type: FLOAT,
+        raw_data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
         ..Default::default()
-    });
+    };
+    let weight_name = format!("{prefix}.subpixel.weight");
+    let mut initializers = vec![tensor(
+        weight_name.clone(),
+        vec![(phases * cout) as i64, cin as i64, th as i64, tw as i64],
+        &weight,
+    )];
+    let mut conv_inputs = vec![x.clone(), weight_name];
+    if let Some(phase_bias) = &phase_bias {
+        let name = format!("{prefix}.subpixel.bias");
+        initializers.push(tensor(
+            name.clone(),
+            vec![phase_bias.len() as i64],
+            phase_bias,
+        ));
+        conv_inputs.push(name);
+    }
+    let all_phases = format!("{prefix}.subpixel.phases");
+    let mut nodes = vec![pb::NodeProto {
+        name: all_phases.clone(),
+        op_type: "Conv".into(),
+        input: conv_inputs,
+        output: vec![all_phases.clone()],
+        attribute: vec![
+            ints_attribute("kernel_shape", vec![th as i64, tw as i64]),
+            ints_attribute("strides", vec![1, 1]),
+            ints_attribute("pads", pads.iter().map(|&p| p as i64).collect()),
+        ],
+        ..Default::default()
+    }];
+
+    let interleaved = format!("{prefix}.subpixel.interleaved");
     nodes.push(pb::NodeProto {
-        name: format!("{prefix}.subpixel_interleave"),
+        name: interleaved.clone(),
         op_type: "DepthToSpace".into(),
-        input: vec![concat_output],
-        output: vec![output.clone()],
+        input: vec![all_phases],
+        output: vec![interleaved.clone()],
         attribute: vec![
             int_attribute("blocksize", s as i64),
             pb::AttributeProto {
@@ -272,7 +395,126 @@ fn subpixel_nodes(graph: &pb::GraphProto, node: &pb::NodeProto) -> Option<Replac
         ],
         ..Default::default()
     });
+    // The interleaved windows run `shift` pixels ahead of the output and `s·widest − shift`
+    // past its end; one slice cuts the output out (ends relative to the end, so the graph needs
+    // no spatial size).
+    let row_widest = row_offsets.iter().copied().max().unwrap_or(0);
+    let col_widest = col_offsets.iter().copied().max().unwrap_or(0);
+    let end = |shift: usize, widest: usize| match (s * widest) as i64 - shift as i64 {
+        0 => i64::MAX,
+        past => -past,
+    };
+    if row_shift == 0 && col_shift == 0 && row_widest == 0 && col_widest == 0 {
+        nodes.last_mut()?.output = vec![output.clone()];
+    } else {
+        let ints = |suffix: &str, values: [i64; 2]| pb::TensorProto {
+            name: format!("{prefix}.subpixel.crop.{suffix}"),
+            dims: vec![2],
+            data_type: INT64,
+            raw_data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            ..Default::default()
+        };
+        let parts = [
+            ints("starts", [row_shift as i64, col_shift as i64]),
+            ints(
+                "ends",
+                [end(row_shift, row_widest), end(col_shift, col_widest)],
+            ),
+            ints("axes", [2, 3]),
+        ];
+        let mut inputs = vec![interleaved];
+        inputs.extend(parts.iter().map(|t| t.name.clone()));
+        initializers.extend(parts);
+        nodes.push(pb::NodeProto {
+            name: format!("{prefix}.subpixel.crop"),
+            op_type: "Slice".into(),
+            input: inputs,
+            output: vec![output.clone()],
+            ..Default::default()
+        });
+    }
     Some((nodes, initializers))
+}
+
+/// An inference-mode `BatchNormalization` right after a `ConvTranspose`, as the per-channel
+/// affine map it is, so the rewrite folds it into the convolution's weights and bias.
+struct FoldedBatchNorm {
+    index: usize,
+    scale: Vec<f32>,
+    shift: Vec<f32>,
+    output: String,
+}
+
+/// The `BatchNormalization` that is the only reader of `node`'s output, when its parameters are
+/// constants for `channels` channels and it runs in inference mode.
+fn foldable_batch_norm(
+    graph: &pb::GraphProto,
+    node: &pb::NodeProto,
+    channels: usize,
+) -> Option<FoldedBatchNorm> {
+    let [produced] = node.output.as_slice() else {
+        return None;
+    };
+    if graph.output.iter().any(|o| &o.name == produced) {
+        return None;
+    }
+    let mut readers = graph
+        .node
+        .iter()
+        .enumerate()
+        .filter(|(_, n)| n.input.iter().any(|i| i == produced));
+    let (index, bn) = readers.next()?;
+    if readers.next().is_some() || bn.op_type != "BatchNormalization" {
+        return None;
+    }
+    if bn
+        .attribute
+        .iter()
+        .any(|a| a.name == "training_mode" && a.i != 0)
+        || bn
+            .attribute
+            .iter()
+            .any(|a| !["epsilon", "momentum", "training_mode"].contains(&a.name.as_str()))
+    {
+        return None;
+    }
+    let [x, gamma, beta, mean, var] = bn.input.as_slice() else {
+        return None;
+    };
+    let [bn_output] = bn.output.as_slice() else {
+        return None;
+    };
+    if x != produced {
+        return None;
+    }
+    let constant = |name: &String| {
+        float_values(graph.initializer.iter().find(|t| &t.name == name)?)
+            .filter(|v| v.len() == channels)
+    };
+    let (gamma, beta, mean, var) = (
+        constant(gamma)?,
+        constant(beta)?,
+        constant(mean)?,
+        constant(var)?,
+    );
+    let epsilon = attribute(bn, "epsilon").map_or(1e-5, |a| a.f);
+    let scale: Vec<f32> = gamma
+        .iter()
+        .zip(&var)
+        .map(|(g, v)| g / (v + epsilon).sqrt())
+        .collect();
+    let shift = beta
+        .iter()
+        .zip(&mean)
+        .zip(&scale)
+        .map(|((b, m), s)| b - m * s)
+        .collect();
+    Some(FoldedBatchNorm {
+        index,
+        scale,
+        shift,
+        output: bn_output.clone(),
+    })
 }
 
 fn ints_attribute(name: &str, ints: Vec<i64>) -> pb::AttributeProto {
@@ -345,6 +587,54 @@ mod tests {
         assert!(axis_phases(4, 1, 0).is_none()); // stride 1: nothing to gain
         assert!(axis_phases(3, 2, 1).is_none()); // output is not exactly 2x
         assert!(axis_phases(4, 2, 0).is_none()); // output 2H + 2
+    }
+
+    /// On derain_net the five stride-2 upsamplers with BatchNorm are rewritten and their
+    /// BatchNorms folded; the stride-1 first one and the 3-channel output layer are left alone.
+    #[test]
+    fn rewrites_the_derain_net_upsamplers_it_pays_for() {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/fixtures/derain_net.onnx"
+        );
+        let bytes = std::fs::read(path).unwrap();
+        let mut proto = tract_onnx::onnx()
+            .proto_model_for_read(&mut bytes.as_slice())
+            .unwrap();
+        let count = |proto: &pb::ModelProto, op: &str| {
+            let graph = proto.graph.as_ref().unwrap();
+            graph.node.iter().filter(|n| n.op_type == op).count()
+        };
+        let batch_norms = count(&proto, "BatchNormalization");
+        assert_eq!(count(&proto, "ConvTranspose"), 7);
+        assert_eq!(rewrite_conv_transposes(&mut proto), 5);
+        assert_eq!(count(&proto, "ConvTranspose"), 2);
+        assert_eq!(count(&proto, "DepthToSpace"), 5);
+        assert_eq!(count(&proto, "BatchNormalization"), batch_norms - 5);
+    }
+
+    #[test]
+    fn phases_are_placed_so_that_one_slice_aligns_them() {
+        // DCGAN's k4 s2 p1: the odd phase's window starts one later, so it takes the even slot
+        // and the interleaved windows run one pixel ahead of the output.
+        assert_eq!(axis_placement(&[0, 1], 2), Some((vec![1, 0], 1)));
+        // Already aligned phases keep their slots.
+        assert_eq!(axis_placement(&[0, 0], 2), Some((vec![0, 1], 0)));
+        assert_eq!(axis_placement(&[0, 0, 0], 3), Some((vec![0, 1, 2], 0)));
+        // Offsets two windows apart cannot share one shift.
+        assert_eq!(axis_placement(&[0, 2], 2), None);
+        // Every placement found reproduces `s·m + r + shift`.
+        for (k, s, p) in [(4, 2, 1), (6, 2, 2), (2, 2, 0), (8, 4, 2)] {
+            let phases = axis_phases(k, s, p).unwrap();
+            let widest = phases.iter().map(|ph| ph.pad_before).max().unwrap();
+            let offsets: Vec<usize> = phases.iter().map(|ph| widest - ph.pad_before).collect();
+            let (slots, shift) = axis_placement(&offsets, s).unwrap();
+            for m in 0..5 {
+                for (r, (&slot, &off)) in slots.iter().zip(&offsets).enumerate() {
+                    assert_eq!(s * (m + off) + slot, s * m + r + shift, "k{k} s{s} p{p}");
+                }
+            }
+        }
     }
 
     /// The phase decomposition against a direct 1-D transposed convolution.

@@ -20,21 +20,52 @@ pub struct OpTime {
     pub per_run: Duration,
 }
 
+/// The time one node of the optimised plan took, per run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NodeTime {
+    /// The node's name in the plan (derived from the ONNX node it came from).
+    pub name: String,
+    pub op: String,
+    pub per_run: Duration,
+}
+
 /// Profiles the optimised plan of a model of `kind` at `path` over `runs` runs on a constant
-/// input; the result is sorted by time, most first.
+/// input; the result is grouped by op and sorted by time, most first.
 pub fn op_profile(
     path: impl AsRef<Path>,
     kind: ContractKind,
     options: &LoadOptions,
     runs: usize,
 ) -> Result<Vec<OpTime>> {
+    let mut totals: HashMap<String, (usize, Duration)> = HashMap::new();
+    for node in node_profile(path, kind, options, runs)? {
+        let entry = totals.entry(node.op).or_default();
+        entry.0 += 1;
+        entry.1 += node.per_run;
+    }
+    let mut ops: Vec<OpTime> = totals
+        .into_iter()
+        .map(|(op, (nodes, per_run))| OpTime { op, nodes, per_run })
+        .collect();
+    ops.sort_by_key(|op| std::cmp::Reverse(op.per_run));
+    Ok(ops)
+}
+
+/// Like [`op_profile`], node by node, in plan order: which layer of the network the time is in.
+pub fn node_profile(
+    path: impl AsRef<Path>,
+    kind: ContractKind,
+    options: &LoadOptions,
+    runs: usize,
+) -> Result<Vec<NodeTime>> {
     let model = LoadedModel::load_with(path.as_ref(), kind, options)?;
     let contract = model.contract();
     let input = Tensor::from_shape(&contract.input.shape, &vec![0.5f32; contract.input_len()])
         .map_err(|e| inference(&model, e))?;
-    let mut totals: HashMap<String, (usize, Duration)> = HashMap::new();
     let runs = runs.max(1);
     let plan = model.plan();
+    // Plan order is stable across runs, so node i of every run is the same node.
+    let mut totals: Vec<NodeTime> = Vec::new();
     for run in 0..=runs {
         let mut state = plan.spawn().map_err(|e| inference(&model, e))?;
         let mut seen = Vec::new();
@@ -44,30 +75,35 @@ pub fn op_profile(
                 |session, op_state, node, inputs| {
                     let started = Instant::now();
                     let out = tract_onnx::tract_core::plan::eval(session, op_state, node, inputs);
-                    seen.push((node.op().name().to_string(), started.elapsed()));
+                    seen.push((
+                        node.name.clone(),
+                        node.op().name().to_string(),
+                        started.elapsed(),
+                    ));
                     out
                 },
             )
             .map_err(|e| inference(&model, e))?;
         if run == 0 {
-            continue; // warm-up: first-touch allocations
+            // Warm-up (first-touch allocations) only names the nodes.
+            totals = seen
+                .into_iter()
+                .map(|(name, op, _)| NodeTime {
+                    name,
+                    op,
+                    per_run: Duration::ZERO,
+                })
+                .collect();
+            continue;
         }
-        for (op, elapsed) in seen {
-            let entry = totals.entry(op).or_default();
-            entry.0 += 1;
-            entry.1 += elapsed;
+        for (total, (_, _, elapsed)) in totals.iter_mut().zip(seen) {
+            total.per_run += elapsed;
         }
     }
-    let mut ops: Vec<OpTime> = totals
-        .into_iter()
-        .map(|(op, (count, total))| OpTime {
-            op,
-            nodes: count / runs,
-            per_run: total / runs as u32,
-        })
-        .collect();
-    ops.sort_by_key(|op| std::cmp::Reverse(op.per_run));
-    Ok(ops)
+    for total in &mut totals {
+        total.per_run /= runs as u32;
+    }
+    Ok(totals)
 }
 
 fn inference(model: &LoadedModel, e: TractError) -> Error {

@@ -7,7 +7,7 @@ use image::{DynamicImage, RgbImage};
 use crate::contract::{Contract, ContractKind};
 use crate::error::{Error, Result};
 use crate::image_io::Limits;
-use crate::model::{LoadedModel, ModelInfo};
+use crate::model::{LoadOptions, LoadedModel, ModelInfo};
 
 /// A loaded PilotNet steering model. `Send + Sync`, a fresh state per call, like
 /// [`crate::Derainer`].
@@ -31,6 +31,16 @@ impl Steerer {
     /// Loads and checks a steering model; a deraining model here is refused as the wrong kind.
     pub fn load(path: impl AsRef<Path>, limits: Limits) -> Result<Steerer> {
         let model = LoadedModel::load(path.as_ref(), ContractKind::Steering)?;
+        Ok(Steerer { model, limits })
+    }
+
+    /// [`Steerer::load`] with non-default plan choices (for measuring them).
+    pub fn load_with(
+        path: impl AsRef<Path>,
+        limits: Limits,
+        options: &LoadOptions,
+    ) -> Result<Steerer> {
+        let model = LoadedModel::load_with(path.as_ref(), ContractKind::Steering, options)?;
         Ok(Steerer { model, limits })
     }
 

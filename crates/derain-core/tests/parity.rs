@@ -4,7 +4,7 @@
 mod common;
 
 use common::{fixture, manifest, max_abs_diff, read_f32, Fixture};
-use derain_core::{decode_image, Derainer, Limits, Steerer};
+use derain_core::{decode_image, Derainer, Limits, LoadOptions, Steerer};
 
 fn network_input(entry: &Fixture, contract: &derain_core::Contract) -> Vec<f32> {
     match (&entry.frame, &entry.input) {
@@ -19,11 +19,11 @@ fn network_input(entry: &Fixture, contract: &derain_core::Contract) -> Vec<f32> 
     }
 }
 
-fn check(entry: &Fixture, tolerance: f32) {
+fn check(entry: &Fixture, tolerance: f32, options: &LoadOptions) {
     let path = fixture(&entry.model);
     let (contract, output) = match entry.kind.as_str() {
         "derain" => {
-            let derainer = Derainer::load(&path, Limits::default()).unwrap();
+            let derainer = Derainer::load_with(&path, Limits::default(), options).unwrap();
             let input = network_input(entry, derainer.contract());
             (
                 derainer.contract().clone(),
@@ -31,7 +31,7 @@ fn check(entry: &Fixture, tolerance: f32) {
             )
         }
         "steering" => {
-            let steerer = Steerer::load(&path, Limits::default()).unwrap();
+            let steerer = Steerer::load_with(&path, Limits::default(), options).unwrap();
             let input = network_input(entry, steerer.contract());
             (
                 steerer.contract().clone(),
@@ -50,7 +50,7 @@ fn check(entry: &Fixture, tolerance: f32) {
         let diff = max_abs_diff(&output, &expected);
         assert!(
             diff <= tolerance,
-            "{}: tract differs from {reference} by {diff:e} (tolerance {tolerance:e})",
+            "{}: tract ({options:?}) differs from {reference} by {diff:e} (tolerance {tolerance:e})",
             entry.name
         );
     }
@@ -62,7 +62,29 @@ fn every_fixture_matches_torch_and_onnxruntime() {
     let names: Vec<&str> = manifest.fixtures.iter().map(|f| f.name.as_str()).collect();
     assert_eq!(names, ["derain_net", "prenet", "pilotnet"]);
     for entry in &manifest.fixtures {
-        check(entry, manifest.tolerance);
+        check(entry, manifest.tolerance, &LoadOptions::default());
+    }
+}
+
+/// Every lowering choice, alone, together (the default, above) or none (tract's own), still
+/// computes what PyTorch and onnxruntime compute.
+#[test]
+fn every_lowering_matches_torch_and_onnxruntime() {
+    let manifest = manifest();
+    for options in [
+        LoadOptions::tract_defaults(),
+        LoadOptions {
+            subpixel_conv_transpose: true,
+            prefer_im2col: false,
+        },
+        LoadOptions {
+            subpixel_conv_transpose: false,
+            prefer_im2col: true,
+        },
+    ] {
+        for entry in &manifest.fixtures {
+            check(entry, manifest.tolerance, &options);
+        }
     }
 }
 
@@ -157,17 +179,14 @@ fn the_contract_files_the_fixture_script_embeds_are_the_cores_defaults() {
     }
 }
 
-/// The optional sub-pixel rewrite of ConvTranspose computes what tract's own lowering does.
+/// The default plan's rewrites compute what tract's own lowering does.
 #[test]
 fn the_conv_transpose_rewrite_changes_nothing_but_speed() {
     let fast = Derainer::load(fixture("derain_net.onnx"), Limits::default()).unwrap();
-    let plain_options = derain_core::LoadOptions {
-        subpixel_conv_transpose: true,
-    };
     let plain = Derainer::load_with(
         fixture("derain_net.onnx"),
         Limits::default(),
-        &plain_options,
+        &LoadOptions::tract_defaults(),
     )
     .unwrap();
     let input: Vec<f32> = (0..3 * 256 * 256)

@@ -8,6 +8,7 @@
 //! latency, errors, counted 503s and the process's resident memory after each stage.
 //! `--soak-secs 300` then keeps `--soak-streams` streams busy and prints memory every 10 s.
 
+use std::collections::VecDeque;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -54,6 +55,11 @@ struct Args {
     soak_secs: f64,
     #[arg(long, default_value_t = 8)]
     soak_streams: usize,
+    /// Frames each WebSocket client keeps in flight (sent, result not yet read) [default: 2 per
+    /// worker, the server's own per-stream window]. A camera sends at its frame rate and never
+    /// far ahead, so latency is measured from a bounded window, not from a TCP backlog.
+    #[arg(long)]
+    window: Option<usize>,
 }
 
 /// One stage's measurements.
@@ -103,10 +109,11 @@ async fn run(args: Args) -> anyhow::Result<()> {
     let workers = args
         .workers
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let window = args.window.unwrap_or(2 * workers).max(1);
     let frames = Arc::new(synthetic_frames(args.size, 16));
     let stage_cap = Duration::from_secs_f64(args.stage_secs);
     println!(
-        "derain-loadgen: model {}, {}x{} PNG frames, {workers} workers, queue {}, {} frames per client, stages capped at {:.0} s",
+        "derain-loadgen: model {}, {}x{} PNG frames, {workers} workers, queue {}, {} frames per client, stages capped at {:.0} s, {window} frames in flight per stream",
         args.model.display(),
         args.size,
         args.size,
@@ -141,7 +148,7 @@ async fn run(args: Args) -> anyhow::Result<()> {
         print_rss(&format!("after http x{clients}"));
     }
     for &streams in &args.streams {
-        stages.push(ws_stage(addr, &frames, streams, args.frames, stage_cap).await?);
+        stages.push(ws_stage(addr, &frames, streams, args.frames, window, stage_cap).await?);
         print_rss(&format!("after ws x{streams}"));
     }
     print_table(&stages, workers);
@@ -151,6 +158,7 @@ async fn run(args: Args) -> anyhow::Result<()> {
             addr,
             &frames,
             args.soak_streams,
+            window,
             Duration::from_secs_f64(args.soak_secs),
         )
         .await?;
@@ -294,13 +302,14 @@ async fn http_stage(
     Ok(stage)
 }
 
-/// `streams` concurrent WebSocket streams (policy `all`), each sending its frames as fast as
-/// the server's back-pressure allows while reading results; latency is send → result.
+/// `streams` concurrent WebSocket streams (policy `all`), each keeping `window` frames in
+/// flight while reading results; latency is send → result.
 async fn ws_stage(
     addr: SocketAddr,
     frames: &Arc<Vec<Vec<u8>>>,
     streams: usize,
     per_stream: usize,
+    window: usize,
     cap: Duration,
 ) -> anyhow::Result<Stage> {
     let started = Instant::now();
@@ -308,7 +317,7 @@ async fn ws_stage(
         .map(|stream_index| {
             let frames = Arc::clone(frames);
             tokio::spawn(async move {
-                run_ws_stream(addr, frames, stream_index, per_stream, started, cap).await
+                run_ws_stream(addr, frames, stream_index, per_stream, window, started, cap).await
             })
         })
         .collect();
@@ -335,22 +344,34 @@ async fn run_ws_stream(
     frames: Arc<Vec<Vec<u8>>>,
     offset: usize,
     count: usize,
+    window: usize,
     started: Instant,
     cap: Duration,
 ) -> anyhow::Result<(Vec<Duration>, usize)> {
     let (socket, _) =
         tokio_tungstenite::connect_async(format!("ws://{addr}/stream?policy=all")).await?;
     let (mut sink, mut source) = socket.split();
-    let sent_at = Arc::new(std::sync::Mutex::new(Vec::with_capacity(count.min(4096))));
+    // Send times of the frames whose results are still due, oldest first: at most `window`.
+    let in_flight = Arc::new(std::sync::Mutex::new(VecDeque::with_capacity(window)));
+    let credits = Arc::new(tokio::sync::Semaphore::new(window));
     let sender = {
-        let sent_at = Arc::clone(&sent_at);
+        let in_flight = Arc::clone(&in_flight);
+        let credits = Arc::clone(&credits);
         tokio::spawn(async move {
             for i in 0..count {
                 if started.elapsed() > cap {
                     break;
                 }
+                // A credit comes back when the receiver reads a frame's result.
+                let Ok(credit) = credits.acquire().await else {
+                    break;
+                };
+                credit.forget();
                 let frame = frames[(i + offset) % frames.len()].clone();
-                sent_at.lock().map(|mut v| v.push(Instant::now())).ok();
+                in_flight
+                    .lock()
+                    .map(|mut q| q.push_back(Instant::now()))
+                    .ok();
                 if sink.send(Message::binary(frame)).await.is_err() {
                     break;
                 }
@@ -371,6 +392,8 @@ async fn run_ws_stream(
                 if value.get("error").is_some() {
                     errors += 1;
                     expected += 1;
+                    in_flight.lock().map(|mut q| q.pop_front()).ok();
+                    credits.add_permits(1);
                 } else if value["frame"].as_u64() != Some(expected as u64) {
                     bail!(
                         "out of order: got frame {} expecting {expected}",
@@ -379,18 +402,22 @@ async fn run_ws_stream(
                 }
             }
             Message::Binary(_) => {
-                let sent = sent_at.lock().ok().and_then(|v| v.get(expected).copied());
+                let sent = in_flight.lock().ok().and_then(|mut q| q.pop_front());
                 if let Some(sent) = sent {
                     latencies.push(sent.elapsed());
                 }
                 expected += 1;
+                credits.add_permits(1);
             }
             _ => {}
         }
-        if started.elapsed() > cap && sent_at.lock().map_or(0, |v| v.len()) <= expected {
+        if started.elapsed() > cap && in_flight.lock().map_or(true, |q| q.is_empty()) {
             break;
         }
     }
+    // The sender may be waiting for a credit that no result will return; closing the
+    // semaphore ends it.
+    credits.close();
     let mut sink = sender.await?;
     let _ = sink.send(Message::Close(None)).await;
     Ok((latencies, errors))
@@ -401,6 +428,7 @@ async fn soak(
     addr: SocketAddr,
     frames: &Arc<Vec<Vec<u8>>>,
     streams: usize,
+    window: usize,
     duration: Duration,
 ) -> anyhow::Result<()> {
     println!(
@@ -413,7 +441,7 @@ async fn soak(
     print_rss("soak start");
     while started.elapsed() < duration {
         let round = Duration::from_secs(10).min(duration.saturating_sub(started.elapsed()));
-        let stage = ws_stage(addr, frames, streams, usize::MAX / 2, round).await?;
+        let stage = ws_stage(addr, frames, streams, usize::MAX / 2, window, round).await?;
         total += stage.frames;
         errors += stage.errors;
         print_rss(&format!(
