@@ -19,8 +19,8 @@
 //!
 //! Measured with tract 0.23.10, release profile, one thread pinned to one core of the 2-core
 //! AMD EPYC machine (`examples/op_profile.rs`, per-op times summed): derain_net width 16 went from
-//! 26.4 to 24.0 ms a frame (onnxruntime 18.5 ms), width 32 from 80.3 to 73.4 ms (onnxruntime
-//! 62.3 ms). An earlier form of the rewrite, four separate convolutions and a `Concat`, was
+//! 26.1 to 23.6 ms a frame (onnxruntime 18.5 ms), width 32 from 80.3 to 73.4 ms (onnxruntime
+//! 62.3 ms); criterion's numbers are in the crate's README. An earlier form of the rewrite, four separate convolutions and a `Concat`, was
 //! slower than tract's own lowering. [`crate::LoadOptions`] turns each choice off, for
 //! re-measuring on other tract versions and machines.
 
