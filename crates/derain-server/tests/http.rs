@@ -124,14 +124,7 @@ async fn json_form_has_angles_timings_and_the_image() {
     assert_eq!(response.status(), StatusCode::OK);
     let json: Value = response.json().await.unwrap();
     assert_eq!(json["frame"], 0);
-    assert_eq!(
-        json["steering_derained_deg"].as_f64().unwrap() as f32,
-        want.steering_derained_deg
-    );
-    assert_eq!(
-        json["steering_raw_deg"].as_f64().unwrap() as f32,
-        want.steering_raw_deg
-    );
+    assert_angles(&json, &want);
     assert_eq!(
         (json["width"].as_u64(), json["height"].as_u64()),
         (Some(256), Some(256))
@@ -195,14 +188,7 @@ async fn several_frames_come_back_in_order_as_ndjson() {
         }
         // Angles identify the frame: a reordering would pair them with the wrong index.
         let want = expected(&frames[index]);
-        assert_eq!(
-            line["steering_derained_deg"].as_f64().unwrap() as f32,
-            want.steering_derained_deg
-        );
-        assert_eq!(
-            line["steering_raw_deg"].as_f64().unwrap() as f32,
-            want.steering_raw_deg
-        );
+        assert_angles(line, &want);
     }
 }
 

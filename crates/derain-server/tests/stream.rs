@@ -58,14 +58,7 @@ async fn policy_all_answers_every_frame_in_order() {
         let message = next_json(&mut socket).await;
         assert_eq!(message["frame"], number, "{message}");
         assert_eq!(message["dropped"], 0);
-        assert_eq!(
-            message["steering_derained_deg"].as_f64().unwrap() as f32,
-            want.steering_derained_deg
-        );
-        assert_eq!(
-            message["steering_raw_deg"].as_f64().unwrap() as f32,
-            want.steering_raw_deg
-        );
+        assert_angles(&message, &want);
         assert!(message["latency_ms"].as_f64().unwrap() > 0.0);
         assert_eq!(next_image(&mut socket).await, want.derained);
     }

@@ -8,7 +8,6 @@
 //! latency, errors, counted 503s and the process's resident memory after each stage.
 //! `--soak-secs 300` then keeps `--soak-streams` streams busy and prints memory every 10 s.
 
-use std::collections::VecDeque;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -62,26 +61,57 @@ struct Args {
     window: Option<usize>,
 }
 
-/// One stage's measurements.
-struct Stage {
-    name: String,
-    frames: usize,
-    elapsed: Duration,
+/// What one client of a stage saw, or all of them added up.
+#[derive(Debug, Default)]
+struct Tally {
+    /// One per frame answered.
     latencies: Vec<Duration>,
     errors: usize,
     refused_503: usize,
 }
 
+impl Tally {
+    fn add(&mut self, other: Tally) {
+        self.latencies.extend(other.latencies);
+        self.errors += other.errors;
+        self.refused_503 += other.refused_503;
+    }
+}
+
+/// One stage's measurements.
+struct Stage {
+    name: String,
+    elapsed: Duration,
+    tally: Tally,
+}
+
 impl Stage {
+    /// The stage `name` that began at `started` and ends now, from its clients' tallies.
+    fn finish(name: String, started: Instant, clients: Vec<Tally>) -> Stage {
+        let mut tally = Tally::default();
+        for client in clients {
+            tally.add(client);
+        }
+        Stage {
+            name,
+            elapsed: started.elapsed(),
+            tally,
+        }
+    }
+
+    fn frames(&self) -> usize {
+        self.tally.latencies.len()
+    }
+
     fn fps(&self) -> f64 {
-        self.frames as f64 / self.elapsed.as_secs_f64()
+        self.frames() as f64 / self.elapsed.as_secs_f64()
     }
 
     fn percentile(&self, p: f64) -> f64 {
-        if self.latencies.is_empty() {
+        if self.tally.latencies.is_empty() {
             return f64::NAN;
         }
-        let mut sorted = self.latencies.clone();
+        let mut sorted = self.tally.latencies.clone();
         sorted.sort();
         let index = ((sorted.len() - 1) as f64 * p).round() as usize;
         sorted[index].as_secs_f64() * 1e3
@@ -201,7 +231,7 @@ async fn core_stage(
         .map(|thread| {
             let pipeline = Arc::clone(pipeline);
             let frames = Arc::clone(frames);
-            std::thread::spawn(move || -> anyhow::Result<Vec<Duration>> {
+            std::thread::spawn(move || -> anyhow::Result<Tally> {
                 let mut latencies = Vec::new();
                 for i in 0..per_thread {
                     if started.elapsed() > cap {
@@ -213,25 +243,25 @@ async fn core_stage(
                     pipeline.run(&image)?;
                     latencies.push(t0.elapsed());
                 }
-                Ok(latencies)
+                Ok(Tally {
+                    latencies,
+                    ..Tally::default()
+                })
             })
         })
         .collect();
-    let mut latencies = Vec::new();
+    let mut tallies = Vec::with_capacity(threads);
     for handle in handles {
         match handle.join() {
-            Ok(result) => latencies.extend(result?),
+            Ok(result) => tallies.push(result?),
             Err(_) => bail!("a core thread panicked"),
         }
     }
-    Ok(Stage {
-        name: format!("core, {threads} thread(s)"),
-        frames: latencies.len(),
-        elapsed: started.elapsed(),
-        latencies,
-        errors: 0,
-        refused_503: 0,
-    })
+    Ok(Stage::finish(
+        format!("core, {threads} thread(s)"),
+        started,
+        tallies,
+    ))
 }
 
 /// `clients` concurrent HTTP clients, each posting frames one after another (keep-alive).
@@ -250,7 +280,7 @@ async fn http_stage(
             let url = url.clone();
             tokio::spawn(async move {
                 let client = reqwest::Client::new();
-                let (mut latencies, mut errors, mut refused) = (Vec::new(), 0, 0);
+                let mut tally = Tally::default();
                 for i in 0..per_client {
                     if started.elapsed() > cap {
                         break;
@@ -265,41 +295,33 @@ async fn http_stage(
                     match sent {
                         Ok(response) if response.status().is_success() => {
                             if response.bytes().await.is_ok() {
-                                latencies.push(t0.elapsed());
+                                tally.latencies.push(t0.elapsed());
                             } else {
-                                errors += 1;
+                                tally.errors += 1;
                             }
                         }
                         Ok(response) if response.status() == 503 => {
-                            refused += 1;
+                            tally.refused_503 += 1;
                             // Honour Retry-After loosely: back off one frame's time, not a second,
                             // so the stage measures the server rather than the wait.
                             tokio::time::sleep(Duration::from_millis(20)).await;
                         }
-                        Ok(_) | Err(_) => errors += 1,
+                        Ok(_) | Err(_) => tally.errors += 1,
                     }
                 }
-                (latencies, errors, refused)
+                tally
             })
         })
         .collect();
-    let mut stage = Stage {
-        name: format!("HTTP POST, {clients} client(s)"),
-        frames: 0,
-        elapsed: Duration::ZERO,
-        latencies: Vec::new(),
-        errors: 0,
-        refused_503: 0,
-    };
+    let mut tallies = Vec::with_capacity(clients);
     for task in tasks {
-        let (latencies, errors, refused) = task.await?;
-        stage.latencies.extend(latencies);
-        stage.errors += errors;
-        stage.refused_503 += refused;
+        tallies.push(task.await?);
     }
-    stage.elapsed = started.elapsed();
-    stage.frames = stage.latencies.len();
-    Ok(stage)
+    Ok(Stage::finish(
+        format!("HTTP POST, {clients} client(s)"),
+        started,
+        tallies,
+    ))
 }
 
 /// `streams` concurrent WebSocket streams (policy `all`), each keeping `window` frames in
@@ -321,22 +343,15 @@ async fn ws_stage(
             })
         })
         .collect();
-    let mut stage = Stage {
-        name: format!("WebSocket, {streams} stream(s)"),
-        frames: 0,
-        elapsed: Duration::ZERO,
-        latencies: Vec::new(),
-        errors: 0,
-        refused_503: 0,
-    };
+    let mut tallies = Vec::with_capacity(streams);
     for task in tasks {
-        let (latencies, errors) = task.await??;
-        stage.latencies.extend(latencies);
-        stage.errors += errors;
+        tallies.push(task.await??);
     }
-    stage.elapsed = started.elapsed();
-    stage.frames = stage.latencies.len();
-    Ok(stage)
+    Ok(Stage::finish(
+        format!("WebSocket, {streams} stream(s)"),
+        started,
+        tallies,
+    ))
 }
 
 async fn run_ws_stream(
@@ -347,39 +362,32 @@ async fn run_ws_stream(
     window: usize,
     started: Instant,
     cap: Duration,
-) -> anyhow::Result<(Vec<Duration>, usize)> {
+) -> anyhow::Result<Tally> {
     let (socket, _) =
         tokio_tungstenite::connect_async(format!("ws://{addr}/stream?policy=all")).await?;
     let (mut sink, mut source) = socket.split();
-    // Send times of the frames whose results are still due, oldest first: at most `window`.
-    let in_flight = Arc::new(std::sync::Mutex::new(VecDeque::with_capacity(window)));
-    let credits = Arc::new(tokio::sync::Semaphore::new(window));
-    let sender = {
-        let in_flight = Arc::clone(&in_flight);
-        let credits = Arc::clone(&credits);
-        tokio::spawn(async move {
-            for i in 0..count {
-                if started.elapsed() > cap {
-                    break;
-                }
-                // A credit comes back when the receiver reads a frame's result.
-                let Ok(credit) = credits.acquire().await else {
-                    break;
-                };
-                credit.forget();
-                let frame = frames[(i + offset) % frames.len()].clone();
-                in_flight
-                    .lock()
-                    .map(|mut q| q.push_back(Instant::now()))
-                    .ok();
-                if sink.send(Message::binary(frame)).await.is_err() {
-                    break;
-                }
+    // Send times of the frames whose results are still due, oldest first. Its capacity is the
+    // window: the sender waits for a free slot before sending, and a slot frees when the
+    // receiver reads a frame's result.
+    let (sent_at, mut in_flight) = tokio::sync::mpsc::channel::<Instant>(window);
+    let sender = tokio::spawn(async move {
+        for i in 0..count {
+            if started.elapsed() > cap {
+                break;
             }
-            sink
-        })
-    };
-    let (mut latencies, mut errors) = (Vec::new(), 0usize);
+            // Fails once the receiver is done: nothing more will be read.
+            let Ok(slot) = sent_at.reserve().await else {
+                break;
+            };
+            slot.send(Instant::now());
+            let frame = frames[(i + offset) % frames.len()].clone();
+            if sink.send(Message::binary(frame)).await.is_err() {
+                break;
+            }
+        }
+        sink
+    });
+    let mut tally = Tally::default();
     let mut expected = 0usize;
     while expected < count {
         let deadline = cap.saturating_sub(started.elapsed()) + Duration::from_secs(5);
@@ -390,10 +398,9 @@ async fn run_ws_stream(
             Message::Text(text) => {
                 let value: serde_json::Value = serde_json::from_str(&text)?;
                 if value.get("error").is_some() {
-                    errors += 1;
+                    tally.errors += 1;
                     expected += 1;
-                    in_flight.lock().map(|mut q| q.pop_front()).ok();
-                    credits.add_permits(1);
+                    let _ = in_flight.try_recv();
                 } else if value["frame"].as_u64() != Some(expected as u64) {
                     bail!(
                         "out of order: got frame {} expecting {expected}",
@@ -402,25 +409,23 @@ async fn run_ws_stream(
                 }
             }
             Message::Binary(_) => {
-                let sent = in_flight.lock().ok().and_then(|mut q| q.pop_front());
-                if let Some(sent) = sent {
-                    latencies.push(sent.elapsed());
+                if let Ok(sent) = in_flight.try_recv() {
+                    tally.latencies.push(sent.elapsed());
                 }
                 expected += 1;
-                credits.add_permits(1);
             }
             _ => {}
         }
-        if started.elapsed() > cap && in_flight.lock().map_or(true, |q| q.is_empty()) {
+        if started.elapsed() > cap && in_flight.is_empty() {
             break;
         }
     }
-    // The sender may be waiting for a credit that no result will return; closing the
-    // semaphore ends it.
-    credits.close();
+    // The sender may be waiting for a slot that no result will free; closing the channel
+    // ends it.
+    drop(in_flight);
     let mut sink = sender.await?;
     let _ = sink.send(Message::Close(None)).await;
-    Ok((latencies, errors))
+    Ok(tally)
 }
 
 /// Keeps `streams` streams busy for `duration`, printing resident memory every 10 s.
@@ -442,8 +447,8 @@ async fn soak(
     while started.elapsed() < duration {
         let round = Duration::from_secs(10).min(duration.saturating_sub(started.elapsed()));
         let stage = ws_stage(addr, frames, streams, usize::MAX / 2, window, round).await?;
-        total += stage.frames;
-        errors += stage.errors;
+        total += stage.frames();
+        errors += stage.tally.errors;
         print_rss(&format!(
             "soak t={:>4.0} s, {:>6} frames, {:.1} frames/s this round",
             started.elapsed().as_secs_f64(),
@@ -456,7 +461,7 @@ async fn soak(
 }
 
 fn print_table(stages: &[Stage], workers: usize) {
-    let core_1 = stages.first().map(Stage::percentile_p50);
+    let core_1 = stages.first().map(|core| core.percentile(0.5));
     let core_n_fps = stages.get(1).map(Stage::fps);
     println!(
         "\n| stage | frames | frames/s | p50 ms | p99 ms | errors | 503s | overhead vs core |"
@@ -475,22 +480,16 @@ fn print_table(stages: &[Stage], workers: usize) {
         println!(
             "| {} | {} | {:.1} | {:.1} | {:.1} | {} | {} | {} |",
             stage.name,
-            stage.frames,
+            stage.frames(),
             stage.fps(),
             stage.percentile(0.5),
             stage.percentile(0.99),
-            stage.errors,
-            stage.refused_503,
+            stage.tally.errors,
+            stage.tally.refused_503,
             overhead.unwrap_or_else(|| "-".to_owned())
         );
     }
     println!("(core with {workers} thread(s) is the throughput reference for the parallel stages)");
-}
-
-impl Stage {
-    fn percentile_p50(&self) -> f64 {
-        self.percentile(0.5)
-    }
 }
 
 /// Resident memory of this process (server and clients together), from /proc on Linux.

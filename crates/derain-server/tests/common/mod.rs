@@ -235,6 +235,21 @@ pub fn expected(bytes: &[u8]) -> PipelineOutput {
     pipeline().run(&image).unwrap()
 }
 
+/// Asserts that a JSON result (an NDJSON line, a JSON response, a WebSocket message) carries
+/// exactly the core's two steering angles.
+pub fn assert_angles(json: &serde_json::Value, want: &PipelineOutput) {
+    assert_eq!(
+        json["steering_derained_deg"].as_f64().unwrap() as f32,
+        want.steering_derained_deg,
+        "{json}"
+    );
+    assert_eq!(
+        json["steering_raw_deg"].as_f64().unwrap() as f32,
+        want.steering_raw_deg,
+        "{json}"
+    );
+}
+
 /// A valid, tiny PNG whose header declares `width`×`height` pixels (a decompression bomb when
 /// huge): signature, an IHDR with a correct CRC, one empty IDAT and IEND.
 pub fn png_declaring(width: u32, height: u32) -> Vec<u8> {
