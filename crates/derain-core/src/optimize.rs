@@ -20,9 +20,10 @@
 //! Measured with tract 0.23.10, release profile, one thread pinned to one core of the 2-core
 //! AMD EPYC machine (`examples/op_profile.rs`, per-op times summed): derain_net width 16 went from
 //! 26.1 to 23.6 ms a frame (onnxruntime 18.5 ms), width 32 from 80.3 to 73.4 ms (onnxruntime
-//! 62.3 ms); criterion's numbers are in the crate's README. An earlier form of the rewrite, four separate convolutions and a `Concat`, was
-//! slower than tract's own lowering. [`crate::LoadOptions`] turns each choice off, for
-//! re-measuring on other tract versions and machines.
+//! 62.3 ms); criterion's numbers are in the crate's README. An earlier form of the rewrite, four
+//! separate convolutions and a `Concat`, was slower than tract's own lowering.
+//! [`crate::LoadOptions`] turns each choice off, for re-measuring on other tract versions and
+//! machines.
 
 use tract_onnx::pb;
 use tract_onnx::prelude::*;
@@ -56,18 +57,6 @@ const MIN_PHASE_CHANNELS: usize = 16;
 const FLOAT: i32 = 1;
 const INT64: i32 = 7;
 
-/// `Cout` of a `ConvTranspose` with constant weights (`[Cin, Cout, kh, kw]`, group 1).
-fn conv_transpose_output_channels(graph: &pb::GraphProto, node: &pb::NodeProto) -> Option<usize> {
-    if node.op_type != "ConvTranspose" {
-        return None;
-    }
-    let weight = graph
-        .initializer
-        .iter()
-        .find(|t| Some(&t.name) == node.input.get(1))?;
-    weight.dims.get(1).map(|&c| c as usize)
-}
-
 /// Rewrites every eligible `ConvTranspose` of `proto` into one all-phase `Conv`, a
 /// `DepthToSpace` and a `Slice`; returns how many were rewritten. Nodes that do not fit the
 /// pattern exactly (groups, dilation, output padding, non-constant weights, uneven strides, fewer
@@ -79,17 +68,16 @@ pub(crate) fn rewrite_conv_transposes(proto: &mut pb::ModelProto) -> usize {
     let mut rewritten = 0;
     let mut index = 0;
     while index < graph.node.len() {
-        let node = &graph.node[index];
-        let fold = conv_transpose_output_channels(graph, node)
-            .and_then(|channels| foldable_batch_norm(graph, node, channels))
-            // Nodes are topologically sorted, so a reader comes after what it reads.
-            .filter(|bn| bn.index > index);
-        let replacement = subpixel_nodes(graph, node, fold.as_ref());
-        match replacement {
-            Some((nodes, initializers)) => {
+        match subpixel_nodes(graph, index) {
+            Some(Replacement {
+                nodes,
+                initializers,
+                folded,
+            }) => {
                 let count = nodes.len();
-                if let Some(bn) = &fold {
-                    graph.node.remove(bn.index);
+                // After `index`, so removing it first leaves `index` where it was.
+                if let Some(folded) = folded {
+                    graph.node.remove(folded);
                 }
                 graph.node.splice(index..=index, nodes);
                 graph.initializer.extend(initializers);
@@ -196,14 +184,17 @@ fn float_values(tensor: &pb::TensorProto) -> Option<Vec<f32>> {
     Some(tensor.float_data.clone())
 }
 
-type Replacement = (Vec<pb::NodeProto>, Vec<pb::TensorProto>);
+/// What replaces one `ConvTranspose`: its nodes and their initializers, and the index of the
+/// `BatchNormalization` folded into them, which goes too.
+struct Replacement {
+    nodes: Vec<pb::NodeProto>,
+    initializers: Vec<pb::TensorProto>,
+    folded: Option<usize>,
+}
 
-/// The replacement of one node, or `None` when it is not an eligible `ConvTranspose`.
-fn subpixel_nodes(
-    graph: &pb::GraphProto,
-    node: &pb::NodeProto,
-    fold: Option<&FoldedBatchNorm>,
-) -> Option<Replacement> {
+/// The replacement of node `index`, or `None` when it is not an eligible `ConvTranspose`.
+fn subpixel_nodes(graph: &pb::GraphProto, index: usize) -> Option<Replacement> {
+    let node = graph.node.get(index)?;
     if node.op_type != "ConvTranspose" || !(node.domain.is_empty() || node.domain == "ai.onnx") {
         return None;
     }
@@ -268,6 +259,9 @@ fn subpixel_nodes(
     if s * s * cout < MIN_PHASE_CHANNELS {
         return None;
     }
+    // Nodes are topologically sorted, so a reader comes after what it reads.
+    let fold = foldable_batch_norm(graph, node, cout).filter(|bn| bn.index > index);
+    let fold = fold.as_ref();
 
     // One convolution computes every phase: its window is the union of the phases' windows
     // (all `t` taps wide, padded by the widest pad on each side), so phase `r` of output `m`
@@ -433,7 +427,11 @@ fn subpixel_nodes(
             ..Default::default()
         });
     }
-    Some((nodes, initializers))
+    Some(Replacement {
+        nodes,
+        initializers,
+        folded: fold.map(|bn| bn.index),
+    })
 }
 
 /// An inference-mode `BatchNormalization` right after a `ConvTranspose`, as the per-channel
