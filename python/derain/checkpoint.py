@@ -158,5 +158,30 @@ def load_run_for_export(run_dir: Path) -> tuple[nn.Module, dict[str, Any]]:
         "metrics": summary.get("test", {}),
         "commit": config.get("commit"),
         "run": run_dir.name,
+        "training": training_budget(config, read_metrics(run_dir)),
     }
     return model, provenance
+
+
+def training_budget(config: dict[str, Any], rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """What a run cost and how it trained: frames seen, seconds in epochs, precision, the recipe."""
+    frames = 0
+    for row in rows:
+        if row.get("frames") is not None:
+            frames += int(row["frames"])
+        elif row.get("frames_per_s") is not None and row.get("epoch_s") is not None:  # older runs
+            frames += round(float(row["frames_per_s"]) * float(row["epoch_s"]))
+    return {
+        "frames_seen": frames,
+        "epoch_seconds": round(sum(float(r.get("epoch_s") or 0.0) for r in rows), 1),
+        "precision": config.get("precision_used", "fp32"),
+        "device": config.get("device") or "auto",
+        "cpu": config.get("cpu"),
+        "threads": config.get("torch_threads", config.get("threads")),
+        "batch_size": config.get("batch_size"),
+        "lr": config.get("lr"),
+        "lr_schedule": config.get("lr_schedule", "constant"),
+        "identity_share": config.get("identity_share", 0.0),
+        "augment": bool(config.get("augment", False)),
+        "loss": config.get("loss"),
+    }

@@ -4,9 +4,12 @@ Defaults are the paper's (section 4): 100 epochs, batch 10, MSE loss, Adam with 
 (0.5, 0.999), the STRB batching scheme. A run folder gets the resolved config, one metrics row per
 epoch (JSONL and CSV), an atomic checkpoint every epoch (``--resume`` continues from it), and at the
 end test MSE, PSNR and SSIM in ``summary.json``. Under ``torchrun`` it trains with DDP (gloo on CPU,
-nccl on GPU); each rank takes a disjoint share of every epoch's batches. On CUDA it uses bfloat16
-autocast (float16 with loss scaling where bfloat16 is missing). On the CPU a run is deterministic for
-a given seed and thread count, and ``--resume`` continues it exactly. After each epoch BatchNorm's
+nccl on GPU); each rank takes a disjoint share of every epoch's batches. ``--precision auto`` trains
+under bfloat16 autocast where the hardware has it (a CPU with AVX512-BF16 or AMX, checked at run time;
+CUDA with bf16, else float16 with loss scaling) and in float32 elsewhere; the run's config records
+what was used and the CPU's capability. Weights, evaluation on the CPU and exports stay float32. 4-D
+inputs and the model are ``channels_last`` on the CPU (oneDNN's native layout). On the CPU a run is
+deterministic for a given seed and thread count, and ``--resume`` continues it exactly. After each epoch BatchNorm's
 statistics are re-estimated on training batches (``--bn-batches``), so that validation and test
 scores of short runs measure the weights, not lagging running averages.
 
@@ -55,7 +58,14 @@ PAPER_DEFAULTS: dict[str, Any] = {
     "cache": "auto",
     "workers": None,
     "bn_batches": 20,
+    "precision": "auto",  # auto | bf16 | fp32 (a machine setting: resolved per run, recorded)
+    "channels_last": True,
+    "lr_schedule": "constant",  # the paper's; cosine decays to LR_FLOOR x lr over the run
+    "identity_share": 0.0,  # share of clear -> clear pairs in every epoch ("do no harm")
+    "augment": False,  # photometric augmentation (derain.data.augment), same on input and target
+    "residual": False,  # derain_net's product variant: output = input + correction
 }
+LR_FLOOR = 0.05
 PRENET_LOSS, PRENET_PATCH = "ssim", 100
 
 
@@ -80,6 +90,12 @@ class Task:
     val_loss_metric: str = "mse"
     metric_names: tuple[str, ...] = ("mse", "psnr", "ssim")
     train_lengths: Sequence[int] = field(default_factory=list)
+    #: how many of the train sequences (the last ones) are clear -> clear pairs
+    identity_sequences: int = 0
+    #: training-only transform of a prepared (input, target) batch, given a seeded generator
+    augment: (
+        Callable[[torch.Tensor, torch.Tensor, torch.Generator], tuple[torch.Tensor, torch.Tensor]] | None
+    ) = None
 
 
 def image_metrics(prediction: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -120,10 +136,29 @@ def derain_task(config: dict[str, Any], device: torch.device) -> Task:
         if not towns:
             raise ValueError(f"{config['data']}/meta.json names no {split} towns")
 
-    def pairs(split: str, limit: int | None, patch: int | None) -> PairedFrames:
-        return PairedFrames(config["data"], splits[split], config["rain"], limit, patch, config["seed"])
+    # --extra-data: more recordings (e.g. rainified real footage) whose train towns join training
+    more = []
+    for root in config.get("extra_data") or []:
+        towns = open_recording(root).split_towns("train")
+        if not towns:
+            raise ValueError(f"--extra-data {root}: its meta.json names no train towns")
+        more.append((root, towns))
 
-    train = pairs("train", config["max_frames_per_town"], config["patch_size"])
+    def pairs(split: str, limit: int | None, patch: int | None, identity: bool = False) -> PairedFrames:
+        extra = more if split == "train" else ()
+        return PairedFrames(
+            config["data"],
+            splits[split],
+            config["rain"],
+            limit,
+            patch,
+            config["seed"],
+            identity=identity,
+            more=extra,
+        )
+
+    identity = float(config.get("identity_share") or 0.0) > 0
+    train = pairs("train", config["max_frames_per_town"], config["patch_size"], identity)
     val = pairs("val", config["max_eval_frames_per_town"], None)
     test = pairs("test", config["max_eval_frames_per_town"], None)
     if config["cache"] != "none":
@@ -131,6 +166,16 @@ def derain_task(config: dict[str, Any], device: torch.device) -> Task:
         progress = is_main() and config.get("progress", True) is not False
         train = CachedPairs(train, cache_device, progress=progress)
         val = CachedPairs(val, "cpu", progress=progress)  # evaluated every epoch
+    augment = None
+    if config.get("augment"):
+        from derain.data.augment import PhotometricAugment, augment_pair
+
+        settings = PhotometricAugment()
+
+        def augment(x: torch.Tensor, target: torch.Tensor, generator: torch.Generator):
+            a, b = augment_pair(x.cpu(), target.cpu(), settings, generator)
+            return a.to(x.device), b.to(x.device)
+
     return Task(
         train=train,
         val=val,
@@ -139,6 +184,8 @@ def derain_task(config: dict[str, Any], device: torch.device) -> Task:
         metrics=image_metrics,
         prepare=_prepare_images,
         train_lengths=train.lengths,
+        identity_sequences=train.identity_sequences,
+        augment=augment,
     )
 
 
@@ -185,11 +232,75 @@ def _all_sum(values: list[float], device: torch.device) -> list[float]:
     return t.tolist()
 
 
-def autocast(device: torch.device, enabled: bool):
-    if device.type != "cuda" or not enabled:
-        return contextlib.nullcontext()
-    dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-    return torch.autocast("cuda", dtype=dtype)
+def cpu_capability() -> dict[str, Any]:
+    """What this CPU offers torch: the vector ISA its kernels use, bf16 and AMX support."""
+    info: dict[str, Any] = {"isa": torch.backends.cpu.get_cpu_capability()}
+    try:
+        info["bf16"] = bool(
+            torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+        )
+    except (AttributeError, RuntimeError):
+        info["bf16"] = False
+    amx = getattr(torch._C._cpu, "_is_amx_tile_supported", None)
+    info["amx"] = bool(amx()) if amx is not None else False
+    return info
+
+
+PRECISIONS = ("auto", "bf16", "fp32")
+
+
+def resolve_precision(requested: str, device: torch.device) -> str:
+    """The precision a run trains in: ``bf16``, ``fp16`` (CUDA without bf16) or ``fp32``.
+
+    ``auto`` takes bf16 where the hardware has it and falls back to fp32 (CPU) or fp16 (CUDA);
+    an explicit ``bf16`` on a CPU without it is refused rather than run slowly in emulation."""
+    if requested not in PRECISIONS:
+        raise ValueError(f"unknown precision {requested!r}; choose one of {list(PRECISIONS)}")
+    if requested == "fp32":
+        return "fp32"
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else ("fp16" if requested == "auto" else "fp32")
+    has_bf16 = cpu_capability()["bf16"]
+    if requested == "bf16" and not has_bf16:
+        raise ValueError(
+            "--precision bf16: this CPU has no bfloat16 support (AVX512-BF16 or AMX); use auto or fp32"
+        )
+    return "bf16" if has_bf16 else "fp32"
+
+
+def autocast(device: torch.device, precision: str):
+    """Mixed precision for the forward pass; fp32 runs plain."""
+    if precision == "bf16":
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    if precision == "fp16":
+        return torch.autocast(device.type, dtype=torch.float16)
+    return contextlib.nullcontext()
+
+
+def eval_precision(config: dict[str, Any], device: torch.device) -> str:
+    """Evaluation measures the float32 model that is exported; on CUDA it keeps the training autocast."""
+    return config.get("precision_used", "fp32") if device.type == "cuda" else "fp32"
+
+
+def to_layout(x: torch.Tensor, config: dict[str, Any]) -> torch.Tensor:
+    if config.get("channels_last") and x.dim() == 4:
+        return x.contiguous(memory_format=torch.channels_last)
+    return x
+
+
+def learning_rate(config: dict[str, Any], progress: float) -> float:
+    """The learning rate at ``progress`` (0 at the first step, 1 after the last) of the whole run."""
+    if config.get("lr_schedule", "constant") == "constant":
+        return config["lr"]
+    if config["lr_schedule"] == "cosine":
+        floor = LR_FLOOR * config["lr"]
+        return floor + (config["lr"] - floor) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+    raise ValueError(f"unknown lr schedule {config['lr_schedule']!r}; choose constant or cosine")
+
+
+def batch_generator(config: dict[str, Any], epoch: int, step: int) -> torch.Generator:
+    """The augmentation's random stream for one step, a pure function of (seed, epoch, step)."""
+    return torch.Generator().manual_seed(int(config["seed"]) * 1_000_003 + epoch * 100_003 + step)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -232,8 +343,8 @@ def evaluate(model: nn.Module, task: Task, dataset: Dataset, config: dict, devic
     count = 0
     for batch in eval_batches(dataset, config["batch_size"], config["workers"], device):
         x, target = task.prepare(batch, device)
-        with autocast(device, config["amp"]):
-            y = model(x)
+        with autocast(device, eval_precision(config, device)):
+            y = model(to_layout(x, config))
         scores = task.metrics(y.float(), target)
         if not names:
             names = sorted(scores)
@@ -267,17 +378,25 @@ def fit(config: dict[str, Any], make_task: Callable[[dict, torch.device], Task],
         torch.set_num_threads(int(config["threads"]))
     if device.type == "cuda":
         torch.backends.cudnn.benchmark = True
-    config["amp"] = bool(config.get("amp", True)) and device.type == "cuda"
+    if config.get("amp") is False:  # --no-amp, and runs made before --precision
+        config["precision"] = "fp32"
+    config["precision_used"] = resolve_precision(config.get("precision") or "auto", device)
+    config["amp"] = config["precision_used"] != "fp32"
+    config["channels_last"] = bool(config.get("channels_last", True)) and device.type == "cpu"
+    config["cpu"] = cpu_capability()
+    config["torch_threads"] = torch.get_num_threads()
     if config.get("workers") is None:
         config["workers"] = min(4, max(0, (os.cpu_count() or 1) // max(1, world_size) - 1))
 
     task = make_task(config, device)  # may resolve data-dependent arch settings on a fresh run
     torch.manual_seed(config["seed"])
     model = build_model(config["model"], config["arch"]).to(device)
+    if config["channels_last"]:
+        model = model.to(memory_format=torch.channels_last)
     optimizer = torch.optim.Adam(
         model.parameters(), lr=config["lr"], betas=(config["beta1"], config["beta2"])
     )
-    use_scaler = config["amp"] and not torch.cuda.is_bf16_supported()
+    use_scaler = config["precision_used"] == "fp16"
     scaler = torch.amp.GradScaler("cuda", enabled=use_scaler)
     start_epoch = 0
     if resume:
@@ -289,8 +408,18 @@ def fit(config: dict[str, Any], make_task: Callable[[dict, torch.device], Task],
         start_epoch = int(state["epoch"])
         if is_main():
             run_files.truncate_metrics(run_dir, start_epoch)
-    elif is_main():
-        run_dir.mkdir(parents=True, exist_ok=True)
+    else:
+        if config.get("init_from"):
+            # fine-tuning: start from another run's weights (same architecture), fresh optimiser
+            source = run_files.load_checkpoint(Path(config["init_from"]), map_location=device)
+            if source.get("model") != config["model"] or source.get("arch") != config["arch"]:
+                raise ValueError(
+                    f"--init-from {config['init_from']}: it holds {source.get('model')} {source.get('arch')}, "
+                    f"this run trains {config['model']} {config['arch']}"
+                )
+            model.load_state_dict(source["state_dict"])
+        if is_main():
+            run_dir.mkdir(parents=True, exist_ok=True)
     if is_main():
         counted = build_model(config["model"], config["arch"])
         flops = flops_per_frame(counted) if config.get("count_flops", True) else None
@@ -300,10 +429,18 @@ def fit(config: dict[str, Any], make_task: Callable[[dict, torch.device], Task],
         print(
             f"{config['model']} {config['arch']}: {config['parameters']:,} parameters"
             + (f", {flops / 1e9:.2f} GFLOPs per frame" if flops else "")
-            + f"; device {device}, world size {world_size}, run folder {run_dir}"
+            + f"; device {device} ({config['precision_used']}, {config['cpu']['isa']}), "
+            + f"world size {world_size}, run folder {run_dir}"
         )
 
-    sampler = SchemeBatchSampler(task.train_lengths, config["scheme"], config["batch_size"], config["seed"])
+    sampler = SchemeBatchSampler(
+        task.train_lengths,
+        config["scheme"],
+        config["batch_size"],
+        config["seed"],
+        identity_sequences=task.identity_sequences,
+        identity_share=float(config.get("identity_share") or 0.0),
+    )
     train_model: nn.Module = model
     if distributed:
         train_model = nn.parallel.DistributedDataParallel(
@@ -360,7 +497,9 @@ def train_epoch(model, task, sampler, optimizer, scaler, config, device, epoch) 
 
     model.train()
     distributed = isinstance(model, nn.parallel.DistributedDataParallel)
-    loss_sum, frames, steps, wait = 0.0, 0, 0, 0.0
+    loss_sum, frames, steps, wait, augment_s = 0.0, 0, 0, 0.0, 0.0
+    steps_per_epoch = len(sampler)
+    total_steps = max(1, steps_per_epoch * config["epochs"])
     started = time.perf_counter()
     bar = tqdm(
         total=len(sampler),
@@ -379,8 +518,16 @@ def train_epoch(model, task, sampler, optimizer, scaler, config, device, epoch) 
             if batch is None:
                 break
             x, target = task.prepare(batch, device)
+            if task.augment is not None:
+                t0 = time.perf_counter()
+                x, target = task.augment(x, target, batch_generator(config, epoch, steps))
+                augment_s += time.perf_counter() - t0
+            x, target = to_layout(x, config), to_layout(target, config)
+            lr = learning_rate(config, (epoch * steps_per_epoch + steps) / total_steps)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
             optimizer.zero_grad(set_to_none=True)
-            with autocast(device, config["amp"]):
+            with autocast(device, config["precision_used"]):
                 y = model(x)
             loss = task.loss(y, target)
             if not torch.isfinite(loss):
@@ -400,10 +547,13 @@ def train_epoch(model, task, sampler, optimizer, scaler, config, device, epoch) 
         "epoch": epoch + 1,
         "train_loss": loss_total / max(frame_total, 1.0),
         "steps": steps,
+        "frames": int(frame_total),
         "epoch_s": round(elapsed, 3),
         "steps_per_s": round(steps / elapsed, 4) if elapsed else math.nan,
         "frames_per_s": round(frames / elapsed, 3) if elapsed else math.nan,
         "data_wait_s": round(wait, 3),
+        "augment_s": round(augment_s, 3),
+        "lr": lr if steps else config["lr"],
     }
 
 
@@ -431,8 +581,8 @@ def recalibrate_batchnorm(model: nn.Module, task: Task, sampler, config: dict, d
     batches = train_batches(task, sampler, config["workers"], device)
     for batch in batches:
         x, _ = task.prepare(batch, device)
-        with autocast(device, config["amp"]):
-            model(x)
+        with autocast(device, config["precision_used"]):
+            model(to_layout(x, config))
         used += 1
         if used >= limit:
             break
@@ -470,7 +620,7 @@ def resolve_config(args: dict[str, Any], defaults: dict[str, Any], saved: dict[s
     A resumed run keeps its saved settings; only ``epochs`` (to extend it) and the machine settings
     may change, and a conflicting value is refused rather than silently ignored.
     """
-    machine = {"device", "workers", "threads", "progress", "amp", "cache"}
+    machine = {"device", "workers", "threads", "progress", "amp", "cache", "precision", "channels_last"}
     if saved is not None:
         conflicts = [
             f"--{k.replace('_', '-')} {v} (run has {saved.get(k)})"
@@ -505,6 +655,13 @@ def check_ranges(config: dict[str, Any]) -> None:
         )
     if config.get("lr") is not None and not config["lr"] > 0:
         raise ValueError(f"--lr must be positive, got {config['lr']}")
+    share = config.get("identity_share")
+    if share is not None and not 0.0 <= share < 1.0:
+        raise ValueError(f"--identity-share must be in [0, 1), got {share}")
+    if config.get("lr_schedule") not in (None, "constant", "cosine"):
+        raise ValueError(f"--lr-schedule must be constant or cosine, got {config['lr_schedule']!r}")
+    if config.get("precision") not in (None, *PRECISIONS):
+        raise ValueError(f"--precision must be one of {list(PRECISIONS)}, got {config['precision']!r}")
 
 
 def derain_config(args: dict[str, Any], saved: dict[str, Any] | None) -> dict[str, Any]:
@@ -519,8 +676,12 @@ def derain_config(args: dict[str, Any], saved: dict[str, Any] | None) -> dict[st
                 "--patch-size applies to prenet only: derain_net's 1x1 code needs the whole 256x256 frame"
             )
         config["arch"] = {"width": int(config["width"])}
+        if config.get("residual"):
+            config["arch"]["residual"] = True
         config["loss"] = config["loss"] or "mse"
     elif config["model"] == "prenet":
+        if config.get("residual"):
+            raise ValueError("--residual applies to derain_net only")
         if args.get("width") is not None:
             raise ValueError("--width applies to derain_net only (PReNet's width is fixed at 32 channels)")
         config["arch"] = {}
@@ -560,7 +721,26 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         help="training batches that re-estimate BatchNorm statistics after each epoch (default 20; 0 = off)",
     )
-    parser.add_argument("--no-amp", dest="amp", action="store_const", const=False, help="no mixed precision")
+    parser.add_argument(
+        "--no-amp", dest="amp", action="store_const", const=False, help="same as --precision fp32"
+    )
+    parser.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        help="auto (default): bf16 autocast where the CPU/GPU has it, else fp32 (fp16 on older GPUs)",
+    )
+    parser.add_argument(
+        "--no-channels-last",
+        dest="channels_last",
+        action="store_const",
+        const=False,
+        help="keep NCHW tensors on the CPU (default: channels_last, faster with oneDNN)",
+    )
+    parser.add_argument(
+        "--lr-schedule",
+        choices=["constant", "cosine"],
+        help="constant (default, the paper's) or cosine decay",
+    )
     parser.add_argument("--no-progress", dest="progress", action="store_const", const=False)
 
 
@@ -576,6 +756,29 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
         help="rainy weather paired with clear frames (default heavy_rain; both = each frame twice)",
     )
     parser.add_argument("--loss", choices=["mse", "ssim"], help="default mse (derain_net), ssim (prenet)")
+    parser.add_argument(
+        "--residual",
+        action="store_const",
+        const=True,
+        help="derain_net's product variant: output = input + a learnt correction (identity at start)",
+    )
+    parser.add_argument("--init-from", help="start from the final weights of this run folder (fine-tuning)")
+    parser.add_argument(
+        "--extra-data",
+        nargs="+",
+        help="more recordings whose train towns join training (e.g. `derain data rainify` of real footage)",
+    )
+    parser.add_argument(
+        "--identity-share",
+        type=float,
+        help="share of every epoch that is clear -> clear pairs (default 0; the product model uses 0.2)",
+    )
+    parser.add_argument(
+        "--augment",
+        action="store_const",
+        const=True,
+        help="photometric augmentation (exposure, white balance, blur, noise, JPEG) on input and target",
+    )
     parser.add_argument("--patch-size", type=int, help="train on random square patches (default: prenet 100)")
     parser.add_argument(
         "--cache",

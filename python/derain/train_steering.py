@@ -41,6 +41,9 @@ STEERING_DEFAULTS: dict[str, Any] = {
     "segments": None,  # all segment kinds
     "cache": "cpu",
     "workers": None,
+    # PilotNet is 0.05 GFLOPs a frame, so bf16 buys little, and a regression in degrees loses to its
+    # 8-bit mantissa: a tiny run trained measurably slower under bf16 autocast than in fp32.
+    "precision": "fp32",
 }
 
 # The generator's lane keeping is pure pursuit, road wheel = atan(2 L sin(alpha) / d), with wheelbase

@@ -121,3 +121,36 @@ def bar_task(config: dict, device: torch.device) -> Task:
         metric_names=("mae", "mse"),
         train_lengths=[len(train)],
     )
+
+
+class WithIdentity(Dataset):
+    """``StreakPairs`` followed by its clear frames as clear -> clear sequences."""
+
+    def __init__(self, source: StreakPairs) -> None:
+        self.source = source
+        self.lengths = source.lengths + source.lengths
+        self.identity_sequences = len(source.lengths)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.source.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        return 2 * len(self.source)
+
+    def __getitem__(self, index: int) -> dict:
+        n = len(self.source)
+        item = self.source[index % n]
+        if index >= n:
+            item = {"rainy": item["clear"], "clear": item["clear"], "index": index}
+        return item
+
+
+def identity_streak_task(config: dict, device: torch.device) -> Task:
+    from derain.data.augment import PhotometricAugment, augment_pair
+
+    task = streak_task(config, device)
+    train = WithIdentity(task.train)
+    task.train, task.train_lengths, task.identity_sequences = train, train.lengths, train.identity_sequences
+    settings = PhotometricAugment()
+    task.augment = lambda x, t, g: augment_pair(x, t, settings, g)
+    return task

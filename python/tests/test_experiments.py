@@ -176,6 +176,7 @@ def fixed_frames() -> list[steering.FrameResult]:
             "derained_heavy": truth - 1.0,
             "derained_light": truth,
             "prenet_heavy": 2.0 * truth,
+            "derained_clear": truth + 0.5,
         }
         scores = {name: {"psnr": 20.0 + i, "ssim": 0.5} for name in steering.IMAGES}
         frames.append(steering.FrameResult("town05", i, "straight", truth, preds, scores))

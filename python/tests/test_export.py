@@ -81,3 +81,17 @@ def test_read_metadata_names_the_file_without_contract(tmp_path, contracts):
     with pytest.raises(ExportError, match="m.onnx has no derain.contract"):
         read_metadata(path)
     assert json.loads(json.dumps(contracts["steering"]))["input"]["name"] == "yuv"
+
+
+def test_the_residual_variant_exports_with_parity(tmp_path, contracts):
+    """The product variant (input + correction) through ONNX, with a non-zero correction."""
+    torch.manual_seed(0)
+    model = build_model("derain_net", {"width": 4, "residual": True})
+    with torch.no_grad():
+        for p in model.head.parameters():
+            p.normal_(0.0, 0.05)
+    path = tmp_path / "residual.onnx"
+    report = export_onnx(model, "derain", path, {"epochs": 0}, contract=contracts["derain"])
+    assert report["max_abs_diff"] <= PARITY_ATOL
+    assert read_metadata(path)["provenance"]["arch"]["residual"] is True
+    assert any(node.op_type == "Add" for node in onnx.load(str(path)).graph.node)

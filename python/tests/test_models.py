@@ -108,3 +108,29 @@ def test_registry_round_trip_and_errors():
         DerainNetConfig(width=0)
     with pytest.raises(ValueError, match="encoder_activation"):
         DerainNetConfig(encoder_activation="gelu")
+
+
+@pytest.mark.parametrize("width", [4, 16])
+def test_residual_variant_starts_as_the_identity(width):
+    torch.manual_seed(0)
+    model = build_model("derain_net", {"width": width, "residual": True}).eval()
+    x = torch.rand(2, 3, 256, 256)
+    with torch.no_grad():
+        assert torch.equal(model(x), x)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            y = model(x.contiguous(memory_format=torch.channels_last))
+    assert torch.allclose(y.float(), x, atol=1e-2)  # the bf16 path too (one bf16 rounding of the input)
+    # and it is not stuck there: one step moves it
+    model.train()
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    torch.nn.functional.mse_loss(model(x), x * 0.5).backward()
+    optimizer.step()
+    with torch.no_grad():
+        assert not torch.equal(model.eval()(x), x)
+
+
+def test_residual_variant_costs_what_the_paper_network_costs():
+    paper = build_model("derain_net", {"width": 16})
+    product = build_model("derain_net", {"width": 16, "residual": True})
+    assert parameter_count(paper) == parameter_count(product)
+    assert flops_per_frame(product) == flops_per_frame(paper)

@@ -178,3 +178,67 @@ def test_bad_arguments_are_refused():
 def test_pair_units_cover_odd_lengths():
     assert pair_units([3, 0, 2]) == [[[0, 1], [2]], [], [[3, 4]]]
     assert np.array_equal(np.sort([i for s in pair_units([5, 4]) for u in s for i in u]), np.arange(9))
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    scheme_st,
+    st.lists(st.integers(min_value=1, max_value=40), min_size=1, max_size=4),
+    st.lists(st.integers(min_value=1, max_value=40), min_size=1, max_size=4),
+    st.sampled_from([0.1, 0.2, 0.5]),
+    seed_st,
+    epoch_st,
+)
+def test_identity_share_is_honoured(scheme, rainy, identity, share, seed, epoch):
+    lengths = rainy + identity
+    sampler = SchemeBatchSampler(
+        lengths,
+        scheme,
+        10,
+        seed,
+        rank=0,
+        world_size=1,
+        identity_sequences=len(identity),
+        identity_share=share,
+    )
+    sampler.set_epoch(epoch)
+    used = Counter(i for b in sampler for i in b)
+    n_rainy = sum(rainy)
+    assert set(used.values()) == {1}
+    assert set(range(n_rainy)) <= set(used), "every rainy frame once per epoch"
+    identity_used = sorted(i for i in used if i >= n_rainy)
+    wanted = min(sum(identity), round(share / (1 - share) * n_rainy))
+    assert len(identity_used) == wanted
+    if wanted < sum(identity):  # the share of the epoch is s (up to rounding)
+        assert abs(len(identity_used) / len(used) - share) <= 1 / len(used) + 1e-9
+    # each identity sequence gives one run of consecutive frames
+    spots = where(lengths)
+    for s in range(len(rainy), len(lengths)):
+        positions = sorted(spots[i][1] for i in identity_used if spots[i][0] == s)
+        assert positions == list(range(positions[0], positions[0] + len(positions))) if positions else True
+
+
+def test_identity_runs_move_between_epochs_and_keep_the_rainy_order():
+    lengths = [30, 30, 30]
+    plain = epoch_batches("strb", lengths[:2], 10, seed=3, epoch=0)
+    sampler = SchemeBatchSampler(
+        lengths, "strb", 10, 3, rank=0, world_size=1, identity_sequences=1, identity_share=0.2
+    )
+    picks = []
+    for epoch in range(4):
+        sampler.set_epoch(epoch)
+        picks.append(sorted(i for b in sampler for i in b if i >= 60))
+    assert all(len(p) == 15 for p in picks)  # 0.2 / 0.8 * 60
+    assert len({tuple(p) for p in picks}) > 1
+    assert plain == epoch_batches("strb", lengths[:2], 10, seed=3, epoch=0)
+
+
+def test_identity_share_needs_identity_sequences():
+    with pytest.raises(ValueError, match="identity"):
+        list(SchemeBatchSampler([4, 4], "strb", 4, 0, rank=0, world_size=1, identity_share=0.2))
+    with pytest.raises(ValueError, match=r"\[0, 1\)"):
+        list(
+            SchemeBatchSampler(
+                [4, 4], "strb", 4, 0, rank=0, world_size=1, identity_sequences=1, identity_share=1.0
+            )
+        )

@@ -120,6 +120,7 @@ def test_pilotnet_trains_through_the_same_loop(tmp_path):
         epochs=4,
         lr=1e-3,
         batch_size=8,
+        precision="fp32",  # train-steering's default: a regression in degrees wants fp32
     )
     fit(config, bar_task, resume=False)
     rows = run_files.read_metrics(tmp_path / "pilotnet")
@@ -141,3 +142,47 @@ def test_batchnorm_recalibration_makes_eval_mode_follow_training(tmp_path):
             "mse"
         ]
     assert scores[3] < 0.9 * scores[0], scores
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_both_precisions_train_and_are_recorded(tmp_path, precision):
+    from derain.train import cpu_capability
+
+    if precision == "bf16" and not cpu_capability()["bf16"]:
+        pytest.skip("this CPU has no bfloat16 support (AVX512-BF16 / AMX): the bf16 path cannot run here")
+    run = tmp_path / precision
+    fit(streak_config(run, epochs=3, lr=1e-3, precision=precision), streak_task, resume=False)
+    rows = run_files.read_metrics(run)
+    assert rows[-1]["train_loss"] < 0.85 * rows[0]["train_loss"]
+    config = json.loads((run / "config.json").read_text())
+    assert config["precision_used"] == precision and "isa" in config["cpu"]
+
+
+def test_auto_precision_falls_back_to_fp32_without_bf16(monkeypatch):
+    import derain.train as train
+
+    monkeypatch.setattr(train, "cpu_capability", lambda: {"isa": "AVX2", "bf16": False, "amx": False})
+    assert train.resolve_precision("auto", torch.device("cpu")) == "fp32"
+    with pytest.raises(ValueError, match="no bfloat16"):
+        train.resolve_precision("bf16", torch.device("cpu"))
+
+
+def test_residual_identity_share_and_augmentation_train_through_the_loop(tmp_path):
+    """The product recipe on the synthetic task: a residual net, clear -> clear pairs, augmentation."""
+    from _synthetic import identity_streak_task
+
+    run = tmp_path / "product"
+    config = streak_config(
+        run,
+        arch={"width": 4, "residual": True},
+        epochs=3,
+        lr=1e-3,
+        identity_share=0.25,
+        augment=True,
+        lr_schedule="cosine",
+    )
+    fit(config, identity_streak_task, resume=False)
+    rows = run_files.read_metrics(run)
+    assert rows[0]["steps"] == 4  # 12 rainy frames + 4 identity frames, batches of 4
+    assert rows[-1]["train_loss"] < rows[0]["train_loss"]
+    assert rows[-1]["lr"] < rows[0]["lr"] <= 1e-3

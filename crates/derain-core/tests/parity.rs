@@ -60,7 +60,10 @@ fn check(entry: &Fixture, tolerance: f32, options: &LoadOptions) {
 fn every_fixture_matches_torch_and_onnxruntime() {
     let manifest = manifest();
     let names: Vec<&str> = manifest.fixtures.iter().map(|f| f.name.as_str()).collect();
-    assert_eq!(names, ["derain_net", "prenet", "pilotnet"]);
+    assert_eq!(
+        names,
+        ["derain_net", "prenet", "pilotnet", "derain_residual"]
+    );
     for entry in &manifest.fixtures {
         check(entry, manifest.tolerance, &LoadOptions::default());
     }

@@ -36,6 +36,10 @@ def register(subparsers, name: str = "data", help: str = "generate, inspect and 
     pre.add_argument("--scale", type=float, default=0.5, help="thumbnail scale")
     pre.set_defaults(func=_preview)
 
+    from derain.data import rainify
+
+    rainify.register(sub)
+
     col = sub.add_parser("collect-carla", help="record clear and rainy runs from a CARLA server")
     col.add_argument("--host", default="localhost")
     col.add_argument("--port", type=int, default=2000)

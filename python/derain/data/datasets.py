@@ -13,6 +13,7 @@ A dataset is a list of *sequences*: one town's frames in time order for one rain
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -74,10 +75,19 @@ class FrameRef:
     town: str
     weather: str
     frame: int
+    source: int = 0  # which recording of a multi-recording dataset
 
 
 class PairedFrames(Dataset):
     """(rainy, clear) pairs of some towns, one sequence per (town, rainy weather).
+
+    With ``identity`` the dataset ends in one clear -> clear sequence per town (``identity_sequences``
+    of them), for the samplers' ``identity_share`` ("do no harm" training: a clear frame must come
+    back as it went in).
+
+    ``more`` adds the towns of other recordings (e.g. ``derain data rainify`` of real footage beside a
+    generated recording): ``((root, towns), ...)``; their sequences follow the first recording's in
+    each weather, and their identity sequences join the others at the end.
 
     ``patch_size`` crops a random square (the same for both images) whose position is a pure function
     of ``(seed, epoch, index)``; call ``set_epoch``. Items: ``{"rainy", "clear"}`` uint8 (3, S, S)
@@ -92,28 +102,43 @@ class PairedFrames(Dataset):
         max_frames_per_town: int | None = None,
         patch_size: int | None = None,
         seed: int = 0,
+        identity: bool = False,
+        more: Sequence[tuple[str | Path, Sequence[str]]] = (),
     ) -> None:
         from derain import contract
 
         self._contract = contract
         self.root = Path(root)
         self.recording = open_recording(self.root)
-        if not towns:
-            raise ValueError(f"no towns given for {self.root}")
+        sources = [(self.recording, list(towns)), *((open_recording(r), list(t)) for r, t in more)]
+        self.recordings = [recording for recording, _ in sources]
+        for recording, names in sources:
+            if not names:
+                raise ValueError(f"no towns given for {recording.root}")
         if patch_size is not None and not 1 <= patch_size <= 256:
             raise ValueError(f"patch_size must be in 1..256, got {patch_size}")
         self.patch_size = patch_size
         self.seed = seed
         self.epoch = 0
         self.sequences: list[list[FrameRef]] = []
-        for weather in rain_weathers(rain):
-            for town in towns:
-                pairs = self.recording.pairs(town, rainy=weather)
-                if max_frames_per_town is not None:
-                    pairs = pairs[:max_frames_per_town]
-                if not pairs:
-                    raise ValueError(f"{self.root / town} has no {weather}/clear frame pairs")
-                self.sequences.append([FrameRef(town, weather, int(record.frame)) for record, _, _ in pairs])
+        weathers = rain_weathers(rain) + (("clear",) if identity else ())
+        self.identity_sequences = sum(len(names) for _, names in sources) if identity else 0
+        for weather in weathers:
+            for source, (recording, names) in enumerate(sources):
+                for town in names:
+                    if weather == "clear":
+                        records = [
+                            r
+                            for r in recording.frames(town)
+                            if recording.image_path(town, "clear", r.frame).is_file()
+                        ]
+                    else:
+                        records = [record for record, _, _ in recording.pairs(town, rainy=weather)]
+                    if max_frames_per_town is not None:
+                        records = records[:max_frames_per_town]
+                    if not records:
+                        raise ValueError(f"{recording.root / town} has no {weather}/clear frame pairs")
+                    self.sequences.append([FrameRef(town, weather, int(r.frame), source) for r in records])
         self.refs = [ref for seq in self.sequences for ref in seq]
         self.lengths = [len(seq) for seq in self.sequences]
 
@@ -127,8 +152,11 @@ class PairedFrames(Dataset):
         """The prepared (256, 256, 3) uint8 rainy and clear frames of one item, uncropped."""
         ref = self.refs[index]
         prepare = self._contract.prepare_frame
-        rainy = prepare(self.recording.load_image(ref.town, ref.weather, ref.frame))
-        clear = prepare(self.recording.load_image(ref.town, "clear", ref.frame))
+        recording = self.recordings[ref.source]
+        clear = prepare(recording.load_image(ref.town, "clear", ref.frame))
+        if ref.weather == "clear":  # an identity pair
+            return clear, clear
+        rainy = prepare(recording.load_image(ref.town, ref.weather, ref.frame))
         return rainy, clear
 
     def crop_origin(self, index: int) -> tuple[int, int] | None:
@@ -162,6 +190,7 @@ class CachedPairs(Dataset):
 
         self.source = source
         self.lengths = source.lengths
+        self.identity_sequences = source.identity_sequences
         n = len(source)
         self.rainy = torch.empty((n, 3, 256, 256), dtype=torch.uint8)
         self.clear = torch.empty((n, 3, 256, 256), dtype=torch.uint8)
@@ -281,6 +310,12 @@ class SteeringFrames(Dataset):
             if not records:
                 raise ValueError(
                     f"{self.root / town} has no frames" + (f" of {list(segments)}" if segments else "")
+                )
+            unknown_angles = [r.frame for r in records if math.isnan(r.steering_wheel_deg)]
+            if unknown_angles:
+                raise ValueError(
+                    f"{self.root / town}: frames.csv has no steering angle for {len(unknown_angles)} frame(s) "
+                    f"(first: frame {unknown_angles[0]}); steering needs recorded angles"
                 )
             for record in records:
                 self.refs.append(FrameRef(town, weather, int(record.frame)))

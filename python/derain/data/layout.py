@@ -49,6 +49,8 @@ class FrameRecord:
 
 
 FRAME_COLUMNS = tuple(f.name for f in fields(FrameRecord))
+#: Columns a recording may leave empty (read as NaN): real footage without odometry or steering.
+OPTIONAL_COLUMNS = ("x", "y", "yaw_deg", "road_wheel_deg", "steering_wheel_deg", "curvature")
 
 
 def image_name(frame: int) -> str:
@@ -79,7 +81,9 @@ def frames_csv_bytes(records: list[FrameRecord]) -> bytes:
     for r in records:
         row = []
         for name, value in zip(FRAME_COLUMNS, astuple(r), strict=True):
-            if isinstance(value, float):
+            if isinstance(value, float) and math.isnan(value) and name in OPTIONAL_COLUMNS:
+                row.append("")
+            elif isinstance(value, float):
                 row.append(f"{value:.6f}" if name != "curvature" else f"{value:.7f}")
             else:
                 row.append(str(value))
@@ -131,12 +135,20 @@ def _parse_frames(path: Path) -> list[FrameRecord]:
     for line_no, row in enumerate(reader, start=2):
         try:
             frame = int(row["frame"])
-            values = {c: float(row[c]) for c in FRAME_COLUMNS if c not in ("frame", "segment")}
+            values = {
+                c: float("nan") if c in OPTIONAL_COLUMNS and row[c] in ("", None) else float(row[c])
+                for c in FRAME_COLUMNS
+                if c not in ("frame", "segment")
+            }
         except (TypeError, ValueError) as exc:
             raise RecordingError(f"{path}: malformed CSV at line {line_no}: {exc}") from None
         if frame < 0:
             raise RecordingError(f"{path}: malformed CSV at line {line_no}: negative frame {frame}")
-        bad = [c for c, v in values.items() if not math.isfinite(v)]
+        bad = [
+            c
+            for c, v in values.items()
+            if not math.isfinite(v) and not (c in OPTIONAL_COLUMNS and row[c] == "")
+        ]
         if bad:
             raise RecordingError(f"{path}: malformed CSV at line {line_no}: non-finite {', '.join(bad)}")
         segment = row["segment"]
@@ -208,6 +220,16 @@ class Recording:
             return int(cam["width"]), int(cam["height"])
         return None
 
+    @property
+    def weathers(self) -> tuple[str, ...]:
+        """The weathers this recording holds: those meta.json lists (all three when it lists none)."""
+        listed = self.meta.get("weathers")
+        if isinstance(listed, dict) and listed:
+            present = tuple(w for w in WEATHERS if w in listed)
+            if present:
+                return present
+        return WEATHERS
+
     # -- images
     def image_path(self, town: str, weather: str, frame: int) -> Path:
         if weather not in WEATHERS:
@@ -242,6 +264,7 @@ class Recording:
         """Every defect found, one line each naming the file: missing images and partners, sizes."""
         defects: list[str] = []
         expected = self.image_size
+        weathers = self.weathers
         for town in self.towns:
             frames = self.frames(town)
             declared = self.meta["towns"].get(town)
@@ -250,11 +273,11 @@ class Recording:
                     f"{self.root / town / FRAMES_FILE}: {len(frames)} frames, meta.json says {declared}"
                 )
             for rec in frames:
-                paths = {w: self.image_path(town, w, rec.frame) for w in WEATHERS}
+                paths = {w: self.image_path(town, w, rec.frame) for w in weathers}
                 present = {w: p.is_file() for w, p in paths.items()}
                 for w, ok in present.items():
                     if not ok:
-                        others = [str(paths[o]) for o in WEATHERS if o != w and present[o]]
+                        others = [str(paths[o]) for o in weathers if o != w and present[o]]
                         partner = f" (partner of {others[0]})" if others else ""
                         defects.append(f"{paths[w]}: missing{partner}")
                 if not check_images:

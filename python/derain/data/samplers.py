@@ -16,6 +16,13 @@ are never split across batches, so a batch holding one is one frame short). The 
 function of ``(seed, epoch)``. Under ``torch.distributed`` each rank takes every ``world_size``-th batch
 of the same epoch order: the shares are disjoint and together are the whole epoch; they may differ by
 one batch, which the trainer absorbs with DDP's ``join``.
+
+**Clear -> clear pairs** ("do no harm" training): the last ``identity_sequences`` sequences of a
+dataset are identity pairs (a clear frame as input and as target). With ``identity_share`` = s, an
+epoch holds every rainy frame once plus, from the identity sequences, ``s / (1 - s)`` times as many
+identity frames, so that they are a share s of the epoch. Each identity sequence contributes one run
+of consecutive frames (its share of the count, at a start drawn per epoch), so the schemes' pair units
+and STSB's time order hold for them as for the rainy sequences.
 """
 
 from __future__ import annotations
@@ -104,6 +111,58 @@ def epoch_batches(
     return [frames[i : i + batch_size] for i in range(0, len(frames), batch_size)]
 
 
+def identity_chunks(
+    lengths: Sequence[int], identity_sequences: int, share: float, rng: np.random.Generator
+) -> list[tuple[int, int]]:
+    """(start, length) of the run of frames each identity sequence gives this epoch.
+
+    The count is ``round(share / (1 - share) * rainy frames)``, capped at the identity frames there
+    are, split over the identity sequences in proportion to their lengths (largest remainder)."""
+    if not 0.0 <= share < 1.0:
+        raise ValueError(f"identity_share must be in [0, 1), got {share}")
+    if not 0 <= identity_sequences <= len(lengths):
+        raise ValueError(f"identity_sequences must be in 0..{len(lengths)}, got {identity_sequences}")
+    identity = [int(n) for n in lengths[len(lengths) - identity_sequences :]]
+    rainy_total = int(sum(lengths[: len(lengths) - identity_sequences]))
+    total = sum(identity)
+    wanted = min(total, round(share / (1.0 - share) * rainy_total)) if total else 0
+    exact = [wanted * n / total for n in identity] if total else []
+    counts = [int(x) for x in exact]
+    by_remainder = sorted(range(len(identity)), key=lambda j: counts[j] - exact[j])
+    for j in by_remainder[: wanted - sum(counts)]:
+        counts[j] += 1
+    return [(int(rng.integers(0, n - c + 1)), c) for n, c in zip(identity, counts, strict=True)]
+
+
+def epoch_batches_with_identity(
+    scheme: str,
+    lengths: Sequence[int],
+    batch_size: int = 10,
+    seed: int = 0,
+    epoch: int = 0,
+    identity_sequences: int = 0,
+    identity_share: float = 0.0,
+) -> list[list[int]]:
+    """``epoch_batches`` over the rainy sequences plus this epoch's runs of identity frames."""
+    if identity_sequences == 0:
+        if identity_share:
+            raise ValueError("identity_share needs identity sequences (clear -> clear pairs) in the dataset")
+        return epoch_batches(scheme, lengths, batch_size, seed, epoch)
+    # A stream of its own for the chunk draw, so the rainy order is that of epoch_batches.
+    rng = np.random.default_rng(np.random.SeedSequence([seed, epoch, 1]))
+    chunks = identity_chunks(lengths, identity_sequences, identity_share, rng)
+    rainy = [int(n) for n in lengths[: len(lengths) - identity_sequences]]
+    offsets = _offsets(lengths)
+    # The epoch's virtual dataset: rainy sequences whole, then each identity sequence's run.
+    to_dataset: list[int] = [i for i in range(sum(rainy))]
+    for j, (start, count) in enumerate(chunks):
+        base = offsets[len(rainy) + j] + start
+        to_dataset.extend(range(base, base + count))
+    virtual = rainy + [count for _, count in chunks if count]
+    batches = epoch_batches(scheme, virtual, batch_size, seed, epoch)
+    return [[to_dataset[i] for i in batch] for batch in batches]
+
+
 def rank_share(batches: Sequence[list[int]], rank: int, world_size: int) -> list[list[int]]:
     """The batches one rank trains on: every ``world_size``-th, starting at ``rank``."""
     if world_size < 1 or not 0 <= rank < world_size:
@@ -123,6 +182,8 @@ class SchemeBatchSampler(Sampler[list[int]]):
         seed: int = 0,
         rank: int | None = None,
         world_size: int | None = None,
+        identity_sequences: int = 0,
+        identity_share: float = 0.0,
     ) -> None:
         if scheme not in SCHEMES:
             raise ValueError(f"unknown batching scheme {scheme!r}; choose one of {list(SCHEMES)}")
@@ -137,14 +198,29 @@ class SchemeBatchSampler(Sampler[list[int]]):
         self.scheme = scheme
         self.batch_size = batch_size
         self.seed = seed
+        self.identity_sequences = identity_sequences
+        self.identity_share = identity_share
         self.epoch = 0
+        self._cached: tuple[int, list[list[int]]] | None = None
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
 
     def batches(self) -> list[list[int]]:
-        all_batches = epoch_batches(self.scheme, self.lengths, self.batch_size, self.seed, self.epoch)
-        return rank_share(all_batches, self.rank, self.world_size)
+        if self._cached is not None and self._cached[0] == self.epoch:
+            return self._cached[1]
+        all_batches = epoch_batches_with_identity(
+            self.scheme,
+            self.lengths,
+            self.batch_size,
+            self.seed,
+            self.epoch,
+            self.identity_sequences,
+            self.identity_share,
+        )
+        share = rank_share(all_batches, self.rank, self.world_size)
+        self._cached = (self.epoch, share)
+        return share
 
     def __iter__(self) -> Iterator[list[int]]:
         return iter(self.batches())

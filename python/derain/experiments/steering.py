@@ -39,6 +39,7 @@ CONDITIONS: dict[str, str] = {
     "derained_heavy": "Derained heavy rain (ours)",
     "derained_light": "Derained light rain (ours)",
     "prenet_heavy": "Derained heavy rain (PReNet)",
+    "derained_clear": "Clear through ours (do no harm)",
 }
 #: image -> (its label, the weather it was made from) for the deraining-quality table.
 IMAGES: dict[str, tuple[str, str]] = {
@@ -47,6 +48,7 @@ IMAGES: dict[str, tuple[str, str]] = {
     "derained_heavy": ("Ours on heavy rain", "heavy_rain"),
     "light_rain": ("Light rain (input)", "light_rain"),
     "derained_light": ("Ours on light rain", "light_rain"),
+    "derained_clear": ("Ours on a clear frame (vs itself)", "clear"),
 }
 RESULTS_FILE = "steering.json"
 REPORT_FILE = "steering.md"
@@ -99,6 +101,7 @@ def evaluate_frame(recording, town: str, record, derainer, prenet, steerer, keep
     }
     frames["derained_heavy"] = derainer.run(frames["heavy_rain"])
     frames["derained_light"] = derainer.run(frames["light_rain"])
+    frames["derained_clear"] = derainer.run(frames["clear"])
     frames["prenet_heavy"] = prenet.run(frames["heavy_rain"])
     predictions = {c: float(steerer.run(frames[c])) for c in CONDITIONS}
     scores = {name: image_scores(frames[name], frames["clear"]) for name in IMAGES}
@@ -322,8 +325,21 @@ def _model_line(role: str, info: dict[str, Any]) -> str:
         f"{prov['epochs']} epochs" if prov.get("epochs") is not None else "",
         f"data preset {data.get('preset')}" if isinstance(data, dict) and data.get("preset") else "",
         f"its own test metrics: {shown}" if shown else "",
+        budget_text(prov.get("training")),
     ]
     return f"- {role}: " + ", ".join(p for p in parts if p)
+
+
+def budget_text(budget: dict[str, Any] | None) -> str:
+    """'trained on 412,000 frames in 96.1 min (bf16, AVX512)' from a provenance's training record."""
+    if not budget:
+        return "training budget not recorded (a model exported before budgets were)"
+    cpu = budget.get("cpu") or {}
+    where = ", ".join(str(x) for x in (budget.get("precision"), cpu.get("isa")) if x)
+    minutes = float(budget.get("epoch_seconds") or 0.0) / 60
+    return (
+        f"trained on {int(budget.get('frames_seen') or 0):,} frames in {minutes:.1f} min of epochs ({where})"
+    )
 
 
 def steering_findings(results: dict[str, Any]) -> list[str]:

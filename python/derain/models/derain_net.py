@@ -14,6 +14,12 @@ Choices the paper leaves open, made here and stated so that a reader can change 
   pixels; at 256 the decoder's block is the tanh output itself, so there is nothing to fuse.
 - The output is tanh (in [-1, 1]) while targets are in [0, 1]: the network learns to stay in the upper
   half, and the preprocessing contract clamps to [0, 1] before 8-bit conversion.
+
+``residual=True`` is the product variant the service ships (not the paper's network): the head predicts
+a correction that is added to the input (``derained = rainy + head(...)``, no tanh) and starts at zero,
+so an untrained network is the identity and a trained one can only change what it learnt to change.
+The paper's version repaints the whole frame from a 1x1 code and skips; on frames unlike the training
+data (a real camera) that repainting made them worse than they came in.
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ class DerainNetConfig:
     width: int = 64
     code_channels: int = 100
     encoder_activation: str = "relu"  # "relu" | "leaky_relu"
+    residual: bool = False  # output = input + correction (the product variant), not tanh(...)
 
     def __post_init__(self) -> None:
         if self.width < 1:
@@ -70,7 +77,8 @@ class _Fuse(nn.Module):
 
 
 class DerainNet(nn.Module):
-    """Rainy RGB in [0, 1] (N x 3 x 256 x 256) -> derained RGB (tanh range), same shape."""
+    """Rainy RGB in [0, 1] (N x 3 x 256 x 256) -> derained RGB (tanh range, or input + correction with
+    ``residual``), same shape."""
 
     def __init__(self, config: DerainNetConfig | None = None) -> None:
         super().__init__()
@@ -111,8 +119,12 @@ class DerainNet(nn.Module):
         self.decoder = nn.ModuleList(decoder)
         self.fuse = nn.ModuleList(fuse)
         # No BatchNorm on the decoder's output layer (DCGAN).
-        self.head = nn.Sequential(nn.ConvTranspose2d(channels[0], 3, 4, 2, 1), nn.Tanh())
+        upsample = nn.ConvTranspose2d(channels[0], 3, 4, 2, 1)
+        self.head = nn.Sequential(upsample) if self.config.residual else nn.Sequential(upsample, nn.Tanh())
         _init_dcgan(self)
+        if self.config.residual:  # start as the identity: the correction is zero until it is learnt
+            nn.init.zeros_(upsample.weight)
+            nn.init.zeros_(upsample.bias)
 
     def forward(self, rainy: torch.Tensor) -> torch.Tensor:
         skips = []
@@ -123,6 +135,8 @@ class DerainNet(nn.Module):
         x = self.code(x)
         for stage, fuse, skip in zip(self.decoder, self.fuse, reversed(skips), strict=True):
             x = fuse(stage(x), skip)
+        if self.config.residual:
+            return rainy + self.head(x)
         return self.head(x)
 
 

@@ -89,3 +89,77 @@ def sample_streaks(
     out[:, 6] = diameter * 1e-3
     out[:, 7] = brightness
     return out
+
+
+#: Randomised weather: each parameter's value at rain intensity 0 (a drizzle) and 1 (a downpour).
+#: The named presets lie inside these ranges (light rain near 0.3, heavy rain near 0.85).
+RANDOM_RANGES: dict[str, tuple[float, float]] = {
+    "sun_intensity": (0.45, 0.0),
+    "ambient": (1.0, 0.8),
+    "overcast": (0.45, 1.0),
+    "fog_density": (0.002, 0.013),
+    "wetness": (0.35, 1.0),
+    "desaturation": (0.15, 0.65),
+    "exposure": (1.5, 1.25),
+    "drops": (1200.0, 11000.0),
+    "drop_min_mm": (0.5, 1.2),
+    "drop_max_mm": (1.4, 3.6),
+    "streak_opacity": (0.35, 0.6),
+    "wind_forward_mps": (-0.4, -2.5),
+    "wind_right_mps": (0.6, 3.5),
+}
+#: rain level -> the intensity range it draws from
+LEVELS: dict[str, tuple[float, float]] = {"light": (0.0, 0.5), "heavy": (0.5, 1.0), "any": (0.0, 1.0)}
+
+
+def random_weather(rng: np.random.Generator, level: str = "any", jitter: float = 0.1) -> Weather:
+    """A rain weather drawn from a continuous range: an intensity in ``LEVELS[level]`` sets every
+    parameter (more drops, bigger and more opaque, more fog, wetter, darker), and each parameter then
+    moves independently by up to ``jitter`` of its range; the wind's sign is random. Deterministic
+    for a given generator state."""
+    if level not in LEVELS:
+        raise ValueError(f"unknown rain level {level!r}; choose one of {list(LEVELS)}")
+    lo, hi = LEVELS[level]
+    u = float(rng.uniform(lo, hi))
+    values = {}
+    for name, (a, b) in RANDOM_RANGES.items():
+        t = float(np.clip(u + rng.uniform(-jitter, jitter), 0.0, 1.0))
+        values[name] = a + (b - a) * t
+    side = 1.0 if rng.random() < 0.5 else -1.0
+    return Weather(
+        name=f"random_{level}",
+        sun_intensity=values["sun_intensity"],
+        ambient=values["ambient"],
+        overcast=values["overcast"],
+        fog_density=values["fog_density"],
+        wetness=values["wetness"],
+        desaturation=values["desaturation"],
+        exposure=values["exposure"],
+        drops=int(round(values["drops"])),
+        drop_diameter_mm=(values["drop_min_mm"], max(values["drop_max_mm"], values["drop_min_mm"] + 0.2)),
+        streak_opacity=values["streak_opacity"],
+        wind_mps=(values["wind_forward_mps"], side * values["wind_right_mps"]),
+    )
+
+
+def weather_within_ranges(weather: Weather) -> bool:
+    """Whether every parameter of a weather lies inside ``RANDOM_RANGES`` (for tests and checks)."""
+    checks = {
+        "sun_intensity": weather.sun_intensity,
+        "ambient": weather.ambient,
+        "overcast": weather.overcast,
+        "fog_density": weather.fog_density,
+        "wetness": weather.wetness,
+        "desaturation": weather.desaturation,
+        "exposure": weather.exposure,
+        "drops": weather.drops,
+        "drop_min_mm": weather.drop_diameter_mm[0],
+        "streak_opacity": weather.streak_opacity,
+        "wind_forward_mps": weather.wind_mps[0],
+        "wind_right_mps": abs(weather.wind_mps[1]),
+    }
+    ok = True
+    for name, value in checks.items():
+        a, b = RANDOM_RANGES[name]
+        ok &= min(a, b) - 1e-9 <= value <= max(a, b) + 1e-9
+    return ok and weather.drop_diameter_mm[1] <= RANDOM_RANGES["drop_max_mm"][1] + 0.2

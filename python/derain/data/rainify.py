@@ -1,0 +1,265 @@
+"""`derain data rainify`: real clean footage in, a paired clean/rainy recording out.
+
+Each input (an image folder, read in natural order: ``2.jpg`` before ``10.jpg``; or a video OpenCV
+decodes) becomes one town of a recording in the usual layout (``docs/data.md``), so every trainer and
+evaluator reads it unchanged:
+
+    OUT/meta.json                         generator derain-rainify, camera, weathers drawn, splits
+    OUT/<town>/frames.csv                 frame, time_s; odometry and steering left empty (unknown)
+    OUT/<town>/clear/<frame>.png          the input frame's pixels, exactly
+    OUT/<town>/light_rain|heavy_rain/...  the same frame with rain (``derain.sim.rainify``)
+
+``--intensity random`` (default) draws one light and one heavy weather per town from the continuous
+ranges of ``derain.sim.rain.random_weather``; ``light`` / ``heavy`` use the named preset and write
+only that rain folder. Output is a pure function of the input pixels, the options and ``--seed``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import zlib
+from collections.abc import Iterator
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from derain.data import layout
+
+GENERATOR = "derain-rainify"
+GENERATOR_VERSION = 1
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
+INTENSITIES = ("random", "light", "heavy")
+
+
+class RainifyError(ValueError):
+    """An input that cannot be rainified; the message names it."""
+
+
+def _natural_key(path: Path) -> list:
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", path.name)]
+
+
+def image_files(folder: Path) -> list[Path]:
+    files = sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_natural_key)
+    if not files:
+        raise RainifyError(f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)})")
+    return files
+
+
+def read_frames(
+    source: Path, width: int | None = None, every: int = 1, limit: int | None = None
+) -> Iterator[np.ndarray]:
+    """(H, W, 3) uint8 RGB frames of an image folder or a video, optionally resized to ``width``."""
+    import cv2
+
+    def resized(rgb: np.ndarray) -> np.ndarray:
+        if width is None or rgb.shape[1] == width:
+            return rgb
+        height = round(rgb.shape[0] * width / rgb.shape[1])
+        return cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+
+    count = 0
+    if source.is_dir():
+        for i, path in enumerate(image_files(source)):
+            if i % every:
+                continue
+            try:
+                yield resized(layout.read_image(path))
+            except layout.RecordingError as exc:
+                raise RainifyError(str(exc)) from exc
+            count += 1
+            if limit is not None and count >= limit:
+                return
+        return
+    if not source.is_file():
+        raise RainifyError(f"{source}: no such folder or video")
+    capture = cv2.VideoCapture(str(source))
+    if not capture.isOpened():
+        raise RainifyError(f"{source}: OpenCV cannot open it as a video")
+    try:
+        i = 0
+        while True:
+            ok, bgr = capture.read()
+            if not ok:
+                break
+            if i % every == 0:
+                yield resized(np.ascontiguousarray(bgr[..., ::-1]))
+                count += 1
+                if limit is not None and count >= limit:
+                    return
+            i += 1
+    finally:
+        capture.release()
+    if count == 0:
+        raise RainifyError(f"{source}: the video has no frames OpenCV can decode")
+
+
+def town_name(source: Path) -> str:
+    name = re.sub(r"[^a-z0-9_]+", "_", (source.stem if source.is_file() else source.name).lower()).strip("_")
+    return name or "sequence"
+
+
+def _rng(seed: int, town: str, *parts: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(town.encode()), *parts]))
+
+
+def sequence_weathers(intensity: str, seed: int, town: str) -> dict[str, object]:
+    """The rain weather of each rain folder of one town."""
+    from derain.sim import rain
+
+    if intensity == "light":
+        return {"light_rain": rain.WEATHER_PRESETS["light_rain"]}
+    if intensity == "heavy":
+        return {"heavy_rain": rain.WEATHER_PRESETS["heavy_rain"]}
+    if intensity == "random":
+        return {
+            "light_rain": rain.random_weather(_rng(seed, town, 0), "light"),
+            "heavy_rain": rain.random_weather(_rng(seed, town, 1), "heavy"),
+        }
+    raise RainifyError(f"unknown intensity {intensity!r}; choose one of {list(INTENSITIES)}")
+
+
+def rainify(
+    sources: list[Path],
+    out: Path,
+    intensity: str = "random",
+    seed: int = 0,
+    split: str = "train",
+    hfov_deg: float = 60.0,
+    camera_height_m: float = 1.3,
+    pitch_deg: float = 0.0,
+    speed_mps: float = 15.0,
+    fps: float = 25.0,
+    lens_drops: int = 0,
+    width: int | None = None,
+    every: int = 1,
+    max_frames: int | None = None,
+    log=print,
+) -> dict:
+    """Write one town per source into ``out``; returns the meta.json written."""
+    from derain.sim.rain import weather_meta
+    from derain.sim.rainify import CameraModel, rainify_frame
+
+    if split not in layout.SPLIT_NAMES:
+        raise RainifyError(f"unknown split {split!r}; choose one of {list(layout.SPLIT_NAMES)}")
+    if every < 1 or (max_frames is not None and max_frames < 1) or fps <= 0:
+        raise RainifyError("--every and --max-frames must be at least 1, --fps positive")
+    if width is not None and width < 16:
+        raise RainifyError(f"--width must be at least 16 pixels, got {width}")
+    names = [town_name(s) for s in sources]
+    if len(set(names)) != len(names):
+        raise RainifyError(f"inputs share a town name ({names}); rename a folder or video")
+    meta_path = out / layout.META_FILE
+    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else None
+    if meta is not None and meta.get("generator") != GENERATOR:
+        raise RainifyError(
+            f"{meta_path}: is not a rainify recording ({meta.get('generator')}); choose another --out"
+        )
+    meta = meta or {
+        "generator": GENERATOR,
+        "generator_version": GENERATOR_VERSION,
+        "preset": "real",
+        "seed": seed,
+        "steering": False,
+        "splits": {s: [] for s in layout.SPLIT_NAMES},
+        "towns": {},
+        "sequences": {},
+    }
+    presets = weather_meta()
+    for source, town in zip(sources, names, strict=True):
+        weathers = sequence_weathers(intensity, seed, town)
+        records, camera = [], None
+        for frame, clean in enumerate(read_frames(source, width, every, max_frames)):
+            if camera is None:
+                camera = CameraModel(
+                    clean.shape[1], clean.shape[0], hfov_deg, camera_height_m, pitch_deg, speed_mps
+                )
+            elif (clean.shape[1], clean.shape[0]) != (camera.width, camera.height):
+                raise RainifyError(
+                    f"{source}: frame {frame} is {clean.shape[1]}x{clean.shape[0]}, the first was "
+                    f"{camera.width}x{camera.height}"
+                )
+            layout.atomic_write_bytes(
+                out / town / "clear" / layout.image_name(frame), layout.encode_png(clean)
+            )
+            for k, (folder, weather) in enumerate(weathers.items()):
+                rainy = rainify_frame(clean, weather, camera, _rng(seed, town, 2 + k, frame), lens_drops)
+                layout.atomic_write_bytes(
+                    out / town / folder / layout.image_name(frame), layout.encode_png(rainy)
+                )
+            nan = float("nan")
+            records.append(
+                layout.FrameRecord(frame, frame * every / fps, nan, nan, nan, nan, nan, nan, "straight")
+            )
+        if camera is None:
+            raise RainifyError(f"{source}: no frames")
+        layout.write_frames(out, town, records)
+        meta["towns"][town] = len(records)
+        for s in layout.SPLIT_NAMES:
+            meta["splits"][s] = [t for t in meta["splits"].get(s, []) if t != town]
+        meta["splits"][split].append(town)
+        meta["sequences"][town] = {
+            "source": str(source),
+            "camera": asdict(camera),
+            "intensity": intensity,
+            "weathers": {f: asdict(w) for f, w in weathers.items()},
+            "lens_drops": lens_drops,
+            "every": every,
+        }
+        # the weathers present: the presets' parameters where used, else the draws (per sequence)
+        meta["weathers"] = {
+            "clear": presets["clear"],
+            **{f: presets[f] if intensity != "random" else "random (per sequence)" for f in weathers},
+            **{w: v for w, v in meta.get("weathers", {}).items() if w != "clear"},
+        }
+        log(f"{town}: {len(records)} frames {camera.width}x{camera.height}, {', '.join(weathers)}")
+    sizes = {(v["camera"]["width"], v["camera"]["height"]) for v in meta["sequences"].values()}
+    if len(sizes) == 1:
+        ((w, h),) = sizes
+        meta["camera"] = {"width": w, "height": h}
+    else:  # towns of different sizes: each image is checked against its clear partner instead
+        meta.pop("camera", None)
+    layout.write_meta(out, meta)
+    return meta
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    r = sub.add_parser("rainify", help="paired clean/rainy recording from real clean footage")
+    r.add_argument("--in", dest="inputs", type=Path, nargs="+", required=True, help="image folders or videos")
+    r.add_argument("--out", type=Path, required=True, help="recording root (towns are added to it)")
+    r.add_argument("--intensity", choices=INTENSITIES, default="random")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--split", choices=layout.SPLIT_NAMES, default="train", help="split the towns join")
+    r.add_argument("--hfov", type=float, default=60.0, help="camera horizontal field of view, degrees")
+    r.add_argument("--camera-height", type=float, default=1.3, help="metres above the road")
+    r.add_argument("--pitch", type=float, default=0.0, help="degrees, negative looks down")
+    r.add_argument("--speed", type=float, default=15.0, help="the car's speed in m/s (streak slant)")
+    r.add_argument("--fps", type=float, default=25.0, help="frame rate of the input, for time_s")
+    r.add_argument("--lens-drops", type=int, default=0, help="water drops on the lens per frame")
+    r.add_argument("--width", type=int, help="resize frames to this width first (keeps the aspect)")
+    r.add_argument("--every", type=int, default=1, help="keep every N-th input frame")
+    r.add_argument("--max-frames", type=int, help="stop after N frames per input")
+    r.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    rainify(
+        args.inputs,
+        args.out,
+        intensity=args.intensity,
+        seed=args.seed,
+        split=args.split,
+        hfov_deg=args.hfov,
+        camera_height_m=args.camera_height,
+        pitch_deg=args.pitch,
+        speed_mps=args.speed,
+        fps=args.fps,
+        lens_drops=args.lens_drops,
+        width=args.width,
+        every=args.every,
+        max_frames=args.max_frames,
+    )
+    return 0
