@@ -17,6 +17,18 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libEGL_mesa.so'; then
   fi
 fi
 
+# The live page's browser test drives headless Chromium, the system's package (never a download at
+# test time); without it that one test is skipped and says why.
+if ! command -v chromium >/dev/null 2>&1 && ! command -v chromium-browser >/dev/null 2>&1; then
+  if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+    log "installing Chromium (headless, for the live page's browser test)"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null \
+      || log "warning: Chromium could not be installed; the browser test will be skipped"
+  else
+    log "warning: Chromium not found (apt-get install chromium); the browser test will be skipped"
+  fi
+fi
+
 command -v cargo >/dev/null 2>&1 || { log "error: cargo not found: install Rust (rustup) first"; exit 1; }
 
 PYTHON=${PYTHON:-python3}

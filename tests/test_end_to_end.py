@@ -9,32 +9,15 @@ from __future__ import annotations
 
 import io
 import json
-import re
 import signal
-import subprocess
-import threading
 import urllib.request
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from _servers import running_server
 from PIL import Image
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _cargo_binary(name: str) -> Path:
-    """Builds the binary (a no-op when up to date) and returns its path in cargo's target folder."""
-    subprocess.run(["cargo", "build", "-q", "-p", name], cwd=REPO, check=True)
-    meta = subprocess.run(
-        ["cargo", "metadata", "--format-version", "1", "--no-deps"],
-        cwd=REPO,
-        check=True,
-        capture_output=True,
-        text=True,
-    )
-    return Path(json.loads(meta.stdout)["target_directory"]) / "debug" / name
 
 
 @pytest.fixture(scope="module")
@@ -66,31 +49,8 @@ def rainy_frame(tmp_path_factory) -> np.ndarray:
 @pytest.fixture(scope="module")
 def server(models: Path):
     """derain-server on an ephemeral port, given only --model (PilotNet is found beside it)."""
-    binary = _cargo_binary("derain-server")
-    proc = subprocess.Popen(
-        [str(binary), "--model", str(models / "derain.onnx"), "--addr", "127.0.0.1:0", "--workers", "2"],
-        stderr=subprocess.PIPE,
-        text=True,
-        env={"RUST_LOG": "info", "PATH": "/usr/bin:/bin"},
-    )
-    address: list[str] = []
-    ready = threading.Event()
-
-    def read_log() -> None:  # keep draining stderr so the server never blocks on a full pipe
-        assert proc.stderr is not None
-        for line in proc.stderr:
-            found = re.search(r"addr=(127\.0\.0\.1:\d+)", line)
-            if found and not address:
-                address.append(found.group(1))
-                ready.set()
-
-    threading.Thread(target=read_log, daemon=True).start()
-    if not ready.wait(timeout=120):
-        proc.kill()
-        pytest.fail("derain-server did not report its address")
-    yield f"http://{address[0]}", proc
-    if proc.poll() is None:
-        proc.kill()
+    with running_server(["--model", str(models / "derain.onnx"), "--workers", "2"]) as (url, proc):
+        yield url, proc
 
 
 def _png(frame: np.ndarray) -> bytes:

@@ -184,4 +184,6 @@ def training_budget(config: dict[str, Any], rows: list[dict[str, Any]]) -> dict[
         "identity_share": config.get("identity_share", 0.0),
         "augment": bool(config.get("augment", False)),
         "loss": config.get("loss"),
+        "extra_data": config.get("extra_data") or [],
+        "init_from": config.get("init_from"),
     }

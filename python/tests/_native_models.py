@@ -21,6 +21,8 @@ TINY_CONFIGS: dict[str, tuple[str, str, dict]] = {
     "derain_net_wide": ("derain", "derain_net", {"width": 16, "code_channels": 16}),
     "prenet": ("derain", "prenet", {"stages": 2, "channels": 8, "residual_blocks": 1}),
     "pilotnet": ("steering", "pilotnet", {}),
+    # the product variant at initialisation: exactly the identity
+    "derain_residual": ("derain", "derain_net", {"width": 4, "code_channels": 8, "residual": True}),
 }
 
 

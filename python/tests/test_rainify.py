@@ -108,3 +108,20 @@ def test_bad_inputs_are_clear_errors(tmp_path, capsys):
     assert "1.jpg" in capsys.readouterr().err
     with pytest.raises(RainifyError, match="no such folder or video"):
         rainify([tmp_path / "missing.mp4"], tmp_path / "out", log=lambda *_: None)
+
+
+def test_randomised_generator_weather_is_per_segment_and_reproducible():
+    from derain.sim.generate import segment_ids, segment_weather
+
+    class R:  # a frame record's segment kind is all segment_ids reads
+        def __init__(self, segment):
+            self.segment = segment
+
+    kinds = ["straight"] * 3 + ["gradual_turn"] * 2 + ["straight"] * 2
+    assert segment_ids([R(k) for k in kinds]) == [0, 0, 0, 1, 1, 2, 2]
+    a = segment_weather(7, "town01", 3, "heavy_rain")
+    assert a == segment_weather(7, "town01", 3, "heavy_rain")
+    assert a != segment_weather(7, "town01", 4, "heavy_rain")
+    assert rain.weather_within_ranges(a) and a.name == "random_heavy"
+    light = segment_weather(7, "town01", 3, "light_rain")
+    assert light.drops < a.drops or light.fog_density < a.fog_density

@@ -30,6 +30,8 @@ pub struct Settings {
     pub max_body: usize,
     pub limits: Limits,
     pub timeout: Duration,
+    /// Serve the live page at `/` and `/demo` (off with `--no-page`).
+    pub page: bool,
 }
 
 /// What every handler sees. Cheap to clone.
@@ -43,6 +45,7 @@ pub struct Shared {
     pub models: serde_json::Value,
     pub max_body: usize,
     pub timeout: Duration,
+    pub page: bool,
     draining: watch::Sender<bool>,
     open_streams: watch::Sender<usize>,
 }
@@ -75,6 +78,7 @@ impl AppState {
             models,
             max_body: settings.max_body,
             timeout: settings.timeout,
+            page: settings.page,
             draining: watch::channel(false).0,
             open_streams: watch::channel(0).0,
         })))
@@ -123,7 +127,15 @@ impl Drop for StreamGuard {
 
 /// The route table.
 pub fn app(state: AppState) -> Router {
-    Router::new()
+    let mut router = Router::new();
+    if state.page {
+        router = router
+            .route("/", get(routes::page::page))
+            .route("/demo", get(routes::page::page))
+            .route("/demo/sample.json", get(routes::page::sample_manifest))
+            .route("/demo/sample/{name}", get(routes::page::sample_frame));
+    }
+    router
         .route("/derain", post(routes::derain::derain))
         .route("/stream", get(routes::stream::stream))
         .route("/healthz", get(routes::ops::healthz))

@@ -40,6 +40,9 @@ struct Args {
     /// Seconds a request may take (reading its body: 408 past it; processing: 503).
     #[arg(long, default_value_t = 30.0)]
     timeout: f64,
+    /// Do not serve the live page at / and /demo (API only).
+    #[arg(long)]
+    no_page: bool,
 }
 
 #[tokio::main]
@@ -86,6 +89,7 @@ async fn main() -> anyhow::Result<()> {
         max_body: args.max_body,
         limits,
         timeout: Duration::from_secs_f64(args.timeout),
+        page: !args.no_page,
     };
     let state = AppState::new(Arc::new(pipeline), models, settings)?;
     let shutdown = shutdown_signal()?;

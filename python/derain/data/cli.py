@@ -20,6 +20,11 @@ def register(subparsers, name: str = "data", help: str = "generate, inspect and 
     gen.add_argument("--seed", type=int, default=None)
     gen.add_argument("--steering-ratio", type=float, default=None, help="steering wheel / road wheel angle")
     gen.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    gen.add_argument(
+        "--random-weather",
+        action="store_true",
+        help="rain folders get a weather drawn per stretch of road from continuous ranges (not the presets)",
+    )
     gen.set_defaults(func=_generate)
 
     ins = sub.add_parser("inspect", help="count frames, check partners and image sizes")
@@ -63,6 +68,7 @@ def _generate(args: argparse.Namespace) -> int:
         seed=DEFAULT_SEED if args.seed is None else args.seed,
         steering_ratio=DEFAULT_STEERING_RATIO if args.steering_ratio is None else args.steering_ratio,
         workers=args.workers,
+        random_weather=args.random_weather,
     )
     print(
         f"{summary.root}: {summary.frames_total} frames, rendered {summary.frames_rendered} in "

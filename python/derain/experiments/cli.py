@@ -93,6 +93,26 @@ def register(subparsers: argparse._SubParsersAction, name: str = "experiment", h
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(func=_steering)
 
+    real = commands.add_parser(
+        "real",
+        help="real camera frames: PSNR/SSIM of rainy input vs each model's output (reports/real.md)",
+        description="Derain a rainified real clip (made by `derain data rainify`) with each model through the "
+        "Rust engine and compare with the clean frames; also rain from a 2-D filter and the clean frame itself.",
+    )
+    real.add_argument("--data", type=Path, required=True, help="a `derain data rainify` recording")
+    real.add_argument(
+        "--model",
+        dest="models",
+        action="append",
+        default=[],
+        metavar="NAME=FILE",
+        help="a deraining ONNX file to compare (repeat; default: shipped=models/derain.onnx)",
+    )
+    real.add_argument("--out", type=Path, default=Path("reports"), help="report folder (default reports/)")
+    real.add_argument("--every", type=int, default=1, help="evaluate one frame in every N")
+    real.add_argument("--seed", type=int, default=0, help="seed of the 2-D filter rain")
+    real.set_defaults(func=_real)
+
     r = commands.add_parser(
         "report",
         help="assemble reports/README.md from batching.json, steering.json and speed.json",
@@ -142,6 +162,24 @@ def _steering(args: argparse.Namespace) -> int:
         bench_core=args.bench_core,
         progress=not args.no_progress,
     )
+    return 0
+
+
+def _real(args: argparse.Namespace) -> int:
+    import sys
+
+    from derain.experiments.real import run_real
+
+    models = {}
+    for spec in args.models or ["shipped=models/derain.onnx"]:
+        name, sep, path = spec.partition("=")
+        if not sep or not name or not path:
+            raise ValueError(f"--model {spec!r}: expected NAME=FILE")
+        models[name] = Path(path)
+    command = (
+        "derain experiment real " + " ".join(sys.argv[3:]) if len(sys.argv) > 3 else "derain experiment real"
+    )
+    run_real(args.data, models, args.out, every=args.every, seed=args.seed, command=command)
     return 0
 
 

@@ -66,7 +66,16 @@ def _meta(seed: int, dt: float, steering_ratio: float, towns: dict[str, int], pr
     }
 
 
-_COMPARED = ("generator", "generator_version", "seed", "dt_s", "steering_ratio", "camera", "weathers")
+_COMPARED = (
+    "generator",
+    "generator_version",
+    "seed",
+    "dt_s",
+    "steering_ratio",
+    "camera",
+    "weathers",
+    "random_weather",
+)
 
 
 def _merge_meta(root: Path, meta: dict) -> dict:
@@ -80,6 +89,12 @@ def _merge_meta(root: Path, meta: dict) -> dict:
     except (OSError, json.JSONDecodeError) as exc:
         raise layout.RecordingError(f"{path}: unreadable JSON ({exc}); remove it to start afresh") from exc
     for key in _COMPARED:
+        if key == "random_weather":  # recordings from before the mode existed hold no key: False
+            if bool(old.get(key)) != bool(meta.get(key)):
+                raise layout.RecordingError(
+                    f"{path}: was written with random_weather={bool(old.get(key))}; use another --out"
+                )
+            continue
         if old.get(key) != meta.get(key):
             raise layout.RecordingError(
                 f"{path}: was written with a different {key} ({old.get(key)!r} vs {meta.get(key)!r}); "
@@ -129,14 +144,51 @@ def rain_rng(seed: int, town_name: str, frame: int, weather: str) -> np.random.G
     return np.random.default_rng([seed, town_index(town_name), frame, layout.WEATHERS.index(weather), 99])
 
 
-def render_frame(renderer, state, seed: int, town_name: str, want_depth: bool = False):
-    """{weather: image} for one frame, plus {weather: depth} when asked (geometry checks)."""
+def segment_ids(records) -> list[int]:
+    """Per frame, the number of its stretch of road: it grows by one at every change of segment kind."""
+    ids, current, previous = [], 0, None
+    for r in records:
+        if previous is not None and r.segment != previous:
+            current += 1
+        ids.append(current)
+        previous = r.segment
+    return ids
+
+
+def segment_weather(seed: int, town_name: str, segment: int, weather: str):
+    """The randomised mode's weather of one rain folder on one stretch of road: an intensity drawn
+    from that level's continuous range (``rain.random_weather``), fixed by (seed, town, segment)."""
+    from derain.sim.rain import random_weather
+    from derain.sim.towns import town_index
+
+    level = {"light_rain": "light", "heavy_rain": "heavy"}[weather]
+    rng = np.random.default_rng([seed, town_index(town_name), segment, layout.WEATHERS.index(weather), 7])
+    return random_weather(rng, level)
+
+
+def render_frame(
+    renderer,
+    state,
+    seed: int,
+    town_name: str,
+    want_depth: bool = False,
+    segment: int | None = None,
+    randomised: bool = False,
+):
+    """{weather: image} for one frame, plus {weather: depth} when asked (geometry checks). With
+    ``randomised`` the rain folders get the stretch's drawn weather instead of the named preset."""
     from derain.sim.renderer import camera_for
 
     cam = camera_for(state.x, state.y, state.yaw_deg, state.speed)
+
+    def weather_of(w: str):
+        if randomised and w != "clear":
+            return segment_weather(seed, town_name, segment or 0, w)
+        return w
+
     out = renderer.render_weathers(
         cam,
-        {w: (w, rain_rng(seed, town_name, state.frame, w)) for w in layout.WEATHERS},
+        {w: (weather_of(w), rain_rng(seed, town_name, state.frame, w)) for w in layout.WEATHERS},
         want_depth=want_depth,
     )
     return {w: image for w, (image, _) in out.items()}, {w: depth for w, (_, depth) in out.items()}
@@ -158,7 +210,7 @@ def _worker_init() -> None:
 
 
 def _render_chunk(task) -> int:
-    root, town_name, n_frames, seed, dt, steering_ratio, frames = task
+    root, town_name, n_frames, seed, dt, steering_ratio, frames, randomised = task
     cached = _WORKER.get("town")
     if cached is None or cached[0] != (town_name, n_frames, seed, dt):
         from derain.sim.renderer import Renderer, create_context
@@ -167,13 +219,15 @@ def _render_chunk(task) -> int:
             cached[1].release()
         ctx = _WORKER.get("ctx") or create_context()
         _WORKER["ctx"] = ctx
-        town, states, _ = drive_town(town_name, n_frames, seed, dt, steering_ratio)
-        _WORKER["town"] = ((town_name, n_frames, seed, dt), Renderer(town, ctx), states)
+        town, states, records = drive_town(town_name, n_frames, seed, dt, steering_ratio)
+        _WORKER["town"] = ((town_name, n_frames, seed, dt), Renderer(town, ctx), states, segment_ids(records))
         cached = _WORKER["town"]
-    _, renderer, states = cached
+    _, renderer, states, segments = cached
     root = Path(root)
     for f in frames:
-        images, _ = render_frame(renderer, states[f], seed, town_name)
+        images, _ = render_frame(
+            renderer, states[f], seed, town_name, segment=segments[f], randomised=randomised
+        )
         for weather, image in images.items():
             layout.atomic_write_bytes(
                 root / town_name / weather / layout.image_name(f), layout.encode_png(image)
@@ -191,8 +245,11 @@ def generate(
     steering_ratio: float = DEFAULT_STEERING_RATIO,
     workers: int | None = None,
     progress: bool = True,
+    random_weather: bool = False,
 ) -> GenerateSummary:
-    """Generate (or finish) a recording at ``root``. ``frames`` overrides the preset's counts."""
+    """Generate (or finish) a recording at ``root``. ``frames`` overrides the preset's counts.
+    ``random_weather``: the rain folders get a weather drawn per stretch of road (see
+    ``segment_weather``) instead of the named presets; recorded in meta.json."""
     from tqdm import tqdm
 
     root = Path(root)
@@ -209,7 +266,13 @@ def generate(
     if steering_ratio <= 0:
         raise ValueError(f"steering ratio must be positive, not {steering_ratio}")
     root.mkdir(parents=True, exist_ok=True)
-    meta = _merge_meta(root, _meta(seed, dt, steering_ratio, counts, preset))
+    meta = _meta(seed, dt, steering_ratio, counts, preset)
+    meta["random_weather"] = bool(random_weather)
+    if random_weather:
+        from derain.sim.rain import LEVELS, RANDOM_RANGES
+
+        meta["random_weather_ranges"] = {"parameters": RANDOM_RANGES, "levels": LEVELS, "per": "town segment"}
+    meta = _merge_meta(root, meta)
     # the drive is cheap and deterministic: write every frames.csv first
     tasks = []
     for town_name, n in counts.items():
@@ -222,10 +285,11 @@ def generate(
             layout.atomic_write_bytes(csv_path, data)
         todo = [f for f in range(n) if not _frame_done(root, town_name, f)]
         for i in range(0, len(todo), CHUNK_FRAMES):
-            tasks.append((str(root), town_name, n, seed, dt, steering_ratio, todo[i : i + CHUNK_FRAMES]))
+            chunk = todo[i : i + CHUNK_FRAMES]
+            tasks.append((str(root), town_name, n, seed, dt, steering_ratio, chunk, bool(random_weather)))
     layout.write_meta(root, meta)
     total = sum(counts.values())
-    todo_frames = sum(len(t[-1]) for t in tasks)
+    todo_frames = sum(len(t[6]) for t in tasks)
     start = time.perf_counter()
     workers = workers or os.cpu_count() or 1
     bar = tqdm(total=total, initial=total - todo_frames, unit="frame", desc="render", disable=not progress)

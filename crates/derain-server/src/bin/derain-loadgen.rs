@@ -164,6 +164,7 @@ async fn run(args: Args) -> anyhow::Result<()> {
         max_body: 16 * 1024 * 1024,
         limits,
         timeout: Duration::from_secs(30),
+        page: false,
     };
     let state = AppState::new(pipeline.clone(), models, settings)?;
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;

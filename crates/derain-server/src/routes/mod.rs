@@ -2,4 +2,5 @@
 
 pub mod derain;
 pub mod ops;
+pub mod page;
 pub mod stream;

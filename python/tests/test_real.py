@@ -1,0 +1,44 @@
+"""`derain experiment real` on a tiny rainified clip: the table, the do-no-harm marks, the figures."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from _native_models import export_tiny
+from test_rainify import clean_folder
+
+from derain.cli import main as cli_main
+from derain.data.rainify import rainify
+from derain.experiments.real import streak_filter_rain
+
+
+def test_streak_filter_rain_adds_bright_slanted_streaks():
+    clean = np.full((64, 64, 3), 80, np.uint8)
+    rainy = streak_filter_rain(clean, np.random.default_rng(0))
+    assert rainy.shape == clean.shape and rainy.dtype == np.uint8
+    assert rainy.max() > 120  # streaks are brighter than the scene
+    assert np.array_equal(rainy, streak_filter_rain(clean, np.random.default_rng(0)))
+
+
+def test_real_report_scores_inputs_and_models(tmp_path):
+    clean_folder(tmp_path / "clip", frames=3, size=(320, 256))
+    rainify([tmp_path / "clip"], tmp_path / "rec", split="test", log=lambda *_: None)
+    identity = export_tiny(tmp_path, "derain_residual")
+    paper = export_tiny(tmp_path, "derain_net")
+    out = tmp_path / "reports"
+    args = ["experiment", "real", "--data", str(tmp_path / "rec"), "--out", str(out)]
+    args += ["--model", f"identity={identity.path}", "--model", f"paper={paper.path}"]
+    assert cli_main(args) == 0
+    results = json.loads((out / "real.json").read_text())
+    scores = results["scores"]
+    assert results["frames"] == 3 and set(scores) == {"light_rain", "heavy_rain", "streak_filter", "clear"}
+    # an identity model returns every input as it came: its scores are the input's
+    for rain, row in scores.items():
+        assert row["identity"]["psnr"] == row["input"]["psnr"], rain
+    assert scores["clear"]["identity"]["psnr"] >= 100  # identical frames (PSNR capped)
+    assert scores["clear"]["paper"]["psnr"] < 40  # an untrained repainting network changes the frame
+    text = (out / "real.md").read_text()
+    assert "| heavy rain (rainify, our physics) |" in text and "✗" in text
+    assert (out / "real_grid_heavy_rain.png").is_file()
+    assert cli_main([*args[:6], "--model", "oops"]) == 1
