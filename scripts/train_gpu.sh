@@ -1,13 +1,16 @@
 #!/usr/bin/env bash
 # Paper-scale training on one GPU machine, everything in one folder:
 #   OUT/data (the recording), OUT/runs/* (checkpoints, metrics), OUT/models/*.onnx, OUT/logs/*.log.
-# Generates the `paper` preset (16,000 training pairs), trains derain_net with each batching scheme,
-# PilotNet and PReNet, and exports every run to ONNX. Re-running continues where it stopped: finished
+# Generates the `paper` preset (16,000 training pairs), trains derain_net with each batching scheme
+# (the paper's network, for Table 1), the product model the service ships (the residual variant with
+# clear->clear pairs, augmentation and, when REAL names a folder of clean real frames, rainified real
+# footage), PilotNet and PReNet, and exports every run to ONNX (models/derain.onnx = the product). Re-running continues where it stopped: finished
 # frames are skipped, unfinished runs resume from their last epoch, finished runs are not retrained.
 #
 # Usage: scripts/train_gpu.sh OUT            (from the repository root, with the package installed)
 # Settings (environment): PRESET=paper EPOCHS=100 WIDTH=64 SCHEMES="strb rtrb stsb" SEEDS="0"
 #   RAIN=heavy_rain STEER_EPOCHS=30 PRENET_EPOCHS=10 DEVICE=cuda DERAIN=derain DATA=OUT/data
+#   PRODUCT_EPOCHS=100 PRODUCT_WIDTH=16 REAL=<folder of clean real frames, optional>
 # A CPU smoke test of the whole script:
 #   PRESET=tiny EPOCHS=1 WIDTH=4 STEER_EPOCHS=1 PRENET_EPOCHS=1 DEVICE=cpu EXTRA="--patch-size 32" \
 #     scripts/train_gpu.sh /tmp/gpu-smoke
@@ -26,6 +29,9 @@ DEVICE=${DEVICE:-cuda}
 DERAIN=${DERAIN:-derain}
 DATA=${DATA:-$OUT/data}
 EXTRA=${EXTRA:-}  # extra arguments for the PReNet run, e.g. a smaller --patch-size
+PRODUCT_EPOCHS=${PRODUCT_EPOCHS:-100}
+PRODUCT_WIDTH=${PRODUCT_WIDTH:-16}  # the service's real-time budget on 2 CPU cores
+REAL=${REAL:-}
 
 mkdir -p "$OUT/runs" "$OUT/models" "$OUT/logs"
 log() { echo "[$(date -u +%H:%M:%S)] $*" | tee -a "$OUT/logs/train_gpu.log"; }
@@ -74,10 +80,23 @@ for seed in $SEEDS; do
     export_run "$name" "$OUT/models/$name.onnx"
   done
 done
-first_seed=${SEEDS%% *}
-cp "$OUT/models/derain_strb_seed${first_seed}.onnx" "$OUT/models/derain.onnx" 2>/dev/null || true
 
-train_run pilotnet train-steering --epochs "$STEER_EPOCHS"
+# The product model: input + learnt correction, do-no-harm training (see models/README.md).
+product_extra=()
+if [[ -n "$REAL" ]]; then
+  if [[ ! -f "$OUT/real/meta.json" ]]; then
+    log "rainifying $REAL into $OUT/real"
+    "$DERAIN" data rainify --in "$REAL" --out "$OUT/real" --width 640 --intensity random --seed 0 \
+      2>&1 | tee -a "$OUT/logs/rainify.log"
+  fi
+  product_extra=(--extra-data "$OUT/real")
+fi
+train_run product train --residual --width "$PRODUCT_WIDTH" --rain both --identity-share 0.2 --augment \
+  --lr 3e-4 --lr-schedule cosine --epochs "$PRODUCT_EPOCHS" --seed 0 --cache device "${product_extra[@]}"
+export_run product "$OUT/models/product.onnx"
+cp "$OUT/models/product.onnx" "$OUT/models/derain.onnx"
+
+train_run pilotnet train-steering --epochs "$STEER_EPOCHS" --lr-schedule cosine
 export_run pilotnet "$OUT/models/pilotnet.onnx"
 
 # shellcheck disable=SC2086  # EXTRA is a list of words on purpose

@@ -155,6 +155,53 @@ paths:
         "400": {$ref: "#/components/responses/Error"}
         "426": {$ref: "#/components/responses/Error"}
         "503": {$ref: "#/components/responses/Unavailable"}
+  /:
+    get:
+      summary: The live page (off with `--no-page`).
+      description: |
+        One HTML page, embedded in the binary, that streams frames from the built-in sample, a
+        video file or the webcam over `/stream` and shows the rainy input, the derained output,
+        both steering angles, frames/s, latency and dropped frames. `/demo` serves the same page.
+        With `--no-page` these routes (and `/demo/sample*`) answer 404 `not_found`.
+      responses:
+        "200":
+          description: The page.
+          content:
+            text/html: {}
+  /demo:
+    get:
+      summary: The live page (same as `/`).
+      responses:
+        "200":
+          description: The page.
+          content:
+            text/html: {}
+  /demo/sample.json:
+    get:
+      summary: The built-in sample clip (a heavy-rain drive through the held-out test town).
+      responses:
+        "200":
+          description: The frames' URLs and the rate to play them at.
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  fps: {type: integer}
+                  frames: {type: array, items: {type: string}}
+                  source: {type: string}
+  /demo/sample/{name}:
+    get:
+      summary: One frame of the sample, `N.jpg` for N in 0..frames-1.
+      parameters:
+        - {name: name, in: path, required: true, schema: {type: string}}
+      responses:
+        "200":
+          description: A 384x288 JPEG frame.
+          content:
+            image/jpeg: {}
+        "404":
+          description: No such frame.
   /healthz:
     get:
       summary: Liveness (the process answers).

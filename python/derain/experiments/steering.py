@@ -370,6 +370,18 @@ def steering_findings(results: dict[str, Any]) -> list[str]:
     facts.append(
         f"Clear-frame MAE (PilotNet's inherent error): ours {mae['clear']:.3f}°, paper {p['clear']:.3f}°."
     )
+    if mae["clear"] > 0:
+        facts.append(
+            f"Derained heavy rain steers at {mae['derained_heavy'] / mae['clear']:.2f}× the clear-frame MAE "
+            f"(paper: {p['derained_heavy'] / p['clear']:.2f}×)."
+        )
+    scores = results["summary"].get("image_scores", {})
+    if "derained_clear" in mae and "derained_clear" in scores:
+        facts.append(
+            f"Do no harm: a clear frame through our model comes back at {scores['derained_clear']['psnr']:.2f} dB "
+            f"PSNR / {scores['derained_clear']['ssim']:.3f} SSIM from itself, and PilotNet's MAE on it is "
+            f"{mae['derained_clear']:.3f}° (clear: {mae['clear']:.3f}°)."
+        )
     if mae["light_rain"] > 0:
         ratio = mae["heavy_rain"] / mae["light_rain"]
         facts.append(
