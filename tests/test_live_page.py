@@ -21,6 +21,8 @@ import shutil
 import subprocess
 import time
 import urllib.request
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -37,8 +39,8 @@ PATIENCE_S = 120  # a guard against a hang on a loaded 2-core machine, never a s
 class DevTools:
     """A minimal Chrome DevTools Protocol client over one page target."""
 
-    def __init__(self, ws_url: str) -> None:
-        self.ws = websockets_sync.connect(ws_url, max_size=None, open_timeout=30)
+    def __init__(self, ws) -> None:
+        self.ws = ws
         self.next_id = 0
 
     def call(self, method: str, **params):
@@ -65,9 +67,6 @@ class DevTools:
                 return value
             time.sleep(0.25)
         pytest.fail(f"the page never showed {what} ({expression})")
-
-    def close(self) -> None:
-        self.ws.close()
 
 
 @pytest.fixture(scope="module")
@@ -115,11 +114,16 @@ def server():
         yield url
 
 
-def open_page(port: int, url: str) -> DevTools:
+@contextmanager
+def open_page(port: int, url: str) -> Iterator[DevTools]:
+    """A new tab on ``url``, driven over its DevTools socket; waits until the page has loaded."""
     request = urllib.request.Request(f"http://127.0.0.1:{port}/json/new?{url}", method="PUT")
     with urllib.request.urlopen(request, timeout=30) as response:
         target = json.loads(response.read())
-    return DevTools(target["webSocketDebuggerUrl"])
+    with websockets_sync.connect(target["webSocketDebuggerUrl"], max_size=None, open_timeout=30) as ws:
+        page = DevTools(ws)
+        page.wait_for("document.readyState === 'complete' && !!window.derainDemo", "the page loaded")
+        yield page
 
 
 def stream_results(url: str, frames: list[bytes]) -> list[dict]:
@@ -152,8 +156,7 @@ CANVAS_STATS = """(() => {
 
 
 def test_the_page_plays_the_sample_and_shows_what_the_stream_computes(chromium, server, tmp_path):
-    page = open_page(chromium, f"{server}/demo?autoplay=sample")
-    try:
+    with open_page(chromium, f"{server}/demo?autoplay=sample") as page:
         page.call("Page.enable")
         page.wait_for("window.derainDemo && window.derainDemo.shown >= 4", "four derained frames")
 
@@ -200,15 +203,12 @@ def test_the_page_plays_the_sample_and_shows_what_the_stream_computes(chromium, 
         (tmp_path / "live_page.png").write_bytes(shot)
         if os.environ.get("DERAIN_SCREENSHOT"):
             Path(os.environ["DERAIN_SCREENSHOT"]).write_bytes(shot)
-    finally:
-        page.close()
 
 
 def test_the_page_says_when_the_server_is_gone(chromium, tmp_path):
     """With nothing listening, the page shows a 'server gone' message instead of failing silently."""
     with running_server(["--model", str(REPO / "models" / "derain.onnx"), "--workers", "1"]) as (url, proc):
-        page = open_page(chromium, f"{url}/demo")
-        try:
+        with open_page(chromium, f"{url}/demo") as page:
             page.wait_for(
                 "document.getElementById('conn').textContent.startsWith('connected')", "a connection"
             )
@@ -219,5 +219,3 @@ def test_the_page_says_when_the_server_is_gone(chromium, tmp_path):
                 "'server gone'",
             )
             assert "server gone" in text
-        finally:
-            page.close()

@@ -37,7 +37,10 @@ async fn the_page_is_served_at_root_and_demo() {
         assert!(content_type.starts_with("text/html"), "{content_type}");
         let html = String::from_utf8(body).unwrap();
         assert!(html.contains("/stream?policy=") && html.contains("steer-derained"));
-        assert!(!html.contains("http://") && !html.contains("https://"), "no CDN: the page is self-contained");
+        assert!(
+            !html.contains("http://") && !html.contains("https://"),
+            "no CDN: the page is self-contained"
+        );
     }
 }
 
@@ -52,9 +55,15 @@ async fn the_sample_clip_is_listed_and_every_frame_decodes() {
     assert!(manifest["fps"].as_u64().unwrap() > 0);
     for url in frames {
         let (status, content_type, jpeg) = get(&state, url.as_str().unwrap()).await;
-        assert_eq!((status, content_type.as_str()), (StatusCode::OK, "image/jpeg"));
+        assert_eq!(
+            (status, content_type.as_str()),
+            (StatusCode::OK, "image/jpeg")
+        );
         let image = derain_core::image::load_from_memory(&jpeg).unwrap();
-        assert!(image.width().min(image.height()) >= 256, "the contract's smallest frame");
+        assert!(
+            image.width().min(image.height()) >= 256,
+            "the contract's smallest frame"
+        );
     }
     let (status, _, body) = get(&state, "/demo/sample/24.jpg").await;
     assert_eq!(status, StatusCode::NOT_FOUND);
@@ -68,7 +77,10 @@ async fn no_page_leaves_only_the_api() {
     for uri in ["/", "/demo", "/demo/sample.json", "/demo/sample/0.jpg"] {
         let (status, content_type, _) = get(&state, uri).await;
         assert_eq!(status, StatusCode::NOT_FOUND, "{uri}");
-        assert!(content_type.starts_with("application/json"), "{content_type}");
+        assert!(
+            content_type.starts_with("application/json"),
+            "{content_type}"
+        );
     }
     assert_eq!(get(&state, "/healthz").await.0, StatusCode::OK);
 }

@@ -228,7 +228,28 @@ def _table2(s: dict[str, Any]) -> list[str]:
     return lines
 
 
-def readme_markdown(b: dict | None, s: dict | None, table: dict | None) -> str:
+def _real_section(r: dict | None) -> list[str]:
+    """The real-frame table (``real.json`` from ``derain experiment real``), if it was run."""
+    from derain.experiments import real
+
+    lines = ["## Real camera frames (held-out real clip, rain added; `derain experiment real`)", ""]
+    if r is None:
+        return lines + ["Not run yet: `derain experiment real --data data/real-test --out reports/`.", ""]
+    names = list(r["models"])
+    lines += [
+        f"{r['frames']} frames of {', '.join(r['towns'])}; PSNR (dB) / SSIM against the clean frame. "
+        f"Details: [real.md](real.md).",
+        "",
+        "| Rain | Input | " + " | ".join(names) + " |",
+        "|---|---:|" + "---:|" * len(names),
+    ]
+    for rain, row in r["scores"].items():
+        cells = [f"{row[k]['psnr']:.2f} / {row[k]['ssim']:.3f}" for k in ("input", *names)]
+        lines.append(f"| {real.RAIN_LABELS.get(rain, rain)} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
+def readme_markdown(b: dict | None, s: dict | None, table: dict | None, r: dict | None = None) -> str:
     lines = [
         "# Reproduction report",
         "",
@@ -285,6 +306,7 @@ def readme_markdown(b: dict | None, s: dict | None, table: dict | None) -> str:
             f"![regression, light rain]({steering.FIG_REGRESSION_LIGHT})",
             "",
         ]
+    lines += _real_section(r)
     lines += ["## Inference speed (deraining model, this machine)", ""]
     if table is None:
         lines += ["Not measured yet: `derain experiment steering` writes `speed.json`.", ""]
@@ -323,10 +345,13 @@ def write_readme(out: Path) -> Path:
     b = _load(out / batching.RESULTS_FILE)
     s = _load(out / steering.RESULTS_FILE)
     table = _load(out / steering.SPEED_FILE)
+    from derain.experiments.real import RESULTS_FILE as REAL_FILE
+
+    r = _load(out / REAL_FILE)
     if b is None and s is None and table is None:
         raise FileNotFoundError(
             f"{out} holds no results ({batching.RESULTS_FILE}, {steering.RESULTS_FILE}, "
             f"{steering.SPEED_FILE}); "
             "run `derain experiment batching` and `derain experiment steering` first"
         )
-    return write_text(out / README, readme_markdown(b, s, table))
+    return write_text(out / README, readme_markdown(b, s, table, r))
