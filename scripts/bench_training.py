@@ -19,15 +19,14 @@ is shared and its speed moves.
 from __future__ import annotations
 
 import argparse
-import platform
 import time
-from pathlib import Path
 
 import torch
 from torch.utils.data import DataLoader
 
 from derain.data.datasets import PairedFrames, open_recording, to_unit_float
 from derain.data.samplers import SchemeBatchSampler
+from derain.experiments.speed import cpu_name
 from derain.models import build_model, flops_per_frame
 from derain.train import cpu_capability
 
@@ -37,16 +36,6 @@ VARIANTS = {  # name -> (channels_last, bf16)
     "bf16": (False, True),
     "bf16 + channels_last": (True, True),
 }
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def matmul_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 5) -> float:

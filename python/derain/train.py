@@ -381,7 +381,6 @@ def fit(config: dict[str, Any], make_task: Callable[[dict, torch.device], Task],
     if config.get("amp") is False:  # --no-amp, and runs made before --precision
         config["precision"] = "fp32"
     config["precision_used"] = resolve_precision(config.get("precision") or "auto", device)
-    config["amp"] = config["precision_used"] != "fp32"
     config["channels_last"] = bool(config.get("channels_last", True)) and device.type == "cpu"
     config["cpu"] = cpu_capability()
     config["torch_threads"] = torch.get_num_threads()

@@ -154,7 +154,7 @@ def epoch_batches_with_identity(
     rainy = [int(n) for n in lengths[: len(lengths) - identity_sequences]]
     offsets = _offsets(lengths)
     # The epoch's virtual dataset: rainy sequences whole, then each identity sequence's run.
-    to_dataset: list[int] = [i for i in range(sum(rainy))]
+    to_dataset: list[int] = list(range(sum(rainy)))
     for j, (start, count) in enumerate(chunks):
         base = offsets[len(rainy) + j] + start
         to_dataset.extend(range(base, base + count))

@@ -226,7 +226,7 @@ def score_split(model, dataset, batch_size: int = 10, device: str | None = None)
         metrics=image_metrics,
         prepare=_prepare,
     )
-    config = {"batch_size": batch_size, "workers": 0, "amp": False}
+    config = {"batch_size": batch_size, "workers": 0}  # evaluation runs in fp32 on the CPU
     where = select_device(device)
     return evaluate(model.to(where), task, dataset, config, where)
 
