@@ -183,7 +183,16 @@ def training_budget(config: dict[str, Any], rows: list[dict[str, Any]]) -> dict[
         "lr_schedule": config.get("lr_schedule", "constant"),
         "identity_share": config.get("identity_share", 0.0),
         "augment": bool(config.get("augment", False)),
+        "augment_share": config.get("augment_share", 1.0) if config.get("augment") else None,
         "loss": config.get("loss"),
         "extra_data": config.get("extra_data") or [],
         "init_from": config.get("init_from"),
+        # a fine-tuned run: what its starting weights had cost (recursively), and the sum of both
+        "init_budget": config.get("init_budget"),
+        "total_frames_seen": frames + int((config.get("init_budget") or {}).get("total_frames_seen", 0)),
+        "total_epoch_seconds": round(
+            sum(float(r.get("epoch_s") or 0.0) for r in rows)
+            + float((config.get("init_budget") or {}).get("total_epoch_seconds", 0.0)),
+            1,
+        ),
     }

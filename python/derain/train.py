@@ -63,6 +63,7 @@ PAPER_DEFAULTS: dict[str, Any] = {
     "lr_schedule": "constant",  # the paper's; cosine decays to LR_FLOOR x lr over the run
     "identity_share": 0.0,  # share of clear -> clear pairs in every epoch ("do no harm")
     "augment": False,  # photometric augmentation (derain.data.augment), same on input and target
+    "augment_share": 1.0,  # share of training images the augmentation touches
     "residual": False,  # derain_net's product variant: output = input + correction
 }
 LR_FLOOR = 0.05
@@ -170,7 +171,7 @@ def derain_task(config: dict[str, Any], device: torch.device) -> Task:
     if config.get("augment"):
         from derain.data.augment import PhotometricAugment, augment_pair
 
-        settings = PhotometricAugment()
+        settings = PhotometricAugment(probability=float(config.get("augment_share", 1.0)))
 
         def augment(x: torch.Tensor, target: torch.Tensor, generator: torch.Generator):
             a, b = augment_pair(x.cpu(), target.cpu(), settings, generator)
@@ -233,8 +234,10 @@ def _all_sum(values: list[float], device: torch.device) -> list[float]:
 
 
 def cpu_capability() -> dict[str, Any]:
-    """What this CPU offers torch: the vector ISA its kernels use, bf16 and AMX support."""
-    info: dict[str, Any] = {"isa": torch.backends.cpu.get_cpu_capability()}
+    """What this CPU offers torch: its model name, the vector ISA its kernels use, bf16 and AMX."""
+    from derain.experiments.speed import cpu_name
+
+    info: dict[str, Any] = {"name": cpu_name(), "isa": torch.backends.cpu.get_cpu_capability()}
     try:
         info["bf16"] = bool(
             torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
@@ -417,6 +420,10 @@ def fit(config: dict[str, Any], make_task: Callable[[dict, torch.device], Task],
                     f"this run trains {config['model']} {config['arch']}"
                 )
             model.load_state_dict(source["state_dict"])
+            # the parent's cost travels with this run, so the model card can state the whole budget
+            parent = Path(config["init_from"])
+            parent_config = run_files.read_json(parent / run_files.CONFIG)
+            config["init_budget"] = run_files.training_budget(parent_config, run_files.read_metrics(parent))
         if is_main():
             run_dir.mkdir(parents=True, exist_ok=True)
     if is_main():
@@ -669,6 +676,8 @@ def derain_config(args: dict[str, Any], saved: dict[str, Any] | None) -> dict[st
         return config
     if config["scheme"] not in SCHEMES:
         raise ValueError(f"unknown scheme {config['scheme']!r}; choose one of {list(SCHEMES)}")
+    if not 0.0 <= float(config["augment_share"]) <= 1.0:
+        raise ValueError(f"--augment-share must be in [0, 1], not {config['augment_share']}")
     if config["model"] == "derain_net":
         if config["patch_size"] not in (None, 256):
             raise ValueError(
@@ -777,6 +786,11 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
         action="store_const",
         const=True,
         help="photometric augmentation (exposure, white balance, blur, noise, JPEG) on input and target",
+    )
+    parser.add_argument(
+        "--augment-share",
+        type=float,
+        help="with --augment, the share of training images transformed (default 1; the rest pass as recorded)",
     )
     parser.add_argument("--patch-size", type=int, help="train on random square patches (default: prenet 100)")
     parser.add_argument(

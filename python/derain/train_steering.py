@@ -39,6 +39,7 @@ STEERING_DEFAULTS: dict[str, Any] = {
     "brightness": [0.6, 1.4],
     "seed": 0,
     "segments": None,  # all segment kinds
+    "extra_data": [],  # more recordings whose train towns' frames join training
     "cache": "cpu",
     "workers": None,
     # PilotNet is 0.05 GFLOPs a frame, so bf16 buys little, and a regression in degrees loses to its
@@ -89,6 +90,12 @@ def steering_task(config: dict[str, Any], device: torch.device) -> Task:
         if not names:
             raise ValueError(f"{config['data']}/meta.json names no {split} towns")
     common = {"root": config["data"], "weather": config["weather"], "seed": config["seed"]}
+    more = []
+    for root in config.get("extra_data") or []:
+        extra = open_recording(root).split_towns("train")
+        if not extra:
+            raise ValueError(f"--extra-data {root}: its meta.json names no train towns")
+        more.append((root, extra))
     train = SteeringFrames(
         towns=towns["train"],
         max_frames_per_town=config["max_frames_per_town"],
@@ -97,6 +104,7 @@ def steering_task(config: dict[str, Any], device: torch.device) -> Task:
         shift_correction_deg_per_px=config["shift_correction"],
         brightness=tuple(config["brightness"]),
         segments=config["segments"],
+        more=more,
         **common,
     )
     if config["cache"] != "none":
@@ -161,6 +169,12 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
         help="train only on these segment kinds, comma-separated (default: all), e.g. straight,gradual_turn",
     )
     parser.add_argument("--cache", choices=["cpu", "none"], help="decode the train frames once (default cpu)")
+    parser.add_argument(
+        "--extra-data",
+        nargs="+",
+        help="more recordings whose train towns join training (more roads; validation and test stay "
+        "on --data's towns)",
+    )
     parser.set_defaults(func=_main)
 
 

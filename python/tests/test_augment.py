@@ -67,3 +67,22 @@ def test_bad_ranges_are_refused():
         PhotometricAugment(exposure=(1.4, 0.6))
     with pytest.raises(ValueError, match="jpeg_probability"):
         PhotometricAugment(jpeg_probability=1.5)
+
+
+def test_a_share_below_one_leaves_the_other_images_exactly_as_recorded():
+    rainy, clear = pair(64)
+    rainy = rainy * 0.9  # a pair that differs, so a transform shows on both sides
+    a, b = augment_pair(
+        rainy,
+        clear,
+        PhotometricAugment(probability=0.5, noise_std=(0.01, 0.02)),
+        torch.Generator().manual_seed(3),
+    )
+    kept = [i for i in range(64) if torch.equal(a[i], rainy[i]) and torch.equal(b[i], clear[i])]
+    assert 16 <= len(kept) <= 48, len(kept)  # about half untouched, the rest transformed
+    nothing = augment_pair(
+        rainy, clear, PhotometricAugment(probability=0.0), torch.Generator().manual_seed(3)
+    )
+    assert torch.equal(nothing[0], rainy) and torch.equal(nothing[1], clear)
+    with pytest.raises(ValueError, match="probability"):
+        PhotometricAugment(probability=1.5)

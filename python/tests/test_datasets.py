@@ -120,3 +120,13 @@ def test_steering_frames_keep_only_the_asked_segments(tiny_recording, tmp_path):
         SteeringFrames(tmp_path, ["town01"], segments=["sharp_turn"])
     with pytest.raises(ValueError, match="unknown segment kinds"):
         SteeringFrames(tmp_path, ["town01"], segments=["roundabout"])
+
+
+def test_steering_frames_take_towns_of_more_recordings(tiny_recording):
+    own = SteeringFrames(tiny_recording, ["town01"])
+    more = SteeringFrames(tiny_recording, ["town01"], more=[(tiny_recording, ["town02"])])
+    other = SteeringFrames(tiny_recording, ["town02"])
+    assert len(more) == len(own) + len(other)
+    assert more.angles == own.angles + other.angles
+    assert {ref.source for ref in more.refs} == {0, 1}
+    assert torch.equal(more[len(own)]["yuv"], other[0]["yuv"])  # read from the second recording

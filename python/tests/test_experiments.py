@@ -76,12 +76,22 @@ def fake_batching_results(test_mse: dict[str, list[float]]) -> dict:
         "data_preset": "cpu",
         "towns": {"train": ["town01", "town03"], "val": ["town02"], "test": ["town05"]},
         "frames": {"train": 800, "val": 200, "test": 250},
-        "budget": {"epochs": 3, "width": 16, "seeds": seeds, "batch_size": 10, "rain": "heavy_rain"},
+        "budget": {
+            "epochs": 3,
+            "width": 16,
+            "seeds": seeds,
+            "schemes": list(test_mse),
+            "batch_size": 10,
+            "rain": "heavy_rain",
+        },
         "train_eval_frames_per_town": 40,
         "parameters": 1000,
         "flops_per_frame": 2e9,
         "runs": runs,
+        "missing": [],
         "summary": summary,
+        "comparisons": batching.comparisons(runs),
+        "stability": batching.stability(runs),
         "ranking_test_mse": batching.ranking(summary),
         "train_seconds": 540.0,
         "wall_seconds": 600.0,
@@ -112,11 +122,51 @@ def test_batching_markdown_puts_the_paper_beside_mean_and_std():
     text = batching.batching_markdown(results)
     assert "| STRB | 0.0055 ± 0.0007 | 0.0012 | 0.0120 ± 0.0014 | 0.0130 | 0.0110 ± 0.0014 | 0.0106 |" in text
     assert "| STSB |" in text and "0.0821" in text  # the paper's STSB validation loss
-    assert "Ours: STRB < RTRB < STSB" in text and "Paper: STRB < RTRB < STSB" in text
-    assert "STRB had a lower test MSE than RTRB in 2 of 2 seeds." in text
+    assert "ours: STRB < RTRB < STSB (best first); the paper's: STRB < RTRB < STSB" in text
+    assert (
+        "STRB has the lower test MSE than RTRB by 0.00200 on average (2 of 2 seeds; paired t-test p = 0 "
+        in text
+    )
+    assert "supported at the 5% level" in text  # every seed's difference is the same: no spread
+    assert "| STRB − RTRB | test_mse | 2 | -0.0020 |" in text
+    assert "## Does STSB train unstably?" in text and "Incomplete" not in text
     assert "3 epochs, batch 10, derain_net width 16" in text and "800 train pairs" in text
     for figure in (batching.FIG_SINGLE, batching.FIG_CONSECUTIVE, batching.FIG_CURVES):
         assert f"({figure})" in text
+
+
+def test_batching_markdown_names_missing_runs_and_unsupported_orderings():
+    results = fake_batching_results(
+        {"stsb": [0.03, 0.01, 0.02], "strb": [0.01, 0.03, 0.019], "rtrb": [0.02] * 3}
+    )
+    results["missing"] = ["stsb-s3", "strb-s3"]
+    text = batching.batching_markdown(results)
+    assert "**Incomplete: 2 runs of this budget are missing: stsb-s3, strb-s3.**" in text
+    assert "not supported, the seeds do not separate STRB and STSB" in text
+    assert "Figures 8-9 need the runs' checkpoints" not in text
+    results["figures"] = {"curves": batching.FIG_CURVES}
+    assert "Figures 8-9 need the runs' checkpoints" in batching.batching_markdown(results)
+
+
+def test_paired_statistics_on_cases_with_known_answers():
+    from derain.experiments import stats
+
+    low, high = stats.interval95([1.0, 2.0, 3.0])
+    assert (low + high) / 2 == pytest.approx(2.0) and high - 2.0 == pytest.approx(
+        4.302653 / math.sqrt(3), rel=1e-6
+    )
+    assert stats.interval95([1.0]) is None
+    # differences 1, 2, 3: t = 2 / (1 / sqrt 3) = 3.4641 on 2 degrees of freedom, two-sided p = 0.07418
+    c = stats.paired_comparison({0: 3.0, 1: 4.0, 2: 5.0, 9: 1.0}, {0: 2.0, 1: 2.0, 2: 2.0})
+    assert c["seeds"] == [0, 1, 2] and c["n"] == 3 and c["mean_diff"] == pytest.approx(2.0)
+    assert c["t"] == pytest.approx(3.464102, rel=1e-6) and c["p"] == pytest.approx(0.074180, rel=1e-4)
+    assert c["lower_in"] == 0 and not stats.supported(c)
+    assert stats.supported(stats.paired_comparison({0: 1.0, 1: 2.0}, {0: 1.5, 1: 2.5}))  # always 0.5 lower
+    assert stats.paired_comparison({0: 1.0}, {0: 2.0})["p"] is None
+    spread = stats.curve_spread([[1.0, 1.0, 2.0], [3.0, 3.0, 2.0]])
+    assert spread["seed_spread"] == pytest.approx((2 * math.sqrt(2) / 2 + 0.0) / 3)
+    assert spread["roughness"] == pytest.approx((0 + 1.0 + 0 + 1 / 3) / 4)
+    assert stats.curve_spread([[1.0, 2.0]])["seed_spread"] is None
 
 
 def test_batching_differences_follow_the_numbers():
@@ -268,7 +318,8 @@ def batching_run(tiny_recording, tmp_path_factory):
     root = tmp_path_factory.mktemp("batching")
     argv = [
         "experiment", "batching", "--data", str(tiny_recording), "--out", str(root / "reports"),
-        "--runs", str(root / "runs"), "--seeds", "0", "--epochs", "1", "--width", "4",
+        "--runs", str(root / "runs"), "--results", str(root / "results"), "--seeds", "0", "--epochs", "1",
+        "--width", "4",
         "--max-frames-per-town", "4", "--train-eval-frames-per-town", "2", "--threads", "1",
         "--workers", "0", "--device", "cpu",
     ]  # fmt: skip
@@ -308,7 +359,80 @@ def test_batching_refuses_a_run_folder_made_with_another_width(batching_run, cap
     changed = [*argv]
     changed[changed.index("--width") + 1] = "8"
     assert main(changed) == 1
-    assert "holds a run made with other settings: arch" in capsys.readouterr().err
+    assert "made with other settings: arch" in capsys.readouterr().err
+
+
+def test_batching_results_alone_rebuild_the_report_without_training(batching_run, tmp_path):
+    import shutil
+
+    root, argv = batching_run
+    shutil.copytree(root / "results", tmp_path / "results")
+    for run in ("stsb-s0", "strb-s0", "rtrb-s0"):
+        assert sorted(p.name for p in (tmp_path / "results" / run).iterdir()) == [
+            "config.json", "metrics.jsonl", "scores.json", "summary.json"
+        ]  # fmt: skip
+    moved = [*argv]
+    moved[moved.index("--runs") + 1] = str(tmp_path / "no-runs")  # a machine without the run folders
+    moved[moved.index("--results") + 1] = str(tmp_path / "results")
+    moved[moved.index("--out") + 1] = str(tmp_path / "reports")
+    assert main(moved) == 0
+    results = json.loads((tmp_path / "reports" / batching.RESULTS_FILE).read_text())
+    assert set(results["actions"].values()) == {"done"} and results["missing"] == []
+    assert not (tmp_path / "no-runs").exists()
+    before = json.loads((root / "reports" / batching.RESULTS_FILE).read_text())
+    assert results["summary"]["strb"]["test_mse"] == before["summary"]["strb"]["test_mse"]
+    assert (
+        "Figures 8-9 need the runs' checkpoints" in (tmp_path / "reports" / batching.REPORT_FILE).read_text()
+    )
+
+
+def test_batching_report_from_a_partial_set_names_the_missing_runs(batching_run, tmp_path):
+    root, argv = batching_run
+    more = [*argv, "--max-new-runs", "0"]
+    more[more.index("--seeds") + 1 : more.index("--seeds") + 2] = ["0", "1"]
+    more[more.index("--out") + 1] = str(tmp_path / "reports")
+    assert main(more) == 0
+    results = json.loads((tmp_path / "reports" / batching.RESULTS_FILE).read_text())
+    assert results["missing"] == ["stsb-s1", "strb-s1", "rtrb-s1"]
+    assert results["actions"]["strb-s1"] == "left" and results["actions"]["strb-s0"] == "done"
+    text = (tmp_path / "reports" / batching.REPORT_FILE).read_text()
+    assert "missing: stsb-s1, strb-s1, rtrb-s1" in text
+
+
+def test_a_run_killed_mid_epoch_resumes_to_the_same_numbers(tiny_recording, tmp_path, monkeypatch):
+    """Killed during epoch 2 (after epoch 1's checkpoint), restarted, it ends where an uninterrupted run
+    ends; the kill publishes nothing."""
+
+    def argv(name: str) -> list[str]:
+        return [
+            "experiment", "batching", "--data", str(tiny_recording), "--out", str(tmp_path / name / "reports"),
+            "--runs", str(tmp_path / name / "runs"), "--results", str(tmp_path / name / "results"),
+            "--schemes", "strb", "--seeds", "0", "--epochs", "2", "--width", "4", "--max-frames-per-town", "4",
+            "--train-eval-frames-per-town", "2", "--threads", "1", "--workers", "0", "--device", "cpu",
+        ]  # fmt: skip
+
+    assert main(argv("whole")) == 0
+    steps = {"n": 0}
+    real_step = torch.optim.Adam.step
+
+    def dying_step(self, *args, **kwargs):
+        steps["n"] += 1
+        if steps["n"] == 3:  # 20 pairs in batches of 10: the first step of epoch 2
+            raise KeyboardInterrupt("killed")
+        return real_step(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.optim.Adam, "step", dying_step)
+    assert main(argv("killed")) != 0  # the trainer stops at the interrupt, the experiment fails
+    assert not (tmp_path / "killed" / "results" / "strb-s0").exists()
+    assert len(run_files.read_metrics(tmp_path / "killed" / "runs" / "strb-s0")) == 1
+    monkeypatch.setattr(torch.optim.Adam, "step", real_step)
+    assert main(argv("killed")) == 0
+    killed = json.loads((tmp_path / "killed" / "reports" / batching.RESULTS_FILE).read_text())
+    whole = json.loads((tmp_path / "whole" / "reports" / batching.RESULTS_FILE).read_text())
+    assert killed["actions"] == {"strb-s0": "resume"}
+    for a, b in zip(killed["runs"], whole["runs"], strict=True):
+        assert a["curves"]["val_loss"] == pytest.approx(b["curves"]["val_loss"], rel=1e-5)
+        assert a["scores"] == pytest.approx(b["scores"], rel=1e-5)
 
 
 def test_batching_extends_finished_runs_by_resuming_them(batching_run):

@@ -186,3 +186,15 @@ def test_residual_identity_share_and_augmentation_train_through_the_loop(tmp_pat
     assert rows[0]["steps"] == 4  # 12 rainy frames + 4 identity frames, batches of 4
     assert rows[-1]["train_loss"] < rows[0]["train_loss"]
     assert rows[-1]["lr"] < rows[0]["lr"] <= 1e-3
+
+
+def test_fine_tuning_starts_from_the_parent_and_carries_its_budget(tmp_path):
+    parent, child = tmp_path / "parent", tmp_path / "child"
+    fit(streak_config(parent, epochs=2, lr=1e-3), streak_task, resume=False)
+    fit(streak_config(child, epochs=1, lr=1e-4, init_from=str(parent)), streak_task, resume=False)
+    config = json.loads((child / "config.json").read_text())
+    parent_frames = sum(r["frames"] for r in run_files.read_metrics(parent))
+    assert config["init_budget"]["frames_seen"] == parent_frames
+    budget = run_files.training_budget(config, run_files.read_metrics(child))
+    assert budget["total_frames_seen"] == parent_frames + budget["frames_seen"]
+    assert budget["total_epoch_seconds"] >= budget["epoch_seconds"]

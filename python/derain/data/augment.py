@@ -19,8 +19,12 @@ from torch.nn import functional as F
 
 @dataclass(frozen=True)
 class PhotometricAugment:
-    """Ranges of each transform; a draw is uniform in a range, per image of the batch."""
+    """Ranges of each transform; a draw is uniform in a range, per image of the batch.
 
+    ``probability`` is the share of images the camera transform touches at all; the rest pass
+    unchanged, so the network also sees the recording's own photometry (what a fixed camera sends)."""
+
+    probability: float = 1.0
     exposure: tuple[float, float] = (0.6, 1.4)  # gain on all channels
     white_balance: float = 0.12  # per-channel gain in 1 +- this
     blur_probability: float = 0.25
@@ -36,7 +40,7 @@ class PhotometricAugment:
                 raise ValueError(
                     f"PhotometricAugment.{name} must be a range 0 <= low <= high, got {(low, high)}"
                 )
-        for name in ("blur_probability", "jpeg_probability"):
+        for name in ("probability", "blur_probability", "jpeg_probability"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"PhotometricAugment.{name} must be in [0, 1], got {getattr(self, name)}")
         if not 0.0 <= self.white_balance < 1.0:
@@ -99,6 +103,12 @@ def augment_pair(
     qualities = torch.randint(
         settings.jpeg_quality[0], settings.jpeg_quality[1] + 1, (n,), generator=generator
     )
+    if settings.probability < 1.0:  # drawn after the rest, so probability 1 keeps the old stream
+        untouched = torch.rand(n, generator=generator) >= settings.probability
+        gains[untouched] = 1.0
+        do_blur &= ~untouched
+        noise[untouched] = 0.0
+        do_jpeg &= ~untouched
 
     both = torch.cat([rainy, clear]).view(2, n, *rainy.shape[1:]) * gains[None, :, :, None, None]
     picked = torch.nonzero(do_blur).flatten()

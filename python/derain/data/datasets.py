@@ -264,8 +264,9 @@ class SteeringFrames(Dataset):
     shifted right means the car points left of its path, so it must steer right, i.e. positive), and
     its brightness scaled by a factor in ``brightness``; the draw is a pure function of
     ``(seed, epoch, index)``. ``segments`` keeps only frames of those segment kinds (e.g. lane
-    following: straight and gradual_turn). Items: ``{"yuv": float32 (3, 66, 200), "steering": float32
-    (1,)}``.
+    following: straight and gradual_turn). ``more`` adds the towns of other recordings (more roads for
+    the same camera), as in :class:`PairedFrames`. Items: ``{"yuv": float32 (3, 66, 200), "steering":
+    float32 (1,)}``.
     """
 
     def __init__(
@@ -280,6 +281,7 @@ class SteeringFrames(Dataset):
         brightness: tuple[float, float] = (0.6, 1.4),
         seed: int = 0,
         segments: Sequence[str] | None = None,
+        more: Sequence[tuple[str | Path, Sequence[str]]] = (),
     ) -> None:
         from derain import contract
         from derain.data.layout import SEGMENTS
@@ -287,6 +289,7 @@ class SteeringFrames(Dataset):
         self._contract = contract
         self.root = Path(root)
         self.recording = open_recording(self.root)
+        self.recordings = [self.recording, *(open_recording(r) for r, _ in more)]
         if not towns:
             raise ValueError(f"no towns given for {self.root}")
         unknown = sorted(set(segments or ()) - set(SEGMENTS))
@@ -301,24 +304,27 @@ class SteeringFrames(Dataset):
         self.epoch = 0
         self.refs: list[FrameRef] = []
         self.angles: list[float] = []
-        for town in towns:
-            records = self.recording.frames(town)
+        sources = [(0, town) for town in towns]
+        sources += [(i + 1, town) for i, (_, extra) in enumerate(more) for town in extra]
+        for source, town in sources:
+            recording = self.recordings[source]
+            records = recording.frames(town)
             if max_frames_per_town is not None:
                 records = records[:max_frames_per_town]
             if segments is not None:
                 records = [r for r in records if r.segment in segments]
             if not records:
                 raise ValueError(
-                    f"{self.root / town} has no frames" + (f" of {list(segments)}" if segments else "")
+                    f"{recording.root / town} has no frames" + (f" of {list(segments)}" if segments else "")
                 )
             unknown_angles = [r.frame for r in records if math.isnan(r.steering_wheel_deg)]
             if unknown_angles:
                 raise ValueError(
-                    f"{self.root / town}: frames.csv has no steering angle for {len(unknown_angles)} frame(s) "
-                    f"(first: frame {unknown_angles[0]}); steering needs recorded angles"
+                    f"{recording.root / town}: frames.csv has no steering angle for {len(unknown_angles)} "
+                    f"frame(s) (first: frame {unknown_angles[0]}); steering needs recorded angles"
                 )
             for record in records:
-                self.refs.append(FrameRef(town, weather, int(record.frame)))
+                self.refs.append(FrameRef(town, weather, int(record.frame), source))
                 self.angles.append(float(record.steering_wheel_deg))
 
         self._frames: list[np.ndarray] | None = None
@@ -342,7 +348,8 @@ class SteeringFrames(Dataset):
         if self._frames is not None:
             return self._frames[index]
         ref = self.refs[index]
-        return self._contract.prepare_frame(self.recording.load_image(ref.town, ref.weather, ref.frame))
+        recording = self.recordings[ref.source]
+        return self._contract.prepare_frame(recording.load_image(ref.town, ref.weather, ref.frame))
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch

@@ -2,13 +2,17 @@
 
 STSB, STRB and RTRB each train the deraining network with the same budget over several seeds. Every
 run is an ordinary ``derain train`` run folder (``<runs>/<scheme>-s<seed>/``), so runs are
-resumable: a finished run is skipped, an unfinished one continues from its checkpoint (``--resume``),
-and a larger ``--epochs`` extends finished runs. Then each run's final model is scored on train,
-validation and test frames (MSE, PSNR, SSIM on the contract's clamped output), the scores are
-averaged over seeds, and ``batching.md`` puts them beside the paper's Table 1 with the figures:
-one test frame derained by each scheme (Fig. 8), three consecutive test frames per scheme (Fig. 9),
-and the per-epoch validation loss of each scheme (mean and spread over seeds), which is what shows
-whether a scheme trains stably.
+resumable: an unfinished one continues from its checkpoint (``--resume``), and a larger ``--epochs``
+extends finished runs. When a run is complete, its small result files (``config.json``,
+``metrics.jsonl``, ``summary.json`` and ``scores.json``, the final model's scores on the train split;
+never the checkpoint) are copied to a results folder meant to be committed
+(``reports/runs/batching/<scheme>-s<seed>/``). A run whose results are there is never trained again,
+even on a machine without its run folder, so the table can be filled over several invocations
+(``--max-new-runs`` bounds one). The report is built from whatever runs are complete and names the
+missing ones: scores per scheme (mean, standard deviation, 95% interval over seeds), paired
+comparisons of the schemes over seeds with their p-values, the per-epoch validation curves and their
+seed spread (the paper's "STSB trains unstably", as a number), and Figures 8-9 from the first seed's
+model of each scheme where its checkpoint is still on disk.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from __future__ import annotations
 import gc
 import json
 import math
+import shutil
 import statistics
 import time
 from dataclasses import asdict, dataclass, field
@@ -24,12 +29,14 @@ from typing import Any
 
 import numpy as np
 
-from derain.experiments import paper
+from derain.experiments import paper, stats
 
 SCHEMES = tuple(paper.TABLE1_MSE)  # stsb, strb, rtrb: the paper's order
 METRICS = ("mse", "psnr", "ssim")
 SPLITS = ("train", "val", "test")
 TRAIN_EVAL_FILE = "experiment_train_eval.json"
+SCORES_FILE = "scores.json"  # in a results folder: the final model's train-split scores
+RESULTS_ROOT = Path("reports/runs/batching")
 RESULTS_FILE = "batching.json"
 REPORT_FILE = "batching.md"
 FIG_SINGLE = "batching_single_frame.png"
@@ -181,26 +188,112 @@ def run_trainer(argv: list[str]) -> None:
         raise RuntimeError(f"`derain {' '.join(argv)}` failed with exit code {code} (its error is above)")
 
 
-def train_all(data: Path, runs: Path, budget: Budget, log=print) -> dict[str, str]:
-    """Train (or resume, or skip) every scheme x seed run; returns {run name: what was done}."""
+def recording_identity(meta: dict[str, Any]) -> dict[str, Any]:
+    """What makes two recordings the same data, wherever they sit on disk."""
+    keys = ("generator", "generator_version", "preset", "seed", "towns", "splits", "random_weather")
+    return {k: meta.get(k) for k in keys}
+
+
+def published_state(result_dir: Path, wanted: dict[str, Any], identity: dict[str, Any], epochs: int) -> str:
+    """A results folder's state: ``"missing"`` (no complete results), ``"short"`` (complete, fewer
+    epochs than asked: to be extended) or ``"done"``. Refuses results made with other settings or on
+    other data, and results of more epochs than asked."""
+    from derain import checkpoint
+
+    files = [result_dir / checkpoint.CONFIG, result_dir / checkpoint.SUMMARY, result_dir / SCORES_FILE]
+    if not all(f.is_file() for f in files):
+        return "missing"
+    config = checkpoint.read_json(result_dir / checkpoint.CONFIG)
+    different = [
+        f"{key} {config.get(key)!r} (wanted {value!r})"
+        for key, value in wanted.items()
+        if key != "data" and config.get(key) != value
+    ]
+    theirs = recording_identity(config.get("data_meta", {}))
+    different += [
+        f"recording {key} {theirs[key]!r} (wanted {identity[key]!r})"
+        for key in identity
+        if theirs[key] != identity[key]
+    ]
+    if different:
+        raise ValueError(
+            f"{result_dir} holds results made with other settings: {', '.join(different)}; "
+            "choose another --results folder or remove it"
+        )
+    summary = checkpoint.read_json(result_dir / checkpoint.SUMMARY)
+    if not summary.get("complete"):
+        return "missing"
+    trained = int(summary.get("epochs", 0))
+    if trained > epochs:
+        raise ValueError(
+            f"{result_dir} holds a run of {trained} epochs, more than --epochs {epochs}; "
+            "choose another --results folder or ask for at least as many epochs"
+        )
+    return "done" if trained == epochs else "short"
+
+
+def publish_run(
+    run_dir: Path, result_dir: Path, train_scores: dict[str, float], frames_per_town: int
+) -> None:
+    """Copy a complete run's small result files (never its checkpoint) into its results folder."""
+    from derain import checkpoint
+
+    result_dir.mkdir(parents=True, exist_ok=True)
+    for name in (checkpoint.CONFIG, checkpoint.METRICS_JSONL):
+        shutil.copyfile(run_dir / name, result_dir / name)
+    epochs = len(checkpoint.read_metrics(run_dir))
+    checkpoint.write_json(
+        result_dir / SCORES_FILE,
+        {"epoch": epochs, "frames_per_town": frames_per_town, "scores": train_scores},
+    )
+    shutil.copyfile(run_dir / checkpoint.SUMMARY, result_dir / checkpoint.SUMMARY)  # last: marks it complete
+
+
+def train_all(
+    data: Path,
+    runs: Path,
+    budget: Budget,
+    log=print,
+    results: Path | None = None,
+    max_new_runs: int | None = None,
+) -> dict[str, str]:
+    """Train (or resume, or skip) every scheme x seed run and publish each complete one to ``results``.
+
+    Returns {run name: what was done}: ``done`` (results already there, or a finished run folder
+    only scored and published), ``train``, ``resume``, or ``left`` (not started: ``max_new_runs``
+    runs were trained or resumed in this invocation already)."""
+    from derain.data.datasets import recording_meta
+
+    results = Path(results) if results is not None else runs
+    identity = recording_identity(recording_meta(data))
     plans = {}
     for scheme in budget.schemes:
         for seed in budget.seeds:
-            run_dir = runs / run_name(scheme, seed)
-            plans[run_dir.name] = (
-                scheme,
-                seed,
-                run_dir,
-                plan_run(run_dir, wanted_settings(data, scheme, seed, budget), budget.epochs),
-            )
-    actions = {}
-    for name, (scheme, seed, run_dir, plan) in plans.items():
-        if plan == "done":
-            log(f"{name}: finished ({budget.epochs} epochs), skipped")
-        else:
+            name = run_name(scheme, seed)
+            wanted = wanted_settings(data, scheme, seed, budget)
+            if published_state(results / name, wanted, identity, budget.epochs) == "done":
+                plans[name] = (scheme, seed, runs / name, "published")
+            else:
+                plans[name] = (scheme, seed, runs / name, plan_run(runs / name, wanted, budget.epochs))
+    actions: dict[str, str] = {}
+    started = 0
+    for name, (_scheme, _seed, run_dir, plan) in plans.items():
+        if plan == "published":
+            log(f"{name}: complete ({budget.epochs} epochs) in {results / name}, skipped")
+            actions[name] = "done"
+            continue
+        if plan != "done":
+            if max_new_runs is not None and started >= max_new_runs:
+                log(f"{name}: left for a later invocation (--max-new-runs {max_new_runs})")
+                actions[name] = "left"
+                continue
+            started += 1
             log(f"{name}: {'resuming' if plan == 'resume' else 'training'} to {budget.epochs} epochs")
-            run_trainer(train_argv(data, run_dir, scheme, seed, budget, resume=plan == "resume"))
+            run_trainer(train_argv(data, run_dir, _scheme, _seed, budget, resume=plan == "resume"))
             gc.collect()  # the trainer's frame cache goes before the next run builds its own
+        log(f"{name}: scoring the train split and publishing to {results / name}")
+        scores = train_split_scores(run_dir, data, budget)
+        publish_run(run_dir, results / name, scores, train_eval_limit(budget))
         actions[name] = plan
     return actions
 
@@ -231,6 +324,12 @@ def score_split(model, dataset, batch_size: int = 10, device: str | None = None)
     return evaluate(model.to(where), task, dataset, config, where)
 
 
+def train_eval_limit(budget: Budget) -> int:
+    """Frames per train town the train split is scored on."""
+    limit = budget.train_eval_frames_per_town
+    return limit if budget.max_frames_per_town is None else min(limit, budget.max_frames_per_town)
+
+
 def train_split_scores(run_dir: Path, data: Path, budget: Budget) -> dict[str, float]:
     """The final model's scores on the first frames of every train town (eval mode), cached in the
     run folder next to the checkpoint they belong to."""
@@ -238,9 +337,7 @@ def train_split_scores(run_dir: Path, data: Path, budget: Budget) -> dict[str, f
     from derain.data.datasets import PairedFrames, open_recording
 
     state_epoch = len(checkpoint.read_metrics(run_dir))
-    limit = budget.train_eval_frames_per_town
-    if budget.max_frames_per_town is not None:
-        limit = min(limit, budget.max_frames_per_town)
+    limit = train_eval_limit(budget)
     cache = run_dir / TRAIN_EVAL_FILE
     if cache.is_file():
         saved = checkpoint.read_json(cache)
@@ -254,20 +351,21 @@ def train_split_scores(run_dir: Path, data: Path, budget: Budget) -> dict[str, f
     return scores
 
 
-def collect_run(run_dir: Path, train_scores: dict[str, float]) -> dict[str, Any]:
-    """One run's numbers: scores per split, the per-epoch curves, its cost."""
+def collect_run(result_dir: Path) -> dict[str, Any]:
+    """One published run's numbers: scores per split, the per-epoch curves, its cost."""
     from derain import checkpoint
 
-    rows = checkpoint.read_metrics(run_dir)
-    summary = checkpoint.read_json(run_dir / checkpoint.SUMMARY)
-    config = checkpoint.read_json(run_dir / checkpoint.CONFIG)
+    rows = checkpoint.read_metrics(result_dir)
+    summary = checkpoint.read_json(result_dir / checkpoint.SUMMARY)
+    config = checkpoint.read_json(result_dir / checkpoint.CONFIG)
+    train_scores = checkpoint.read_json(result_dir / SCORES_FILE)["scores"]
     final = rows[-1]
     scores = {f"train_{k}": float(train_scores[k]) for k in METRICS}
     scores.update({f"val_{k}": float(final[f"val_{k}"]) for k in METRICS})
     scores.update({f"test_{k}": float(summary["test"][f"test_{k}"]) for k in METRICS})
     scores["train_loss"] = float(final["train_loss"])
     return {
-        "run": str(run_dir),
+        "run": str(result_dir),
         "scheme": config["scheme"],
         "seed": int(config["seed"]),
         "epochs": len(rows),
@@ -278,9 +376,12 @@ def collect_run(run_dir: Path, train_scores: dict[str, float]) -> dict[str, Any]
             "val_loss": [float(r["val_loss"]) for r in rows],
         },
         "train_seconds": float(sum(float(r.get("epoch_s", 0.0)) for r in rows)),
+        "frames_seen": int(sum(int(r.get("frames") or 0) for r in rows)),
         "parameters": config.get("parameters"),
         "flops_per_frame": config.get("flops_per_frame"),
         "device": config.get("device") or "auto",
+        "precision": config.get("precision_used", "fp32"),
+        "cpu": config.get("cpu"),
     }
 
 
@@ -290,6 +391,7 @@ def mean_std(values: list[float]) -> dict[str, Any]:
     return {
         "mean": statistics.fmean(clean),
         "std": statistics.stdev(clean) if len(clean) > 1 else None,
+        "interval95": stats.interval95(clean),
         "n": len(clean),
         "values": clean,
     }
@@ -318,6 +420,35 @@ def paired_wins(runs: list[dict[str, Any]], a: str, b: str, metric: str = "test_
     seeds = sorted({s for (sch, s) in by_seed if sch == a} & {s for (sch, s) in by_seed if sch == b})
     wins = sum(1 for s in seeds if by_seed[(a, s)] < by_seed[(b, s)])
     return wins, len(seeds)
+
+
+COMPARED = ("test_mse", "test_psnr", "test_ssim", "val_mse")
+PAIRS = (("strb", "rtrb"), ("strb", "stsb"), ("rtrb", "stsb"))  # the paper's ordering, pair by pair
+
+
+def comparisons(runs: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
+    """{"a-b": {metric: paired_comparison}} for every pair of schemes that both have runs."""
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    present = {r["scheme"] for r in runs}
+    for a, b in PAIRS:
+        if a in present and b in present:
+            out[f"{a}-{b}"] = {
+                metric: stats.paired_comparison(
+                    {r["seed"]: r["scores"][metric] for r in runs if r["scheme"] == a},
+                    {r["seed"]: r["scores"][metric] for r in runs if r["scheme"] == b},
+                )
+                for metric in COMPARED
+            }
+    return out
+
+
+def stability(runs: list[dict[str, Any]]) -> dict[str, dict[str, float | None]]:
+    """{scheme: curve_spread of its validation curves}."""
+    return {
+        scheme: stats.curve_spread([r["curves"]["val_loss"] for r in runs if r["scheme"] == scheme])
+        for scheme in SCHEMES
+        if any(r["scheme"] == scheme for r in runs)
+    }
 
 
 # ---------------------------------------------------------------------------------------------- figures
@@ -442,139 +573,11 @@ def figure_curves(runs: list[dict[str, Any]], path: Path) -> None:
 # ------------------------------------------------------------------------------------------ the report
 
 
-def _fmt(stat: dict[str, Any], metric: str) -> str:
-    digits = {"mse": ".4f", "loss": ".4f", "psnr": ".2f", "ssim": ".3f"}
-    key = metric.rsplit("_", 1)[-1]
-    spec = digits.get(key, ".4g")
-    if stat["std"] is None:
-        return f"{stat['mean']:{spec}}"
-    return f"{stat['mean']:{spec}} ± {stat['std']:{spec}}"
-
-
 def batching_markdown(results: dict[str, Any]) -> str:
-    """``batching.md`` from the results dict ``run_batching`` writes (also ``batching.json``)."""
-    summary = results["summary"]
-    budget = results["budget"]
-    runs = results["runs"]
-    seeds = budget["seeds"]
-    n_seeds = len(seeds)
-    spread = (
-        f"mean ± sample standard deviation over {n_seeds} seeds" if n_seeds > 1 else "one seed, so no spread"
-    )
-    lines = [
-        "# Batching schemes: Table 1 and Figures 8-9 on our data",
-        "",
-        "Generated by `derain experiment batching`; every number below is measured, none typed.",
-        "",
-        "## Budget",
-        "",
-        f"- Data: `{results['data']}`, preset `{results['data_preset']}` "
-        f"({results['frames']['train']} train pairs from {len(results['towns']['train'])} towns, "
-        f"{results['frames']['val']} validation pairs ({', '.join(results['towns']['val'])}), "
-        f"{results['frames']['test']} test pairs ({', '.join(results['towns']['test'])}); "
-        f"rain `{budget['rain']}`).",
-        f"- Per run: {_plural(budget['epochs'], 'epoch')}, batch {budget['batch_size']}, "
-        f"derain_net width {budget['width']} "
-        f"({_count(results.get('parameters'))} parameters"
-        + (
-            f", {results['flops_per_frame'] / 1e9:.2f} GFLOPs per frame"
-            if results.get("flops_per_frame")
-            else ""
-        )
-        + "), MSE loss, Adam lr 2e-4, betas (0.5, 0.999) (the paper's optimiser settings).",
-        f"- Seeds {', '.join(str(s) for s in seeds)} for each of {', '.join(s.upper() for s in summary)}: "
-        f"{len(runs)} runs.",
-        f"- Training time: {results['train_seconds'] / 3600:.2f} h in total over all runs (sum of the "
-        "trainer's epoch times, frame caching and evaluation not included); this invocation took "
-        f"{results['wall_seconds'] / 60:.1f} min on {results['machine']}.",
-        "- Train-split scores are measured in eval mode on the first "
-        f"{results['train_eval_frames_per_town']} frames of each train town; validation scores are the "
-        "last epoch's; test scores are the trainer's final test evaluation.",
-        f"- The paper: {paper.SETUP['epochs']} epochs, width {paper.SETUP['width']}, "
-        f"{paper.SETUP['train_pairs']:,} train pairs, {paper.SETUP['data']}, on {paper.SETUP['hardware']}.",
-        "",
-        f"## Table 1: MSE, ours ({spread}) beside the paper's",
-        "",
-        "| Scheme | Train loss (ours) | Train loss (paper) | Validation MSE (ours) | Validation (paper) "
-        "| Test MSE (ours) | Test (paper) |",
-        "|---|---:|---:|---:|---:|---:|---:|",
-    ]
-    for scheme, stats in summary.items():
-        p = paper.TABLE1_MSE[scheme]
-        lines.append(
-            f"| {scheme.upper()} | {_fmt(stats['train_loss'], 'train_loss')} | {p['train']:.4f} | "
-            f"{_fmt(stats['val_mse'], 'val_mse')} | {p['val']:.4f} | {_fmt(stats['test_mse'], 'test_mse')} | "
-            f"{p['test']:.4f} |"
-        )
-    lines += [
-        "",
-        "Train loss is the mean training-mode MSE of the last epoch, as the paper reports it.",
-        "",
-        "## All scores (MSE, PSNR in dB, SSIM; contract output clamped to [0, 1])",
-        "",
-        "| Scheme | " + " | ".join(f"{s} {m.upper()}" for s in SPLITS for m in METRICS) + " |",
-        "|---|" + "---:|" * (len(SPLITS) * len(METRICS)),
-    ]
-    for scheme, stats in summary.items():
-        cells = [_fmt(stats[f"{s}_{m}"], f"{s}_{m}") for s in SPLITS for m in METRICS]
-        lines.append(f"| {scheme.upper()} | " + " | ".join(cells) + " |")
-    ours = ranking(summary)
-    lines += [
-        "",
-        "## Ranking by test MSE",
-        "",
-        f"- Ours: {' < '.join(s.upper() for s in ours)} (best first).",
-        f"- Paper: {' < '.join(s.upper() for s in paper.TABLE1_RANKING)}.",
-    ]
-    for a, b in (("strb", "rtrb"), ("strb", "stsb"), ("rtrb", "stsb")):
-        if a in summary and b in summary:
-            wins, total = paired_wins(runs, a, b)
-            lines.append(f"- {a.upper()} had a lower test MSE than {b.upper()} in {wins} of {total} seeds.")
-    lines += [
-        "",
-        "## Per run",
-        "",
-        "| Run | Epochs | Train loss | Val MSE | Test MSE | Test PSNR | Test SSIM | Train time |",
-    ]
-    lines.append("|---|---:|---:|---:|---:|---:|---:|---:|")
-    for r in runs:
-        s = r["scores"]
-        lines.append(
-            f"| {Path(r['run']).name} | {r['epochs']} | {s['train_loss']:.4f} | {s['val_mse']:.4f} | "
-            f"{s['test_mse']:.4f} | {s['test_psnr']:.2f} | {s['test_ssim']:.3f} | "
-            f"{r['train_seconds'] / 60:.1f} min |"
-        )
-    figs = results["figures"]
-    lines += [
-        "",
-        "## Figures",
-        "",
-        f"Fig. 8 analogue: test frame {figs['single_frame']} of {figs['town']}, derained by the "
-        f"seed-{seeds[0]} model of each scheme (PSNR against the clear frame under each).",
-        "",
-        f"![one test frame per scheme]({FIG_SINGLE})",
-        "",
-        f"Fig. 9 analogue: test frames {', '.join(str(f) for f in figs['consecutive_frames'])} "
-        f"of {figs['town']}.",
-        "",
-        f"![three consecutive test frames per scheme]({FIG_CONSECUTIVE})",
-        "",
-        "Loss per epoch: validation MSE (solid; the band is ± one standard deviation over the seeds) and "
-        "training loss (dashed). "
-        "A narrow band and a smooth curve mean a scheme trains stably.",
-        "",
-        f"![validation loss per epoch]({FIG_CURVES})",
-        "",
-    ]
-    return "\n".join(lines)
+    """``batching.md`` from the results dict (see :mod:`derain.experiments.batching_report`)."""
+    from derain.experiments.batching_report import batching_markdown as markdown
 
-
-def _plural(n: int, word: str) -> str:
-    return f"{n} {word}{'' if n == 1 else 's'}"
-
-
-def _count(value: Any) -> str:
-    return f"{value:,}" if isinstance(value, int) else "?"
+    return markdown(results)
 
 
 def _frame_counts(data: Path, budget: Budget) -> tuple[dict[str, list[str]], dict[str, int]]:
@@ -602,12 +605,43 @@ def machine_description() -> str:
     return f"{cpu_name()} ({os.cpu_count()} logical CPUs)"
 
 
-def run_batching(data: Path, out: Path, runs_root: Path, budget: Budget, log=print) -> dict[str, Any]:
-    """Train every run, score them, write ``batching.json``, ``batching.md`` and the figures."""
+def first_checkpoints(runs_root: Path, results: Path, budget: Budget, complete: list[str]) -> dict[str, Path]:
+    """{scheme: run folder} of the first complete seed per scheme whose checkpoint is still on disk and
+    is the published model (same epochs), for Figures 8-9."""
+    from derain import checkpoint
+
+    found = {}
+    for scheme in budget.schemes:
+        for seed in budget.seeds:
+            name = run_name(scheme, seed)
+            run_dir = runs_root / name
+            if name not in complete or not (run_dir / checkpoint.CHECKPOINT).is_file():
+                continue
+            if len(checkpoint.read_metrics(run_dir)) == len(checkpoint.read_metrics(results / name)):
+                found[scheme] = run_dir
+                break
+    return found
+
+
+def run_batching(
+    data: Path,
+    out: Path,
+    runs_root: Path,
+    budget: Budget,
+    log=print,
+    results_root: Path | None = None,
+    max_new_runs: int | None = None,
+) -> dict[str, Any]:
+    """Train what is missing (at most ``max_new_runs`` runs), publish each complete run to
+    ``results_root``, and write ``batching.json``, ``batching.md`` and the figures from every complete
+    run of the budget, naming the missing ones."""
     from derain.data.datasets import open_recording, recording_meta
 
     budget.validate()
+    if max_new_runs is not None and max_new_runs < 0:
+        raise ValueError(f"--max-new-runs must be at least 0, not {max_new_runs}")
     data, out, runs_root = Path(data), Path(out), Path(runs_root)
+    results_root = Path(results_root) if results_root is not None else runs_root
     open_recording(data)  # a missing or malformed recording fails here, before any training
     towns, frames = _frame_counts(data, budget)
     for split in SPLITS:
@@ -616,21 +650,36 @@ def run_batching(data: Path, out: Path, runs_root: Path, budget: Budget, log=pri
     started = time.perf_counter()
     log(
         f"batching experiment: schemes {', '.join(budget.schemes)} x seeds {budget.seeds}, "
-        f"{budget.epochs} epochs, "
-        f"width {budget.width}, {frames['train']} train pairs; runs in {runs_root}"
+        f"{budget.epochs} epochs, width {budget.width}, {frames['train']} train pairs; runs in {runs_root}, "
+        f"results in {results_root}"
     )
-    actions = train_all(data, runs_root, budget, log=log)
-    collected = []
-    for scheme in budget.schemes:
-        for seed in budget.seeds:
-            run_dir = runs_root / run_name(scheme, seed)
-            log(f"{run_dir.name}: scoring the train split")
-            collected.append(collect_run(run_dir, train_split_scores(run_dir, data, budget)))
+    actions = train_all(data, runs_root, budget, log=log, results=results_root, max_new_runs=max_new_runs)
+    identity = recording_identity(recording_meta(data))
+    names = [run_name(scheme, seed) for scheme in budget.schemes for seed in budget.seeds]
+    complete = [
+        n
+        for n, (scheme, seed) in zip(
+            names, [(sc, se) for sc in budget.schemes for se in budget.seeds], strict=True
+        )
+        if published_state(
+            results_root / n, wanted_settings(data, scheme, seed, budget), identity, budget.epochs
+        )
+        == "done"
+    ]
+    missing = [n for n in names if n not in complete]
+    if not complete:
+        raise ValueError(
+            f"no run of this budget is complete yet in {results_root} (missing: {', '.join(missing)}); "
+            "train at least one (--max-new-runs 1 or more)"
+        )
+    collected = [collect_run(results_root / n) for n in complete]
     summary = aggregate(collected)
     out.mkdir(parents=True, exist_ok=True)
     log("drawing figures")
-    first_seed = {s: runs_root / run_name(s, budget.seeds[0]) for s in budget.schemes}
-    figures = figure_frames(first_seed, data, budget, out)
+    figures: dict[str, Any] = {}
+    with_checkpoints = first_checkpoints(runs_root, results_root, budget, complete)
+    if with_checkpoints:
+        figures = {**figure_frames(with_checkpoints, data, budget, out), "schemes": list(with_checkpoints)}
     figure_curves(collected, out / FIG_CURVES)
     results = {
         "data": str(data),
@@ -639,6 +688,7 @@ def run_batching(data: Path, out: Path, runs_root: Path, budget: Budget, log=pri
         "towns": towns,
         "frames": frames,
         "budget": asdict(budget),
+        "results": str(results_root),
         "train_eval_frames_per_town": min(
             budget.train_eval_frames_per_town, budget.max_frames_per_town or math.inf
         ),
@@ -646,17 +696,27 @@ def run_batching(data: Path, out: Path, runs_root: Path, budget: Budget, log=pri
         "flops_per_frame": collected[0]["flops_per_frame"],
         "runs": collected,
         "actions": actions,
+        "missing": missing,
         "summary": summary,
+        "comparisons": comparisons(collected),
+        "stability": stability(collected),
         "ranking_test_mse": ranking(summary),
         "paper": {"table1": paper.TABLE1_MSE, "ranking_test_mse": paper.TABLE1_RANKING},
         "train_seconds": sum(r["train_seconds"] for r in collected),
         "wall_seconds": time.perf_counter() - started,
         "machine": machine_description(),
+        "machines": sorted({_cpu_text(r.get("cpu")) for r in collected} - {None}),
         "figures": {**figures, "single": FIG_SINGLE, "consecutive": FIG_CONSECUTIVE, "curves": FIG_CURVES},
     }
     from derain.experiments.figures import write_text
 
     write_text(out / RESULTS_FILE, json.dumps(results, indent=2, sort_keys=True) + "\n")
     write_text(out / REPORT_FILE, batching_markdown(results))
-    log(f"wrote {out / REPORT_FILE}")
+    log(f"wrote {out / REPORT_FILE}" + (f"; missing runs: {', '.join(missing)}" if missing else ""))
     return results
+
+
+def _cpu_text(cpu: dict[str, Any] | None) -> str | None:
+    if not cpu:
+        return None
+    return f"{cpu.get('name') or 'a CPU'} ({cpu.get('isa', '?')}, bf16 {'yes' if cpu.get('bf16') else 'no'})"

@@ -21,7 +21,8 @@ def register(subparsers: argparse._SubParsersAction, name: str = "experiment", h
         "batching",
         help="Table 1, Figures 8-9: train STSB, STRB and RTRB over seeds and compare",
         description="Train the deraining network with each batching scheme and the same budget over several "
-        "seeds (resumable `derain train` runs), then write batching.md with the paper's Table 1 beside ours. "
+        "seeds (resumable `derain train` runs, results published run by run), then write batching.md with the "
+        "paper's Table 1 beside ours, paired tests over seeds and the missing runs named. "
         "Defaults are the paper's budget; pass smaller --epochs/--width/--max-frames-per-town on a CPU.",
     )
     b.add_argument(
@@ -33,6 +34,19 @@ def register(subparsers: argparse._SubParsersAction, name: str = "experiment", h
         type=Path,
         default=Path("runs/batching"),
         help="run folders go here (default runs/batching/)",
+    )
+    b.add_argument(
+        "--results",
+        type=Path,
+        default=Path("reports/runs/batching"),
+        help="each complete run's small result files go here, to be committed; a run found here is not "
+        "trained again (default reports/runs/batching/)",
+    )
+    b.add_argument(
+        "--max-new-runs",
+        type=int,
+        help="train or resume at most N runs in this invocation, then write the report from what is "
+        "complete (default: all)",
     )
     b.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds per scheme (default 0 1 2)")
     b.add_argument("--schemes", nargs="+", choices=SCHEMES, default=list(SCHEMES), help="default all three")
@@ -140,7 +154,9 @@ def _batching(args: argparse.Namespace) -> int:
         workers=args.workers,
         cache=args.cache,
     )
-    run_batching(args.data, args.out, args.runs, budget)
+    run_batching(
+        args.data, args.out, args.runs, budget, results_root=args.results, max_new_runs=args.max_new_runs
+    )
     return 0
 
 

@@ -200,9 +200,10 @@ def _table1(b: dict[str, Any]) -> list[str]:
         "| (paper) | Test PSNR (ours) | Test SSIM (ours) |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
+    from derain.experiments.batching_report import _fmt as f
+
     for scheme, st in b["summary"].items():
         p = paper.TABLE1_MSE[scheme]
-        f = batching._fmt
         lines.append(
             f"| {scheme.upper()} | {f(st['train_loss'], 'loss')} | {p['train']:.4f} | "
             f"{f(st['val_mse'], 'mse')} | {p['val']:.4f} | {f(st['test_mse'], 'mse')} | {p['test']:.4f} | "
