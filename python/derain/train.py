@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import copy
 import math
 import os
 import time
@@ -38,34 +37,10 @@ from torch.utils.data import DataLoader, Dataset
 from derain import checkpoint as run_files
 from derain.data.samplers import SCHEMES, SchemeBatchSampler
 from derain.provenance import git_commit, utc_now
+from derain.settings import PRECISIONS, TrainSettings, resolve
 
-# The paper's training defaults.
-PAPER_DEFAULTS: dict[str, Any] = {
-    "model": "derain_net",
-    "width": 64,
-    "scheme": "strb",
-    "rain": "heavy_rain",
-    "epochs": 100,
-    "batch_size": 10,
-    "lr": 2e-4,
-    "beta1": 0.5,
-    "beta2": 0.999,
-    "loss": None,  # resolved per model: mse (derain_net, the paper) or ssim (PReNet's own loss)
-    "patch_size": None,  # resolved per model: full frames (derain_net) or 100x100 patches (PReNet)
-    "max_frames_per_town": None,
-    "max_eval_frames_per_town": None,
-    "seed": 0,
-    "cache": "auto",
-    "workers": None,
-    "bn_batches": 20,
-    "precision": "auto",  # auto | bf16 | fp32 (a machine setting: resolved per run, recorded)
-    "channels_last": True,
-    "lr_schedule": "constant",  # the paper's; cosine decays to LR_FLOOR x lr over the run
-    "identity_share": 0.0,  # share of clear -> clear pairs in every epoch ("do no harm")
-    "augment": False,  # photometric augmentation (derain.data.augment), same on input and target
-    "augment_share": 1.0,  # share of training images the augmentation touches
-    "residual": False,  # derain_net's product variant: output = input + correction
-}
+# The paper's defaults are TrainSettings' own (derain.settings); the one option that is not a setting:
+PAPER_WIDTH = 64  # derain_net's base width (DCGAN's); --width folds into the run's arch
 LR_FLOOR = 0.05
 PRENET_LOSS, PRENET_PATCH = "ssim", 100
 
@@ -128,18 +103,18 @@ def _prepare_images(
     return rainy, clear
 
 
-def derain_task(config: dict[str, Any], device: torch.device) -> Task:
+def derain_task(settings: TrainSettings, device: torch.device) -> Task:
     from derain.data.datasets import CachedPairs, PairedFrames, open_recording
 
-    recording = open_recording(config["data"])
+    recording = open_recording(settings.data)
     splits = {s: recording.split_towns(s) for s in ("train", "val", "test")}
     for split, towns in splits.items():
         if not towns:
-            raise ValueError(f"{config['data']}/meta.json names no {split} towns")
+            raise ValueError(f"{settings.data}/meta.json names no {split} towns")
 
     # --extra-data: more recordings (e.g. rainified real footage) whose train towns join training
     more = []
-    for root in config.get("extra_data") or []:
+    for root in settings.extra_data or []:
         towns = open_recording(root).split_towns("train")
         if not towns:
             raise ValueError(f"--extra-data {root}: its meta.json names no train towns")
@@ -148,40 +123,40 @@ def derain_task(config: dict[str, Any], device: torch.device) -> Task:
     def pairs(split: str, limit: int | None, patch: int | None, identity: bool = False) -> PairedFrames:
         extra = more if split == "train" else ()
         return PairedFrames(
-            config["data"],
+            settings.data,
             splits[split],
-            config["rain"],
+            settings.rain,
             limit,
             patch,
-            config["seed"],
+            settings.seed,
             identity=identity,
             more=extra,
         )
 
-    identity = float(config.get("identity_share") or 0.0) > 0
-    train = pairs("train", config["max_frames_per_town"], config["patch_size"], identity)
-    val = pairs("val", config["max_eval_frames_per_town"], None)
-    test = pairs("test", config["max_eval_frames_per_town"], None)
-    if config["cache"] != "none":
-        cache_device = device if config["cache"] == "device" else torch.device("cpu")
-        progress = is_main() and config.get("progress", True) is not False
+    identity = float(settings.identity_share or 0.0) > 0
+    train = pairs("train", settings.max_frames_per_town, settings.patch_size, identity)
+    val = pairs("val", settings.max_eval_frames_per_town, None)
+    test = pairs("test", settings.max_eval_frames_per_town, None)
+    if settings.cache != "none":
+        cache_device = device if settings.cache == "device" else torch.device("cpu")
+        progress = is_main() and settings.progress is not False
         train = CachedPairs(train, cache_device, progress=progress)
         val = CachedPairs(val, "cpu", progress=progress)  # evaluated every epoch
     augment = None
-    if config.get("augment"):
+    if settings.augment:
         from derain.data.augment import PhotometricAugment, augment_pair
 
-        settings = PhotometricAugment(probability=float(config.get("augment_share", 1.0)))
+        camera = PhotometricAugment(probability=float(settings.augment_share))
 
         def augment(x: torch.Tensor, target: torch.Tensor, generator: torch.Generator):
-            a, b = augment_pair(x.cpu(), target.cpu(), settings, generator)
+            a, b = augment_pair(x.cpu(), target.cpu(), camera, generator)
             return a.to(x.device), b.to(x.device)
 
     return Task(
         train=train,
         val=val,
         test=test,
-        loss=make_loss(config["loss"]),
+        loss=make_loss(settings.loss),
         metrics=image_metrics,
         prepare=_prepare_images,
         train_lengths=train.lengths,
@@ -249,9 +224,6 @@ def cpu_capability() -> dict[str, Any]:
     return info
 
 
-PRECISIONS = ("auto", "bf16", "fp32")
-
-
 def resolve_precision(requested: str, device: torch.device) -> str:
     """The precision a run trains in: ``bf16``, ``fp16`` (CUDA without bf16) or ``fp32``.
 
@@ -280,30 +252,30 @@ def autocast(device: torch.device, precision: str):
     return contextlib.nullcontext()
 
 
-def eval_precision(config: dict[str, Any], device: torch.device) -> str:
+def eval_precision(settings: TrainSettings, device: torch.device) -> str:
     """Evaluation measures the float32 model that is exported; on CUDA it keeps the training autocast."""
-    return config.get("precision_used", "fp32") if device.type == "cuda" else "fp32"
+    return (settings.precision_used or "fp32") if device.type == "cuda" else "fp32"
 
 
-def to_layout(x: torch.Tensor, config: dict[str, Any]) -> torch.Tensor:
-    if config.get("channels_last") and x.dim() == 4:
+def to_layout(x: torch.Tensor, settings: TrainSettings) -> torch.Tensor:
+    if settings.channels_last and x.dim() == 4:
         return x.contiguous(memory_format=torch.channels_last)
     return x
 
 
-def learning_rate(config: dict[str, Any], progress: float) -> float:
+def learning_rate(settings: TrainSettings, progress: float) -> float:
     """The learning rate at ``progress`` (0 at the first step, 1 after the last) of the whole run."""
-    if config.get("lr_schedule", "constant") == "constant":
-        return config["lr"]
-    if config["lr_schedule"] == "cosine":
-        floor = LR_FLOOR * config["lr"]
-        return floor + (config["lr"] - floor) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
-    raise ValueError(f"unknown lr schedule {config['lr_schedule']!r}; choose constant or cosine")
+    if settings.lr_schedule == "constant":
+        return settings.lr
+    if settings.lr_schedule == "cosine":
+        floor = LR_FLOOR * settings.lr
+        return floor + (settings.lr - floor) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+    raise ValueError(f"unknown lr schedule {settings.lr_schedule!r}; choose constant or cosine")
 
 
-def batch_generator(config: dict[str, Any], epoch: int, step: int) -> torch.Generator:
+def batch_generator(settings: TrainSettings, epoch: int, step: int) -> torch.Generator:
     """The augmentation's random stream for one step, a pure function of (seed, epoch, step)."""
-    return torch.Generator().manual_seed(int(config["seed"]) * 1_000_003 + epoch * 100_003 + step)
+    return torch.Generator().manual_seed(int(settings.seed) * 1_000_003 + epoch * 100_003 + step)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -338,16 +310,18 @@ def eval_batches(dataset: Dataset, batch_size: int, workers: int, device: torch.
 
 
 @torch.no_grad()
-def evaluate(model: nn.Module, task: Task, dataset: Dataset, config: dict, device: torch.device) -> dict:
+def evaluate(
+    model: nn.Module, task: Task, dataset: Dataset, settings: TrainSettings, device: torch.device
+) -> dict:
     """Mean of the task's per-item metrics over a split (all ranks together)."""
     model.eval()
     names: list[str] = []
     sums: list[float] = []
     count = 0
-    for batch in eval_batches(dataset, config["batch_size"], config["workers"], device):
+    for batch in eval_batches(dataset, settings.batch_size, settings.workers, device):
         x, target = task.prepare(batch, device)
-        with autocast(device, eval_precision(config, device)):
-            y = model(to_layout(x, config))
+        with autocast(device, eval_precision(settings, device)):
+            y = model(to_layout(x, settings))
         scores = task.metrics(y.float(), target)
         if not names:
             names = sorted(scores)
@@ -369,36 +343,40 @@ def evaluate(model: nn.Module, task: Task, dataset: Dataset, config: dict, devic
 # The loop
 
 
-def fit(config: dict[str, Any], make_task: Callable[[dict, torch.device], Task], resume: bool) -> dict:
-    """Train ``config["model"]`` on the task, one checkpoint per epoch; returns the summary."""
+def fit(
+    settings: TrainSettings, make_task: Callable[[TrainSettings, torch.device], Task], resume: bool
+) -> dict:
+    """Train ``settings.model`` on the task, one checkpoint per epoch; returns the summary."""
     from derain.models import build_model, flops_per_frame, parameter_count
 
-    run_dir = Path(config["out"])
-    device = select_device(config.get("device"))
+    if not isinstance(settings, TrainSettings):  # a plain mapping (tests, scripts)
+        settings = TrainSettings.from_dict(settings)
+    run_dir = Path(settings.out)
+    device = select_device(settings.device)
     distributed = init_distributed(device)
     rank, world_size = world()
-    if config.get("threads"):
-        torch.set_num_threads(int(config["threads"]))
+    if settings.threads:
+        torch.set_num_threads(int(settings.threads))
     if device.type == "cuda":
         torch.backends.cudnn.benchmark = True
-    if config.get("amp") is False:  # --no-amp, and runs made before --precision
-        config["precision"] = "fp32"
-    config["precision_used"] = resolve_precision(config.get("precision") or "auto", device)
-    config["channels_last"] = bool(config.get("channels_last", True)) and device.type == "cpu"
-    config["cpu"] = cpu_capability()
-    config["torch_threads"] = torch.get_num_threads()
-    if config.get("workers") is None:
-        config["workers"] = min(4, max(0, (os.cpu_count() or 1) // max(1, world_size) - 1))
-
-    task = make_task(config, device)  # may resolve data-dependent arch settings on a fresh run
-    torch.manual_seed(config["seed"])
-    model = build_model(config["model"], config["arch"]).to(device)
-    if config["channels_last"]:
-        model = model.to(memory_format=torch.channels_last)
-    optimizer = torch.optim.Adam(
-        model.parameters(), lr=config["lr"], betas=(config["beta1"], config["beta2"])
+    workers = settings.workers
+    if workers is None:
+        workers = min(4, max(0, (os.cpu_count() or 1) // max(1, world_size) - 1))
+    settings = settings.replace(
+        precision_used=resolve_precision(settings.precision or "auto", device),
+        channels_last=bool(settings.channels_last) and device.type == "cpu",
+        cpu=cpu_capability(),
+        torch_threads=torch.get_num_threads(),
+        workers=workers,
     )
-    use_scaler = config["precision_used"] == "fp16"
+
+    task = make_task(settings, device)
+    torch.manual_seed(settings.seed)
+    model = build_model(settings.model, settings.arch).to(device)
+    if settings.channels_last:
+        model = model.to(memory_format=torch.channels_last)
+    optimizer = torch.optim.Adam(model.parameters(), lr=settings.lr, betas=(settings.beta1, settings.beta2))
+    use_scaler = settings.precision_used == "fp16"
     scaler = torch.amp.GradScaler("cuda", enabled=use_scaler)
     start_epoch = 0
     if resume:
@@ -411,41 +389,44 @@ def fit(config: dict[str, Any], make_task: Callable[[dict, torch.device], Task],
         if is_main():
             run_files.truncate_metrics(run_dir, start_epoch)
     else:
-        if config.get("init_from"):
+        if settings.init_from:
             # fine-tuning: start from another run's weights (same architecture), fresh optimiser
-            source = run_files.load_checkpoint(Path(config["init_from"]), map_location=device)
-            if source.get("model") != config["model"] or source.get("arch") != config["arch"]:
+            source = run_files.load_checkpoint(Path(settings.init_from), map_location=device)
+            if source.get("model") != settings.model or source.get("arch") != settings.arch:
                 raise ValueError(
-                    f"--init-from {config['init_from']}: it holds {source.get('model')} {source.get('arch')}, "
-                    f"this run trains {config['model']} {config['arch']}"
+                    f"--init-from {settings.init_from}: it holds {source.get('model')} {source.get('arch')}, "
+                    f"this run trains {settings.model} {settings.arch}"
                 )
             model.load_state_dict(source["state_dict"])
             # the parent's cost travels with this run, so the model card can state the whole budget
-            parent = Path(config["init_from"])
+            parent = Path(settings.init_from)
             parent_config = run_files.read_json(parent / run_files.CONFIG)
-            config["init_budget"] = run_files.training_budget(parent_config, run_files.read_metrics(parent))
+            settings = settings.replace(
+                init_budget=run_files.training_budget(parent_config, run_files.read_metrics(parent))
+            )
         if is_main():
             run_dir.mkdir(parents=True, exist_ok=True)
     if is_main():
-        counted = build_model(config["model"], config["arch"])
-        flops = flops_per_frame(counted) if config.get("count_flops", True) else None
-        config["parameters"], config["flops_per_frame"] = parameter_count(model), flops
-        config["world_size"] = world_size
-        run_files.write_json(run_dir / run_files.CONFIG, config)
+        counted = build_model(settings.model, settings.arch)
+        flops = flops_per_frame(counted) if settings.count_flops else None
+        settings = settings.replace(
+            parameters=parameter_count(model), flops_per_frame=flops, world_size=world_size
+        )
+        run_files.write_json(run_dir / run_files.CONFIG, settings.to_dict())
         print(
-            f"{config['model']} {config['arch']}: {config['parameters']:,} parameters"
+            f"{settings.model} {settings.arch}: {settings.parameters:,} parameters"
             + (f", {flops / 1e9:.2f} GFLOPs per frame" if flops else "")
-            + f"; device {device} ({config['precision_used']}, {config['cpu']['isa']}), "
+            + f"; device {device} ({settings.precision_used}, {settings.cpu['isa']}), "
             + f"world size {world_size}, run folder {run_dir}"
         )
 
     sampler = SchemeBatchSampler(
         task.train_lengths,
-        config["scheme"],
-        config["batch_size"],
-        config["seed"],
+        settings.scheme,
+        settings.batch_size,
+        settings.seed,
         identity_sequences=task.identity_sequences,
-        identity_share=float(config.get("identity_share") or 0.0),
+        identity_share=float(settings.identity_share or 0.0),
     )
     train_model: nn.Module = model
     if distributed:
@@ -453,25 +434,25 @@ def fit(config: dict[str, Any], make_task: Callable[[dict, torch.device], Task],
             model, device_ids=[device.index] if device.type == "cuda" else None
         )
 
-    for epoch in range(start_epoch, config["epochs"]):
+    for epoch in range(start_epoch, settings.epochs):
         sampler.set_epoch(epoch)
         task.train.set_epoch(epoch)
-        row = train_epoch(train_model, task, sampler, optimizer, scaler, config, device, epoch)
-        row["bn_batches"] = recalibrate_batchnorm(model, task, sampler, config, device)
-        val = evaluate(model, task, task.val, config, device)
+        row = train_epoch(train_model, task, sampler, optimizer, scaler, settings, device, epoch)
+        row["bn_batches"] = recalibrate_batchnorm(model, task, sampler, settings, device)
+        val = evaluate(model, task, task.val, settings, device)
         row.update({f"val_{k}": v for k, v in val.items()})
         row["val_loss"] = val[task.val_loss_metric]
         if is_main():
             run_files.save_checkpoint(
                 run_dir,
                 {
-                    "model": config["model"],
-                    "arch": config["arch"],
+                    "model": settings.model,
+                    "arch": settings.arch,
                     "state_dict": model.state_dict(),
                     "optimizer": optimizer.state_dict(),
                     "scaler": scaler.state_dict() if use_scaler else None,
                     "epoch": epoch + 1,
-                    "config": config,
+                    "settings": settings,
                 },
             )
             run_files.append_metrics(run_dir, row)
@@ -479,11 +460,11 @@ def fit(config: dict[str, Any], make_task: Callable[[dict, torch.device], Task],
         if distributed:
             dist.barrier()
 
-    test = evaluate(model, task, task.test, config, device)
+    test = evaluate(model, task, task.test, settings, device)
     rows = run_files.read_metrics(run_dir) if is_main() else []
     summary = {
         "complete": True,
-        "epochs": config["epochs"],
+        "epochs": settings.epochs,
         "final": rows[-1] if rows else {},
         "test": {f"test_{k}": v for k, v in test.items()},
         "finished": utc_now(),
@@ -497,7 +478,7 @@ def fit(config: dict[str, Any], make_task: Callable[[dict, torch.device], Task],
     return summary
 
 
-def train_epoch(model, task, sampler, optimizer, scaler, config, device, epoch) -> dict[str, Any]:
+def train_epoch(model, task, sampler, optimizer, scaler, settings, device, epoch) -> dict[str, Any]:
     from torch.distributed.algorithms.join import Join
     from tqdm import tqdm
 
@@ -505,18 +486,18 @@ def train_epoch(model, task, sampler, optimizer, scaler, config, device, epoch) 
     distributed = isinstance(model, nn.parallel.DistributedDataParallel)
     loss_sum, frames, steps, wait, augment_s = 0.0, 0, 0, 0.0, 0.0
     steps_per_epoch = len(sampler)
-    total_steps = max(1, steps_per_epoch * config["epochs"])
+    total_steps = max(1, steps_per_epoch * settings.epochs)
     started = time.perf_counter()
     bar = tqdm(
         total=len(sampler),
-        desc=f"epoch {epoch + 1}/{config['epochs']}",
+        desc=f"epoch {epoch + 1}/{settings.epochs}",
         unit="step",
-        disable=not is_main() or not config.get("progress", True),
+        disable=not is_main() or not settings.progress,
         leave=False,
     )
     # Ranks may hold one batch more than others; Join lets the finished ones shadow the all-reduce.
     with Join([model]) if distributed else contextlib.nullcontext():
-        batches = train_batches(task, sampler, config["workers"], device)
+        batches = train_batches(task, sampler, settings.workers, device)
         while True:
             t0 = time.perf_counter()
             batch = next(batches, None)
@@ -526,14 +507,14 @@ def train_epoch(model, task, sampler, optimizer, scaler, config, device, epoch) 
             x, target = task.prepare(batch, device)
             if task.augment is not None:
                 t0 = time.perf_counter()
-                x, target = task.augment(x, target, batch_generator(config, epoch, steps))
+                x, target = task.augment(x, target, batch_generator(settings, epoch, steps))
                 augment_s += time.perf_counter() - t0
-            x, target = to_layout(x, config), to_layout(target, config)
-            lr = learning_rate(config, (epoch * steps_per_epoch + steps) / total_steps)
+            x, target = to_layout(x, settings), to_layout(target, settings)
+            lr = learning_rate(settings, (epoch * steps_per_epoch + steps) / total_steps)
             for group in optimizer.param_groups:
                 group["lr"] = lr
             optimizer.zero_grad(set_to_none=True)
-            with autocast(device, config["precision_used"]):
+            with autocast(device, settings.precision_used):
                 y = model(x)
             loss = task.loss(y, target)
             if not torch.isfinite(loss):
@@ -559,12 +540,14 @@ def train_epoch(model, task, sampler, optimizer, scaler, config, device, epoch) 
         "frames_per_s": round(frames / elapsed, 3) if elapsed else math.nan,
         "data_wait_s": round(wait, 3),
         "augment_s": round(augment_s, 3),
-        "lr": lr if steps else config["lr"],
+        "lr": lr if steps else settings.lr,
     }
 
 
 @torch.no_grad()
-def recalibrate_batchnorm(model: nn.Module, task: Task, sampler, config: dict, device: torch.device) -> int:
+def recalibrate_batchnorm(
+    model: nn.Module, task: Task, sampler, settings: TrainSettings, device: torch.device
+) -> int:
     """Recompute BatchNorm's running statistics with the epoch's final weights ("precise BN",
     Wu & Johnson 2021) over the first ``bn_batches`` training batches; returns the batches used.
 
@@ -575,7 +558,7 @@ def recalibrate_batchnorm(model: nn.Module, task: Task, sampler, config: dict, d
     statistics are averaged so every rank evaluates and saves the same model.
     """
     norms = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
-    limit = int(config.get("bn_batches", 20) or 0)
+    limit = int(settings.bn_batches or 0)
     if not norms or limit <= 0:
         return 0
     momenta = [m.momentum for m in norms]
@@ -584,11 +567,11 @@ def recalibrate_batchnorm(model: nn.Module, task: Task, sampler, config: dict, d
         m.momentum = None  # cumulative average over the recalibration batches
     model.train()
     used = 0
-    batches = train_batches(task, sampler, config["workers"], device)
+    batches = train_batches(task, sampler, settings.workers, device)
     for batch in batches:
         x, _ = task.prepare(batch, device)
-        with autocast(device, config["precision_used"]):
-            model(to_layout(x, config))
+        with autocast(device, settings.precision_used):
+            model(to_layout(x, settings))
         used += 1
         if used >= limit:
             break
@@ -620,94 +603,45 @@ def _format_row(row: dict[str, Any]) -> str:
 # Configuration and the CLI
 
 
-def resolve_config(args: dict[str, Any], defaults: dict[str, Any], saved: dict[str, Any] | None) -> dict:
-    """Merge CLI values (None = not given) with the saved config of a resumed run or the defaults.
-
-    A resumed run keeps its saved settings; only ``epochs`` (to extend it) and the machine settings
-    may change, and a conflicting value is refused rather than silently ignored.
-    """
-    machine = {"device", "workers", "threads", "progress", "amp", "cache", "precision", "channels_last"}
+def derain_config(args: dict[str, Any], saved: dict[str, Any] | None) -> TrainSettings:
+    """``derain train``'s settings: the paper's defaults, the options given, the model's arch."""
+    args = dict(args)
+    width = args.pop("width", None)
     if saved is not None:
-        conflicts = [
-            f"--{k.replace('_', '-')} {v} (run has {saved.get(k)})"
-            for k, v in args.items()
-            if v is not None and k not in machine | {"epochs", "out"} and k in saved and saved.get(k) != v
-        ]
-        if conflicts:
-            raise ValueError(f"cannot change a resumed run's settings: {', '.join(conflicts)}")
-        config = copy.deepcopy(saved)
-        for k in machine | {"epochs"}:
-            if args.get(k) is not None:
-                config[k] = args[k]
-    else:
-        config = copy.deepcopy(defaults)
-        config.update({k: v for k, v in args.items() if v is not None})
-    check_ranges(config)
-    return config
-
-
-def check_ranges(config: dict[str, Any]) -> None:
-    """Refuse settings no run can use, naming the option."""
-    minimum = {"epochs": 1, "batch_size": 2, "max_frames_per_town": 1, "max_eval_frames_per_town": 1}
-    minimum |= {"width": 1, "patch_size": 11, "workers": 0, "threads": 1, "seed": 0, "max_shift": 0}
-    minimum |= {"bn_batches": 0}
-    for key, low in minimum.items():
-        value = config.get(key)
-        if value is not None and value < low:
-            raise ValueError(f"--{key.replace('_', '-')} must be at least {low}, got {value}")
-    if config.get("patch_size") is not None and config["patch_size"] > 256:
-        raise ValueError(
-            f"--patch-size must be at most 256 (the contract's frame), got {config['patch_size']}"
-        )
-    if config.get("lr") is not None and not config["lr"] > 0:
-        raise ValueError(f"--lr must be positive, got {config['lr']}")
-    share = config.get("identity_share")
-    if share is not None and not 0.0 <= share < 1.0:
-        raise ValueError(f"--identity-share must be in [0, 1), got {share}")
-    if config.get("lr_schedule") not in (None, "constant", "cosine"):
-        raise ValueError(f"--lr-schedule must be constant or cosine, got {config['lr_schedule']!r}")
-    if config.get("precision") not in (None, *PRECISIONS):
-        raise ValueError(f"--precision must be one of {list(PRECISIONS)}, got {config['precision']!r}")
-
-
-def derain_config(args: dict[str, Any], saved: dict[str, Any] | None) -> dict[str, Any]:
-    config = resolve_config(args, PAPER_DEFAULTS, saved)
-    if saved is not None:
-        return config
-    if config["scheme"] not in SCHEMES:
-        raise ValueError(f"unknown scheme {config['scheme']!r}; choose one of {list(SCHEMES)}")
-    if not 0.0 <= float(config["augment_share"]) <= 1.0:
-        raise ValueError(f"--augment-share must be in [0, 1], not {config['augment_share']}")
-    if config["model"] == "derain_net":
-        if config["patch_size"] not in (None, 256):
+        if width is not None and width != saved.get("arch", {}).get("width"):
+            raise ValueError(
+                f"cannot change a resumed run's settings: --width {width} (run has {saved.get('arch')})"
+            )
+        return resolve(args, {}, saved)
+    settings = resolve(args, {}, None)
+    if settings.scheme not in SCHEMES:
+        raise ValueError(f"unknown scheme {settings.scheme!r}; choose one of {list(SCHEMES)}")
+    if settings.model == "derain_net":
+        if settings.patch_size not in (None, 256):
             raise ValueError(
                 "--patch-size applies to prenet only: derain_net's 1x1 code needs the whole 256x256 frame"
             )
-        config["arch"] = {"width": int(config["width"])}
-        if config.get("residual"):
-            config["arch"]["residual"] = True
-        config["loss"] = config["loss"] or "mse"
-    elif config["model"] == "prenet":
-        if config.get("residual"):
+        arch: dict[str, Any] = {"width": int(width if width is not None else PAPER_WIDTH)}
+        if settings.residual:
+            arch["residual"] = True
+        settings = settings.replace(arch=arch, loss=settings.loss or "mse")
+    elif settings.model == "prenet":
+        if settings.residual:
             raise ValueError("--residual applies to derain_net only")
-        if args.get("width") is not None:
+        if width is not None:
             raise ValueError("--width applies to derain_net only (PReNet's width is fixed at 32 channels)")
-        config["arch"] = {}
-        config["loss"] = config["loss"] or PRENET_LOSS
-        config["patch_size"] = config["patch_size"] or PRENET_PATCH
+        settings = settings.replace(
+            arch={}, loss=settings.loss or PRENET_LOSS, patch_size=settings.patch_size or PRENET_PATCH
+        )
     else:
-        raise ValueError(f"`derain train` trains derain_net or prenet, not {config['model']!r}")
-    config.pop("width", None)
+        raise ValueError(f"`derain train` trains derain_net or prenet, not {settings.model!r}")
     from derain.data.datasets import recording_meta
 
-    config["data_meta"] = recording_meta(config["data"])
-    config["commit"] = git_commit()
-    config["started"] = utc_now()
-    return config
+    return settings.replace(data_meta=recording_meta(settings.data), commit=git_commit(), started=utc_now())
 
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments every training command shares (defaults are None: 'not given', see resolve_config)."""
+    """Arguments every training command shares (defaults are None: 'not given', see settings.resolve)."""
     parser.add_argument("--data", type=Path, help="recording folder (required unless --resume)")
     parser.add_argument("--out", type=Path, required=True, help="run folder (runs/NAME)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
@@ -826,8 +760,8 @@ def saved_config(args: argparse.Namespace) -> dict[str, Any] | None:
 def _main(args: argparse.Namespace) -> int:
     values = _cli_values(args)
     saved = saved_config(args)
-    config = derain_config(values, saved)
-    if config["cache"] == "auto":
-        config["cache"] = "cpu"
-    fit(config, derain_task, resume=args.resume)
+    settings = derain_config(values, saved)
+    if settings.cache == "auto":
+        settings = settings.replace(cache="cpu")
+    fit(settings, derain_task, resume=args.resume)
     return 0

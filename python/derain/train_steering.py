@@ -20,8 +20,10 @@ from typing import Any
 
 import torch
 
-from derain.train import Task, add_common_arguments, fit, resolve_config, saved_config
+from derain.settings import TrainSettings, resolve
+from derain.train import Task, add_common_arguments, fit, saved_config
 
+# Where PilotNet's defaults differ from TrainSettings' (the paper's deraining ones).
 STEERING_DEFAULTS: dict[str, Any] = {
     "model": "pilotnet",
     "arch": {},
@@ -32,16 +34,7 @@ STEERING_DEFAULTS: dict[str, Any] = {
     "lr": 1e-3,
     "beta1": 0.9,
     "beta2": 0.999,
-    "max_frames_per_town": None,
-    "max_eval_frames_per_town": None,
-    "max_shift": 8,
-    "shift_correction": None,  # resolved from the recording's camera and steering ratio
-    "brightness": [0.6, 1.4],
-    "seed": 0,
-    "segments": None,  # all segment kinds
-    "extra_data": [],  # more recordings whose train towns' frames join training
     "cache": "cpu",
-    "workers": None,
     # PilotNet is 0.05 GFLOPs a frame, so bf16 buys little, and a regression in degrees loses to its
     # 8-bit mantissa: a tiny run trained measurably slower under bf16 autocast than in fp32.
     "precision": "fp32",
@@ -80,41 +73,40 @@ def _prepare_steering(
     return batch["yuv"].to(device, non_blocking=True), batch["steering"].to(device, non_blocking=True)
 
 
-def steering_task(config: dict[str, Any], device: torch.device) -> Task:
+def steering_task(settings: TrainSettings, device: torch.device) -> Task:
     from derain.data.datasets import SteeringFrames, open_recording
     from derain.train import is_main
 
-    recording = open_recording(config["data"])
+    recording = open_recording(settings.data)
     towns = {s: recording.split_towns(s) for s in ("train", "val", "test")}
     for split, names in towns.items():
         if not names:
-            raise ValueError(f"{config['data']}/meta.json names no {split} towns")
-    common = {"root": config["data"], "weather": config["weather"], "seed": config["seed"]}
+            raise ValueError(f"{settings.data}/meta.json names no {split} towns")
+    common = {"root": settings.data, "weather": settings.weather, "seed": settings.seed}
     more = []
-    for root in config.get("extra_data") or []:
+    for root in settings.extra_data or []:
         extra = open_recording(root).split_towns("train")
         if not extra:
             raise ValueError(f"--extra-data {root}: its meta.json names no train towns")
         more.append((root, extra))
     train = SteeringFrames(
         towns=towns["train"],
-        max_frames_per_town=config["max_frames_per_town"],
+        max_frames_per_town=settings.max_frames_per_town,
         augment=True,
-        max_shift=config["max_shift"],
-        shift_correction_deg_per_px=config["shift_correction"],
-        brightness=tuple(config["brightness"]),
-        segments=config["segments"],
+        max_shift=settings.max_shift,
+        shift_correction_deg_per_px=settings.shift_correction,
+        brightness=tuple(settings.brightness),
+        segments=settings.segments,
         more=more,
         **common,
     )
-    if config["cache"] != "none":
-        train.preload(progress=is_main() and config.get("progress", True) is not False)
-    if "output_scale" not in config["arch"]:
-        # set once when the run starts (fit builds the model after the task on a fresh run)
-        config["arch"]["output_scale"] = label_spread(train.angles)
-    val = SteeringFrames(towns=towns["val"], max_frames_per_town=config["max_eval_frames_per_town"], **common)
+    if settings.cache != "none":
+        train.preload(progress=is_main() and settings.progress is not False)
+    if "output_scale" not in settings.arch:
+        raise ValueError("PilotNet's arch needs its output_scale (steering_config sets it from the labels)")
+    val = SteeringFrames(towns=towns["val"], max_frames_per_town=settings.max_eval_frames_per_town, **common)
     test = SteeringFrames(
-        towns=towns["test"], max_frames_per_town=config["max_eval_frames_per_town"], **common
+        towns=towns["test"], max_frames_per_town=settings.max_eval_frames_per_town, **common
     )
     return Task(
         train=train,
@@ -136,21 +128,37 @@ def label_spread(angles: list[float]) -> float:
     )
 
 
-def steering_config(args: dict[str, Any], saved: dict[str, Any] | None) -> dict[str, Any]:
-    from derain.data.datasets import recording_meta
+def steering_config(args: dict[str, Any], saved: dict[str, Any] | None) -> TrainSettings:
+    from derain.data.datasets import SteeringFrames, open_recording, recording_meta
     from derain.provenance import git_commit, utc_now
 
-    config = resolve_config(args, STEERING_DEFAULTS, saved)
+    settings = resolve(args, STEERING_DEFAULTS, saved)
     if saved is not None:
-        return config
-    if config["cache"] == "device":
-        config["cache"] = "cpu"  # augmentation runs on the CPU; frames stay there
-    config["data_meta"] = recording_meta(config["data"])
-    if config["shift_correction"] is None:
-        config["shift_correction"] = shift_correction_from_meta(config["data_meta"])
-    config["commit"] = git_commit()
-    config["started"] = utc_now()
-    return config
+        return settings
+    if settings.cache == "device":
+        settings = settings.replace(cache="cpu")  # augmentation runs on the CPU; frames stay there
+    meta = recording_meta(settings.data)
+    if settings.shift_correction is None:
+        settings = settings.replace(shift_correction=shift_correction_from_meta(meta))
+    # PilotNet's output scale: the spread of the training labels, read once from frames.csv
+    towns = open_recording(settings.data).split_towns("train")
+    more = [(root, open_recording(root).split_towns("train")) for root in settings.extra_data]
+    if not towns:
+        raise ValueError(f"{settings.data}/meta.json names no train towns")
+    labels = SteeringFrames(
+        settings.data,
+        towns,
+        weather=settings.weather,
+        max_frames_per_town=settings.max_frames_per_town,
+        segments=settings.segments,
+        more=more,
+    ).angles
+    return settings.replace(
+        arch={**settings.arch, "output_scale": label_spread(labels)},
+        data_meta=meta,
+        commit=git_commit(),
+        started=utc_now(),
+    )
 
 
 def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> None:
@@ -182,6 +190,6 @@ def _main(args: argparse.Namespace) -> int:
     from derain.train import _cli_values
 
     values = _cli_values(args)
-    config = steering_config(values, saved_config(args))
-    fit(config, steering_task, resume=args.resume)
+    settings = steering_config(values, saved_config(args))
+    fit(settings, steering_task, resume=args.resume)
     return 0

@@ -8,6 +8,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from derain.settings import TrainSettings
 from derain.train import Task, image_metrics, make_loss
 
 
@@ -43,25 +44,24 @@ class StreakPairs(Dataset):
         return {"rainy": self.rainy[index], "clear": self.clear[index], "index": index}
 
 
-def streak_task(config: dict, device: torch.device) -> Task:
+def streak_task(settings: TrainSettings, device: torch.device, size: int = 256) -> Task:
     from derain.train import _prepare_images
 
-    size = config.get("synthetic_size", 256)
     train = StreakPairs(towns=2, frames=6, seed=0, size=size)
     val = StreakPairs(towns=1, frames=4, seed=1, size=size)
     return Task(
         train=train,
         val=val,
         test=val,
-        loss=make_loss(config.get("loss", "mse")),
+        loss=make_loss(settings.loss or "mse"),
         metrics=image_metrics,
         prepare=_prepare_images,
         train_lengths=train.lengths,
     )
 
 
-def streak_config(out: Path, **overrides) -> dict:
-    config = {
+def streak_config(out: Path, **overrides) -> TrainSettings:
+    settings = {
         "out": str(out),
         "model": "derain_net",
         "arch": {"width": 4},
@@ -79,8 +79,8 @@ def streak_config(out: Path, **overrides) -> dict:
         "progress": False,
         "count_flops": False,
     }
-    config.update(overrides)
-    return config
+    settings.update(overrides)
+    return TrainSettings.from_dict(settings)
 
 
 class BarAngles(Dataset):
@@ -107,7 +107,7 @@ class BarAngles(Dataset):
         return {"yuv": self.yuv[index], "steering": self.angle[index], "index": index}
 
 
-def bar_task(config: dict, device: torch.device) -> Task:
+def bar_task(settings: TrainSettings, device: torch.device) -> Task:
     from derain.train_steering import _prepare_steering, steering_metrics
 
     train, val = BarAngles(32, seed=0), BarAngles(8, seed=1)
@@ -145,10 +145,10 @@ class WithIdentity(Dataset):
         return item
 
 
-def identity_streak_task(config: dict, device: torch.device) -> Task:
+def identity_streak_task(settings: TrainSettings, device: torch.device) -> Task:
     from derain.data.augment import PhotometricAugment, augment_pair
 
-    task = streak_task(config, device)
+    task = streak_task(settings, device)
     train = WithIdentity(task.train)
     task.train, task.train_lengths, task.identity_sequences = train, train.lengths, train.identity_sequences
     settings = PhotometricAugment()

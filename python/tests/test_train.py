@@ -10,23 +10,24 @@ from _synthetic import StreakPairs, bar_task, streak_config, streak_task
 
 from derain import checkpoint as run_files
 from derain.models import build_model
-from derain.train import evaluate, fit, image_metrics, resolve_config
+from derain.settings import TrainSettings, resolve
+from derain.train import evaluate, fit, image_metrics
 
 torch.set_num_threads(1)
 
 
 def test_a_few_steps_lower_the_loss(tmp_path):
     config = streak_config(tmp_path / "run", epochs=3, lr=1e-3)
-    torch.manual_seed(config["seed"])
-    untrained = build_model("derain_net", config["arch"])
+    torch.manual_seed(config.seed)
+    untrained = build_model("derain_net", config.arch)
     task = streak_task(config, torch.device("cpu"))
-    before = evaluate(untrained, task, task.train, {**config, "amp": False}, torch.device("cpu"))["mse"]
+    before = evaluate(untrained, task, task.train, config, torch.device("cpu"))["mse"]
     summary = fit(config, streak_task, resume=False)
     rows = run_files.read_metrics(tmp_path / "run")
     assert [r["epoch"] for r in rows] == [1, 2, 3]
     assert rows[0]["steps"] == 3  # 12 frames, batches of 4
     model, _ = run_files.load_model(tmp_path / "run")
-    after = evaluate(model, task, task.train, {**config, "amp": False}, torch.device("cpu"))["mse"]
+    after = evaluate(model, task, task.train, config, torch.device("cpu"))["mse"]
     assert rows[-1]["train_loss"] < 0.85 * rows[0]["train_loss"]
     # eval mode follows because BatchNorm statistics are re-estimated after every epoch
     assert after < 0.85 * before, (before, after)
@@ -73,9 +74,36 @@ def test_resume_drops_metric_rows_written_after_the_last_checkpoint(tmp_path):
 def test_resume_refuses_changed_settings_but_extends_epochs():
     saved = {"scheme": "strb", "epochs": 1, "seed": 0, "device": "cpu", "out": "x"}
     with pytest.raises(ValueError, match="--scheme rtrb"):
-        resolve_config({"scheme": "rtrb", "epochs": None}, {}, saved)
-    config = resolve_config({"scheme": "strb", "epochs": 5, "device": "cuda", "seed": None}, {}, saved)
-    assert (config["epochs"], config["device"], config["seed"]) == (5, "cuda", 0)
+        resolve({"scheme": "rtrb", "epochs": None}, {}, saved)
+    settings = resolve({"scheme": "strb", "epochs": 5, "device": "cuda", "seed": None}, {}, saved)
+    assert (settings.epochs, settings.device, settings.seed) == (5, "cuda", 0)
+
+
+def test_settings_are_one_frozen_record_that_round_trips_through_config_json():
+    import dataclasses
+
+    settings = TrainSettings(out="runs/x", extra_data=("data/real",), segments=("straight",))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        settings.lr = 1.0  # type: ignore[misc]
+    assert TrainSettings.from_dict(json.loads(json.dumps(settings.to_dict()))) == settings
+    assert settings.to_dict()["extra_data"] == ["data/real"]
+    # the paper's defaults (section 4) are the dataclass's own
+    paper = TrainSettings()
+    assert (paper.epochs, paper.batch_size, paper.lr, paper.beta1, paper.scheme) == (
+        100,
+        10,
+        2e-4,
+        0.5,
+        "strb",
+    )
+    with pytest.raises(ValueError, match="unknown training settings: colour"):
+        TrainSettings.from_dict({"colour": "red"})
+    legacy = TrainSettings.from_dict({"amp": False, "width": 16})  # keys older run folders wrote
+    assert legacy.precision == "fp32"
+    with pytest.raises(ValueError, match="--augment-share must be in"):
+        resolve({"augment_share": 1.5}, {}, None)
+    with pytest.raises(ValueError, match="--batch-size must be at least 2"):
+        resolve({"batch_size": 1}, {}, None)
 
 
 def test_missing_checkpoint_is_a_clear_error(tmp_path):
@@ -103,10 +131,9 @@ def test_prenet_trains_through_the_same_loop(tmp_path):
         loss="ssim",
         epochs=2,
         lr=1e-3,
-        synthetic_size=16,
         threads=1,
     )
-    fit(config, streak_task, resume=False)
+    fit(config, lambda settings, device: streak_task(settings, device, size=16), resume=False)
     rows = run_files.read_metrics(tmp_path / "prenet")
     assert rows[-1]["train_loss"] < rows[0]["train_loss"]
 
@@ -138,9 +165,7 @@ def test_batchnorm_recalibration_makes_eval_mode_follow_training(tmp_path):
         fit(config, streak_task, resume=False)
         model, _ = run_files.load_model(run)
         task = streak_task(config, torch.device("cpu"))
-        scores[bn_batches] = evaluate(model, task, task.train, {**config, "amp": False}, torch.device("cpu"))[
-            "mse"
-        ]
+        scores[bn_batches] = evaluate(model, task, task.train, config, torch.device("cpu"))["mse"]
     assert scores[3] < 0.9 * scores[0], scores
 
 

@@ -319,9 +319,11 @@ def score_split(model, dataset, batch_size: int = 10, device: str | None = None)
         metrics=image_metrics,
         prepare=_prepare,
     )
-    config = {"batch_size": batch_size, "workers": 0}  # evaluation runs in fp32 on the CPU
+    from derain.settings import TrainSettings
+
+    settings = TrainSettings(batch_size=batch_size, workers=0)  # evaluation runs in fp32 on the CPU
     where = select_device(device)
-    return evaluate(model.to(where), task, dataset, config, where)
+    return evaluate(model.to(where), task, dataset, settings, where)
 
 
 def train_eval_limit(budget: Budget) -> int:

@@ -1,0 +1,175 @@
+"""Every setting of a training run, with its default, in one place: :class:`TrainSettings`.
+
+``derain train`` and ``derain train-steering`` resolve their command line into one frozen
+``TrainSettings`` (the paper's defaults, or PilotNet's, then the options given, or a resumed run's
+saved settings); the training loop reads nothing else, ``config.json`` is its ``to_dict()``, and the
+ONNX provenance is made from that file. Fields under "resolved" are not options: the loop fills them
+in when a run starts (the precision the hardware allowed, the CPU, the model's size, the data's
+metadata), so a run folder records what actually ran.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+PRECISIONS = ("auto", "bf16", "fp32")
+LR_SCHEDULES = ("constant", "cosine")
+#: settings a run may change when it is resumed: where and how fast it runs, not what it learns
+MACHINE_SETTINGS = frozenset(
+    {"device", "workers", "threads", "progress", "cache", "precision", "channels_last"}
+)
+#: keys older run folders wrote that no setting carries any more (read and dropped)
+LEGACY_KEYS = frozenset({"amp", "width"})
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """One training run's settings. Defaults are the paper's (section 4) for the deraining network;
+    ``derain train-steering`` starts from :data:`derain.train_steering.STEERING_DEFAULTS` instead."""
+
+    # -- what to train, on what, where the run folder is
+    out: str = ""
+    data: str | None = None
+    model: str = "derain_net"  # derain_net | prenet | pilotnet
+    #: the architecture's arguments: derain_net {"width", "residual"}, PilotNet {"output_scale"}
+    arch: Mapping[str, Any] = field(default_factory=dict)
+    extra_data: tuple[str, ...] = ()  # more recordings whose train towns join training
+    init_from: str | None = None  # start from this run folder's final weights (fine-tuning)
+
+    # -- the optimisation (the paper: 100 epochs, batch 10, Adam 2e-4, betas 0.5/0.999, MSE)
+    epochs: int = 100
+    batch_size: int = 10
+    lr: float = 2e-4
+    beta1: float = 0.5
+    beta2: float = 0.999
+    lr_schedule: str = "constant"  # the paper's; cosine decays to LR_FLOOR x lr over the run
+    loss: str | None = None  # mse (derain_net) | ssim (PReNet's own); resolved per model
+    seed: int = 0
+    scheme: str = "strb"  # batching scheme: stsb | strb | rtrb
+    bn_batches: int = 20  # training batches that re-estimate BatchNorm statistics after each epoch
+
+    # -- the deraining data
+    rain: str = "heavy_rain"  # heavy_rain | light_rain | both (each frame twice)
+    patch_size: int | None = None  # random square patches (PReNet: 100); None = whole frames
+    max_frames_per_town: int | None = None
+    max_eval_frames_per_town: int | None = None
+    identity_share: float = 0.0  # share of clear -> clear pairs in every epoch ("do no harm")
+    augment: bool = False  # photometric augmentation, the same on input and target
+    augment_share: float = 1.0  # share of training images the augmentation touches
+    residual: bool = False  # derain_net's product variant: output = input + correction
+
+    # -- the steering data (PilotNet)
+    weather: str = "clear"
+    max_shift: int = 8  # largest horizontal shift in pixels of the augmentation
+    shift_correction: float | None = None  # steering degrees per pixel of shift; from meta.json
+    brightness: tuple[float, float] = (0.6, 1.4)
+    segments: tuple[str, ...] | None = None  # only these segment kinds; None = all
+
+    # -- the machine (may change on --resume)
+    device: str | None = None  # cpu | cuda | cuda:N; None = cuda when present
+    workers: int | None = None  # data-loader processes; None = resolved from the CPU count
+    threads: int | None = None  # torch CPU threads; None = torch's default
+    cache: str = "auto"  # decode the train frames once: auto (= cpu) | none | cpu | device
+    precision: str = "auto"  # auto | bf16 | fp32
+    channels_last: bool = True  # oneDNN's native layout on the CPU
+    progress: bool = True
+    count_flops: bool = True  # count the model's FLOPs for config.json (tests skip it)
+
+    # -- resolved when the run starts (recorded in config.json, never given)
+    precision_used: str | None = None
+    cpu: Mapping[str, Any] | None = None
+    torch_threads: int | None = None
+    world_size: int | None = None
+    parameters: int | None = None
+    flops_per_frame: int | None = None
+    data_meta: Mapping[str, Any] | None = None
+    init_budget: Mapping[str, Any] | None = None  # what the --init-from weights had cost
+    commit: str | None = None
+    started: str | None = None
+
+    def replace(self, **changes: Any) -> TrainSettings:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """What ``config.json`` holds (JSON types: tuples become lists)."""
+        return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> TrainSettings:
+        """Settings from ``config.json`` or the command line; refuses keys no setting has."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - names - LEGACY_KEYS)
+        if unknown:
+            raise ValueError(f"unknown training settings: {', '.join(unknown)}")
+        given = {k: v for k, v in values.items() if k in names}
+        if values.get("amp") is False and "precision" not in values:  # runs made before --precision
+            given["precision"] = "fp32"
+        for name in ("extra_data", "segments", "brightness"):
+            if isinstance(given.get(name), list):
+                given[name] = tuple(given[name])
+        return cls(**given)
+
+    def check(self) -> None:
+        """Refuse settings no run can use, naming the option."""
+        minimum = {"epochs": 1, "batch_size": 2, "max_frames_per_town": 1, "max_eval_frames_per_town": 1}
+        minimum |= {"patch_size": 11, "workers": 0, "threads": 1, "seed": 0, "max_shift": 0, "bn_batches": 0}
+        for key, low in minimum.items():
+            value = getattr(self, key)
+            if value is not None and value < low:
+                raise ValueError(f"--{_option(key)} must be at least {low}, got {value}")
+        if self.patch_size is not None and self.patch_size > 256:
+            raise ValueError(
+                f"--patch-size must be at most 256 (the contract's frame), got {self.patch_size}"
+            )
+        if not self.lr > 0:
+            raise ValueError(f"--lr must be positive, got {self.lr}")
+        if not 0.0 <= self.identity_share < 1.0:
+            raise ValueError(f"--identity-share must be in [0, 1), got {self.identity_share}")
+        if not 0.0 <= self.augment_share <= 1.0:
+            raise ValueError(f"--augment-share must be in [0, 1], got {self.augment_share}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"--lr-schedule must be constant or cosine, got {self.lr_schedule!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"--precision must be one of {list(PRECISIONS)}, got {self.precision!r}")
+
+
+def resolve(
+    args: Mapping[str, Any], defaults: Mapping[str, Any], saved: Mapping[str, Any] | None
+) -> TrainSettings:
+    """The settings of a run: CLI values (None = not given) over ``defaults``, or over the saved
+    settings of a resumed run, where only ``epochs`` (to extend it) and the machine settings may
+    change; a conflicting value is refused rather than silently ignored."""
+    if saved is not None:
+        conflicts = [
+            f"--{_option(k)} {v} (run has {saved.get(k)})"
+            for k, v in args.items()
+            if v is not None
+            and k not in MACHINE_SETTINGS | {"epochs", "out"}
+            and k in saved
+            and _plain(saved.get(k)) != _plain(v)
+        ]
+        if conflicts:
+            raise ValueError(f"cannot change a resumed run's settings: {', '.join(conflicts)}")
+        merged = dict(saved)
+        merged.update({k: v for k, v in args.items() if k in MACHINE_SETTINGS | {"epochs"} and v is not None})
+    else:
+        merged = dict(defaults)
+        merged.update({k: v for k, v in args.items() if v is not None})
+    settings = TrainSettings.from_dict(merged)
+    settings.check()
+    return settings
+
+
+def _option(key: str) -> str:
+    return key.replace("_", "-")
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, Mapping):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
