@@ -23,12 +23,13 @@
 //! # Ok::<(), derain_core::Error>(())
 //! ```
 
-use image::imageops::{self, FilterType};
+use image::imageops::FilterType;
 use image::{DynamicImage, RgbImage};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::image_io::Limits;
+use crate::resize::{resize, CropBox};
 
 /// The only contract version this build reads and writes.
 pub const CONTRACT_VERSION: u32 = 1;
@@ -112,7 +113,8 @@ pub enum ResizeFilter {
 }
 
 impl ResizeFilter {
-    fn filter_type(self) -> FilterType {
+    /// The `image` crate's filter of the same name: the reference resampling (see `resize`).
+    pub(crate) fn filter_type(self) -> FilterType {
         match self {
             ResizeFilter::Triangle => FilterType::Triangle,
             ResizeFilter::CatmullRom => FilterType::CatmullRom,
@@ -456,25 +458,27 @@ impl Contract {
                 min_side: size,
             });
         }
-        let left = (width - side) / 2;
-        let top = (height - side) / 2;
-        let square = match image {
-            // Avoid converting pixels that the crop throws away.
-            DynamicImage::ImageRgb8(rgb) if side == width && side == height => rgb.clone(),
-            DynamicImage::ImageRgb8(rgb) => {
-                imageops::crop_imm(rgb, left, top, side, side).to_image()
-            }
-            other => other.crop_imm(left, top, side, side).to_rgb8(),
+        let crop = CropBox {
+            left: (width - side) / 2,
+            top: (height - side) / 2,
+            width: side,
+            height: side,
         };
-        if side == size {
-            return Ok(square);
+        match image {
+            // An RGB frame (every JPEG) goes straight in: no conversion, one copy of the square.
+            DynamicImage::ImageRgb8(rgb) => resize(rgb, crop, size, size, self.frame.filter),
+            // Other layouts convert only the pixels the crop keeps.
+            other => {
+                let square = other.crop_imm(crop.left, crop.top, side, side).to_rgb8();
+                resize(
+                    &square,
+                    CropBox::whole(&square),
+                    size,
+                    size,
+                    self.frame.filter,
+                )
+            }
         }
-        Ok(imageops::resize(
-            &square,
-            size,
-            size,
-            self.frame.filter.filter_type(),
-        ))
     }
 
     /// The network input for a prepared frame: float32, `range[0] + (range[1] - range[0]) *
@@ -534,10 +538,14 @@ impl Contract {
         };
         self.check_frame(frame)?;
         let (height, width) = nchw_hw(&self.input.shape, "input.shape")?;
-        let road =
-            imageops::crop_imm(frame, crop.left, crop.top, crop.width, crop.height).to_image();
+        let road = CropBox {
+            left: crop.left,
+            top: crop.top,
+            width: crop.width,
+            height: crop.height,
+        };
         let filter = self.input.filter.unwrap_or(ResizeFilter::Triangle);
-        let resized = imageops::resize(&road, width as u32, height as u32, filter.filter_type());
+        let resized = resize(frame, road, width as u32, height as u32, filter)?;
         let plane = width * height;
         let mut tensor = vec![0.0f32; 3 * plane];
         let (y_plane, rest) = tensor.split_at_mut(plane);

@@ -27,6 +27,7 @@ mod model;
 mod optimize;
 mod pipeline;
 pub mod profile;
+pub mod resize;
 mod steer;
 
 pub use contract::{Contract, ContractKind, FrameSpec, RoadCrop};

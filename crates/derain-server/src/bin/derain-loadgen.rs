@@ -7,6 +7,9 @@
 //! stage is bounded by `--frames` per client and `--stage-secs`. It prints frames/s, p50/p99
 //! latency, errors, counted 503s and the process's resident memory after each stage.
 //! `--soak-secs 300` then keeps `--soak-streams` streams busy and prints memory every 10 s.
+//!
+//! Frames: synthetic squares by default (`--size 256`), camera-sized ones (`--size 1280x720
+//! --format jpeg`, what a camera sends), or real image files (`--frame FILE`, repeatable).
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -15,6 +18,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use clap::Parser;
+use derain_core::image::codecs::jpeg::JpegEncoder;
 use derain_core::image::{DynamicImage, ImageFormat, Rgb, RgbImage};
 use derain_core::{decode_image, Derainer, Limits, Pipeline, Steerer};
 use derain_server::{serve, AppState, Settings};
@@ -41,9 +45,15 @@ struct Args {
     /// Concurrent HTTP clients to test, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,2,8")]
     http_clients: Vec<usize>,
-    /// Side of the square synthetic frames (PNG).
-    #[arg(long, default_value_t = 256)]
-    size: u32,
+    /// Size of the synthetic frames: a side (`256`, a square) or `WIDTHxHEIGHT` (`1280x720`).
+    #[arg(long, default_value = "256", value_parser = parse_size)]
+    size: (u32, u32),
+    /// Encoding of the synthetic frames.
+    #[arg(long, value_enum, default_value_t = FrameFormat::Png)]
+    format: FrameFormat,
+    /// Send these PNG or JPEG files (e.g. real camera frames) instead of synthetic frames (repeat).
+    #[arg(long = "frame", value_name = "FILE")]
+    frame_files: Vec<PathBuf>,
     /// Server workers [default: the number of cores].
     #[arg(long)]
     workers: Option<usize>,
@@ -59,6 +69,44 @@ struct Args {
     /// far ahead, so latency is measured from a bounded window, not from a TCP backlog.
     #[arg(long)]
     window: Option<usize>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum FrameFormat {
+    Png,
+    Jpeg,
+}
+
+impl FrameFormat {
+    fn content_type(self) -> &'static str {
+        match self {
+            FrameFormat::Png => "image/png",
+            FrameFormat::Jpeg => "image/jpeg",
+        }
+    }
+}
+
+/// One encoded frame as a client sends it.
+#[derive(Debug, Clone)]
+struct Frame {
+    bytes: Vec<u8>,
+    content_type: &'static str,
+}
+
+/// `256` (a square) or `1280x720`.
+fn parse_size(text: &str) -> Result<(u32, u32), String> {
+    let parse = |part: &str| -> Result<u32, String> {
+        match part.trim().parse::<u32>() {
+            Ok(n) if (1..=8192).contains(&n) => Ok(n),
+            _ => Err(format!(
+                "{part:?} is not a side in pixels (1 to 8192); write a side like 256 or WIDTHxHEIGHT like 1280x720"
+            )),
+        }
+    };
+    match text.split_once(['x', 'X']) {
+        Some((w, h)) => Ok((parse(w)?, parse(h)?)),
+        None => parse(text).map(|side| (side, side)),
+    }
 }
 
 /// What one client of a stage saw, or all of them added up.
@@ -140,13 +188,23 @@ async fn run(args: Args) -> anyhow::Result<()> {
         .workers
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let window = args.window.unwrap_or(2 * workers).max(1);
-    let frames = Arc::new(synthetic_frames(args.size, 16));
+    let (frames, described) = if args.frame_files.is_empty() {
+        let (width, height) = args.size;
+        let frames = synthetic_frames(width, height, 16, args.format)?;
+        (
+            frames,
+            format!("synthetic {width}x{height} {:?} frames", args.format).to_lowercase(),
+        )
+    } else {
+        let frames = file_frames(&args.frame_files)?;
+        let described = format!("{} frame file(s)", frames.len());
+        (frames, described)
+    };
+    let frames = Arc::new(frames);
     let stage_cap = Duration::from_secs_f64(args.stage_secs);
     println!(
-        "derain-loadgen: model {}, {}x{} PNG frames, {workers} workers, queue {}, {} frames per client, stages capped at {:.0} s, {window} frames in flight per stream",
+        "derain-loadgen: model {}, {described}, {workers} workers, queue {}, {} frames per client, stages capped at {:.0} s, {window} frames in flight per stream",
         args.model.display(),
-        args.size,
-        args.size,
         args.queue,
         args.frames,
         args.stage_secs
@@ -199,22 +257,59 @@ async fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Distinct frames (rain-like streaks over a gradient), PNG-encoded once up front.
-fn synthetic_frames(size: u32, count: u32) -> Vec<Vec<u8>> {
+/// Distinct frames (rain-like streaks over a gradient), encoded once up front.
+fn synthetic_frames(
+    width: u32,
+    height: u32,
+    count: u32,
+    format: FrameFormat,
+) -> anyhow::Result<Vec<Frame>> {
     (0..count)
         .map(|seed| {
-            let image = RgbImage::from_fn(size, size, |x, y| {
+            let image = RgbImage::from_fn(width, height, |x, y| {
                 if (x * 3 + y * 7 + seed * 11) % 53 < 4 {
                     Rgb([220, 220, 230])
                 } else {
                     Rgb([(x % 256) as u8, (y % 256) as u8, (seed * 16 % 256) as u8])
                 }
             });
-            let mut png = Vec::new();
-            DynamicImage::ImageRgb8(image)
-                .write_to(&mut std::io::Cursor::new(&mut png), ImageFormat::Png)
-                .map(|()| png)
-                .unwrap_or_default()
+            let mut bytes = Vec::new();
+            match format {
+                FrameFormat::Png => DynamicImage::ImageRgb8(image)
+                    .write_to(&mut std::io::Cursor::new(&mut bytes), ImageFormat::Png)?,
+                // quality 90: a camera's usual setting
+                FrameFormat::Jpeg => {
+                    JpegEncoder::new_with_quality(&mut bytes, 90).encode_image(&image)?
+                }
+            }
+            Ok(Frame {
+                bytes,
+                content_type: format.content_type(),
+            })
+        })
+        .collect()
+}
+
+/// Image files sent as they are; each must be a PNG or JPEG the server accepts (checked here, so
+/// a bad file fails the run up front rather than as a column of errors).
+fn file_frames(paths: &[PathBuf]) -> anyhow::Result<Vec<Frame>> {
+    paths
+        .iter()
+        .map(|path| {
+            let bytes = std::fs::read(path)
+                .with_context(|| format!("--frame {}: cannot read it", path.display()))?;
+            let content_type = match derain_core::image::guess_format(&bytes) {
+                Ok(ImageFormat::Png) => "image/png",
+                Ok(ImageFormat::Jpeg) => "image/jpeg",
+                _ => bail!("--frame {}: not a PNG or JPEG image", path.display()),
+            };
+            decode_image(&bytes, &Limits::default()).with_context(|| {
+                format!("--frame {}: the server would refuse it", path.display())
+            })?;
+            Ok(Frame {
+                bytes,
+                content_type,
+            })
         })
         .collect()
 }
@@ -222,7 +317,7 @@ fn synthetic_frames(size: u32, count: u32) -> Vec<Vec<u8>> {
 /// The core alone: decode + pipeline on `threads` OS threads, each sequential.
 async fn core_stage(
     pipeline: &Arc<Pipeline>,
-    frames: &Arc<Vec<Vec<u8>>>,
+    frames: &Arc<Vec<Frame>>,
     threads: usize,
     per_thread: usize,
     cap: Duration,
@@ -239,8 +334,8 @@ async fn core_stage(
                         break;
                     }
                     let t0 = Instant::now();
-                    let image =
-                        decode_image(&frames[(i + thread) % frames.len()], &Limits::default())?;
+                    let frame = &frames[(i + thread) % frames.len()];
+                    let image = decode_image(&frame.bytes, &Limits::default())?;
                     pipeline.run(&image)?;
                     latencies.push(t0.elapsed());
                 }
@@ -268,7 +363,7 @@ async fn core_stage(
 /// `clients` concurrent HTTP clients, each posting frames one after another (keep-alive).
 async fn http_stage(
     addr: SocketAddr,
-    frames: &Arc<Vec<Vec<u8>>>,
+    frames: &Arc<Vec<Frame>>,
     clients: usize,
     per_client: usize,
     cap: Duration,
@@ -287,10 +382,11 @@ async fn http_stage(
                         break;
                     }
                     let t0 = Instant::now();
+                    let frame = &frames[(i + client_index) % frames.len()];
                     let sent = client
                         .post(&url)
-                        .header("content-type", "image/png")
-                        .body(frames[(i + client_index) % frames.len()].clone())
+                        .header("content-type", frame.content_type)
+                        .body(frame.bytes.clone())
                         .send()
                         .await;
                     match sent {
@@ -329,7 +425,7 @@ async fn http_stage(
 /// flight while reading results; latency is send → result.
 async fn ws_stage(
     addr: SocketAddr,
-    frames: &Arc<Vec<Vec<u8>>>,
+    frames: &Arc<Vec<Frame>>,
     streams: usize,
     per_stream: usize,
     window: usize,
@@ -357,7 +453,7 @@ async fn ws_stage(
 
 async fn run_ws_stream(
     addr: SocketAddr,
-    frames: Arc<Vec<Vec<u8>>>,
+    frames: Arc<Vec<Frame>>,
     offset: usize,
     count: usize,
     window: usize,
@@ -381,7 +477,7 @@ async fn run_ws_stream(
                 break;
             };
             slot.send(Instant::now());
-            let frame = frames[(i + offset) % frames.len()].clone();
+            let frame = frames[(i + offset) % frames.len()].bytes.clone();
             if sink.send(Message::binary(frame)).await.is_err() {
                 break;
             }
@@ -432,7 +528,7 @@ async fn run_ws_stream(
 /// Keeps `streams` streams busy for `duration`, printing resident memory every 10 s.
 async fn soak(
     addr: SocketAddr,
-    frames: &Arc<Vec<Vec<u8>>>,
+    frames: &Arc<Vec<Frame>>,
     streams: usize,
     window: usize,
     duration: Duration,
@@ -505,4 +601,65 @@ fn print_rss(label: &str) {
         })
         .unwrap_or_else(|| "unknown".to_owned());
     println!("  rss {label}: {rss}");
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sizes_parse_as_a_side_or_width_by_height() {
+        assert_eq!(parse_size("256"), Ok((256, 256)));
+        assert_eq!(parse_size("1280x720"), Ok((1280, 720)));
+        assert_eq!(parse_size("640X360"), Ok((640, 360)));
+        for bad in ["", "0", "x720", "1280x", "12.5", "99999"] {
+            assert!(parse_size(bad).is_err(), "{bad:?} accepted");
+        }
+    }
+
+    #[test]
+    fn camera_sized_jpeg_frames_are_what_the_server_accepts() {
+        let contract = derain_core::Contract::default_derain();
+        for format in [FrameFormat::Jpeg, FrameFormat::Png] {
+            let frames = synthetic_frames(1280, 720, 2, format).unwrap();
+            assert_eq!(frames.len(), 2);
+            assert_ne!(frames[0].bytes, frames[1].bytes, "distinct frames");
+            for frame in &frames {
+                assert_eq!(frame.content_type, format.content_type());
+                let image = decode_image(&frame.bytes, &Limits::default()).unwrap();
+                assert_eq!((image.width(), image.height()), (1280, 720));
+                let prepared = contract.prepare_frame(&image).unwrap();
+                assert_eq!(prepared.dimensions(), (256, 256));
+            }
+        }
+        let jpeg = &synthetic_frames(64, 64, 1, FrameFormat::Jpeg).unwrap()[0].bytes;
+        assert_eq!(&jpeg[..2], &[0xFF, 0xD8], "a JPEG starts with SOI");
+    }
+
+    #[test]
+    fn frame_files_are_checked_up_front() {
+        let dir = std::env::temp_dir().join(format!("derain-loadgen-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let good = dir.join("camera.jpg");
+        std::fs::write(
+            &good,
+            &synthetic_frames(320, 240, 1, FrameFormat::Jpeg).unwrap()[0].bytes,
+        )
+        .unwrap();
+        let frames = file_frames(std::slice::from_ref(&good)).unwrap();
+        assert_eq!(frames[0].content_type, "image/jpeg");
+        let text = dir.join("notes.txt");
+        std::fs::write(&text, b"not an image").unwrap();
+        let err = file_frames(&[good.clone(), text.clone()]).unwrap_err();
+        assert!(
+            format!("{err:#}").contains("notes.txt: not a PNG or JPEG image"),
+            "{err:#}"
+        );
+        let missing = file_frames(&[dir.join("absent.png")]).unwrap_err();
+        assert!(
+            format!("{missing:#}").contains("cannot read it"),
+            "{missing:#}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

@@ -1,0 +1,85 @@
+//! Milliseconds from a camera's encoded frame to the network's input: JPEG decode of a 1280x720
+//! frame, then the contract's centre crop + resize to 256 (the SIMD path and the reference it is
+//! tested against), and the steering model's road crop + YUV.
+//!
+//! `cargo bench -p derain-core --bench frame_path`. The frame is synthetic but camera-like
+//! (gradients, edges and noise, JPEG quality 90), so the decoder does real work.
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use derain_core::image::codecs::jpeg::JpegEncoder;
+use derain_core::image::{Rgb, RgbImage};
+use derain_core::resize::{reference_resize, CropBox};
+use derain_core::{decode_image, Contract, Limits};
+
+fn camera_jpeg(width: u32, height: u32) -> Vec<u8> {
+    let mut state = 12345u32;
+    let image = RgbImage::from_fn(width, height, |x, y| {
+        state ^= state << 13;
+        state ^= state >> 17;
+        state ^= state << 5;
+        let noise = (state % 16) as u8;
+        let sky = y < height / 2;
+        let edge = if (x / 41 + y / 29) % 2 == 0 { 40 } else { 0 };
+        Rgb([
+            (if sky { 120 } else { 70 } + (x % 97) as u8 / 3).saturating_add(noise),
+            (if sky { 150 } else { 75 } + (y % 89) as u8 / 3).saturating_add(edge),
+            (if sky { 200 } else { 80 } + noise),
+        ])
+    });
+    let mut bytes = Vec::new();
+    JpegEncoder::new_with_quality(&mut bytes, 90)
+        .encode_image(&image)
+        .expect("encodes");
+    bytes
+}
+
+fn benches(c: &mut Criterion) {
+    let jpeg = camera_jpeg(1280, 720);
+    let limits = Limits::default();
+    let derain = Contract::default_derain();
+    let steering = Contract::default_steering();
+    let decoded = decode_image(&jpeg, &limits).expect("decodes");
+    let rgb = decoded.to_rgb8();
+    let square = CropBox {
+        left: 280,
+        top: 0,
+        width: 720,
+        height: 720,
+    };
+
+    c.bench_function("frame/decode_jpeg_1280x720", |b| {
+        b.iter(|| decode_image(&jpeg, &limits).unwrap())
+    });
+    c.bench_function("frame/prepare_1280x720", |b| {
+        b.iter(|| derain.prepare_frame(&decoded).unwrap())
+    });
+    c.bench_function("frame/prepare_1280x720_reference", |b| {
+        b.iter(|| {
+            reference_resize(
+                &rgb,
+                square,
+                256,
+                256,
+                derain_core::contract::ResizeFilter::Triangle,
+            )
+        })
+    });
+    c.bench_function("frame/decode_and_prepare_1280x720", |b| {
+        b.iter(|| {
+            derain
+                .prepare_frame(&decode_image(&jpeg, &limits).unwrap())
+                .unwrap()
+        })
+    });
+    let prepared = derain.prepare_frame(&decoded).unwrap();
+    c.bench_function("frame/steering_input", |b| {
+        b.iter(|| steering.steering_input(&prepared).unwrap())
+    });
+}
+
+criterion_group! {
+    name = frame_path;
+    config = Criterion::default().sample_size(30).measurement_time(std::time::Duration::from_secs(4));
+    targets = benches
+}
+criterion_main!(frame_path);
