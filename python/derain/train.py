@@ -103,6 +103,19 @@ def _prepare_images(
     return rainy, clear
 
 
+def extra_train_towns(settings: TrainSettings) -> list[tuple[str, list[str]]]:
+    """--extra-data: more recordings (e.g. rainified real footage) whose train towns join training."""
+    from derain.data.datasets import open_recording
+
+    more = []
+    for root in settings.extra_data:
+        towns = open_recording(root).split_towns("train")
+        if not towns:
+            raise ValueError(f"--extra-data {root}: its meta.json names no train towns")
+        more.append((root, towns))
+    return more
+
+
 def derain_task(settings: TrainSettings, device: torch.device) -> Task:
     from derain.data.datasets import CachedPairs, PairedFrames, open_recording
 
@@ -112,13 +125,7 @@ def derain_task(settings: TrainSettings, device: torch.device) -> Task:
         if not towns:
             raise ValueError(f"{settings.data}/meta.json names no {split} towns")
 
-    # --extra-data: more recordings (e.g. rainified real footage) whose train towns join training
-    more = []
-    for root in settings.extra_data or []:
-        towns = open_recording(root).split_towns("train")
-        if not towns:
-            raise ValueError(f"--extra-data {root}: its meta.json names no train towns")
-        more.append((root, towns))
+    more = extra_train_towns(settings)
 
     def pairs(split: str, limit: int | None, patch: int | None, identity: bool = False) -> PairedFrames:
         extra = more if split == "train" else ()

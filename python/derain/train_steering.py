@@ -21,7 +21,7 @@ from typing import Any
 import torch
 
 from derain.settings import TrainSettings, resolve
-from derain.train import Task, add_common_arguments, fit, saved_config
+from derain.train import Task, add_common_arguments, extra_train_towns, fit, saved_config
 
 # Where PilotNet's defaults differ from TrainSettings' (the paper's deraining ones).
 STEERING_DEFAULTS: dict[str, Any] = {
@@ -83,12 +83,7 @@ def steering_task(settings: TrainSettings, device: torch.device) -> Task:
         if not names:
             raise ValueError(f"{settings.data}/meta.json names no {split} towns")
     common = {"root": settings.data, "weather": settings.weather, "seed": settings.seed}
-    more = []
-    for root in settings.extra_data or []:
-        extra = open_recording(root).split_towns("train")
-        if not extra:
-            raise ValueError(f"--extra-data {root}: its meta.json names no train towns")
-        more.append((root, extra))
+    more = extra_train_towns(settings)
     train = SteeringFrames(
         towns=towns["train"],
         max_frames_per_town=settings.max_frames_per_town,
@@ -142,7 +137,7 @@ def steering_config(args: dict[str, Any], saved: dict[str, Any] | None) -> Train
         settings = settings.replace(shift_correction=shift_correction_from_meta(meta))
     # PilotNet's output scale: the spread of the training labels, read once from frames.csv
     towns = open_recording(settings.data).split_towns("train")
-    more = [(root, open_recording(root).split_towns("train")) for root in settings.extra_data]
+    more = extra_train_towns(settings)
     if not towns:
         raise ValueError(f"{settings.data}/meta.json names no train towns")
     labels = SteeringFrames(
