@@ -310,6 +310,20 @@ def test_readme_says_what_has_not_run_and_assembles_what_has(tmp_path):
         report.write_readme(tmp_path)
 
 
+def test_readme_from_a_partial_table_and_an_older_steering_file_says_what_it_has():
+    b = fake_batching_results({"stsb": [0.03, 0.032], "strb": [0.010, 0.012], "rtrb": [0.011]})
+    b["missing"] = ["rtrb-s1"]
+    s = fixed_steering_results()
+    # a steering.json from before the "clear through ours" condition: no MAE, no regression for it
+    s["summary"]["mae_deg"].pop("derained_clear", None)
+    s["summary"]["regression"].pop("derained_clear", None)
+    text = report.readme_markdown(b, s, None)
+    assert "over 1–2 seeds per scheme (missing runs: rtrb-s1" in text
+    # RTRB has one seed: no claim that it is separated from STRB by the seeds
+    assert "STRB and RTRB have 2 and 1 complete seed(s)" in text
+    assert "Clear through ours" not in text
+
+
 # ---------------------------------------------------------------------------------------- smoke runs
 
 

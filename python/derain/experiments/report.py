@@ -78,10 +78,10 @@ def batching_differences(b: dict[str, Any]) -> list[str]:
         first, second = ours[0], ours[1]
         a, c = summary[first]["test_mse"], summary[second]["test_mse"]
         gap = c["mean"] - a["mean"]
-        if a["n"] < 2:
+        if min(a["n"], c["n"]) < 2:
             facts.append(
-                "With one seed per scheme there is no seed-to-seed spread to judge the gaps between "
-                "schemes by."
+                f"{first.upper()} and {second.upper()} have {a['n']} and {c['n']} complete seed(s): with one "
+                "seed there is no seed-to-seed spread to judge the gap between them by."
             )
         elif gap < _spread(a) + _spread(c):
             facts.append(
@@ -219,8 +219,11 @@ def _table2(s: dict[str, Any]) -> list[str]:
         "|---|---:|---:|---:|---:|",
     ]
     for c, label in steering.CONDITIONS.items():
+        if c not in summary["mae_deg"]:  # a steering.json written before this condition existed
+            continue
         p = paper.TABLE2_MAE_DEG.get(c)
-        r2 = "—" if c == "clear" else steering._r2_text(summary["regression"][c]["r2"])
+        fit = summary["regression"].get(c)
+        r2 = "—" if c == "clear" or fit is None else steering._r2_text(fit["r2"])
         pr2 = paper.REGRESSION_R2.get(c)
         lines.append(
             f"| {label} | {summary['mae_deg'][c]:.3f} | {f'{p:.3f}' if p is not None else '—'} | {r2} | "
@@ -266,9 +269,14 @@ def readme_markdown(b: dict | None, s: dict | None, table: dict | None, r: dict 
     if b is None:
         lines += ["Not run yet: `derain experiment batching --data data/ --out reports/`.", ""]
     else:
-        n = len(b["budget"]["seeds"])
+        # seeds per scheme as they are (a partial Table 1 has fewer for some schemes)
+        counts = sorted({int(stat["test_mse"]["n"]) for stat in b["summary"].values()}) or [0]
+        n = str(counts[0]) if len(counts) == 1 else f"{counts[0]}–{counts[-1]}"
+        missing = b.get("missing") or []
         lines += [
-            f"Ours: mean ± sample standard deviation over {n} seed{'s' if n > 1 else ''}; "
+            f"Ours: mean ± sample standard deviation over {n} seed{'s' if n != '1' else ''} per scheme"
+            + (f" (missing runs: {', '.join(missing)}; see batching.md)" if missing else "")
+            + "; "
             f"{b['budget']['epochs']} epochs, width {b['budget']['width']}, {b['frames']['train']:,} "
             f"train pairs (preset {b['data_preset']}). Paper: {paper.SETUP['epochs']} epochs, "
             f"width {paper.SETUP['width']}, "
