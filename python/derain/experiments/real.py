@@ -191,6 +191,9 @@ def run_real(
     started = time.perf_counter()
     recording = open_recording(data)
     towns = recording.split_towns("test") or recording.towns
+    import torch
+
+    torch.set_num_threads(1)  # the scores' SSIM: more threads only contend with the engine
     loaded = {name: engines.load(Path(path), "derain", "rust") for name, path in models.items()}
     log(f"real: {', '.join(towns)} of {data}, models {', '.join(loaded)}")
     results, kept = evaluate_clip(recording, towns, loaded, every, seed)

@@ -85,10 +85,21 @@ def _as_float(image: np.ndarray) -> np.ndarray:
 
 
 def image_scores(image: np.ndarray, clear: np.ndarray) -> dict[str, float]:
+    """PSNR and SSIM of the whole frame against the clear one, and PSNR of two regions: the road
+    PilotNet reads (the steering contract's road crop rows) and what lies above it (sky and far
+    scenery, where the simulator's clear weather has sun and blue sky and its rain has none)."""
+    from derain import contract
     from derain.metrics import psnr, ssim
 
     a, b = _as_float(image), _as_float(clear)
-    return {"psnr": float(psnr(a, b)[0]), "ssim": float(ssim(a, b)[0])}
+    crop = contract.default_contract("steering")["road_crop"]
+    top, bottom = crop["top"], crop["top"] + crop["height"]
+    return {
+        "psnr": float(psnr(a, b)[0]),
+        "ssim": float(ssim(a, b)[0]),
+        "psnr_sky": float(psnr(a[..., :top, :], b[..., :top, :])[0]),
+        "psnr_road": float(psnr(a[..., top:bottom, :], b[..., top:bottom, :])[0]),
+    }
 
 
 def evaluate_frame(recording, town: str, record, derainer, prenet, steerer, keep_images: bool) -> FrameResult:
@@ -147,7 +158,8 @@ def steering_summary(frames: Sequence[FrameResult]) -> dict[str, Any]:
     out["image_scores"] = {
         name: {
             metric: float(np.mean([f.image_scores[name][metric] for f in frames]))
-            for metric in ("psnr", "ssim")
+            for metric in ("psnr", "ssim", "psnr_sky", "psnr_road")
+            if all(metric in f.image_scores[name] for f in frames)
         }
         for name in IMAGES
     }
@@ -482,12 +494,16 @@ def steering_markdown(results: dict[str, Any]) -> str:
         "",
         "## How close the derained frames are to the clear ones (mean over the evaluated frames)",
         "",
-        "| Image | PSNR (dB) | SSIM |",
-        "|---|---:|---:|",
+        "PSNR of the regions: the road PilotNet reads (its road crop) and everything above it (sky and far "
+        "scenery; the simulator's clear weather has a sunny blue sky there, its rain an overcast grey one).",
+        "",
+        "| Image | PSNR (dB) | SSIM | PSNR road (dB) | PSNR above the road (dB) |",
+        "|---|---:|---:|---:|---:|",
     ]
     for name, (label, _) in IMAGES.items():
         sc = s["image_scores"][name]
-        lines.append(f"| {label} | {sc['psnr']:.2f} | {sc['ssim']:.3f} |")
+        regions = " | ".join(f"{sc[k]:.2f}" if k in sc else "—" for k in ("psnr_road", "psnr_sky"))
+        lines.append(f"| {label} | {sc['psnr']:.2f} | {sc['ssim']:.3f} | {regions} |")
     lines += ["", "## Findings beside the paper", ""]
     lines += [f"- {fact}" for fact in steering_findings(results)]
     scenes = results["scenes"]
@@ -571,10 +587,11 @@ def run_steering(
     if not kept:
         raise ValueError(f"{data}: the test town(s) {', '.join(towns)} have no lane-following frames")
     jobs = jobs or os.cpu_count() or 1
-    if backend == "torch":
-        import torch
+    import torch
 
-        torch.set_num_threads(1)  # the frames run in parallel instead
+    # The frames run in parallel instead (for the torch backend and for the scores' SSIM alike):
+    # several torch threads per frame thread only contend.
+    torch.set_num_threads(1)
     log(
         f"steering: {len(kept)} lane-following frames of {', '.join(towns)} "
         f"on --backend {backend}, {jobs} jobs"
