@@ -96,6 +96,14 @@ paths:
             X-Steering-Raw-Deg:
               description: The same on the raw (rainy) frame, for comparison.
               schema: {type: number}
+            X-Window:
+              description: |
+                Only with a temporal deraining model (`GET /models` shows `frames` > 1): how its
+                window was made. `repeated`: a single frame, derained alone (repeated as the whole
+                window). In a multi-frame request, whose frames are consecutive frames of one
+                stream, each part says `history; frames=N` (N distinct frames of the request in the
+                window, fewer at its start) and `; reset=size_changed` where the frame size changed.
+              schema: {type: string, example: repeated}
             Server-Timing:
               description: "Milliseconds per stage: queue, decode, preprocess, derain, steer_derained, steer_raw, encode."
               schema: {type: string, example: "queue;dur=0.012, decode;dur=1.2, preprocess;dur=0.9, derain;dur=41.0, steer_derained;dur=1.1, steer_raw;dur=1.0, encode;dur=1.4"}
@@ -113,7 +121,7 @@ paths:
               description: |
                 Several frames; one part per frame in order, each with `content-type`,
                 `x-frame` (index from 0), `x-steering-derained-deg`, `x-steering-raw-deg`,
-                `server-timing` and `content-length` headers.
+                `server-timing` and `content-length` headers (and `x-window` with a temporal model).
               schema: {type: string, format: binary}
         "400": {$ref: "#/components/responses/Error"}
         "406": {$ref: "#/components/responses/Error"}
@@ -138,6 +146,12 @@ paths:
         a frame overtaken by a newer one before it was started is dropped, counted in
         `dropped`, and never answered, so a live feed never falls behind. `policy=all` answers
         every frame and stops reading the socket while its window is full (TCP back-pressure).
+
+        With a temporal deraining model (`GET /models`: `frames` = K > 1) each connection keeps
+        its own history: every frame is derained with the K-1 frames before it that were
+        derained on this connection (frames `latest` drops never enter it; a frame that fails to
+        decode neither), the first frames repeating the connection's first, and a change of frame
+        size starting it over. The text message's `window` says what each window held.
 
         On graceful shutdown the server stops reading, sends the results of frames already
         received and closes with code 1001.
@@ -259,6 +273,10 @@ paths:
                 properties:
                   derain: {$ref: "#/components/schemas/ModelInfo"}
                   steering: {$ref: "#/components/schemas/ModelInfo"}
+                  frames:
+                    type: integer
+                    description: Consecutive frames the deraining model reads (1; K for a temporal model).
+                    example: 1
 components:
   responses:
     Error:
@@ -305,6 +323,7 @@ components:
         width: {type: integer}
         height: {type: integer}
         timings_ms: {$ref: "#/components/schemas/Timings"}
+        window: {$ref: "#/components/schemas/Window"}
         image:
           type: object
           properties:
@@ -325,6 +344,14 @@ components:
         latency_ms: {type: number, description: From the frame's arrival to its result being sent.}
         dropped: {type: integer, description: Frames this stream has dropped so far.}
         timings_ms: {$ref: "#/components/schemas/Timings"}
+        window: {$ref: "#/components/schemas/Window"}
+    Window:
+      description: Only with a temporal deraining model; absent otherwise.
+      type: object
+      properties:
+        kind: {type: string, enum: [repeated, history]}
+        frames: {type: integer, description: "history: distinct frames of the stream in the window."}
+        reset: {type: string, nullable: true, enum: [size_changed, out_of_order], description: "history: why the stream started over at this frame."}
     StreamFailure:
       type: object
       properties:

@@ -42,10 +42,11 @@ class InputError(DerainError): ...
 class ImageError(InputError): ...
 class InferenceError(DerainError): ...
 
-def default_contract_json(kind: Literal["derain", "steering"]) -> str:
-    """The canonical contract (docs/contract.md) as the JSON the exporter embeds.
+def default_contract_json(kind: Literal["derain", "steering"], frames: int = 1) -> str:
+    """The canonical contract (docs/contract.md) as the JSON the exporter embeds; ``frames`` > 1
+    is a temporal derain model's (input (1, 3 * frames, 256, 256), frames oldest first).
 
-    Raises InputError for an unknown kind."""
+    Raises InputError for an unknown kind or a steering model with frames > 1."""
 
 def validate_contract_json(json: str) -> str:
     """Parses and validates contract JSON with the core's rules; returns its canonical JSON.
@@ -92,6 +93,9 @@ class PipelineResult(TypedDict):
     steering_derained_deg: float
     steering_raw_deg: float
     timings: Timings
+    #: ``run_stream`` only: why the stream's history started over at this frame
+    #: ("size_changed", "out_of_order"), else None
+    history_reset: str | None
 
 class Derainer:
     """A deraining ONNX model (derain_net or PReNet) loaded with tract and checked against its
@@ -101,11 +105,20 @@ class Derainer:
     @property
     def path(self) -> Path: ...
     def derain(self, frame: Frame) -> Frame:
-        """Any frame in, the derained (256, 256, 3) uint8 frame out."""
+        """Any frame in, the derained (256, 256, 3) uint8 frame out (a temporal model sees the
+        frame alone, repeated as its window)."""
+    def derain_window(self, frames: list[Frame]) -> Frame:
+        """The last of ``frames`` consecutive frames (oldest first, ``self.frames`` of them)
+        derained with the ones before; each is prepared by the contract. Raises InputError for a
+        window of the wrong length."""
+    @property
+    def frames(self) -> int:
+        """How many consecutive frames the model reads: 1, or K for a temporal model."""
     def prepare(self, frame: Frame) -> Frame:
         """The contract's crop and resize under this model's pixel limit."""
     def run_tensor(self, tensor: Tensor) -> Tensor:
-        """The raw network: (1, 3, 256, 256) (or (3, 256, 256)) float32 in, (1, 3, 256, 256) out."""
+        """The raw network: the contract's input, (1, 3, 256, 256) (or (3, 256, 256); (1, 3K, 256, 256)
+        for a temporal model) float32 in, (1, 3, 256, 256) out."""
     def info(self) -> ModelInfo: ...
 
 class Steerer:
@@ -132,4 +145,15 @@ class Pipeline:
     def derainer(self) -> Derainer: ...
     @property
     def steerer(self) -> Steerer: ...
-    def run(self, frame: Frame) -> PipelineResult: ...
+    def run(self, frame: Frame) -> PipelineResult:
+        """One frame alone (a temporal model sees it repeated as its window)."""
+    def run_stream(self, frame: Frame) -> PipelineResult:
+        """The next frame of this pipeline's stream: a temporal model derains it with the frames
+        ``run_stream`` was given before; a new frame size starts the stream over."""
+    def run_window(self, frames: list[Frame]) -> PipelineResult:
+        """An explicit window of consecutive frames, oldest first, ``frames`` long."""
+    def reset(self) -> None:
+        """Forget the stream ``run_stream`` has seen; the next frame starts a new one."""
+    @property
+    def frames(self) -> int:
+        """How many consecutive frames the deraining model reads."""

@@ -32,14 +32,15 @@ PROVENANCE_KEY = "derain.provenance"
 ContractKind = Literal["derain", "steering"]
 
 
-def default_contract(kind: ContractKind) -> dict[str, Any]:
-    """The canonical contract of a deraining or steering model, as the exporter writes it."""
-    return json.loads(default_contract_json(kind))
+def default_contract(kind: ContractKind, frames: int = 1) -> dict[str, Any]:
+    """The canonical contract of a deraining or steering model, as the exporter writes it;
+    ``frames`` > 1 is a temporal deraining model's (a window of that many frames, oldest first)."""
+    return json.loads(default_contract_json(kind, frames))
 
 
-def default_contract_json(kind: ContractKind) -> str:
+def default_contract_json(kind: ContractKind, frames: int = 1) -> str:
     """The canonical contract as the exact JSON string the core writes and parses."""
-    return _native.default_contract_json(kind)
+    return _native.default_contract_json(kind, frames)
 
 
 def prepare_frame(frame: np.ndarray) -> np.ndarray:

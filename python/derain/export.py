@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from derain.models import model_config, model_kind, model_name
+from derain.models import model_config, model_frames, model_kind, model_name
 from derain.provenance import git_commit, utc_now
 
 CONTRACT_KEY = "derain.contract"
@@ -33,8 +33,9 @@ class ExportError(RuntimeError):
     """The model could not be exported, or its ONNX output disagrees with PyTorch's."""
 
 
-def load_default_contract(kind: str) -> dict[str, Any]:
-    """The canonical contract from the Rust core (through the bindings)."""
+def load_default_contract(kind: str, frames: int = 1) -> dict[str, Any]:
+    """The canonical contract from the Rust core (through the bindings); ``frames`` > 1 for a
+    temporal deraining model."""
     try:
         from derain import contract as contract_module
     except ImportError as exc:  # the native module has not been built
@@ -42,7 +43,7 @@ def load_default_contract(kind: str) -> dict[str, Any]:
             "derain.contract is not available (build the native module with `maturin develop` in "
             f"python/), or pass the contract explicitly: {exc}"
         ) from exc
-    return contract_module.default_contract(kind)
+    return contract_module.default_contract(kind, frames)
 
 
 def _input_spec(contract: dict[str, Any]) -> tuple[str, tuple[int, ...], str, tuple[int, ...]]:
@@ -81,7 +82,12 @@ def export_onnx(
     expected_kind = model_kind(model_name(model))
     if kind != expected_kind:
         raise ExportError(f"{model_name(model)} is a {expected_kind!r} model, not {kind!r}")
-    contract = contract if contract is not None else load_default_contract(kind)
+    frames = model_frames(model)
+    contract = contract if contract is not None else load_default_contract(kind, frames)
+    if int(contract.get("frames", 1)) != frames:
+        raise ExportError(
+            f"{model_name(model)} reads {frames} frame(s), but the contract says {contract.get('frames', 1)}"
+        )
     if contract.get("kind") != kind:
         raise ExportError(f"contract kind {contract.get('kind')!r} does not match export kind {kind!r}")
     input_name, shape, output_name, output_shape = _input_spec(contract)

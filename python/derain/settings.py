@@ -60,6 +60,7 @@ class TrainSettings:
     augment: bool = False  # photometric augmentation, the same on input and target
     augment_share: float = 1.0  # share of training images the augmentation touches
     residual: bool = False  # derain_net's product variant: output = input + correction
+    frames: int = 1  # K > 1: the temporal variant, input = the current frame and the K-1 before it
 
     # -- the steering data (PilotNet)
     weather: str = "clear"
@@ -115,7 +116,15 @@ class TrainSettings:
     def check(self) -> None:
         """Refuse settings no run can use, naming the option."""
         minimum = {"epochs": 1, "batch_size": 2, "max_frames_per_town": 1, "max_eval_frames_per_town": 1}
-        minimum |= {"patch_size": 11, "workers": 0, "threads": 1, "seed": 0, "max_shift": 0, "bn_batches": 0}
+        minimum |= {
+            "frames": 1,
+            "patch_size": 11,
+            "workers": 0,
+            "threads": 1,
+            "seed": 0,
+            "max_shift": 0,
+            "bn_batches": 0,
+        }
         for key, low in minimum.items():
             value = getattr(self, key)
             if value is not None and value < low:
@@ -124,6 +133,8 @@ class TrainSettings:
             raise ValueError(
                 f"--patch-size must be at most 256 (the contract's frame), got {self.patch_size}"
             )
+        if self.frames > 16:
+            raise ValueError(f"--frames must be at most 16, got {self.frames}")
         if not self.lr > 0:
             raise ValueError(f"--lr must be positive, got {self.lr}")
         if not 0.0 <= self.identity_share < 1.0:

@@ -138,6 +138,7 @@ def derain_task(settings: TrainSettings, device: torch.device) -> Task:
             settings.seed,
             identity=identity,
             more=extra,
+            frames=settings.frames,
         )
 
     identity = float(settings.identity_share or 0.0) > 0
@@ -631,10 +632,14 @@ def derain_config(args: dict[str, Any], saved: dict[str, Any] | None) -> TrainSe
         arch: dict[str, Any] = {"width": int(width if width is not None else PAPER_WIDTH)}
         if settings.residual:
             arch["residual"] = True
+        if settings.frames > 1:
+            arch["frames"] = settings.frames
         settings = settings.replace(arch=arch, loss=settings.loss or "mse")
     elif settings.model == "prenet":
         if settings.residual:
             raise ValueError("--residual applies to derain_net only")
+        if settings.frames > 1:
+            raise ValueError("--frames applies to derain_net only (PReNet derains one frame)")
         if width is not None:
             raise ValueError("--width applies to derain_net only (PReNet's width is fixed at 32 channels)")
         settings = settings.replace(
@@ -710,6 +715,12 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
         action="store_const",
         const=True,
         help="derain_net's product variant: output = input + a learnt correction (identity at start)",
+    )
+    parser.add_argument(
+        "--frames",
+        type=int,
+        help="K > 1: the temporal variant, whose input is the current frame and the K-1 before it "
+        "(default 1: one frame)",
     )
     parser.add_argument("--init-from", help="start from the final weights of this run folder (fine-tuning)")
     parser.add_argument(

@@ -353,10 +353,15 @@ def derain_video(
         source.close()
         raise
 
-    def process(rgb: Any) -> tuple[dict, float]:
+    def process(rgb: Any, window: list | None) -> tuple[dict, float]:
         started = time.perf_counter()
-        result = pipeline.run(rgb)
+        result = pipeline.run(rgb) if window is None else pipeline.run_window(window)
         return result, time.perf_counter() - started
+
+    # A temporal model reads each frame with the ones before it: explicit windows (oldest first,
+    # the first frame repeated at the start), so frames can still run in parallel.
+    frames_per_window = int(getattr(pipeline, "frames", 1))
+    history: deque[Any] = deque(maxlen=frames_per_window)
 
     interrupted = False
     total = source.count if max_frames is None else min(source.count or max_frames, max_frames)
@@ -388,7 +393,12 @@ def derain_video(
                 for index, timestamp, rgb in source.frames():
                     if max_frames is not None and index >= max_frames:
                         break
-                    pending.append((index, timestamp, rgb, pool.submit(process, np.ascontiguousarray(rgb))))
+                    rgb = np.ascontiguousarray(rgb)
+                    window = None
+                    if frames_per_window > 1:
+                        history.append(rgb)
+                        window = [history[0]] * (frames_per_window - len(history)) + list(history)
+                    pending.append((index, timestamp, rgb, pool.submit(process, rgb, window)))
                     # Keep every worker busy while bounding memory: at most two frames per worker
                     # are decoded ahead of the writer.
                     while len(pending) >= 2 * workers:

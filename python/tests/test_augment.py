@@ -86,3 +86,20 @@ def test_a_share_below_one_leaves_the_other_images_exactly_as_recorded():
     assert torch.equal(nothing[0], rainy) and torch.equal(nothing[1], clear)
     with pytest.raises(ValueError, match="probability"):
         PhotometricAugment(probability=1.5)
+
+
+def test_a_window_gets_one_camera_and_its_target_the_current_frames_noise():
+    settings = PhotometricAugment(blur_probability=0.5, jpeg_probability=0.0, noise_std=(0.01, 0.02))
+    generator = torch.Generator().manual_seed(3)
+    frame = torch.rand(4, 3, 16, 16, generator=generator) * 0.5 + 0.25
+    window = torch.cat([frame, frame, frame], dim=1)  # three identical frames
+    a, b = augment_pair(window, frame.clone(), settings, torch.Generator().manual_seed(9))
+    assert a.shape == (4, 9, 16, 16) and b.shape == (4, 3, 16, 16)
+    assert torch.equal(a[:, 6:], b)  # the current frame: the target's transform and noise
+    earlier, current = a[:, :3], a[:, 6:]
+    assert not torch.equal(earlier, current)  # noise of its own
+    assert (earlier - current).abs().mean() < 0.05  # ... but the same gain and blur
+    single = augment_pair(frame.clone(), frame.clone(), settings, torch.Generator().manual_seed(9))
+    assert torch.equal(single[1], b)  # a window draws the single frame's stream first
+    with pytest.raises(ValueError, match="RGB frames"):
+        augment_pair(torch.zeros(1, 4, 8, 8), torch.zeros(1, 3, 8, 8), settings, generator)

@@ -130,3 +130,28 @@ def test_steering_frames_take_towns_of_more_recordings(tiny_recording):
     assert more.angles == own.angles + other.angles
     assert {ref.source for ref in more.refs} == {0, 1}
     assert torch.equal(more[len(own)]["yuv"], other[0]["yuv"])  # read from the second recording
+
+
+def test_a_window_stacks_the_frames_before_oldest_first_and_repeats_a_sequence_start(tiny_recording):
+    from derain.data.datasets import CachedPairs
+
+    single = PairedFrames(tiny_recording, ["town01", "town03"], rain="both", max_frames_per_town=4)
+    temporal = PairedFrames(
+        tiny_recording, ["town01", "town03"], rain="both", max_frames_per_town=4, frames=3
+    )
+    for index in (0, 1, 5, 15):  # a town's first frames, a later one, the last sequence's last
+        item = temporal[index]
+        assert item["rainy"].shape == (9, 256, 256) and torch.equal(item["clear"], single[index]["clear"])
+        position = index % 4
+        expected = [single[index - position + max(0, position - back)]["rainy"] for back in (2, 1, 0)]
+        assert torch.equal(item["rainy"], torch.cat(expected))
+    # the first frame of town03's heavy-rain sequence sees only itself, not town01's last frames
+    assert torch.equal(temporal[4]["rainy"], single[4]["rainy"].repeat(3, 1, 1))
+    cached = CachedPairs(temporal)
+    batch = cached.batch([4, 6, 0])
+    assert batch["rainy"].shape == (3, 9, 256, 256)
+    for row, index in enumerate([4, 6, 0]):
+        assert torch.equal(batch["rainy"][row], temporal[index]["rainy"])
+        assert torch.equal(cached[index]["rainy"], temporal[index]["rainy"])
+    with pytest.raises(ValueError, match="frames must be at least 1"):
+        PairedFrames(tiny_recording, ["town01"], frames=0)

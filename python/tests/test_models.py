@@ -134,3 +134,17 @@ def test_residual_variant_costs_what_the_paper_network_costs():
     product = build_model("derain_net", {"width": 16, "residual": True})
     assert parameter_count(paper) == parameter_count(product)
     assert flops_per_frame(product) == flops_per_frame(paper)
+
+
+def test_temporal_variant_derains_the_last_frame_of_its_window_at_little_extra_cost():
+    torch.manual_seed(0)
+    model = build_model("derain_net", {"width": 4, "residual": True, "frames": 3}).eval()
+    window = torch.rand(2, 9, 256, 256)
+    with torch.no_grad():
+        assert torch.equal(model(window), window[:, 6:])  # identity on the current (last) frame
+    assert model.encoder[0][0].in_channels == 9
+    single = build_model("derain_net", {"width": 16, "residual": True})
+    temporal = build_model("derain_net", {"width": 16, "residual": True, "frames": 3})
+    assert flops_per_frame(single) < flops_per_frame(temporal) <= 1.5 * flops_per_frame(single)
+    with pytest.raises(ValueError, match="frames must be in 1..16"):
+        DerainNetConfig(frames=0)

@@ -9,7 +9,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from derain.data.samplers import SCHEMES, SchemeBatchSampler, epoch_batches, pair_units, rank_share
+from derain.data.samplers import (
+    SCHEMES,
+    SchemeBatchSampler,
+    epoch_batches,
+    pair_units,
+    rank_share,
+    window,
+)
 
 lengths_st = st.lists(st.integers(min_value=0, max_value=40), min_size=1, max_size=7)
 scheme_st = st.sampled_from(SCHEMES)
@@ -242,3 +249,35 @@ def test_identity_share_needs_identity_sequences():
                 [4, 4], "strb", 4, 0, rank=0, world_size=1, identity_sequences=1, identity_share=1.0
             )
         )
+
+
+# -- windows of the temporal model
+
+
+@settings(max_examples=150, deadline=None)
+@given(lengths_st, st.integers(min_value=1, max_value=5))
+def test_windows_stay_in_their_sequence_and_end_at_their_target(lengths, frames):
+    places = where(lengths)
+    for index, (sequence, position) in places.items():
+        got = window(lengths, index, frames)
+        assert len(got) == frames and got[-1] == index
+        # never across a town or weather boundary: every frame is of the target's sequence
+        assert all(places[i][0] == sequence for i in got)
+        # consecutive, oldest first; the first frames of a sequence repeat its first frame
+        assert [places[i][1] for i in got] == [max(0, position - back) for back in range(frames - 1, -1, -1)]
+
+
+@settings(max_examples=60, deadline=None)
+@given(scheme_st, lengths_st, seed_st, st.integers(min_value=2, max_value=4))
+def test_with_windows_every_frame_is_a_target_exactly_once_per_epoch(scheme, lengths, seed, frames):
+    # the samplers pick targets; a window only adds its earlier frames as input
+    targets = [i for b in epoch_batches(scheme, lengths, 10, seed, 0) for i in b]
+    assert sorted(targets) == list(range(sum(lengths)))
+    assert [window(lengths, i, frames)[-1] for i in targets] == targets
+
+
+def test_a_window_refuses_what_it_cannot_be():
+    with pytest.raises(ValueError, match="at least one frame"):
+        window([3], 0, 0)
+    with pytest.raises(IndexError, match="outside"):
+        window([3, 2], 5, 2)

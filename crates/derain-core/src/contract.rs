@@ -53,8 +53,24 @@ pub struct Contract {
     /// The road region of the prepared frame fed to a steering model; steering models only.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub road_crop: Option<RoadCrop>,
+    /// How many consecutive prepared frames a derain model reads (the temporal variant: the
+    /// current frame and the `frames - 1` before it, channel-stacked oldest first, so
+    /// `input.shape` is `[1, 3 * frames, size, size]`). Absent (1) for single-frame models.
+    #[serde(default = "one_frame", skip_serializing_if = "is_one_frame")]
+    pub frames: u32,
     pub input: InputSpec,
     pub output: OutputSpec,
+}
+
+/// The largest window a contract may ask for.
+pub const MAX_FRAMES: u32 = 16;
+
+fn one_frame() -> u32 {
+    1
+}
+
+fn is_one_frame(frames: &u32) -> bool {
+    *frames == 1
 }
 
 /// What a model does, which decides the role it may play.
@@ -212,6 +228,7 @@ impl Contract {
             kind: ContractKind::Derain,
             frame: DEFAULT_FRAME,
             road_crop: None,
+            frames: 1,
             input: InputSpec {
                 name: "rainy".into(),
                 shape: vec![1, 3, size, size],
@@ -232,6 +249,17 @@ impl Contract {
         }
     }
 
+    /// The canonical contract of a temporal deraining model reading `frames` consecutive frames
+    /// (the current one last); `frames = 1` is [`Contract::default_derain`].
+    pub fn default_derain_window(frames: u32) -> Result<Contract> {
+        let mut contract = Contract::default_derain();
+        let size = contract.frame.size as usize;
+        contract.frames = frames;
+        contract.input.shape = vec![1, 3 * frames as usize, size, size];
+        contract.validate()?;
+        Ok(contract)
+    }
+
     /// The canonical contract of a PilotNet steering model (docs/contract.md).
     pub fn default_steering() -> Contract {
         Contract {
@@ -244,6 +272,7 @@ impl Contract {
                 height: 128,
                 width: 256,
             }),
+            frames: 1,
             input: InputSpec {
                 name: "yuv".into(),
                 shape: vec![1, 3, 66, 200],
@@ -324,7 +353,18 @@ impl Contract {
                 "input.name and output.name must not be empty",
             ));
         }
-        let input_hw = nchw_hw(&self.input.shape, "input.shape")?;
+        if !(1..=MAX_FRAMES).contains(&self.frames) {
+            return Err(Error::malformed(format!(
+                "frames {} is outside 1..={MAX_FRAMES}",
+                self.frames
+            )));
+        }
+        if self.frames != 1 && self.kind != ContractKind::Derain {
+            return Err(Error::malformed(
+                "frames > 1 belongs to temporal derain models; a steering model reads one frame",
+            ));
+        }
+        let input_hw = window_hw(&self.input.shape, self.frames, "input.shape")?;
         let [lo, hi] = self.input.range;
         if !(lo.is_finite() && hi.is_finite() && lo < hi) {
             return Err(Error::malformed(format!(
@@ -347,8 +387,9 @@ impl Contract {
         }
         if input_hw != (size, size) {
             return Err(Error::malformed(format!(
-                "input.shape {:?} must be [1, 3, {size}, {size}] for frame.size {size}",
-                self.input.shape
+                "input.shape {:?} must be [1, {}, {size}, {size}] for frame.size {size}",
+                self.input.shape,
+                3 * self.frames
             )));
         }
         if self.input.color != ColorSpace::Rgb {
@@ -499,6 +540,24 @@ impl Contract {
         Ok(tensor)
     }
 
+    /// The network input for a window of prepared frames, oldest first: each frame's
+    /// [`Contract::frame_tensor`], concatenated (channel-stacked, NCHW batch 1). The window must
+    /// hold exactly `frames` frames.
+    pub fn window_tensor(&self, window: &[&RgbImage]) -> Result<Vec<f32>> {
+        if window.len() != self.frames as usize {
+            return Err(Error::invalid_input(format!(
+                "this model reads windows of {} consecutive frames, got {}",
+                self.frames,
+                window.len()
+            )));
+        }
+        let mut tensor = Vec::with_capacity(self.input_len());
+        for frame in window {
+            tensor.extend(self.frame_tensor(frame)?);
+        }
+        Ok(tensor)
+    }
+
     /// The 8-bit RGB image of a derain network's output: clamped to `output.range`, scaled to
     /// 0..255 and rounded.
     pub fn output_to_image(&self, output: &[f32]) -> Result<RgbImage> {
@@ -569,6 +628,17 @@ impl Contract {
             )));
         }
         Ok(())
+    }
+}
+
+/// The (height, width) of a `[1, 3 * frames, H, W]` shape (a window of `frames` RGB frames).
+fn window_hw(shape: &[usize], frames: u32, field: &str) -> Result<(usize, usize)> {
+    let channels = 3 * frames as usize;
+    match shape {
+        [1, c, h, w] if *c == channels && *h > 0 && *w > 0 => Ok((*h, *w)),
+        _ => Err(Error::malformed(format!(
+            "{field} {shape:?} must be [1, {channels}, H, W] with H, W > 0 for frames {frames}"
+        ))),
     }
 }
 
@@ -852,5 +922,52 @@ mod tests {
                 .kind(),
             ErrorKind::InvalidInput
         );
+    }
+
+    #[test]
+    fn a_temporal_contract_reads_a_window_oldest_first() {
+        let contract = Contract::default_derain_window(3).unwrap();
+        assert_eq!(contract.frames, 3);
+        assert_eq!(contract.input.shape, [1, 9, 256, 256]);
+        assert_eq!(contract.output.shape, [1, 3, 256, 256]);
+        // `frames` travels in the JSON, and a single-frame contract's JSON stays as it was
+        let json = contract.to_json();
+        assert!(json.contains(r#""frames":3"#), "{json}");
+        assert_eq!(Contract::from_json(&json).unwrap(), contract);
+        assert!(!Contract::default_derain().to_json().contains("frames"));
+        assert_eq!(
+            Contract::default_derain_window(1).unwrap(),
+            Contract::default_derain()
+        );
+
+        let frame = |v: u8| RgbImage::from_pixel(256, 256, Rgb([v, 0, 0]));
+        let (a, b, c) = (frame(0), frame(51), frame(255));
+        let tensor = contract.window_tensor(&[&a, &b, &c]).unwrap();
+        let plane = 256 * 256;
+        assert_eq!(tensor.len(), 9 * plane);
+        // red planes of the oldest, middle and current frame, in that order
+        assert_eq!(
+            [tensor[0], tensor[3 * plane], tensor[6 * plane]],
+            [0.0, 0.2, 1.0]
+        );
+        let short = contract.window_tensor(&[&a, &b]).unwrap_err();
+        assert_eq!(short.kind(), ErrorKind::InvalidInput);
+        assert!(short.to_string().contains("windows of 3"), "{short}");
+    }
+
+    #[test]
+    fn a_window_that_disagrees_with_its_shape_or_role_is_refused() {
+        let mut json: serde_json::Value =
+            serde_json::from_str(&Contract::default_derain_window(2).unwrap().to_json()).unwrap();
+        json["input"]["shape"] = serde_json::json!([1, 3, 256, 256]);
+        assert!(malformed_reason(&json.to_string()).contains("must be [1, 6, H, W]"));
+        json["frames"] = serde_json::json!(0);
+        assert!(malformed_reason(&json.to_string()).contains("frames 0 is outside"));
+        let mut steering: serde_json::Value =
+            serde_json::from_str(&Contract::default_steering().to_json()).unwrap();
+        steering["frames"] = serde_json::json!(2);
+        steering["input"]["shape"] = serde_json::json!([1, 6, 66, 200]);
+        assert!(malformed_reason(&steering.to_string()).contains("steering model reads one frame"));
+        assert!(Contract::default_derain_window(MAX_FRAMES + 1).is_err());
     }
 }

@@ -54,10 +54,27 @@ impl Derainer {
     }
 
     /// Derains a frame already prepared by [`Derainer::prepare`] (the contract's size).
+    ///
+    /// A temporal model (see [`Derainer::frames`]) gets the frame repeated as its whole window,
+    /// what it saw at the start of every training sequence; use [`Derainer::derain_window`]
+    /// (or a [`FrameHistory`](crate::FrameHistory)) to give it the frames before.
     pub fn derain_frame(&self, frame: &RgbImage) -> Result<RgbImage> {
+        let window = vec![frame; self.frames()];
+        self.derain_window(&window)
+    }
+
+    /// Derains the last frame of a window of consecutive prepared frames, oldest first; the
+    /// window holds exactly [`Derainer::frames`] frames.
+    pub fn derain_window(&self, window: &[&RgbImage]) -> Result<RgbImage> {
         let contract = self.contract();
-        let output = self.model.run(&contract.frame_tensor(frame)?)?;
+        let output = self.model.run(&contract.window_tensor(window)?)?;
         contract.output_to_image(&output)
+    }
+
+    /// How many consecutive frames the model reads: 1, or K for a temporal model (the current
+    /// frame and the K-1 before it).
+    pub fn frames(&self) -> usize {
+        self.contract().frames as usize
     }
 
     /// The contract's crop and resize under this derainer's limits.

@@ -22,6 +22,7 @@
 pub mod contract;
 mod derain;
 mod error;
+mod history;
 mod image_io;
 mod model;
 mod optimize;
@@ -33,6 +34,7 @@ mod steer;
 pub use contract::{Contract, ContractKind, FrameSpec, RoadCrop};
 pub use derain::Derainer;
 pub use error::{Error, ErrorKind, Result};
+pub use history::{FrameHistory, HistoryReset};
 pub use image_io::{decode_image, Limits};
 pub use model::{LoadOptions, ModelInfo};
 pub use pipeline::{Pipeline, PipelineOutput, Timings};

@@ -6,6 +6,7 @@ use image::{DynamicImage, RgbImage};
 
 use crate::derain::Derainer;
 use crate::error::{Error, Result};
+use crate::history::{FrameHistory, HistoryReset};
 use crate::steer::Steerer;
 
 /// A derainer and a steerer whose contracts fit together.
@@ -37,6 +38,8 @@ pub struct PipelineOutput {
     pub steering_derained_deg: f32,
     pub steering_raw_deg: f32,
     pub timings: Timings,
+    /// Whether the stream's history started over at this frame ([`Pipeline::run_in_stream`]).
+    pub history_reset: Option<HistoryReset>,
 }
 
 /// Where one frame's time went.
@@ -84,28 +87,68 @@ impl Pipeline {
         Ok(Pipeline { derainer, steerer })
     }
 
-    /// Derains the frame and steers on both the derained and the raw frame.
+    /// Derains the frame and steers on both the derained and the raw frame. A temporal model
+    /// sees the frame alone (repeated as its window); streams use [`Pipeline::run_in_stream`].
     pub fn run(&self, image: &DynamicImage) -> Result<PipelineOutput> {
         let started = Instant::now();
         let frame = self.derainer.prepare(image)?;
-        let prepared = Instant::now();
-        let derained = self.derainer.derain_frame(&frame)?;
+        let preprocess = started.elapsed();
+        let window = vec![&frame; self.frames()];
+        let mut output = self.run_window(&window)?;
+        output.timings.preprocess = preprocess;
+        Ok(output)
+    }
+
+    /// One frame of a stream: prepares it, adds it to the stream's `history` (see
+    /// [`FrameHistory::push`] for `number`) and derains the window ending at it.
+    pub fn run_in_stream(
+        &self,
+        image: &DynamicImage,
+        history: &mut FrameHistory,
+        number: Option<u64>,
+    ) -> Result<PipelineOutput> {
+        let started = Instant::now();
+        let frame = self.derainer.prepare(image)?;
+        let preprocess = started.elapsed();
+        let reset = history.push(frame, (image.width(), image.height()), number);
+        let mut output = self.run_window(&history.window())?;
+        output.timings.preprocess = preprocess;
+        output.history_reset = reset;
+        Ok(output)
+    }
+
+    /// Derains the last of a window of prepared frames (oldest first, [`Pipeline::frames`] of
+    /// them) and steers on it before and after; `timings.preprocess` is left at zero.
+    pub fn run_window(&self, window: &[&RgbImage]) -> Result<PipelineOutput> {
+        let Some(current) = window.last() else {
+            return Err(Error::invalid_input(
+                "an empty window holds no frame to derain",
+            ));
+        };
+        let started = Instant::now();
+        let derained = self.derainer.derain_window(window)?;
         let derained_at = Instant::now();
         let steering_derained_deg = self.steerer.steer_frame(&derained)?;
         let steered_derained = Instant::now();
-        let steering_raw_deg = self.steerer.steer_frame(&frame)?;
+        let steering_raw_deg = self.steerer.steer_frame(current)?;
         let steered_raw = Instant::now();
         Ok(PipelineOutput {
             derained,
             steering_derained_deg,
             steering_raw_deg,
             timings: Timings {
-                preprocess: prepared - started,
-                derain: derained_at - prepared,
+                preprocess: Duration::ZERO,
+                derain: derained_at - started,
                 steer_derained: steered_derained - derained_at,
                 steer_raw: steered_raw - steered_derained,
             },
+            history_reset: None,
         })
+    }
+
+    /// How many consecutive frames the deraining model reads (1, or K for a temporal model).
+    pub fn frames(&self) -> usize {
+        self.derainer.frames()
     }
 
     pub fn derainer(&self) -> &Derainer {

@@ -6,7 +6,19 @@ mod common;
 use common::{fixture, manifest, max_abs_diff, read_f32, Fixture};
 use derain_core::{decode_image, Derainer, Limits, LoadOptions, Steerer};
 
+fn prepared(file: &str, contract: &derain_core::Contract) -> derain_core::image::RgbImage {
+    let bytes = std::fs::read(fixture(file)).unwrap();
+    let image = decode_image(&bytes, &Limits::default()).unwrap();
+    contract.prepare_frame(&image).unwrap()
+}
+
 fn network_input(entry: &Fixture, contract: &derain_core::Contract) -> Vec<f32> {
+    if let Some(window) = &entry.window {
+        let frames: Vec<_> = window.iter().map(|f| prepared(f, contract)).collect();
+        return contract
+            .window_tensor(&frames.iter().collect::<Vec<_>>())
+            .unwrap();
+    }
     match (&entry.frame, &entry.input) {
         (Some(frame), _) => {
             let bytes = std::fs::read(fixture(frame)).unwrap();
@@ -62,7 +74,13 @@ fn every_fixture_matches_torch_and_onnxruntime() {
     let names: Vec<&str> = manifest.fixtures.iter().map(|f| f.name.as_str()).collect();
     assert_eq!(
         names,
-        ["derain_net", "prenet", "pilotnet", "derain_residual"]
+        [
+            "derain_net",
+            "prenet",
+            "pilotnet",
+            "derain_residual",
+            "derain_temporal"
+        ]
     );
     for entry in &manifest.fixtures {
         check(entry, manifest.tolerance, &LoadOptions::default());
@@ -98,10 +116,24 @@ fn derained_frames_are_within_one_grey_level_of_torch() {
     let manifest = manifest();
     for entry in manifest.fixtures.iter().filter(|f| f.kind == "derain") {
         let derainer = Derainer::load(fixture(&entry.model), Limits::default()).unwrap();
-        let bytes = std::fs::read(fixture(entry.frame.as_ref().unwrap())).unwrap();
-        let derained = derainer
-            .derain(&decode_image(&bytes, &Limits::default()).unwrap())
-            .unwrap();
+        let derained = match (&entry.window, &entry.frame) {
+            (Some(window), _) => {
+                let frames: Vec<_> = window
+                    .iter()
+                    .map(|f| prepared(f, derainer.contract()))
+                    .collect();
+                derainer
+                    .derain_window(&frames.iter().collect::<Vec<_>>())
+                    .unwrap()
+            }
+            (None, Some(frame)) => {
+                let bytes = std::fs::read(fixture(frame)).unwrap();
+                derainer
+                    .derain(&decode_image(&bytes, &Limits::default()).unwrap())
+                    .unwrap()
+            }
+            (None, None) => panic!("{} has no frame", entry.name),
+        };
         let torch = derainer
             .contract()
             .output_to_image(&read_f32(&entry.outputs.torch))
@@ -171,6 +203,10 @@ fn the_contract_files_the_fixture_script_embeds_are_the_cores_defaults() {
         (
             "contracts/steering.json",
             derain_core::Contract::default_steering(),
+        ),
+        (
+            "contracts/derain_temporal.json",
+            derain_core::Contract::default_derain_window(3).unwrap(),
         ),
     ] {
         let text = std::fs::read_to_string(fixture(file)).unwrap();

@@ -11,10 +11,23 @@ use pyo3::prelude::*;
 use crate::arrays::{image_from_array, rgb_to_array, tensor_from_array, tensor_to_array};
 use crate::errors::{invalid_input, to_py_err};
 
-/// The canonical contract of a `"derain"` or `"steering"` model as the JSON the exporter writes.
+/// The canonical contract of a `"derain"` or `"steering"` model as the JSON the exporter writes;
+/// `frames` > 1 makes a temporal derain model's (a window of that many frames).
 #[pyfunction]
-pub(crate) fn default_contract_json(kind: &str) -> PyResult<String> {
-    default_contract(kind).map(|contract| contract.to_json())
+#[pyo3(signature = (kind, frames = 1))]
+pub(crate) fn default_contract_json(py: Python<'_>, kind: &str, frames: u32) -> PyResult<String> {
+    let contract = match (kind, frames) {
+        (_, 1) => default_contract(kind)?,
+        ("derain", _) => {
+            Contract::default_derain_window(frames).map_err(|err| to_py_err(py, err))?
+        }
+        _ => {
+            return Err(invalid_input(format!(
+                "frames {frames}: only a derain model reads a window of frames"
+            )))
+        }
+    };
+    Ok(contract.to_json())
 }
 
 /// Parses and validates contract JSON, returning its canonical form (so Python can check a

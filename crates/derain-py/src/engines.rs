@@ -5,9 +5,12 @@
 //! every call copies its frame while attached, then runs tract detached from the interpreter.
 
 use std::path::PathBuf;
+use std::sync::{Mutex, PoisonError};
 use std::time::Duration;
 
-use derain_core::{Derainer, Limits, ModelInfo, Pipeline, PipelineOutput, Steerer};
+use derain_core::{
+    image::RgbImage, Derainer, FrameHistory, Limits, ModelInfo, Pipeline, PipelineOutput, Steerer,
+};
 use numpy::{PyArray3, PyArrayDyn};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -36,6 +39,34 @@ fn info_dict<'py>(py: Python<'py>, info: &ModelInfo) -> PyResult<Bound<'py, PyAn
 
 fn seconds(duration: Duration) -> f64 {
     duration.as_secs_f64()
+}
+
+/// A window of frames from Python (a list or tuple of uint8 arrays, oldest first), each prepared
+/// by the contract; its length must be the model's window.
+fn prepared_window(
+    py: Python<'_>,
+    derainer: &Derainer,
+    frames: &Bound<'_, PyAny>,
+) -> PyResult<Vec<RgbImage>> {
+    let images = frames
+        .try_iter()
+        .map_err(|_| invalid_input("a window is a list of frames, oldest first".to_owned()))?
+        .map(|frame| image_from_array(&frame?))
+        .collect::<PyResult<Vec<_>>>()?;
+    if images.len() != derainer.frames() {
+        return Err(invalid_input(format!(
+            "this model reads windows of {} consecutive frames, got {}",
+            derainer.frames(),
+            images.len()
+        )));
+    }
+    py.detach(|| {
+        images
+            .iter()
+            .map(|image| derainer.prepare(image))
+            .collect::<derain_core::Result<Vec<_>>>()
+    })
+    .map_err(|err| to_py_err(py, err))
 }
 
 /// A loaded deraining model (derain_net or PReNet) with its contract.
@@ -67,6 +98,26 @@ impl PyDerainer {
             .detach(|| self.inner.derain(&image))
             .map_err(|err| to_py_err(py, err))?;
         Ok(rgb_to_array(py, derained))
+    }
+
+    /// Derains the last of a window of consecutive frames (a list, oldest first, as long as
+    /// `frames`); each frame is prepared by the contract first.
+    fn derain_window<'py>(
+        &self,
+        py: Python<'py>,
+        frames: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyArray3<u8>>> {
+        let window = prepared_window(py, &self.inner, frames)?;
+        let derained = py
+            .detach(|| self.inner.derain_window(&window.iter().collect::<Vec<_>>()))
+            .map_err(|err| to_py_err(py, err))?;
+        Ok(rgb_to_array(py, derained))
+    }
+
+    /// How many consecutive frames the model reads (1, or K for a temporal model).
+    #[getter]
+    fn frames(&self) -> usize {
+        self.inner.frames()
     }
 
     /// The contract's crop and resize under this model's pixel limit.
@@ -171,9 +222,21 @@ impl PySteerer {
 }
 
 /// Derain, then steer on the derained and on the raw frame.
+///
+/// Besides single frames (`run`) and explicit windows (`run_window`), a pipeline keeps the
+/// history of one stream for `run_stream`, so a temporal model sees the frames before; the lock
+/// makes concurrent `run_stream` calls take turns (one stream has one order).
 #[pyclass(frozen, module = "derain", name = "Pipeline")]
 pub(crate) struct PyPipeline {
     inner: Pipeline,
+    history: Mutex<FrameHistory>,
+}
+
+impl PyPipeline {
+    fn wrap(inner: Pipeline) -> PyPipeline {
+        let history = Mutex::new(FrameHistory::new(inner.frames()));
+        PyPipeline { inner, history }
+    }
 }
 
 #[pymethods]
@@ -188,7 +251,7 @@ impl PyPipeline {
         let derainer = derainer.get().inner.clone();
         let steerer = steerer.get().inner.clone();
         let inner = Pipeline::new(derainer, steerer).map_err(|err| to_py_err(py, err))?;
-        Ok(PyPipeline { inner })
+        Ok(PyPipeline::wrap(inner))
     }
 
     /// Loads both models from their files.
@@ -209,7 +272,7 @@ impl PyPipeline {
                 )
             })
             .map_err(|err| to_py_err(py, err))?;
-        Ok(PyPipeline { inner })
+        Ok(PyPipeline::wrap(inner))
     }
 
     /// One frame through both models: a dict with `derained` ((256, 256, 3) uint8),
@@ -220,6 +283,52 @@ impl PyPipeline {
             .detach(|| self.inner.run(&image))
             .map_err(|err| to_py_err(py, err))?;
         output_dict(py, output)
+    }
+
+    /// The next frame of this pipeline's stream: a temporal model derains it with the frames
+    /// `run_stream` was given before (a new frame size starts the stream over; so does `reset`).
+    /// The result's `history_reset` says when it started over and why.
+    fn run_stream<'py>(
+        &self,
+        py: Python<'py>,
+        frame: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let image = image_from_array(frame)?;
+        let output = py
+            .detach(|| {
+                let mut history = self.history.lock().unwrap_or_else(PoisonError::into_inner);
+                self.inner.run_in_stream(&image, &mut history, None)
+            })
+            .map_err(|err| to_py_err(py, err))?;
+        output_dict(py, output)
+    }
+
+    /// A window of consecutive frames (a list, oldest first, `frames` long) through both models:
+    /// the last frame derained with the ones before, and steered on before and after.
+    fn run_window<'py>(
+        &self,
+        py: Python<'py>,
+        frames: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let window = prepared_window(py, self.inner.derainer(), frames)?;
+        let output = py
+            .detach(|| self.inner.run_window(&window.iter().collect::<Vec<_>>()))
+            .map_err(|err| to_py_err(py, err))?;
+        output_dict(py, output)
+    }
+
+    /// Forgets the stream `run_stream` has seen: its next frame starts a new one.
+    fn reset(&self) {
+        self.history
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .reset();
+    }
+
+    /// How many consecutive frames the deraining model reads (1, or K for a temporal model).
+    #[getter]
+    fn frames(&self) -> usize {
+        self.inner.frames()
     }
 
     #[getter]
@@ -257,5 +366,9 @@ fn output_dict(py: Python<'_>, output: PipelineOutput) -> PyResult<Bound<'_, PyD
     result.set_item("steering_derained_deg", output.steering_derained_deg)?;
     result.set_item("steering_raw_deg", output.steering_raw_deg)?;
     result.set_item("timings", timings)?;
+    result.set_item(
+        "history_reset",
+        output.history_reset.map(|reset| reset.as_str()),
+    )?;
     Ok(result)
 }

@@ -126,6 +126,16 @@ impl Drop for StreamGuard {
 }
 
 /// The route table.
+/// `GET /models`: what the loaded models say about themselves, and the window a stream feeds
+/// the deraining model (`frames`: 1, or K for a temporal model).
+pub fn models_json(pipeline: &derain_core::Pipeline) -> serde_json::Value {
+    serde_json::json!({
+        "derain": pipeline.derainer().info(),
+        "steering": pipeline.steerer().info(),
+        "frames": pipeline.frames(),
+    })
+}
+
 pub fn app(state: AppState) -> Router {
     let mut router = Router::new();
     if state.page {

@@ -5,10 +5,11 @@ use std::io::Cursor;
 use std::time::Duration;
 
 use axum::body::Bytes;
+use derain_core::HistoryReset;
 use image::codecs::jpeg::JpegEncoder;
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::{ExtendedColorType, ImageEncoder, RgbImage};
-use serde::Serialize;
+use serde::{Serialize, Serializer};
 
 use crate::error::ApiError;
 
@@ -125,6 +126,49 @@ pub struct FrameResult {
     pub steering_derained_deg: f32,
     pub steering_raw_deg: f32,
     pub timings: FrameTimings,
+    /// What a temporal model was given besides the frame; `None` for a single-frame model.
+    pub window: Option<WindowUse>,
+}
+
+/// How a temporal model's window was made for a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WindowUse {
+    /// A frame on its own (a single-frame request): repeated as the whole window.
+    Repeated,
+    /// The frame and those before it in its stream; `frames` distinct ones (fewer than the
+    /// window at a stream's start), and whether the stream started over at this frame.
+    History {
+        frames: usize,
+        reset: Option<HistoryReset>,
+    },
+}
+
+impl WindowUse {
+    /// The `x-window` header value: `repeated`, or `history; frames=N[; reset=why]`.
+    pub fn header_value(&self) -> String {
+        match self {
+            WindowUse::Repeated => "repeated".to_owned(),
+            WindowUse::History { frames, reset } => match reset {
+                Some(reset) => format!("history; frames={frames}; reset={reset}"),
+                None => format!("history; frames={frames}"),
+            },
+        }
+    }
+}
+
+/// JSON: `{"kind": "repeated"}` or `{"kind": "history", "frames": N, "reset": null | why}`.
+impl Serialize for WindowUse {
+    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        match self {
+            WindowUse::Repeated => serde_json::json!({"kind": "repeated"}),
+            WindowUse::History { frames, reset } => serde_json::json!({
+                "kind": "history",
+                "frames": frames,
+                "reset": reset.map(HistoryReset::as_str),
+            }),
+        }
+        .serialize(serializer)
+    }
 }
 
 /// The JSON form of a result (`Accept: application/json`, NDJSON lines, WebSocket messages).
@@ -135,6 +179,8 @@ pub struct FrameSummary {
     pub width: u32,
     pub height: u32,
     pub timings_ms: TimingsMs,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub window: Option<WindowUse>,
 }
 
 impl FrameResult {
@@ -145,6 +191,7 @@ impl FrameResult {
             width: self.width,
             height: self.height,
             timings_ms: self.timings.as_millis(),
+            window: self.window,
         }
     }
 }

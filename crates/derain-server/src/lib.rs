@@ -8,6 +8,7 @@
 pub mod app;
 pub mod error;
 pub mod frame;
+pub mod history;
 pub mod metrics;
 pub mod negotiate;
 pub mod pool;

@@ -73,11 +73,8 @@ async fn main() -> anyhow::Result<()> {
     // Models load before the port opens: a bad model is a start-up failure, never a 500 later.
     let derainer = Derainer::load(&args.model, limits).context("loading the deraining model")?;
     let steerer = Steerer::load(&steering_model, limits).context("loading the steering model")?;
-    let models = serde_json::json!({
-        "derain": derainer.info(),
-        "steering": steerer.info(),
-    });
     let pipeline = Pipeline::new(derainer, steerer)?;
+    let models = derain_server::app::models_json(&pipeline);
 
     let workers = args.workers.map_or_else(
         || std::thread::available_parallelism().map_or(1, |n| n.get()),

@@ -17,18 +17,57 @@ use image::DynamicImage;
 use tokio::sync::{mpsc, oneshot};
 
 use crate::error::ApiError;
-use crate::frame::{FrameResult, FrameTimings, ImageFormat};
+use crate::frame::{FrameResult, FrameTimings, ImageFormat, WindowUse};
+use crate::history::{SharedHistory, Turn};
 use crate::metrics::Metrics;
 
 /// What a worker runs on a decoded frame. The server runs the core's [`Pipeline`]; tests wrap it
 /// to hold a worker busy at a chosen moment.
 pub trait Engine: Send + Sync + 'static {
+    /// One frame alone (a temporal model sees it repeated as its window).
     fn run(&self, frame: &DynamicImage) -> derain_core::Result<PipelineOutput>;
+
+    /// How many consecutive frames the deraining model reads (1: a single-frame model).
+    fn frames(&self) -> usize {
+        1
+    }
+
+    /// One frame of a stream whose place in the stream's order is `turn`: prepare it, take the
+    /// window ending at it, derain. An engine without a history gives the turn up and runs the
+    /// frame alone. Returns the output and the distinct frames its window held.
+    fn run_in_stream(
+        &self,
+        frame: &DynamicImage,
+        turn: Turn,
+    ) -> derain_core::Result<(PipelineOutput, usize)> {
+        drop(turn);
+        self.run(frame).map(|output| (output, 1))
+    }
 }
 
 impl Engine for Pipeline {
     fn run(&self, frame: &DynamicImage) -> derain_core::Result<PipelineOutput> {
         Pipeline::run(self, frame)
+    }
+
+    fn frames(&self) -> usize {
+        Pipeline::frames(self)
+    }
+
+    fn run_in_stream(
+        &self,
+        frame: &DynamicImage,
+        turn: Turn,
+    ) -> derain_core::Result<(PipelineOutput, usize)> {
+        let started = Instant::now();
+        // A frame that cannot be prepared drops its turn here: it never enters the history.
+        let prepared = self.derainer().prepare(frame)?;
+        let preprocess = started.elapsed();
+        let window = turn.take(prepared, (frame.width(), frame.height()));
+        let mut output = self.run_window(&window.frames.iter().collect::<Vec<_>>())?;
+        output.timings.preprocess = preprocess;
+        output.history_reset = window.reset;
+        Ok((output, window.history_frames))
     }
 }
 
@@ -39,6 +78,8 @@ struct Job {
     format: ImageFormat,
     enqueued: Instant,
     reply: oneshot::Sender<Reply>,
+    /// The frame's place in its stream (a temporal model's history), if it belongs to one.
+    turn: Option<Turn>,
 }
 
 /// The inference workers and their queue. Dropping the pool lets the workers finish the queued
@@ -47,6 +88,7 @@ pub struct Pool {
     sender: mpsc::Sender<Job>,
     workers: usize,
     queue: usize,
+    frames: usize,
     metrics: Arc<Metrics>,
 }
 
@@ -75,6 +117,7 @@ impl Pool {
     ) -> std::io::Result<Pool> {
         let workers = workers.max(1);
         let queue = queue.max(1);
+        let frames = engine.frames().max(1);
         let (sender, receiver) = mpsc::channel::<Job>(queue);
         let receiver = Arc::new(Mutex::new(receiver));
         let limits = Arc::new(limits);
@@ -93,6 +136,7 @@ impl Pool {
             sender,
             workers,
             queue,
+            frames,
             metrics,
         })
     }
@@ -112,15 +156,32 @@ impl Pool {
         self.queue
     }
 
+    /// How many consecutive frames the deraining model reads (K > 1: a temporal model).
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
+    /// A history for one stream's frames when the model is temporal; `None` for a single-frame
+    /// model, whose frames need none.
+    pub fn new_history(&self) -> Option<Arc<SharedHistory>> {
+        (self.frames > 1).then(|| SharedHistory::new(self.frames))
+    }
+
     /// Frames waiting for a worker now.
     pub fn queue_depth(&self) -> usize {
         self.queue - self.sender.capacity()
     }
 
-    /// Queues a frame, or refuses it at once when the queue is full.
-    pub fn try_submit(&self, frame: Bytes, format: ImageFormat) -> Result<Ticket, ApiError> {
+    /// Queues a frame, or refuses it at once when the queue is full. With `history`, the frame
+    /// is the next of that stream (its place is taken as it enters the queue).
+    pub fn try_submit(
+        &self,
+        frame: Bytes,
+        format: ImageFormat,
+        history: Option<&Arc<SharedHistory>>,
+    ) -> Result<Ticket, ApiError> {
         match self.sender.try_reserve() {
-            Ok(permit) => Ok(self.send(permit, frame, format)),
+            Ok(permit) => Ok(self.send(permit, frame, format, history)),
             Err(mpsc::error::TrySendError::Full(())) => {
                 self.metrics.queue_rejected.inc();
                 Err(ApiError::Overloaded {
@@ -135,33 +196,41 @@ impl Pool {
     /// Queues a frame, waiting for room. For callers that bound their own number of frames in
     /// flight (a stream, the later frames of a multi-frame request), so waiting cannot pile up.
     /// Cancel-safe: dropping the future before it resolves queues nothing.
-    pub async fn submit(&self, frame: Bytes, format: ImageFormat) -> Result<Ticket, ApiError> {
+    pub async fn submit(
+        &self,
+        frame: Bytes,
+        format: ImageFormat,
+        history: Option<&Arc<SharedHistory>>,
+    ) -> Result<Ticket, ApiError> {
         let permit = self
             .sender
             .reserve()
             .await
             .map_err(|_| ApiError::ShuttingDown)?;
-        Ok(self.send(permit, frame, format))
+        Ok(self.send(permit, frame, format, history))
     }
 
     /// Sends into a reserved slot; counting before the send keeps the gauge from dipping below
-    /// zero when a worker takes the job at once.
-    fn send(&self, permit: mpsc::Permit<'_, Job>, frame: Bytes, format: ImageFormat) -> Ticket {
-        let (job, ticket) = self.job(frame, format);
-        self.metrics.queue_depth.inc();
-        permit.send(job);
-        ticket
-    }
-
-    fn job(&self, frame: Bytes, format: ImageFormat) -> (Job, Ticket) {
+    /// zero when a worker takes the job at once. The stream's turn is issued here, with the
+    /// slot in hand, so turns follow queue order (what lets a worker wait for earlier turns).
+    fn send(
+        &self,
+        permit: mpsc::Permit<'_, Job>,
+        frame: Bytes,
+        format: ImageFormat,
+        history: Option<&Arc<SharedHistory>>,
+    ) -> Ticket {
         let (reply, receiver) = oneshot::channel();
         let job = Job {
             frame,
             format,
             enqueued: Instant::now(),
             reply,
+            turn: history.map(SharedHistory::issue),
         };
-        (job, Ticket(receiver))
+        self.metrics.queue_depth.inc();
+        permit.send(job);
+        Ticket(receiver)
     }
 }
 
@@ -182,15 +251,17 @@ impl Worker {
                 .lock()
                 .unwrap_or_else(PoisonError::into_inner)
                 .blocking_recv();
-            let Some(job) = job else { return };
+            let Some(mut job) = job else { return };
             self.metrics.queue_depth.dec();
             if job.reply.is_closed() {
-                // The client went away (disconnect, timeout, a dropped stale frame): skip the work.
+                // The client went away (disconnect, timeout, a dropped stale frame): skip the work
+                // (dropping the job gives its stream turn up).
                 continue;
             }
             let queue = job.enqueued.elapsed();
             self.metrics.observe_stage("queue", queue);
-            let outcome = catch_unwind(AssertUnwindSafe(|| self.process(&job, queue)))
+            let turn = job.turn.take();
+            let outcome = catch_unwind(AssertUnwindSafe(|| self.process(&job, turn, queue)))
                 .unwrap_or_else(|_| {
                     Err(ApiError::Internal {
                         reason: "the inference worker panicked on this frame".to_owned(),
@@ -201,13 +272,23 @@ impl Worker {
         }
     }
 
-    fn process(&self, job: &Job, queue: std::time::Duration) -> Reply {
+    fn process(&self, job: &Job, turn: Option<Turn>, queue: std::time::Duration) -> Reply {
         let started = Instant::now();
         let frame = decode_image(&job.frame, &self.limits)?;
         let decode = started.elapsed();
 
         let inference_started = Instant::now();
-        let output = self.engine.run(&frame)?;
+        let (output, window) = match turn {
+            Some(turn) => {
+                let (output, frames) = self.engine.run_in_stream(&frame, turn)?;
+                let reset = output.history_reset;
+                (output, Some(WindowUse::History { frames, reset }))
+            }
+            None => {
+                let repeated = (self.engine.frames() > 1).then_some(WindowUse::Repeated);
+                (self.engine.run(&frame)?, repeated)
+            }
+        };
         self.metrics
             .observe_stage("inference", inference_started.elapsed());
 
@@ -235,6 +316,7 @@ impl Worker {
             steering_derained_deg: output.steering_derained_deg,
             steering_raw_deg: output.steering_raw_deg,
             timings,
+            window,
         })
     }
 }

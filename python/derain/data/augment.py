@@ -89,16 +89,27 @@ def augment_pair(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The same camera transform on both float (N, 3, H, W) batches in [0, 1] (CPU tensors).
 
+    ``rainy`` may be a window of K frames per item, (N, 3K, H, W) oldest first (the temporal model):
+    every frame of an item's window gets the item's exposure, white balance, blur and JPEG quality
+    (one camera), the current frame the target's noise, and the earlier frames noise of their own
+    (a sensor's noise is new in every frame).
+
     Input and target are stacked and transformed as one batch, and only the images drawn for a blur
     or a JPEG pass go through it (at batch 10 this costs about a tenth of a training step)."""
-    n = rainy.shape[0]
+    n, channels = rainy.shape[:2]
+    if channels % 3 or clear.shape[1] != 3:
+        raise ValueError(
+            f"augment_pair needs RGB frames, got input {tuple(rainy.shape)}, target {tuple(clear.shape)}"
+        )
+    k = channels // 3
+    image_shape = clear.shape[1:]
     gains = _uniform(*settings.exposure, n, generator)[:, None] * _uniform(
         1 - settings.white_balance, 1 + settings.white_balance, 3 * n, generator
     ).reshape(n, 3)
     do_blur = torch.rand(n, generator=generator) < settings.blur_probability
     sigmas = _uniform(*settings.blur_sigma, n, generator)
     noise_std = _uniform(*settings.noise_std, n, generator)
-    noise = torch.randn(rainy.shape, generator=generator) * noise_std[:, None, None, None]
+    noise = torch.randn(clear.shape, generator=generator) * noise_std[:, None, None, None]
     do_jpeg = torch.rand(n, generator=generator) < settings.jpeg_probability
     qualities = torch.randint(
         settings.jpeg_quality[0], settings.jpeg_quality[1] + 1, (n,), generator=generator
@@ -109,14 +120,20 @@ def augment_pair(
         do_blur &= ~untouched
         noise[untouched] = 0.0
         do_jpeg &= ~untouched
+    # Noise of the window's earlier frames, drawn last so a single frame keeps the stream above.
+    earlier_noise = torch.randn((k - 1, *clear.shape), generator=generator) * noise_std[:, None, None, None]
+    if settings.probability < 1.0:
+        earlier_noise[:, untouched] = 0.0
 
-    both = torch.cat([rainy, clear]).view(2, n, *rainy.shape[1:]) * gains[None, :, :, None, None]
+    # (K + 1, N, 3, H, W): the window's frames oldest first, then the target.
+    frames = rainy.reshape(n, k, *image_shape).transpose(0, 1)
+    stack = torch.cat([frames, clear[None]]) * gains[None, :, :, None, None]
     picked = torch.nonzero(do_blur).flatten()
     if len(picked):
-        blurred = blur(both[:, picked].flatten(0, 1), sigmas[picked].repeat(2))
-        both[:, picked] = blurred.view(2, len(picked), *rainy.shape[1:])
-    both = (both + noise[None]).clamp_(0.0, 1.0)
+        blurred = blur(stack[:, picked].flatten(0, 1), sigmas[picked].repeat(k + 1))
+        stack[:, picked] = blurred.view(k + 1, len(picked), *image_shape)
+    stack = (stack + torch.cat([earlier_noise, noise[None], noise[None]])).clamp_(0.0, 1.0)
     for i in torch.nonzero(do_jpeg).flatten().tolist():
-        for side in (0, 1):
-            both[side, i] = jpeg_roundtrip(both[side, i], int(qualities[i]))
-    return both[0], both[1]
+        for side in range(k + 1):
+            stack[side, i] = jpeg_roundtrip(stack[side, i], int(qualities[i]))
+    return stack[:k].transpose(0, 1).reshape(rainy.shape), stack[k]

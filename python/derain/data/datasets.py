@@ -92,6 +92,10 @@ class PairedFrames(Dataset):
     ``patch_size`` crops a random square (the same for both images) whose position is a pure function
     of ``(seed, epoch, index)``; call ``set_epoch``. Items: ``{"rainy", "clear"}`` uint8 (3, S, S)
     tensors and ``"index"``.
+
+    ``frames`` = K > 1 (the temporal model): ``"rainy"`` is the window of K frames ending at the item,
+    channel-stacked oldest first, (3K, S, S), from the item's own sequence
+    (:func:`derain.data.samplers.window`; a sequence's first frames repeat its first frame).
     """
 
     def __init__(
@@ -104,10 +108,14 @@ class PairedFrames(Dataset):
         seed: int = 0,
         identity: bool = False,
         more: Sequence[tuple[str | Path, Sequence[str]]] = (),
+        frames: int = 1,
     ) -> None:
         from derain import contract
 
+        if frames < 1:
+            raise ValueError(f"frames must be at least 1, got {frames}")
         self._contract = contract
+        self.frames = frames
         self.root = Path(root)
         self.recording = open_recording(self.root)
         sources = [(self.recording, list(towns)), *((open_recording(r), list(t)) for r, t in more)]
@@ -148,6 +156,12 @@ class PairedFrames(Dataset):
     def __len__(self) -> int:
         return len(self.refs)
 
+    def window(self, index: int) -> list[int]:
+        """The items whose rainy frames make ``index``'s input, oldest first (``[index]`` for K = 1)."""
+        from derain.data.samplers import window
+
+        return window(self.lengths, index, self.frames)
+
     def load(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """The prepared (256, 256, 3) uint8 rainy and clear frames of one item, uncropped."""
         ref = self.refs[index]
@@ -168,7 +182,11 @@ class PairedFrames(Dataset):
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         rainy, clear = self.load(index)
-        item = {"rainy": _chw(rainy), "clear": _chw(clear), "index": index}
+        if self.frames > 1:
+            earlier = [_chw(self.load(i)[0]) for i in self.window(index)[:-1]]
+            item = {"rainy": torch.cat([*earlier, _chw(rainy)]), "clear": _chw(clear), "index": index}
+        else:
+            item = {"rainy": _chw(rainy), "clear": _chw(clear), "index": index}
         return crop_item(item, self.crop_origin(index), self.patch_size)
 
 
@@ -215,7 +233,13 @@ class CachedPairs(Dataset):
     def batch(self, indices: Sequence[int]) -> dict[str, torch.Tensor]:
         """Gather a batch directly (no DataLoader), on the cache's device."""
         idx = torch.as_tensor(list(indices), dtype=torch.long, device=self.rainy.device)
-        rainy, clear = self.rainy.index_select(0, idx), self.clear.index_select(0, idx)
+        clear = self.clear.index_select(0, idx)
+        if self.source.frames > 1:  # each item's window of rainy frames, channel-stacked
+            windows = [i for index in indices for i in self.source.window(int(index))]
+            widx = torch.as_tensor(windows, dtype=torch.long, device=self.rainy.device)
+            rainy = self.rainy.index_select(0, widx).reshape(len(idx), -1, *self.rainy.shape[2:])
+        else:
+            rainy = self.rainy.index_select(0, idx)
         size = self.source.patch_size
         if size is None or size == 256:
             return {"rainy": rainy, "clear": clear}
@@ -229,7 +253,8 @@ class CachedPairs(Dataset):
         return {"rainy": rainy, "clear": clear}
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        item = {"rainy": self.rainy[index].cpu(), "clear": self.clear[index].cpu(), "index": index}
+        rainy = self.rainy[self.source.window(index)].flatten(0, 1).cpu()
+        item = {"rainy": rainy, "clear": self.clear[index].cpu(), "index": index}
         return crop_item(item, self.source.crop_origin(index), self.source.patch_size)
 
 

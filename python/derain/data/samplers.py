@@ -23,6 +23,11 @@ epoch holds every rainy frame once plus, from the identity sequences, ``s / (1 -
 identity frames, so that they are a share s of the epoch. Each identity sequence contributes one run
 of consecutive frames (its share of the count, at a start drawn per epoch), so the schemes' pair units
 and STSB's time order hold for them as for the rainy sequences.
+
+**Windows** (the temporal model): a frame's input is the window of K frames ending at it, from its
+own sequence only (``window``); the first K-1 frames of a sequence repeat the sequence's first frame
+where there is no earlier one. The samplers still choose targets, so every frame is a target exactly
+once per epoch whatever K is, and a window never crosses a town or weather boundary.
 """
 
 from __future__ import annotations
@@ -87,6 +92,20 @@ def stsb_units(lengths: Sequence[int], rng: np.random.Generator) -> list[Unit]:
             next_unit[source] += 1
             remaining -= 1
     return order
+
+
+def window(lengths: Sequence[int], index: int, frames: int) -> list[int]:
+    """The dataset indices of the ``frames`` frames ending at ``index``, oldest first, all of
+    ``index``'s sequence: positions p-K+1 .. p, each clamped to the sequence's first frame."""
+    if frames < 1:
+        raise ValueError(f"a window holds at least one frame, got {frames}")
+    total = int(sum(lengths))
+    if not 0 <= index < total:
+        raise IndexError(f"frame index {index} is outside the dataset's {total} frames")
+    offsets = _offsets(lengths)
+    sequence = int(np.searchsorted(np.cumsum(lengths), index, side="right"))
+    start = offsets[sequence]
+    return [max(start, index - back) for back in range(frames - 1, -1, -1)]
 
 
 def epoch_batches(

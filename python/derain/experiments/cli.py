@@ -127,6 +127,22 @@ def register(subparsers: argparse._SubParsersAction, name: str = "experiment", h
     real.add_argument("--seed", type=int, default=0, help="seed of the 2-D filter rain")
     real.set_defaults(func=_real)
 
+    t = commands.add_parser(
+        "temporal",
+        help="single-frame vs temporal deraining on the test town (reports/temporal.md)",
+        description="Derain every frame of the test town's heavy and light rain with a single-frame and a "
+        "temporal model through the Rust engine: PSNR/SSIM, PilotNet MAE, flicker and a side-by-side GIF.",
+    )
+    t.add_argument("--data", type=Path, required=True, help="recording folder (its test town)")
+    t.add_argument("--single", type=Path, required=True, help="single-frame deraining ONNX file")
+    t.add_argument(
+        "--temporal", type=Path, required=True, help="temporal deraining ONNX file (derain train --frames K)"
+    )
+    t.add_argument("--pilotnet", type=Path, default=Path("models/pilotnet.onnx"), help="steering ONNX file")
+    t.add_argument("--out", type=Path, default=Path("reports"), help="report folder (default reports/)")
+    t.add_argument("--no-gif", action="store_true", help="skip the side-by-side GIF")
+    t.set_defaults(func=_temporal)
+
     r = commands.add_parser(
         "report",
         help="assemble reports/README.md from batching.json, steering.json and speed.json",
@@ -196,6 +212,16 @@ def _real(args: argparse.Namespace) -> int:
         "derain experiment real " + " ".join(sys.argv[3:]) if len(sys.argv) > 3 else "derain experiment real"
     )
     run_real(args.data, models, args.out, every=args.every, seed=args.seed, command=command)
+    return 0
+
+
+def _temporal(args: argparse.Namespace) -> int:
+    import sys
+
+    from derain.experiments.temporal import run_temporal
+
+    command = "derain experiment temporal " + " ".join(sys.argv[3:])
+    run_temporal(args.data, args.single, args.temporal, args.pilotnet, args.out, command, gif=not args.no_gif)
     return 0
 
 

@@ -30,6 +30,7 @@ __all__ = [
     "flops_per_frame",
     "input_shape",
     "model_config",
+    "model_frames",
     "model_kind",
     "model_name",
     "parameter_count",
@@ -67,6 +68,11 @@ def model_config(model: nn.Module) -> dict[str, Any]:
     return asdict(model.config)
 
 
+def model_frames(model: nn.Module) -> int:
+    """How many consecutive frames the model reads (K of the temporal variant; 1 for the others)."""
+    return int(getattr(model.config, "frames", 1))
+
+
 def model_kind(name: str) -> str:
     """The preprocessing contract's kind for a model: 'derain' or 'steering'."""
     if name not in MODELS:
@@ -95,7 +101,8 @@ def flops_per_frame(model: nn.Module, shape: tuple[int, ...] | None = None) -> i
     seconds on a CPU)."""
     name = model_name(model)
     if shape is None:
-        shape = input_shape(model_kind(name))
+        channels, height, width = input_shape(model_kind(name))
+        shape = (channels * model_frames(model), height, width)
     with torch.device("meta"):
         copy = build_model(name, model_config(model)).eval()
     counter = FlopCounterMode(display=False)

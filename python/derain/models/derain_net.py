@@ -20,6 +20,13 @@ a correction that is added to the input (``derained = rainy + head(...)``, no ta
 so an untrained network is the identity and a trained one can only change what it learnt to change.
 The paper's version repaints the whole frame from a 1x1 code and skips; on frames unlike the training
 data (a real camera) that repainting made them worse than they came in.
+
+``frames=K`` (K > 1) is the temporal variant: the input is the current rainy frame and the K-1 frames
+before it, channel-stacked oldest first (N x 3K x 256 x 256), and the output is the current frame
+derained. Rain streaks are new in every frame while the road moves slowly, so the frames before show
+what this frame's streaks hide. Only the first convolution sees the extra channels, so a frame costs
+about 8% more than the single-frame network at width 16 (0.66 vs 0.61 GFLOPs for K = 3); with ``residual`` the correction is added
+to the current (last) frame.
 """
 
 from __future__ import annotations
@@ -40,12 +47,15 @@ class DerainNetConfig:
     code_channels: int = 100
     encoder_activation: str = "relu"  # "relu" | "leaky_relu"
     residual: bool = False  # output = input + correction (the product variant), not tanh(...)
+    frames: int = 1  # K: the current frame and the K-1 before it, channel-stacked oldest first
 
     def __post_init__(self) -> None:
         if self.width < 1:
             raise ValueError(f"DerainNetConfig.width must be >= 1, got {self.width}")
         if self.code_channels < 1:
             raise ValueError(f"DerainNetConfig.code_channels must be >= 1, got {self.code_channels}")
+        if not 1 <= self.frames <= 16:
+            raise ValueError(f"DerainNetConfig.frames must be in 1..16, got {self.frames}")
         if self.encoder_activation not in ("relu", "leaky_relu"):
             raise ValueError(
                 f"DerainNetConfig.encoder_activation must be 'relu' or 'leaky_relu', "
@@ -77,8 +87,9 @@ class _Fuse(nn.Module):
 
 
 class DerainNet(nn.Module):
-    """Rainy RGB in [0, 1] (N x 3 x 256 x 256) -> derained RGB (tanh range, or input + correction with
-    ``residual``), same shape."""
+    """Rainy RGB in [0, 1] (N x 3 x 256 x 256, or N x 3K x 256 x 256 for a window of K frames, oldest
+    first) -> the current frame derained (tanh range, or input + correction with ``residual``),
+    N x 3 x 256 x 256."""
 
     def __init__(self, config: DerainNetConfig | None = None) -> None:
         super().__init__()
@@ -87,7 +98,7 @@ class DerainNet(nn.Module):
         act = self.config.encoder_activation
 
         encoder: list[nn.Module] = []
-        in_channels = 3
+        in_channels = 3 * self.config.frames
         for i, out_channels in enumerate(channels):
             layers: list[nn.Module] = [nn.Conv2d(in_channels, out_channels, 4, 2, 1, bias=i == 0)]
             if i > 0:  # no BatchNorm on the encoder's input layer (DCGAN)
@@ -136,7 +147,7 @@ class DerainNet(nn.Module):
         for stage, fuse, skip in zip(self.decoder, self.fuse, reversed(skips), strict=True):
             x = fuse(stage(x), skip)
         if self.config.residual:
-            return rainy + self.head(x)
+            return rainy[:, -3:] + self.head(x)  # the current frame is the window's last
         return self.head(x)
 
 

@@ -32,6 +32,10 @@ pub struct Fixture {
     pub frame: Option<String>,
     /// A raw float32 input (steering models).
     pub input: Option<String>,
+    /// Frames whose contract tensors, channel-stacked oldest first, are the input (temporal
+    /// derain models).
+    #[serde(default)]
+    pub window: Option<Vec<String>>,
     pub outputs: Outputs,
 }
 

@@ -2,6 +2,7 @@
 
 use std::convert::Infallible;
 use std::hash::{BuildHasher, Hasher};
+use std::sync::Arc;
 
 use axum::body::{Body, Bytes};
 use axum::extract::multipart::MultipartError;
@@ -18,12 +19,16 @@ use tokio::time::{timeout_at, Instant};
 use crate::app::AppState;
 use crate::error::{ApiError, ErrorDetail};
 use crate::frame::{FrameResult, FrameSummary, ImageFormat};
+use crate::history::SharedHistory;
 use crate::negotiate::{negotiate, Representation};
 use crate::pool::Ticket;
 
 pub const STEERING_DERAINED_HEADER: HeaderName = HeaderName::from_static("x-steering-derained-deg");
 pub const STEERING_RAW_HEADER: HeaderName = HeaderName::from_static("x-steering-raw-deg");
 pub const FRAME_HEADER: HeaderName = HeaderName::from_static("x-frame");
+/// With a temporal model: how its window was made (`repeated` for a single frame, `history;
+/// frames=N` for the frames of a multi-frame request, which are consecutive).
+pub const WINDOW_HEADER: HeaderName = HeaderName::from_static("x-window");
 const SERVER_TIMING: HeaderName = HeaderName::from_static("server-timing");
 
 pub async fn derain(State(state): State<AppState>, request: Request) -> Response {
@@ -84,16 +89,21 @@ async fn handle(state: AppState, request: Request) -> Result<Response, ApiError>
     let Some(first) = frames.next() else {
         return Err(ApiError::MissingFrame);
     };
-    // The first frame is admitted (or refused with 503) before any response byte goes out.
-    let first = state.pool.try_submit(first, format)?;
     if frames.as_slice().is_empty() {
-        let result = finish(first, deadline, &state).await?;
+        // A frame alone: a temporal model sees it repeated (and `x-window: repeated` says so).
+        let ticket = state.pool.try_submit(first, format, None)?;
+        let result = finish(ticket, deadline, &state).await?;
         return Ok(single_response(&result, representation));
     }
+    // The frames of one request are consecutive frames of one stream.
+    let history = state.pool.new_history();
+    // The first frame is admitted (or refused with 503) before any response byte goes out.
+    let first = state.pool.try_submit(first, format, history.as_ref())?;
     Ok(streamed_response(
         state,
         first,
         frames.collect(),
+        history,
         representation,
         format,
     ))
@@ -235,15 +245,19 @@ fn json_result(frame: usize, result: &FrameResult) -> JsonResult<'_> {
     }
 }
 
-fn result_headers(result: &FrameResult) -> [(HeaderName, String); 3] {
-    [
+fn result_headers(result: &FrameResult) -> Vec<(HeaderName, String)> {
+    let mut headers = vec![
         (
             STEERING_DERAINED_HEADER,
             result.steering_derained_deg.to_string(),
         ),
         (STEERING_RAW_HEADER, result.steering_raw_deg.to_string()),
         (SERVER_TIMING, result.timings.server_timing()),
-    ]
+    ];
+    if let Some(window) = &result.window {
+        headers.push((WINDOW_HEADER, window.header_value()));
+    }
+    headers
 }
 
 fn single_response(result: &FrameResult, representation: Representation) -> Response {
@@ -270,6 +284,7 @@ fn streamed_response(
     state: AppState,
     first: Ticket,
     rest: Vec<Bytes>,
+    history: Option<Arc<SharedHistory>>,
     representation: Representation,
     format: ImageFormat,
 ) -> Response {
@@ -281,8 +296,9 @@ fn streamed_response(
     };
     let rest = stream::iter(rest).map(move |frame| -> BoxFuture<'static, _> {
         let state = state.clone();
+        let history = history.clone();
         Box::pin(async move {
-            let ticket = state.pool.submit(frame, format).await?;
+            let ticket = state.pool.submit(frame, format, history.as_ref()).await?;
             finish(ticket, Instant::now() + timeout, &state).await
         })
     });

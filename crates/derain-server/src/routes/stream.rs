@@ -5,6 +5,11 @@
 //! far) and then the derained image as a binary message, in frame order. A frame that fails
 //! gets a JSON text message with an `error` object instead, and the stream goes on.
 //!
+//! With a temporal model, the connection keeps one history (its frames in order, see
+//! [`crate::history`]): each derained frame is made with the frames before it that were
+//! derained; frames the `latest` policy drops never enter it, so its order holds. The text
+//! message then says what the window held (`window`).
+//!
 //! Up to [`Pool::stream_window`](crate::pool::Pool::stream_window) frames of one stream are in
 //! the workers at once, so one stream uses every core. Beyond that, the policy decides:
 //! `latest` keeps only the newest waiting frame and drops (counts and reports) older ones, so a
@@ -26,7 +31,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::app::AppState;
 use crate::error::{ApiError, ErrorDetail};
-use crate::frame::{FrameResult, ImageFormat, TimingsMs};
+use crate::frame::{FrameResult, ImageFormat, TimingsMs, WindowUse};
 
 /// WebSocket close code 1001: the server is going away.
 const CLOSE_GOING_AWAY: u16 = 1001;
@@ -106,6 +111,9 @@ struct FrameMessage {
     /// Frames this stream has dropped so far (`latest` policy).
     dropped: u64,
     timings_ms: TimingsMs,
+    /// A temporal model's window: the distinct frames it held, and any reset.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    window: Option<WindowUse>,
 }
 
 /// The text message sent instead, when a frame fails or a message is not a frame.
@@ -134,6 +142,7 @@ async fn run(socket: WebSocket, state: AppState, policy: Policy, format: ImageFo
     let _open = state.open_stream();
     let (mut sink, mut source) = socket.split();
     let window = state.pool.stream_window();
+    let history = state.pool.new_history();
     let mut waiting: VecDeque<Waiting> = VecDeque::new();
     let mut in_flight = FuturesOrdered::new();
     let mut next_number = 0u64;
@@ -157,9 +166,10 @@ async fn run(socket: WebSocket, state: AppState, policy: Policy, format: ImageFo
         let next_bytes = waiting.front().filter(|_| room).map(|w| w.bytes.clone());
         let submit = {
             let pool = &state.pool;
+            let history = history.as_ref();
             async move {
                 match next_bytes {
-                    Some(bytes) => pool.submit(bytes, format).await,
+                    Some(bytes) => pool.submit(bytes, format, history).await,
                     None => std::future::pending().await,
                 }
             }
@@ -241,6 +251,7 @@ async fn send_result(sink: &mut Sink, done: Done, dropped: u64) -> Result<(), ax
                 latency_ms: done.arrived.elapsed().as_secs_f64() * 1e3,
                 dropped,
                 timings_ms: result.timings.as_millis(),
+                window: result.window,
             };
             let text = serde_json::to_string(&message).unwrap_or_default();
             sink.send(Message::Text(text.into())).await?;

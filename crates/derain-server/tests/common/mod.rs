@@ -35,12 +35,21 @@ pub fn pipeline() -> Arc<Pipeline> {
         .clone()
 }
 
+/// The temporal fixture (a window of 3 frames) with the fixture PilotNet.
+pub fn temporal_pipeline() -> Arc<Pipeline> {
+    static PIPELINE: OnceLock<Arc<Pipeline>> = OnceLock::new();
+    PIPELINE
+        .get_or_init(|| {
+            let derainer =
+                Derainer::load(fixture("derain_temporal.onnx"), Limits::default()).unwrap();
+            let steerer = Steerer::load(fixture("pilotnet.onnx"), Limits::default()).unwrap();
+            Arc::new(Pipeline::new(derainer, steerer).unwrap())
+        })
+        .clone()
+}
+
 pub fn models_json() -> serde_json::Value {
-    let pipeline = pipeline();
-    serde_json::json!({
-        "derain": pipeline.derainer().info(),
-        "steering": pipeline.steerer().info(),
-    })
+    derain_server::app::models_json(&pipeline())
 }
 
 pub fn settings() -> Settings {
@@ -131,7 +140,21 @@ pub struct TestServer {
 
 impl TestServer {
     pub async fn start(engine: Arc<dyn Engine>, settings: Settings) -> TestServer {
-        let state = AppState::new(engine, models_json(), settings).unwrap();
+        TestServer::start_with_models(engine, models_json(), settings).await
+    }
+
+    /// The temporal fixture pipeline with the default test settings.
+    pub async fn temporal() -> TestServer {
+        let models = derain_server::app::models_json(&temporal_pipeline());
+        TestServer::start_with_models(temporal_pipeline(), models, settings()).await
+    }
+
+    pub async fn start_with_models(
+        engine: Arc<dyn Engine>,
+        models: serde_json::Value,
+        settings: Settings,
+    ) -> TestServer {
+        let state = AppState::new(engine, models, settings).unwrap();
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap();
         let (stop, stopped) = oneshot::channel::<()>();

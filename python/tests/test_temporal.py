@@ -1,0 +1,142 @@
+"""The temporal deraining model end to end in Python: export with K in the contract, the Rust
+engine's windows and per-stream history against PyTorch, and `derain experiment temporal`."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import derain
+from derain import contract
+from derain.export import export_onnx, read_metadata
+from derain.models import build_model
+
+
+def _temporal_model(seed: int = 0, frames: int = 3) -> torch.nn.Module:
+    """A tiny temporal model whose head is not zero, so the frames before change the output."""
+    torch.manual_seed(seed)
+    model = build_model("derain_net", {"width": 4, "code_channels": 8, "residual": True, "frames": frames})
+    with torch.no_grad():
+        for p in model.head.parameters():
+            p.copy_(0.05 * torch.randn(p.shape))
+    return model.eval()
+
+
+@pytest.fixture(scope="module")
+def temporal_onnx(tmp_path_factory):
+    model = _temporal_model()
+    path = tmp_path_factory.mktemp("temporal") / "temporal.onnx"
+    export_onnx(model, "derain", path, {"scheme": "test"}, parity_inputs=1)
+    return model, path
+
+
+@pytest.fixture(scope="module")
+def pilotnet_onnx(tmp_path_factory):
+    torch.manual_seed(1)
+    path = tmp_path_factory.mktemp("pilot") / "pilotnet.onnx"
+    export_onnx(build_model("pilotnet", {}).eval(), "steering", path, {"scheme": "test"}, parity_inputs=1)
+    return path
+
+
+def frames(count: int, size=(256, 256), seed: int = 0) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 256, size=(*size, 3), dtype=np.uint8) for _ in range(count)]
+
+
+def torch_derain(model, window: list[np.ndarray]) -> np.ndarray:
+    x = np.concatenate([contract.frame_tensor(contract.prepare_frame(f)) for f in window])[None]
+    with torch.no_grad():
+        return model(torch.from_numpy(x)).numpy()
+
+
+def test_the_export_carries_the_window_and_the_rust_engine_matches_torch(temporal_onnx):
+    model, path = temporal_onnx
+    meta = read_metadata(path)
+    assert meta["contract"]["frames"] == 3 and meta["contract"]["input"]["shape"] == [1, 9, 256, 256]
+    assert meta["contract"] == contract.default_contract("derain", frames=3)
+    derainer = derain.Derainer(path)
+    assert derainer.frames == 3
+    window = frames(3, seed=4)
+    expected = torch_derain(model, window)
+    tensor = np.concatenate([contract.frame_tensor(f) for f in window])[None]
+    assert np.abs(derainer.run_tensor(tensor) - expected).max() <= 1e-4
+    got = derainer.derain_window(window).astype(int)
+    assert np.abs(got - contract.output_to_image(expected).astype(int)).max() <= 1
+    # a frame alone is its own window, repeated; and the frames before do change the output
+    np.testing.assert_array_equal(derainer.derain(window[-1]), derainer.derain_window([window[-1]] * 3))
+    assert not np.array_equal(derainer.derain(window[-1]), derainer.derain_window(window))
+    with pytest.raises(derain.InputError, match="windows of 3 consecutive frames, got 2"):
+        derainer.derain_window(window[:2])
+    with pytest.raises(derain.InputError, match="list of frames"):
+        derainer.derain_window(5)
+    with pytest.raises(derain.InputError, match="only a derain model"):
+        derain.default_contract_json("steering", 2)
+
+
+def test_a_pipeline_keeps_one_streams_history_until_reset_or_a_new_size(temporal_onnx, pilotnet_onnx):
+    _, path = temporal_onnx
+    pipeline = derain.Pipeline.load(path, pilotnet_onnx)
+    assert pipeline.frames == 3
+    stream = frames(5, seed=2)
+    for i, frame in enumerate(stream):
+        result = pipeline.run_stream(frame)
+        window = [stream[0] if j < 0 else stream[j] for j in range(i - 2, i + 1)]
+        np.testing.assert_array_equal(result["derained"], pipeline.run_window(window)["derained"])
+        assert result["history_reset"] is None
+    pipeline.reset()
+    alone = pipeline.run_stream(stream[3])
+    np.testing.assert_array_equal(alone["derained"], pipeline.run(stream[3])["derained"])
+    other_camera = frames(1, size=(300, 400), seed=9)[0]
+    assert pipeline.run_stream(other_camera)["history_reset"] == "size_changed"
+    assert pipeline.run(stream[0])["history_reset"] is None
+
+
+def test_flicker_and_windows_helpers():
+    from derain.experiments.temporal import flicker, windows
+
+    still = [np.full((4, 4, 3), 7, np.uint8)] * 3
+    assert flicker(still) == 0.0
+    moving = [np.zeros((2, 2, 3), np.uint8), np.full((2, 2, 3), 10, np.uint8)]
+    assert flicker(moving) == 10.0
+    seq = [np.full((1, 1, 3), v, np.uint8) for v in range(4)]
+    assert [[int(f[0, 0, 0]) for f in w] for w in windows(seq, 3)] == [
+        [0, 0, 0],
+        [0, 0, 1],
+        [0, 1, 2],
+        [1, 2, 3],
+    ]
+
+
+def test_the_temporal_experiment_writes_its_report_and_numbers(
+    tiny_recording, temporal_onnx, pilotnet_onnx, tmp_path
+):
+    from derain.experiments.temporal import run_temporal
+
+    torch.manual_seed(3)
+    single = tmp_path / "single.onnx"
+    export_onnx(
+        build_model("derain_net", {"width": 4, "residual": True}).eval(),
+        "derain",
+        single,
+        {},
+        parity_inputs=1,
+    )
+    out = tmp_path / "report"
+    results = run_temporal(
+        tiny_recording, single, temporal_onnx[1], pilotnet_onnx, out, "test", log=lambda *_: None
+    )
+    data = json.loads((out / "temporal.json").read_text())
+    for name in ("single", "temporal"):
+        for key in ("psnr_heavy", "ssim_heavy", "mae_heavy_deg", "flicker", "psnr_light", "mae_light_deg"):
+            assert np.isfinite(data[name][key]), (name, key)
+    # the single model is the identity at initialisation: it returns the rainy input unchanged
+    assert data["single"]["psnr_heavy"] == pytest.approx(data["inputs"]["psnr_heavy"], abs=1e-9)
+    assert data["temporal"]["frames_per_window"] == 3 and results["frames"] == data["frames"]
+    text = (out / "temporal.md").read_text()
+    assert "temporal, K = 3" in text and "temporal_heavy_rain.gif" in text
+    assert (out / "temporal_heavy_rain.gif").stat().st_size > 0
+    with pytest.raises(ValueError, match="needs a temporal model"):
+        run_temporal(tiny_recording, single, single, pilotnet_onnx, out, "test", log=lambda *_: None)
