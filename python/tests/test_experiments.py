@@ -144,6 +144,11 @@ def test_batching_markdown_names_missing_runs_and_unsupported_orderings():
     assert "**Incomplete: 2 runs of this budget are missing: stsb-s3, strb-s3.**" in text
     assert "not supported, the seeds do not separate STRB and STSB" in text
     assert "Figures 8-9 need the runs' checkpoints" not in text
+    assert "over 3 seeds" in text
+    results = fake_batching_results({"stsb": [0.03, 0.01, 0.02], "strb": [0.01, 0.03], "rtrb": [0.02]})
+    # seeds per scheme differ while the table fills: the header names each scheme's count
+    text = batching.batching_markdown(results)
+    assert "over the complete seeds of each scheme (RTRB 1, STRB 2, STSB 3)" in text
     results["figures"] = {"curves": batching.FIG_CURVES}
     assert "Figures 8-9 need the runs' checkpoints" in batching.batching_markdown(results)
 

@@ -656,18 +656,9 @@ def run_batching(
         f"results in {results_root}"
     )
     actions = train_all(data, runs_root, budget, log=log, results=results_root, max_new_runs=max_new_runs)
-    identity = recording_identity(recording_meta(data))
     names = [run_name(scheme, seed) for scheme in budget.schemes for seed in budget.seeds]
-    complete = [
-        n
-        for n, (scheme, seed) in zip(
-            names, [(sc, se) for sc in budget.schemes for se in budget.seeds], strict=True
-        )
-        if published_state(
-            results_root / n, wanted_settings(data, scheme, seed, budget), identity, budget.epochs
-        )
-        == "done"
-    ]
+    # every run train_all did not leave for later is published by now
+    complete = [n for n in names if actions[n] != "left"]
     missing = [n for n in names if n not in complete]
     if not complete:
         raise ValueError(

@@ -136,14 +136,23 @@ def comparison_sentence(pair: str, comparison: dict[str, Any], metric: str = "te
     return text + f": not supported, the seeds do not separate {a} and {b}."
 
 
+def _spread_words(seeds_per_scheme: dict[str, int]) -> str:
+    """What the ± of Table 1 means, with the number of complete seeds of each scheme when they differ
+    (a table still filling run by run)."""
+    counts = set(seeds_per_scheme.values())
+    if not counts or max(counts) < 2:
+        return "one seed, so no spread"
+    if len(counts) == 1:
+        return f"mean ± sample standard deviation over {counts.pop()} seeds"
+    each = ", ".join(f"{scheme.upper()} {n}" for scheme, n in sorted(seeds_per_scheme.items()))
+    return f"mean ± sample standard deviation over the complete seeds of each scheme ({each})"
+
+
 def batching_markdown(results: dict[str, Any]) -> str:
     """``batching.md`` from the results dict ``run_batching`` writes (also ``batching.json``)."""
     summary = results["summary"]
     runs = results["runs"]
-    n_seeds = max((stat["test_mse"]["n"] for stat in summary.values()), default=0)
-    spread = (
-        f"mean ± sample standard deviation over {n_seeds} seeds" if n_seeds > 1 else "one seed, so no spread"
-    )
+    spread = _spread_words({scheme: int(stat["test_mse"]["n"]) for scheme, stat in summary.items()})
     lines = [
         "# Batching schemes: Table 1 and Figures 8-9 on our data",
         "",

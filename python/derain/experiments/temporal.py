@@ -27,6 +27,7 @@ import numpy as np
 RESULTS_FILE = "temporal.json"
 REPORT_FILE = "temporal.md"
 GIF_FILE = "temporal_heavy_rain.gif"
+GIF_FRAMES = 30  # frames of the side-by-side GIF (10 frames/s: 3 s)
 RAINS = ("heavy_rain", "light_rain")
 SHORT = {"heavy_rain": "heavy", "light_rain": "light"}
 
@@ -84,7 +85,9 @@ def evaluate_model(
     return result, outputs
 
 
-def write_gif(path: Path, columns: Sequence[Sequence[np.ndarray]], count: int = 30, scale: int = 128) -> Path:
+def write_gif(
+    path: Path, columns: Sequence[Sequence[np.ndarray]], count: int = GIF_FRAMES, scale: int = 128
+) -> Path:
     """Side by side, one column per sequence (same length), the first ``count`` frames, each scaled
     to ``scale`` pixels, at 10 frames/s."""
     import cv2
@@ -247,8 +250,9 @@ def run_temporal(
         for name, model in (("single", single), ("temporal", temporal)):
             scores, outputs = evaluate_model(model, steerer, sequences, clear, lane, recorded)
             per_model[name].setdefault("scores", []).append((len(records), scores))
-            for rain in RAINS:
-                per_model[name].setdefault(rain, []).extend(outputs[rain])
+            # only the GIF's frames are kept (the first of the heavy-rain sequence), not every output
+            shown = per_model[name].setdefault("heavy_rain", [])
+            shown.extend(outputs["heavy_rain"][: max(GIF_FRAMES - len(shown), 0)])
         clear_all += clear
         for rain in RAINS:
             rainy_all[rain] += sequences[rain]
