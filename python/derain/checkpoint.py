@@ -2,7 +2,9 @@
 
 ``runs/NAME/`` holds ``config.json`` (the resolved configuration), ``checkpoint.pt`` (the latest
 epoch, written atomically so a crash never leaves a torn file), ``metrics.jsonl`` and ``metrics.csv``
-(one row per epoch) and, once training has finished, ``summary.json`` (final and test metrics).
+(one row per epoch) and, once training has finished, ``summary.json`` (final and test metrics). A run
+with ``keep_best`` also holds ``best.pt``: the weights of its lowest validation loss, which its test
+metrics, evaluation and export use (``checkpoint.pt`` stays the latest epoch, for ``--resume``).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import torch
 from torch import nn
 
 CHECKPOINT = "checkpoint.pt"
+BEST = "best.pt"  # the weights of the lowest validation loss, for runs with keep_best
 CONFIG = "config.json"
 METRICS_JSONL = "metrics.jsonl"
 METRICS_CSV = "metrics.csv"
@@ -60,8 +63,22 @@ def save_checkpoint(run_dir: Path, state: dict[str, Any]) -> None:
     _atomic_write(run_dir / CHECKPOINT, lambda tmp: torch.save(state, tmp))
 
 
-def load_checkpoint(run_dir: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    path = run_dir / CHECKPOINT
+def save_best(run_dir: Path, state: dict[str, Any]) -> None:
+    _atomic_write(run_dir / BEST, lambda tmp: torch.save(state, tmp))
+
+
+def kept_weights(run_dir: Path) -> str:
+    """Which file holds the weights a run is used with: ``best.pt`` for a run trained with
+    ``keep_best``, else ``checkpoint.pt``."""
+    config_path = Path(run_dir) / CONFIG
+    keep_best = config_path.is_file() and bool(read_json(config_path).get("keep_best"))
+    return BEST if keep_best else CHECKPOINT
+
+
+def load_checkpoint(
+    run_dir: Path, map_location: str | torch.device = "cpu", name: str = CHECKPOINT
+) -> dict[str, Any]:
+    path = run_dir / name
     if not path.is_file():
         raise RunError(f"{path} is missing: nothing to resume or export (train first)")
     try:
@@ -119,10 +136,10 @@ def write_metrics_csv(run_dir: Path) -> None:
 
 
 def load_model(run_dir: Path) -> tuple[nn.Module, dict[str, Any]]:
-    """The run's model (eval mode, CPU) and its checkpoint."""
+    """The run's model (eval mode, CPU) and its checkpoint: the best epoch's for a ``keep_best`` run."""
     from derain.models import build_model
 
-    state = load_checkpoint(run_dir)
+    state = load_checkpoint(run_dir, name=kept_weights(run_dir))
     model = build_model(state["model"], state["arch"])
     model.load_state_dict(state["state_dict"])
     return model.eval(), state
@@ -153,7 +170,9 @@ def load_run_for_export(run_dir: Path) -> tuple[nn.Module, dict[str, Any]]:
             "generator_version": data_meta.get("generator_version", data_meta.get("version")),
             "max_frames_per_town": config.get("max_frames_per_town"),
         },
-        "epochs": int(state["epoch"]),
+        "epochs": int(summary.get("epochs") or state["epoch"]),
+        # the epoch whose weights these are: the last, or the best validation one (keep_best)
+        "kept_epoch": int(state["epoch"]),
         "seed": config.get("seed"),
         "metrics": summary.get("test", {}),
         "commit": config.get("commit"),

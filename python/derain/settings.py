@@ -50,6 +50,10 @@ class TrainSettings:
     seed: int = 0
     scheme: str = "strb"  # batching scheme: stsb | strb | rtrb
     bn_batches: int = 20  # training batches that re-estimate BatchNorm statistics after each epoch
+    weight_decay: float = 0.0  # > 0: AdamW's decoupled weight decay (0 = the paper's plain Adam)
+    #: keep the weights of the epoch with the lowest validation loss (``best.pt``) and test and export
+    #: those; False keeps the last epoch's (the paper's)
+    keep_best: bool = False
 
     # -- the deraining data
     rain: str = "heavy_rain"  # heavy_rain | light_rain | both (each frame twice)
@@ -68,6 +72,9 @@ class TrainSettings:
     shift_correction: float | None = None  # steering degrees per pixel of shift; from meta.json
     brightness: tuple[float, float] = (0.6, 1.4)
     segments: tuple[str, ...] | None = None  # only these segment kinds; None = all
+    #: validate and test only on these segment kinds (PilotNet: the lane-following frames the
+    #: steering test scores); None = every frame
+    eval_segments: tuple[str, ...] | None = None
 
     # -- the machine (may change on --resume)
     device: str | None = None  # cpu | cuda | cuda:N; None = cuda when present
@@ -108,7 +115,7 @@ class TrainSettings:
         given = {k: v for k, v in values.items() if k in names}
         if values.get("amp") is False and "precision" not in values:  # runs made before --precision
             given["precision"] = "fp32"
-        for name in ("extra_data", "segments", "brightness"):
+        for name in ("extra_data", "segments", "eval_segments", "brightness"):
             if isinstance(given.get(name), list):
                 given[name] = tuple(given[name])
         return cls(**given)
@@ -137,6 +144,8 @@ class TrainSettings:
             raise ValueError(f"--frames must be at most 16, got {self.frames}")
         if not self.lr > 0:
             raise ValueError(f"--lr must be positive, got {self.lr}")
+        if not 0.0 <= self.weight_decay < 1.0:
+            raise ValueError(f"--weight-decay must be in [0, 1), got {self.weight_decay}")
         if not 0.0 <= self.identity_share < 1.0:
             raise ValueError(f"--identity-share must be in [0, 1), got {self.identity_share}")
         if not 0.0 <= self.augment_share <= 1.0:

@@ -383,7 +383,7 @@ def fit(
     model = build_model(settings.model, settings.arch).to(device)
     if settings.channels_last:
         model = model.to(memory_format=torch.channels_last)
-    optimizer = torch.optim.Adam(model.parameters(), lr=settings.lr, betas=(settings.beta1, settings.beta2))
+    optimizer = make_optimizer(model, settings)
     use_scaler = settings.precision_used == "fp16"
     scaler = torch.amp.GradScaler("cuda", enabled=use_scaler)
     start_epoch = 0
@@ -442,6 +442,15 @@ def fit(
             model, device_ids=[device.index] if device.type == "cuda" else None
         )
 
+    # keep_best: the lowest validation loss so far (a resumed run reads it from its metrics)
+    best_val = (
+        min(
+            (float(r["val_loss"]) for r in run_files.read_metrics(run_dir) if r.get("val_loss") is not None),
+            default=math.inf,
+        )
+        if resume and is_main()
+        else math.inf
+    )
     for epoch in range(start_epoch, settings.epochs):
         sampler.set_epoch(epoch)
         task.train.set_epoch(epoch)
@@ -465,14 +474,33 @@ def fit(
             )
             run_files.append_metrics(run_dir, row)
             print(_format_row(row))
+            if settings.keep_best and row["val_loss"] < best_val:
+                best_val = row["val_loss"]
+                run_files.save_best(
+                    run_dir,
+                    {
+                        "model": settings.model,
+                        "arch": settings.arch,
+                        "state_dict": model.state_dict(),
+                        "epoch": epoch + 1,
+                    },
+                )
         if distributed:
             dist.barrier()
 
+    kept: dict[str, Any] = {}
+    if settings.keep_best:
+        if distributed:
+            dist.barrier()  # rank 0 has written best.pt
+        best = run_files.load_checkpoint(run_dir, map_location=device, name=run_files.BEST)
+        model.load_state_dict(best["state_dict"])
+        kept = {"kept_epoch": int(best["epoch"])}
     test = evaluate(model, task, task.test, settings, device)
     rows = run_files.read_metrics(run_dir) if is_main() else []
     summary = {
         "complete": True,
         "epochs": settings.epochs,
+        **kept,
         "final": rows[-1] if rows else {},
         "test": {f"test_{k}": v for k, v in test.items()},
         "finished": utc_now(),
@@ -484,6 +512,16 @@ def fit(
         dist.barrier()
         dist.destroy_process_group()
     return summary
+
+
+def make_optimizer(model: nn.Module, settings: TrainSettings) -> torch.optim.Optimizer:
+    """The paper's Adam, or AdamW (decoupled weight decay) when ``weight_decay`` is set."""
+    betas = (settings.beta1, settings.beta2)
+    if settings.weight_decay > 0:
+        return torch.optim.AdamW(
+            model.parameters(), lr=settings.lr, betas=betas, weight_decay=settings.weight_decay
+        )
+    return torch.optim.Adam(model.parameters(), lr=settings.lr, betas=betas)
 
 
 def train_epoch(model, task, sampler, optimizer, scaler, settings, device, epoch) -> dict[str, Any]:
@@ -696,6 +734,15 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
         help="constant (default, the paper's) or cosine decay",
     )
     parser.add_argument("--no-progress", dest="progress", action="store_const", const=False)
+    parser.add_argument(
+        "--weight-decay", type=float, help="AdamW's decoupled weight decay (default 0: the paper's Adam)"
+    )
+    parser.add_argument(
+        "--keep-best",
+        action="store_const",
+        const=True,
+        help="test, evaluate and export the epoch with the lowest validation loss (best.pt), not the last",
+    )
 
 
 def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> None:

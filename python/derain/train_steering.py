@@ -3,8 +3,8 @@
 PilotNet predicts the recorded steering-wheel angle (degrees) from the contract's YUV road crop. As
 in Bojarski et al. 2016, training frames are augmented with random horizontal shifts, whose label is
 corrected by the steering the recording's controller would add for that change of heading, and with
-random brightness. It validates on the validation town's clear frames and reports test MAE on the
-test town's; the full steering evaluation (segment filter, rainy and derained conditions) is
+random brightness. It validates on the validation town's clear lane-following frames and reports
+test MAE on the test town's (``eval_segments``); the full steering evaluation (segment filter, rainy and derained conditions) is
 ``derain experiment steering``. Same run folder, checkpoints, ``--resume`` and torchrun support as
 ``derain train`` (it is the same loop).
 
@@ -20,6 +20,7 @@ from typing import Any
 
 import torch
 
+from derain.data.layout import LANE_FOLLOWING_SEGMENTS
 from derain.settings import TrainSettings, resolve
 from derain.train import Task, add_common_arguments, extra_train_towns, fit, saved_config
 
@@ -38,6 +39,9 @@ STEERING_DEFAULTS: dict[str, Any] = {
     # PilotNet is 0.05 GFLOPs a frame, so bf16 buys little, and a regression in degrees loses to its
     # 8-bit mantissa: a tiny run trained measurably slower under bf16 autocast than in fp32.
     "precision": "fp32",
+    # validated and tested on the frames the steering test scores: at an intersection one late turn
+    # costs tens of degrees, and such frames decided which epoch looked best
+    "eval_segments": LANE_FOLLOWING_SEGMENTS,
 }
 
 # The generator's lane keeping is pure pursuit, road wheel = atan(2 L sin(alpha) / d), with wheelbase
@@ -99,10 +103,9 @@ def steering_task(settings: TrainSettings, device: torch.device) -> Task:
         train.preload(progress=is_main() and settings.progress is not False)
     if "output_scale" not in settings.arch:
         raise ValueError("PilotNet's arch needs its output_scale (steering_config sets it from the labels)")
-    val = SteeringFrames(towns=towns["val"], max_frames_per_town=settings.max_eval_frames_per_town, **common)
-    test = SteeringFrames(
-        towns=towns["test"], max_frames_per_town=settings.max_eval_frames_per_town, **common
-    )
+    held_out = {"max_frames_per_town": settings.max_eval_frames_per_town, "segments": settings.eval_segments}
+    val = SteeringFrames(towns=towns["val"], **held_out, **common)
+    test = SteeringFrames(towns=towns["test"], **held_out, **common)
     return Task(
         train=train,
         val=val,

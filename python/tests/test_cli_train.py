@@ -71,6 +71,8 @@ def test_train_steering_then_export(tiny_recording, tmp_path, contracts):
     assert main(["train-steering", "--data", str(tiny_recording), "--out", str(run), *FAST]) == 0
     config = json.loads((run / "config.json").read_text())
     assert config["arch"]["output_scale"] >= 1.0 and config["shift_correction"] > 0
+    # validated and tested on the lane-following frames the steering test scores
+    assert config["eval_segments"] == ["straight", "gradual_turn"]
     onnx_path = tmp_path / "pilotnet.onnx"
     assert main(["export", str(run), "--out", str(onnx_path)]) == 0
     assert read_metadata(onnx_path)["contract"] == contracts["steering"]

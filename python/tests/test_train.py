@@ -223,3 +223,44 @@ def test_fine_tuning_starts_from_the_parent_and_carries_its_budget(tmp_path):
     budget = run_files.training_budget(config, run_files.read_metrics(child))
     assert budget["total_frames_seen"] == parent_frames + budget["frames_seen"]
     assert budget["total_epoch_seconds"] >= budget["epoch_seconds"]
+
+
+def test_keep_best_tests_and_loads_the_lowest_validation_epoch_and_survives_resume(tmp_path):
+    run = tmp_path / "run"
+    # an lr high enough that validation rises after the first epoch (fp32: the same path everywhere)
+    settings = {"lr": 2e-2, "keep_best": True, "precision": "fp32"}
+    fit(streak_config(run, epochs=2, **settings), streak_task, resume=False)
+    summary = fit(streak_config(run, epochs=3, **settings), streak_task, resume=True)
+    rows = run_files.read_metrics(run)
+    best_epoch = min(rows, key=lambda r: r["val_loss"])["epoch"]
+    assert best_epoch < 3, [r["val_loss"] for r in rows]  # else this test would not tell best from last
+    assert summary["kept_epoch"] == best_epoch
+    model, state = run_files.load_model(run)
+    assert state["epoch"] == best_epoch
+    # the test metrics are those of the kept weights: evaluate them again on the test split
+    config = streak_config(run, epochs=3, **settings)
+    task = streak_task(config, torch.device("cpu"))
+    again = evaluate(model, task, task.test, config, torch.device("cpu"))
+    assert again["mse"] == pytest.approx(summary["test"]["test_mse"], rel=1e-5)
+    # the latest epoch stays in checkpoint.pt for --resume
+    assert run_files.load_checkpoint(run)["epoch"] == 3
+    # a run without keep_best loads its last epoch
+    fit(streak_config(tmp_path / "last", epochs=2), streak_task, resume=False)
+    assert run_files.load_model(tmp_path / "last")[1]["epoch"] == 2
+    assert not (tmp_path / "last" / run_files.BEST).exists()
+
+
+def test_weight_decay_selects_adamw_and_shrinks_weights_the_plain_adam_keeps():
+    from derain.train import make_optimizer
+
+    model = torch.nn.Linear(4, 1)
+    assert type(make_optimizer(model, TrainSettings())) is torch.optim.Adam
+    decayed = make_optimizer(model, TrainSettings(weight_decay=0.1, lr=0.1))
+    assert type(decayed) is torch.optim.AdamW
+    before = model.weight.detach().clone()
+    model.weight.grad = torch.zeros_like(model.weight)
+    model.bias.grad = torch.zeros_like(model.bias)
+    decayed.step()  # zero gradient: only the decay moves the weights, by lr x weight_decay
+    assert torch.allclose(model.weight, before * (1 - 0.1 * 0.1))
+    with pytest.raises(ValueError, match="--weight-decay"):
+        TrainSettings(weight_decay=-1.0).check()

@@ -24,6 +24,8 @@ import numpy as np
 WEATHERS = ("clear", "light_rain", "heavy_rain")
 RAIN_WEATHERS = ("light_rain", "heavy_rain")
 SEGMENTS = ("straight", "gradual_turn", "sharp_turn", "intersection")
+#: the segment kinds a lane follower is judged on (the paper's steering test left out the rest)
+LANE_FOLLOWING_SEGMENTS = ("straight", "gradual_turn")
 SPLIT_NAMES = ("train", "val", "test")
 META_FILE = "meta.json"
 FRAMES_FILE = "frames.csv"

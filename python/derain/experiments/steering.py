@@ -26,10 +26,11 @@ from typing import Any
 
 import numpy as np
 
+from derain.data.layout import LANE_FOLLOWING_SEGMENTS, SEGMENTS
 from derain.experiments import paper
 
 #: Segment kinds the evaluation leaves out, as the paper did (PilotNet is a lane follower).
-EXCLUDED_SEGMENTS = ("intersection", "sharp_turn")
+EXCLUDED_SEGMENTS = tuple(s for s in SEGMENTS if s not in LANE_FOLLOWING_SEGMENTS)
 
 #: condition -> its label in tables and plots.
 CONDITIONS: dict[str, str] = {
