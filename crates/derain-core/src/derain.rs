@@ -59,8 +59,13 @@ impl Derainer {
     /// what it saw at the start of every training sequence; use [`Derainer::derain_window`]
     /// (or a [`FrameHistory`](crate::FrameHistory)) to give it the frames before.
     pub fn derain_frame(&self, frame: &RgbImage) -> Result<RgbImage> {
-        let window = vec![frame; self.frames()];
-        self.derain_window(&window)
+        self.derain_window(&self.window_of_one(frame))
+    }
+
+    /// The window a frame on its own makes: the frame repeated [`Derainer::frames`] times (for a
+    /// single-frame model, just the frame), as at the start of every training sequence.
+    pub fn window_of_one<'a>(&self, frame: &'a RgbImage) -> Vec<&'a RgbImage> {
+        vec![frame; self.frames()]
     }
 
     /// Derains the last frame of a window of consecutive prepared frames, oldest first; the

@@ -11,8 +11,9 @@ use std::fmt;
 
 use image::RgbImage;
 
-/// Why a history started over before taking a frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// Why a history started over before taking a frame (serialised as its `as_str` name).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
 pub enum HistoryReset {
     /// The camera's frame size changed: another camera, or a new resolution, so the frames
     /// kept show another view.

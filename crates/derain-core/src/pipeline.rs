@@ -93,8 +93,7 @@ impl Pipeline {
         let started = Instant::now();
         let frame = self.derainer.prepare(image)?;
         let preprocess = started.elapsed();
-        let window = vec![&frame; self.frames()];
-        let mut output = self.run_window(&window)?;
+        let mut output = self.run_window(&self.derainer.window_of_one(&frame))?;
         output.timings.preprocess = preprocess;
         Ok(output)
     }

@@ -158,6 +158,18 @@ mod tests {
         (max, sum as f64 / a.as_raw().len() as f64)
     }
 
+    /// The fast path against the reference on one crop: largest and mean channel difference.
+    fn against_reference(
+        frame: &RgbImage,
+        crop: CropBox,
+        width: u32,
+        height: u32,
+        filter: ResizeFilter,
+    ) -> (u8, f64) {
+        let fast = resize(frame, crop, width, height, filter).unwrap();
+        differences(&fast, &reference_resize(frame, crop, width, height, filter))
+    }
+
     #[test]
     fn camera_frame_to_the_contract_square_matches_the_reference() {
         // a 1280x720 camera frame's centre square to 256, and the road crop to PilotNet's 200x66
@@ -173,9 +185,7 @@ mod tests {
             ResizeFilter::CatmullRom,
             ResizeFilter::Lanczos3,
         ] {
-            let fast = resize(&frame, square, 256, 256, filter).unwrap();
-            let reference = reference_resize(&frame, square, 256, 256, filter);
-            let (max, mean) = differences(&fast, &reference);
+            let (max, mean) = against_reference(&frame, square, 256, 256, filter);
             assert!(
                 max <= REFERENCE_TOLERANCE && mean < 0.25,
                 "{filter:?}: max {max}, mean {mean}"
@@ -188,9 +198,7 @@ mod tests {
             width: 256,
             height: 128,
         };
-        let fast = resize(&prepared, road, 200, 66, ResizeFilter::Triangle).unwrap();
-        let reference = reference_resize(&prepared, road, 200, 66, ResizeFilter::Triangle);
-        let (max, mean) = differences(&fast, &reference);
+        let (max, mean) = against_reference(&prepared, road, 200, 66, ResizeFilter::Triangle);
         assert!(
             max <= REFERENCE_TOLERANCE && mean < 0.25,
             "road crop: max {max}, mean {mean}"
@@ -257,9 +265,7 @@ mod tests {
             let frame = scene(width, height, seed);
             let short = width.min(height);
             let crop = CropBox { left: (width - short) / 2, top: (height - short) / 2, width: short, height: short };
-            let fast = resize(&frame, crop, side, side, ResizeFilter::Triangle).unwrap();
-            let reference = reference_resize(&frame, crop, side, side, ResizeFilter::Triangle);
-            let (max, mean) = differences(&fast, &reference);
+            let (max, mean) = against_reference(&frame, crop, side, side, ResizeFilter::Triangle);
             prop_assert!(max <= REFERENCE_TOLERANCE && mean < 0.3, "max {} mean {}", max, mean);
         }
     }

@@ -9,7 +9,7 @@ use derain_core::HistoryReset;
 use image::codecs::jpeg::JpegEncoder;
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::{ExtendedColorType, ImageEncoder, RgbImage};
-use serde::{Serialize, Serializer};
+use serde::Serialize;
 
 use crate::error::ApiError;
 
@@ -130,8 +130,10 @@ pub struct FrameResult {
     pub window: Option<WindowUse>,
 }
 
-/// How a temporal model's window was made for a frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// How a temporal model's window was made for a frame. JSON: `{"kind": "repeated"}` or
+/// `{"kind": "history", "frames": N, "reset": null | why}`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
 pub enum WindowUse {
     /// A frame on its own (a single-frame request): repeated as the whole window.
     Repeated,
@@ -153,21 +155,6 @@ impl WindowUse {
                 None => format!("history; frames={frames}"),
             },
         }
-    }
-}
-
-/// JSON: `{"kind": "repeated"}` or `{"kind": "history", "frames": N, "reset": null | why}`.
-impl Serialize for WindowUse {
-    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
-        match self {
-            WindowUse::Repeated => serde_json::json!({"kind": "repeated"}),
-            WindowUse::History { frames, reset } => serde_json::json!({
-                "kind": "history",
-                "frames": frames,
-                "reset": reset.map(HistoryReset::as_str),
-            }),
-        }
-        .serialize(serializer)
     }
 }
 

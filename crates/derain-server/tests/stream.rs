@@ -4,45 +4,12 @@
 
 mod common;
 
+use common::socket::*;
 use common::*;
 use derain_server::Settings;
-use futures_util::{SinkExt, StreamExt};
+use futures_util::SinkExt;
 use serde_json::Value;
 use tokio_tungstenite::tungstenite::Message;
-use tokio_tungstenite::{connect_async, MaybeTlsStream, WebSocketStream};
-
-type Socket = WebSocketStream<MaybeTlsStream<tokio::net::TcpStream>>;
-
-async fn connect(server: &TestServer, query: &str) -> Socket {
-    let (socket, _) = connect_async(format!("ws://{}/stream{query}", server.addr))
-        .await
-        .unwrap();
-    socket
-}
-
-async fn next_message(socket: &mut Socket) -> Message {
-    tokio::time::timeout(PATIENCE, socket.next())
-        .await
-        .expect("no message from the server")
-        .expect("stream ended")
-        .unwrap()
-}
-
-async fn next_json(socket: &mut Socket) -> Value {
-    match next_message(socket).await {
-        Message::Text(text) => serde_json::from_str(&text).unwrap(),
-        other => panic!("expected a text message, got {other:?}"),
-    }
-}
-
-async fn next_image(socket: &mut Socket) -> derain_core::image::RgbImage {
-    match next_message(socket).await {
-        Message::Binary(bytes) => derain_core::image::load_from_memory(&bytes)
-            .unwrap()
-            .to_rgb8(),
-        other => panic!("expected a binary message, got {other:?}"),
-    }
-}
 
 #[tokio::test]
 async fn policy_all_answers_every_frame_in_order() {

@@ -4,42 +4,18 @@
 
 mod common;
 
+use common::socket::*;
 use common::*;
 use derain_core::image::{ImageFormat, RgbImage};
 use derain_core::{decode_image, FrameHistory, Limits};
-use futures_util::{SinkExt, StreamExt};
+use futures_util::SinkExt;
 use serde_json::Value;
 use tokio_tungstenite::tungstenite::Message;
-use tokio_tungstenite::{connect_async, MaybeTlsStream, WebSocketStream};
-
-type Socket = WebSocketStream<MaybeTlsStream<tokio::net::TcpStream>>;
-
-async fn connect(server: &TestServer) -> Socket {
-    let url = format!("ws://{}/stream?policy=all", server.addr);
-    connect_async(url).await.unwrap().0
-}
-
-async fn next_message(socket: &mut Socket) -> Message {
-    tokio::time::timeout(PATIENCE, socket.next())
-        .await
-        .expect("no message from the server")
-        .expect("stream ended")
-        .unwrap()
-}
 
 /// The JSON message and the derained image of the next frame.
 async fn next_result(socket: &mut Socket) -> (Value, RgbImage) {
-    let Message::Text(text) = next_message(socket).await else {
-        panic!("expected a text message");
-    };
-    let json: Value = serde_json::from_str(&text).unwrap();
-    let Message::Binary(bytes) = next_message(socket).await else {
-        panic!("expected the derained image after {json}");
-    };
-    let image = derain_core::image::load_from_memory(&bytes)
-        .unwrap()
-        .to_rgb8();
-    (json, image)
+    let json = next_json(socket).await;
+    (json, next_image(socket).await)
 }
 
 /// What the core answers for these frames as one stream (its own history), frame by frame.
@@ -69,7 +45,7 @@ async fn a_stream_derains_each_frame_with_the_frames_before_it_in_order() {
 
     let frames: Vec<Vec<u8>> = (0..6).map(|seed| png(256, 256, 40 + seed)).collect();
     let want = core_stream(&frames);
-    let mut socket = connect(&server).await;
+    let mut socket = connect(&server, "?policy=all").await;
     // All sent before reading: two workers hold consecutive frames at once.
     for frame in &frames {
         socket.send(Message::binary(frame.clone())).await.unwrap();
@@ -100,7 +76,10 @@ fn expected_temporal_alone(bytes: &[u8]) -> derain_core::PipelineOutput {
 #[tokio::test]
 async fn two_connections_never_share_a_history_and_a_new_size_starts_one_over() {
     let server = TestServer::temporal().await;
-    let (mut a, mut b) = (connect(&server).await, connect(&server).await);
+    let (mut a, mut b) = (
+        connect(&server, "?policy=all").await,
+        connect(&server, "?policy=all").await,
+    );
     for seed in 0..3 {
         a.send(Message::binary(png(256, 256, seed))).await.unwrap();
         next_result(&mut a).await;

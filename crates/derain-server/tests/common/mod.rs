@@ -2,6 +2,8 @@
 //! engine that can hold its workers busy on demand, and frames made on the fly.
 #![allow(dead_code)] // each test binary uses a different subset
 
+pub mod socket;
+
 use std::io::Cursor;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
