@@ -130,8 +130,15 @@ def steering_config(args: dict[str, Any], saved: dict[str, Any] | None) -> Train
     from derain.data.datasets import SteeringFrames, open_recording, recording_meta
     from derain.provenance import git_commit, utc_now
 
+    args = dict(args)
+    dropout = args.pop("dropout", None)  # travels in the architecture, not as a setting of its own
     settings = resolve(args, STEERING_DEFAULTS, saved)
     if saved is not None:
+        if dropout is not None and float(dropout) != float(settings.arch.get("dropout", 0.0)):
+            raise ValueError(
+                f"cannot change a resumed run's settings: --dropout {dropout} "
+                f"(run has {settings.arch.get('dropout', 0.0)})"
+            )
         return settings
     if settings.cache == "device":
         settings = settings.replace(cache="cpu")  # augmentation runs on the CPU; frames stay there
@@ -151,8 +158,11 @@ def steering_config(args: dict[str, Any], saved: dict[str, Any] | None) -> Train
         segments=settings.segments,
         more=more,
     ).angles
+    arch = {**settings.arch, "output_scale": label_spread(labels)}
+    if dropout is not None:
+        arch["dropout"] = float(dropout)
     return settings.replace(
-        arch={**settings.arch, "output_scale": label_spread(labels)},
+        arch=arch,
         data_meta=meta,
         commit=git_commit(),
         started=utc_now(),
@@ -175,6 +185,9 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
         help="train only on these segment kinds, comma-separated (default: all), e.g. straight,gradual_turn",
     )
     parser.add_argument("--cache", choices=["cpu", "none"], help="decode the train frames once (default cpu)")
+    parser.add_argument(
+        "--dropout", type=float, help="dropout before PilotNet's dense layers (default 0: none)"
+    )
     parser.add_argument(
         "--extra-data",
         nargs="+",

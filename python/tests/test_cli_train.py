@@ -73,6 +73,21 @@ def test_train_steering_then_export(tiny_recording, tmp_path, contracts):
     assert config["arch"]["output_scale"] >= 1.0 and config["shift_correction"] > 0
     # validated and tested on the lane-following frames the steering test scores
     assert config["eval_segments"] == ["straight", "gradual_turn"]
+    regularised = tmp_path / "regularised"
+    argv = [
+        "--data",
+        str(tiny_recording),
+        "--out",
+        str(regularised),
+        "--dropout",
+        "0.3",
+        "--weight-decay",
+        "1e-4",
+    ]
+    assert main(["train-steering", *argv, "--keep-best", *FAST]) == 0
+    config = json.loads((regularised / "config.json").read_text())
+    assert config["arch"]["dropout"] == 0.3 and config["weight_decay"] == 1e-4 and config["keep_best"]
+    assert (regularised / "best.pt").is_file()
     onnx_path = tmp_path / "pilotnet.onnx"
     assert main(["export", str(run), "--out", str(onnx_path)]) == 0
     assert read_metadata(onnx_path)["contract"] == contracts["steering"]
