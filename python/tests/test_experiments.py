@@ -3,6 +3,7 @@ numbers, and smoke runs of `derain experiment batching|steering|report` on the t
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -586,3 +587,21 @@ def test_speed_table_and_its_difference_line_on_fixed_rows():
 def test_paper_numbers_are_the_published_ones():
     assert paper.TABLE1_RANKING == ["strb", "rtrb", "stsb"]
     assert paper.TABLE2_MAE_DEG["derained_heavy"] == 0.508 and paper.REGRESSION_R2["derained_heavy"] == 0.956
+
+
+def test_frame_figures_of_an_earlier_invocation_are_kept_only_for_the_same_budget(tmp_path):
+    budget = batching.Budget(schemes=("stsb", "strb"), seeds=(0,), epochs=2, width=4)
+    assert batching.earlier_frame_figures(tmp_path, budget) is None  # nothing drawn yet
+    figures = {
+        "single": batching.FIG_SINGLE,
+        "consecutive": batching.FIG_CONSECUTIVE,
+        "schemes": ["stsb", "strb"],
+    }
+    earlier = {"budget": {**dataclasses.asdict(budget), "seeds": [0, 1]}, "figures": figures}
+    (tmp_path / batching.RESULTS_FILE).write_text(json.dumps(earlier))
+    assert batching.earlier_frame_figures(tmp_path, budget) is None  # the images are gone
+    for name in (batching.FIG_SINGLE, batching.FIG_CONSECUTIVE):
+        (tmp_path / name).write_bytes(b"png")
+    # other seeds are the same budget; other epochs are not
+    assert batching.earlier_frame_figures(tmp_path, budget)["schemes"] == ["stsb", "strb"]
+    assert batching.earlier_frame_figures(tmp_path, dataclasses.replace(budget, epochs=3)) is None

@@ -625,6 +625,26 @@ def first_checkpoints(runs_root: Path, results: Path, budget: Budget, complete: 
     return found
 
 
+def earlier_frame_figures(out: Path, budget: Budget) -> dict[str, Any] | None:
+    """The frame figures (Figures 8-9) an earlier invocation of this budget drew into ``out``, if its
+    ``batching.json`` says so and the image files are still there."""
+    path = Path(out) / RESULTS_FILE
+    if not path.is_file():
+        return None
+    try:
+        earlier = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    figures = earlier.get("figures") or {}
+    defining = ("epochs", "width", "rain", "batch_size", "max_frames_per_town", "max_eval_frames_per_town")
+    now, then = asdict(budget), earlier.get("budget") or {}
+    same_budget = all(then.get(k) == now[k] for k in defining)
+    drawn = figures.get("schemes") and all(
+        (Path(out) / figures.get(k, "")).is_file() for k in ("single", "consecutive")
+    )
+    return figures if same_budget and drawn else None
+
+
 def run_batching(
     data: Path,
     out: Path,
@@ -671,7 +691,13 @@ def run_batching(
     log("drawing figures")
     figures: dict[str, Any] = {}
     with_checkpoints = first_checkpoints(runs_root, results_root, budget, complete)
-    if with_checkpoints:
+    earlier = earlier_frame_figures(out, budget)
+    if earlier and len(earlier["schemes"]) > len(with_checkpoints):
+        # checkpoints stay out of git and off a fresh machine: the frame figures an earlier invocation
+        # drew from more schemes are kept rather than redrawn from fewer
+        log(f"keeping the frame figures of {', '.join(earlier['schemes'])} (fewer checkpoints on disk now)")
+        figures = earlier
+    elif with_checkpoints:
         figures = {**figure_frames(with_checkpoints, data, budget, out), "schemes": list(with_checkpoints)}
     figure_curves(collected, out / FIG_CURVES)
     results = {
