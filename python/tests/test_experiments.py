@@ -605,3 +605,9 @@ def test_frame_figures_of_an_earlier_invocation_are_kept_only_for_the_same_budge
     # other seeds are the same budget; other epochs are not
     assert batching.earlier_frame_figures(tmp_path, budget)["schemes"] == ["stsb", "strb"]
     assert batching.earlier_frame_figures(tmp_path, dataclasses.replace(budget, epochs=3)) is None
+
+
+def test_a_recording_from_before_random_weather_is_the_same_data_as_one_that_says_false():
+    old = {"generator": "derain-sim", "generator_version": "3", "preset": "cpu", "seed": 2024}
+    assert batching.recording_identity(old) == batching.recording_identity({**old, "random_weather": False})
+    assert batching.recording_identity(old) != batching.recording_identity({**old, "random_weather": True})

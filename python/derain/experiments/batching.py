@@ -190,8 +190,9 @@ def run_trainer(argv: list[str]) -> None:
 
 def recording_identity(meta: dict[str, Any]) -> dict[str, Any]:
     """What makes two recordings the same data, wherever they sit on disk."""
-    keys = ("generator", "generator_version", "preset", "seed", "towns", "splits", "random_weather")
-    return {k: meta.get(k) for k in keys}
+    keys = ("generator", "generator_version", "preset", "seed", "towns", "splits")
+    # recordings made before --random-weather existed have no such key: they are its False
+    return {**{k: meta.get(k) for k in keys}, "random_weather": bool(meta.get("random_weather", False))}
 
 
 def published_state(result_dir: Path, wanted: dict[str, Any], identity: dict[str, Any], epochs: int) -> str:
