@@ -590,12 +590,7 @@ async fn shutdown_finishes_the_request_in_flight() {
 #[tokio::test]
 async fn operations_endpoints() {
     let server = TestServer::plain().await;
-    let health: Value = reqwest::get(server.url("/healthz"))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let health = server.get_json("/healthz").await;
     assert_eq!(health["status"], "ok");
 
     let ready = reqwest::get(server.url("/readyz")).await.unwrap();
@@ -605,12 +600,7 @@ async fn operations_endpoints() {
     assert_eq!(ready["workers"], 2);
     assert_eq!(ready["queue_capacity"], 8);
 
-    let models: Value = reqwest::get(server.url("/models"))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let models = server.get_json("/models").await;
     assert_eq!(models["derain"]["kind"], "derain");
     assert_eq!(
         models["derain"]["input_shape"],

@@ -34,12 +34,7 @@ fn core_stream(frames: &[Vec<u8>]) -> Vec<derain_core::PipelineOutput> {
 #[tokio::test]
 async fn a_stream_derains_each_frame_with_the_frames_before_it_in_order() {
     let server = TestServer::temporal().await;
-    let models: Value = reqwest::get(server.url("/models"))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let models = server.get_json("/models").await;
     assert_eq!(models["frames"], 3);
     assert_eq!(models["derain"]["contract"]["frames"], 3);
 

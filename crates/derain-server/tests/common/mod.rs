@@ -205,6 +205,16 @@ impl TestServer {
             .unwrap()
     }
 
+    /// The JSON body of a GET (e.g. `/models`, `/healthz`).
+    pub async fn get_json(&self, path: &str) -> serde_json::Value {
+        reqwest::get(self.url(path))
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap()
+    }
+
     /// The value of one unlabelled (or fully labelled) sample line in `/metrics`.
     pub async fn metric(&self, sample: &str) -> f64 {
         metric_value(&self.metrics().await, sample)
