@@ -17,8 +17,14 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def cargo_binary(name: str) -> Path:
-    """Builds the binary (a no-op when up to date) and returns its path in cargo's target folder."""
-    subprocess.run(["cargo", "build", "-q", "-p", name], cwd=REPO, check=True)
+    """Builds the binary (a no-op when up to date) and returns its path in cargo's target folder.
+
+    It is built the way ``cargo test`` builds it (``cargo test --no-run``: the workspace's default
+    members with their dev-dependencies), not with ``cargo build -p``: the dev-dependencies turn on
+    features in crates tract depends on, and a build with a different feature set compiles tract
+    once more (about eight minutes on two cores). After ``scripts/test.sh``'s ``cargo test`` this is
+    a no-op; ``cargo test`` puts the workspace's binaries in the same target folder."""
+    subprocess.run(["cargo", "test", "-q", "--no-run"], cwd=REPO, check=True)
     meta = subprocess.run(
         ["cargo", "metadata", "--format-version", "1", "--no-deps"],
         cwd=REPO,

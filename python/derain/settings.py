@@ -46,7 +46,7 @@ class TrainSettings:
     beta1: float = 0.5
     beta2: float = 0.999
     lr_schedule: str = "constant"  # the paper's; cosine decays to LR_FLOOR x lr over the run
-    loss: str | None = None  # mse (derain_net) | ssim (PReNet's own); resolved per model
+    loss: str | None = None  # mse (derain_net) | ssim (PReNet's own) | ssim_l1; resolved per model
     seed: int = 0
     scheme: str = "strb"  # batching scheme: stsb | strb | rtrb
     bn_batches: int = 20  # training batches that re-estimate BatchNorm statistics after each epoch

@@ -83,14 +83,32 @@ def image_metrics(prediction: torch.Tensor, target: torch.Tensor) -> dict[str, t
     return {"mse": mse(y, t), "psnr": psnr(y, t), "ssim": ssim(y, t)}
 
 
+#: the ``ssim_l1`` loss's weight on 1 - SSIM (Zhao et al. 2017, "Loss functions for image restoration
+#: with neural networks": 0.84 SSIM + 0.16 L1 gave sharper, higher-PSNR restorations than L2 alone)
+SSIM_L1_WEIGHT = 0.84
+LOSSES = ("mse", "ssim", "ssim_l1")
+
+
 def make_loss(name: str) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    """The training loss by name: ``mse`` (the paper's), ``ssim`` (PReNet's own, 1 - SSIM) or
+    ``ssim_l1``, which weighs structure (1 - SSIM, blind to the 5-pixel border its window cannot
+    centre on) and per-pixel error (L1, which covers that border) as Zhao et al. did."""
     if name == "mse":
         return lambda y, t: nn.functional.mse_loss(y.float(), t.float())
     if name == "ssim":
         from derain.metrics import ssim
 
         return lambda y, t: 1.0 - ssim(y.float(), t.float()).mean()
-    raise ValueError(f"unknown loss {name!r}; choose 'mse' or 'ssim'")
+    if name == "ssim_l1":
+        from derain.metrics import ssim
+
+        def ssim_l1(y: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            y, t = y.float(), t.float()
+            structure = 1.0 - ssim(y, t).mean()
+            return SSIM_L1_WEIGHT * structure + (1.0 - SSIM_L1_WEIGHT) * nn.functional.l1_loss(y, t)
+
+        return ssim_l1
+    raise ValueError(f"unknown loss {name!r}; choose one of {', '.join(LOSSES)}")
 
 
 def _prepare_images(
@@ -756,7 +774,11 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
         choices=["heavy_rain", "light_rain", "both"],
         help="rainy weather paired with clear frames (default heavy_rain; both = each frame twice)",
     )
-    parser.add_argument("--loss", choices=["mse", "ssim"], help="default mse (derain_net), ssim (prenet)")
+    parser.add_argument(
+        "--loss",
+        choices=LOSSES,
+        help="default mse (derain_net), ssim (prenet); ssim_l1 = 0.84 (1 - SSIM) + 0.16 L1 (Zhao et al.)",
+    )
     parser.add_argument(
         "--residual",
         action="store_const",

@@ -9,9 +9,10 @@ import torch
 from _synthetic import StreakPairs, bar_task, streak_config, streak_task
 
 from derain import checkpoint as run_files
+from derain.metrics import ssim
 from derain.models import build_model
 from derain.settings import TrainSettings, resolve
-from derain.train import evaluate, fit, image_metrics
+from derain.train import SSIM_L1_WEIGHT, evaluate, fit, image_metrics, make_loss
 
 torch.set_num_threads(1)
 
@@ -121,6 +122,26 @@ def test_image_metrics_clamp_like_the_service():
     scores = image_metrics(over, target)
     expected = ((target.clamp(max=1.0) - (target + 0.5).clamp(max=1.0)) ** 2).mean()
     assert scores["mse"].item() == pytest.approx(expected.item(), rel=1e-5)
+
+
+def test_ssim_l1_loss_weighs_structure_and_pixel_error():
+    torch.manual_seed(0)
+    target = torch.rand(2, 3, 24, 24)
+    noisy = (target + 0.1 * torch.randn_like(target)).clamp(0, 1).requires_grad_(True)
+    loss = make_loss("ssim_l1")
+    assert loss(target, target).item() == pytest.approx(0.0, abs=1e-6)
+    expected = (
+        SSIM_L1_WEIGHT * (1 - ssim(noisy, target).mean())
+        + (1 - SSIM_L1_WEIGHT) * (noisy - target).abs().mean()
+    )
+    value = loss(noisy, target)
+    assert value.item() == pytest.approx(expected.item(), rel=1e-5)
+    value.backward()
+    assert noisy.grad is not None and noisy.grad.abs().sum() > 0
+    # a flat shift of brightness keeps structure but not pixels: L1 still sees it
+    assert loss((target + 0.05).clamp(0, 1), target).item() > 0.005
+    with pytest.raises(ValueError, match="ssim_l1"):
+        make_loss("l2")
 
 
 def test_prenet_trains_through_the_same_loop(tmp_path):
