@@ -1,13 +1,23 @@
-"""Time tract (the Rust core, via ``cargo bench``) and onnxruntime on the same ONNX files, one thread
-each, in one run, and print ms per frame side by side.
+"""Time tract (the Rust core) and onnxruntime on the same ONNX files, one thread each, in one run, and
+print the minimum and the median ms per frame side by side, with the CPU they ran on.
 
-    PYTHONPATH=python .venv/bin/python scripts/bench_core.py [--derain FILE] [--steering FILE]
+    PYTHONPATH=python .venv/bin/python scripts/bench_core.py [--derain FILE] [--steering FILE] [--cargo]
+
+The engines are timed interleaved, round by round (tract, onnxruntime, tract, ...), both pinned to the
+same CPU core with ``sched_setaffinity`` where the OS has it: on a shared machine the speed moves
+between rounds, and only interleaving makes the ratio fair. The minimum is the engine's speed, the
+median what a busy machine gave.
+
+- ``tract (bindings)`` is the Rust core as Python loads it (``derain._native``, built by
+  ``scripts/setup.sh`` in the dev profile with dependencies at opt-level 3; no LTO), so it needs no
+  extra build. The frame row prepares a 1280x720 camera frame (the contract's centre crop + resize).
+- ``--cargo`` also runs the release build's criterion benchmarks (``cargo bench -p derain-core``:
+  ``inference`` and ``frame_path``, fat LTO; a cold build takes minutes) and prints their medians,
+  including the JPEG decode of a 1280x720 frame.
 
 Without ``models/derain.onnx`` / ``models/pilotnet.onnx`` (and no flags) it exports random-initialised
 stand-ins (derain_net width 32, PilotNet) to ``target/bench-models/``: speed does not depend on the
-weights. Both engines are pinned to the same CPU core with ``taskset`` when it is available.
-onnxruntime times the network alone (the ``*/network`` rows); the Rust ``frame`` rows include
-cropping and resizing a 640x480 frame.
+weights.
 """
 
 from __future__ import annotations
@@ -15,17 +25,29 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCH_MODELS = ROOT / "target" / "bench-models"
+#: criterion benchmarks printed with --cargo (names as the benches define them)
+CRITERION_ROWS = (
+    "derain/network",
+    "derain/network_tract_defaults",
+    "steer/network",
+    "derain/frame_640x480",
+    "steer/frame_640x480",
+    "pipeline/frame_640x480",
+    "frame/decode_jpeg_1280x720",
+    "frame/prepare_1280x720",
+    "frame/decode_and_prepare_1280x720",
+)
 
 
 def export_standins() -> tuple[Path, Path]:
@@ -46,7 +68,8 @@ def export_standins() -> tuple[Path, Path]:
     return out[0], out[1]
 
 
-def time_onnxruntime(path: Path, runs: int) -> float:
+def onnxruntime_call(path: Path) -> Callable[[], object]:
+    """One-thread, sequential onnxruntime session on ``path``, fed a constant input."""
     import onnxruntime as ort
 
     options = ort.SessionOptions()
@@ -55,18 +78,44 @@ def time_onnxruntime(path: Path, runs: int) -> float:
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
     (inp,) = session.get_inputs()
-    x = np.full(inp.shape, 0.5, dtype=np.float32)
-    for _ in range(3):
-        session.run(None, {inp.name: x})
-    times = []
-    for _ in range(runs):
-        start = time.perf_counter()
-        session.run(None, {inp.name: x})
-        times.append(time.perf_counter() - start)
-    return statistics.median(times) * 1e3
+    feed = {inp.name: np.full(inp.shape, 0.5, dtype=np.float32)}
+    return lambda: session.run(None, feed)
 
 
-def criterion_means(names: list[str]) -> dict[str, float]:
+def tract_calls(derain: Path, steering: Path) -> dict[str, Callable[[], object]]:
+    """The Rust core through the bindings: each network on a constant input, and a camera frame's
+    preparation (1280x720 RGB -> the contract's 256x256 square)."""
+    from derain import _native
+
+    derainer, steerer = _native.Derainer(str(derain)), _native.Steerer(str(steering))
+    d_in = np.full(derainer.info()["input_shape"], 0.5, dtype=np.float32)
+    s_in = np.full(steerer.info()["input_shape"], 0.5, dtype=np.float32)
+    camera = np.random.default_rng(0).integers(0, 256, size=(720, 1280, 3), dtype=np.uint8)
+    return {
+        "derain/network": lambda: derainer.run_tensor(d_in),
+        "steer/network": lambda: steerer.run_tensor(s_in),
+        "frame/prepare_1280x720": lambda: _native.prepare_frame(camera),
+    }
+
+
+def time_interleaved(
+    calls: dict[tuple[str, str], Callable[[], object]], rounds: int, runs: int
+) -> dict[tuple[str, str], list[float]]:
+    """ms of every call, ``runs`` per round each, the calls taking turns round by round."""
+    for call in calls.values():  # warm-up: plans, caches, lazy packing
+        for _ in range(3):
+            call()
+    times: dict[tuple[str, str], list[float]] = {key: [] for key in calls}
+    for _ in range(rounds):
+        for key, call in calls.items():
+            for _ in range(runs):
+                start = time.perf_counter()
+                call()
+                times[key].append((time.perf_counter() - start) * 1e3)
+    return times
+
+
+def criterion_means(names: list[str] | tuple[str, ...]) -> dict[str, float]:
     """Median ms of each criterion benchmark; criterion stores "a/b" under the folder "a_b"."""
     out = {}
     for name in names:
@@ -78,13 +127,42 @@ def criterion_means(names: list[str]) -> dict[str, float]:
     return out
 
 
+def run_criterion(derain: Path, steering: Path, core: int | None) -> dict[str, float]:
+    env = dict(
+        os.environ, DERAIN_BENCH_DERAIN=str(derain.resolve()), DERAIN_BENCH_STEERING=str(steering.resolve())
+    )
+    pin = ["taskset", "-c", str(core)] if core is not None else []
+    for bench in ("inference", "frame_path"):
+        cmd = [*pin, "cargo", "bench", "-p", "derain-core", "--bench", bench]
+        print("$", " ".join(cmd), file=sys.stderr)
+        subprocess.run(cmd, cwd=ROOT, env=env, check=True)
+    return criterion_means(CRITERION_ROWS)
+
+
+def cpu_line() -> str:
+    from derain.experiments.speed import cpu_name
+
+    flags = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                have = set(line.split(":", 1)[1].split())
+                wanted = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_tile")
+                flags = " ".join(f for f in wanted if f in have)
+                break
+    except OSError:
+        pass
+    return f"{cpu_name()} ({os.cpu_count()} logical CPUs; {flags or 'flags unknown'})"
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--derain", type=Path)
     parser.add_argument("--steering", type=Path)
-    parser.add_argument("--runs", type=int, default=30, help="onnxruntime runs per model")
-    parser.add_argument("--core", default="1", help="CPU core to pin both engines to")
-    parser.add_argument("--skip-cargo", action="store_true", help="only time onnxruntime")
+    parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds (default 5)")
+    parser.add_argument("--runs", type=int, default=10, help="calls per engine and round (default 10)")
+    parser.add_argument("--core", type=int, default=1, help="CPU core to pin both engines to (default 1)")
+    parser.add_argument("--cargo", action="store_true", help="also run the release build's criterion benches")
     args = parser.parse_args()
 
     derain, steering = args.derain, args.steering
@@ -93,54 +171,53 @@ def main() -> int:
         standins = shipped if all(p.exists() for p in shipped) else export_standins()
         derain, steering = derain or standins[0], steering or standins[1]
 
-    pin = ["taskset", "-c", args.core] if shutil.which("taskset") else []
-    if pin:
-        os.sched_setaffinity(0, {int(args.core)})
-    ort_ms = {
-        "derain/network": time_onnxruntime(derain, args.runs),
-        "steer/network": time_onnxruntime(steering, args.runs),
+    core: int | None = None
+    if hasattr(os, "sched_setaffinity") and args.core in os.sched_getaffinity(0):
+        os.sched_setaffinity(0, {args.core})
+        core = args.core
+    tract = tract_calls(derain, steering)
+    calls = {
+        ("derain/network", "tract"): tract["derain/network"],
+        ("derain/network", "ort"): onnxruntime_call(derain),
+        ("steer/network", "tract"): tract["steer/network"],
+        ("steer/network", "ort"): onnxruntime_call(steering),
+        ("frame/prepare_1280x720", "tract"): tract["frame/prepare_1280x720"],
     }
-    ort_ms["pipeline/networks"] = ort_ms["derain/network"] + 2 * ort_ms["steer/network"]
+    times = time_interleaved(calls, args.rounds, args.runs)
 
-    rust_ms: dict[str, float] = {}
-    if not args.skip_cargo:
-        env = dict(
-            os.environ,
-            DERAIN_BENCH_DERAIN=str(derain.resolve()),
-            DERAIN_BENCH_STEERING=str(steering.resolve()),
-        )
-        cmd = [*pin, "cargo", "bench", "-p", "derain-core", "--bench", "inference"]
-        print("$", " ".join(cmd), file=sys.stderr)
-        subprocess.run(cmd, cwd=ROOT, env=env, check=True)
-        rust_ms = criterion_means(
-            [
-                "derain/network",
-                "derain/network_tract_defaults",
-                "derain/frame_640x480",
-                "steer/network",
-                "steer/frame_640x480",
-                "pipeline/frame_640x480",
-            ]
-        )
-
-    print(f"\nmodels: {derain} , {steering}; one thread, pinned to core {args.core if pin else '(unpinned)'}")
-    print("| measurement | tract (ms) | onnxruntime (ms) | tract / ort |")
+    print(f"\nCPU: {cpu_line()}")
+    print(
+        f"models: {derain} , {steering}; one thread, pinned to core {core if core is not None else '(unpinned)'}"
+    )
+    print(f"{args.rounds} interleaved rounds x {args.runs} calls per engine")
+    print(
+        "| measurement | tract (bindings) min / median ms | onnxruntime min / median ms | tract / ort (min) |"
+    )
     print("|---|---:|---:|---:|")
-    for name in (
-        "derain/network",
-        "derain/network_tract_defaults",
-        "steer/network",
-        "derain/frame_640x480",
-        "steer/frame_640x480",
-        "pipeline/frame_640x480",
-    ):
-        ort_key = {
-            "pipeline/frame_640x480": "pipeline/networks",
-            "derain/network_tract_defaults": "derain/network",
-        }.get(name, name)
-        ours, theirs = rust_ms.get(name), ort_ms.get(ort_key)
-        ratio = f"{ours / theirs:.2f}" if ours and theirs else ""
-        print(f"| {name} | {ours or float('nan'):.2f} | {theirs if theirs else float('nan'):.2f} | {ratio} |")
+    for name in ("derain/network", "steer/network", "frame/prepare_1280x720"):
+        ours, theirs = times[(name, "tract")], times.get((name, "ort"))
+        cells = [f"{min(ours):.2f} / {statistics.median(ours):.2f}"]
+        if theirs:
+            cells += [
+                f"{min(theirs):.2f} / {statistics.median(theirs):.2f}",
+                f"{min(ours) / min(theirs):.2f}",
+            ]
+        else:
+            cells += ["", ""]
+        print(f"| {name} | " + " | ".join(cells) + " |")
+
+    if args.cargo:
+        release = run_criterion(derain, steering, core)
+        ort_min = {name: min(times[(name, "ort")]) for name in ("derain/network", "steer/network")}
+        ort_min["derain/network_tract_defaults"] = ort_min["derain/network"]
+        print("\nrelease build (criterion medians; onnxruntime: the minimum above)")
+        print("| measurement | tract release (ms) | onnxruntime (ms) | tract / ort |")
+        print("|---|---:|---:|---:|")
+        for name in CRITERION_ROWS:
+            ours, theirs = release.get(name), ort_min.get(name)
+            ratio = f"{ours / theirs:.2f}" if ours and theirs else ""
+            theirs_cell = f"{theirs:.2f}" if theirs else ""
+            print(f"| {name} | {ours if ours else float('nan'):.2f} | {theirs_cell} | {ratio} |")
     return 0
 
 

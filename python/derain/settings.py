@@ -37,6 +37,9 @@ class TrainSettings:
     #: the architecture's arguments: derain_net {"width", "residual"}, PilotNet {"output_scale"}
     arch: Mapping[str, Any] = field(default_factory=dict)
     extra_data: tuple[str, ...] = ()  # more recordings whose train towns join training
+    #: the --extra-data recordings' val towns join validation too (PilotNet: one town's 200 frames
+    #: are too few to choose an epoch by; their test towns never join)
+    extra_validation: bool = False
     init_from: str | None = None  # start from this run folder's final weights (fine-tuning)
 
     # -- the optimisation (the paper: 100 epochs, batch 10, Adam 2e-4, betas 0.5/0.999, MSE)
@@ -150,6 +153,8 @@ class TrainSettings:
             raise ValueError(f"--identity-share must be in [0, 1), got {self.identity_share}")
         if not 0.0 <= self.augment_share <= 1.0:
             raise ValueError(f"--augment-share must be in [0, 1], got {self.augment_share}")
+        if self.extra_validation and not self.extra_data:
+            raise ValueError("--validate-extra needs --extra-data: it validates on their val towns too")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"--lr-schedule must be constant or cosine, got {self.lr_schedule!r}")
         if self.precision not in PRECISIONS:

@@ -121,15 +121,16 @@ def _prepare_images(
     return rainy, clear
 
 
-def extra_train_towns(settings: TrainSettings) -> list[tuple[str, list[str]]]:
-    """--extra-data: more recordings (e.g. rainified real footage) whose train towns join training."""
+def extra_train_towns(settings: TrainSettings, split: str = "train") -> list[tuple[str, list[str]]]:
+    """--extra-data: more recordings (e.g. rainified real footage) whose ``split`` towns (train, or
+    val with --validate-extra) join training (or validation)."""
     from derain.data.datasets import open_recording
 
     more = []
     for root in settings.extra_data:
-        towns = open_recording(root).split_towns("train")
+        towns = open_recording(root).split_towns(split)
         if not towns:
-            raise ValueError(f"--extra-data {root}: its meta.json names no train towns")
+            raise ValueError(f"--extra-data {root}: its meta.json names no {split} towns")
         more.append((root, towns))
     return more
 

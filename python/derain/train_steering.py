@@ -104,7 +104,8 @@ def steering_task(settings: TrainSettings, device: torch.device) -> Task:
     if "output_scale" not in settings.arch:
         raise ValueError("PilotNet's arch needs its output_scale (steering_config sets it from the labels)")
     held_out = {"max_frames_per_town": settings.max_eval_frames_per_town, "segments": settings.eval_segments}
-    val = SteeringFrames(towns=towns["val"], **held_out, **common)
+    more_val = extra_train_towns(settings, "val") if settings.extra_validation else []
+    val = SteeringFrames(towns=towns["val"], more=more_val, **held_out, **common)
     test = SteeringFrames(towns=towns["test"], **held_out, **common)
     return Task(
         train=train,
@@ -192,7 +193,15 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
         "--extra-data",
         nargs="+",
         help="more recordings whose train towns join training (more roads; validation and test stay "
-        "on --data's towns)",
+        "on --data's towns unless --validate-extra)",
+    )
+    parser.add_argument(
+        "--validate-extra",
+        dest="extra_validation",
+        action="store_const",
+        const=True,
+        help="the --extra-data recordings' val towns join validation (a steadier choice of epoch with "
+        "--keep-best); testing stays on --data's test towns",
     )
     parser.set_defaults(func=_main)
 

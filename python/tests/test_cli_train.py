@@ -88,9 +88,27 @@ def test_train_steering_then_export(tiny_recording, tmp_path, contracts):
     config = json.loads((regularised / "config.json").read_text())
     assert config["arch"]["dropout"] == 0.3 and config["weight_decay"] == 1e-4 and config["keep_best"]
     assert (regularised / "best.pt").is_file()
+    several = tmp_path / "several-towns"
+    more = ["--extra-data", str(tiny_recording), "--validate-extra"]
+    assert main(["train-steering", "--data", str(tiny_recording), "--out", str(several), *more, *FAST]) == 0
+    assert json.loads((several / "config.json").read_text())["extra_validation"] is True
     onnx_path = tmp_path / "pilotnet.onnx"
     assert main(["export", str(run), "--out", str(onnx_path)]) == 0
     assert read_metadata(onnx_path)["contract"] == contracts["steering"]
+
+
+def test_validate_extra_adds_the_extra_recordings_val_towns(tiny_recording, tmp_path):
+    from derain.train_steering import steering_config, steering_task
+
+    base = {"data": str(tiny_recording), "out": str(tmp_path / "r"), "cache": "none"}
+    alone = steering_task(steering_config(base, None), torch.device("cpu"))
+    more = {**base, "extra_data": [str(tiny_recording)]}
+    trained_only = steering_task(steering_config(more, None), torch.device("cpu"))
+    validated = steering_task(steering_config({**more, "extra_validation": True}, None), torch.device("cpu"))
+    assert len(trained_only.val) == len(alone.val)
+    assert len(validated.val) == 2 * len(alone.val)
+    assert len(validated.test) == len(alone.test)  # testing never leaves --data's test towns
+    assert len(validated.train) == len(trained_only.train) == 2 * len(alone.train)
 
 
 @pytest.mark.parametrize(
@@ -111,6 +129,10 @@ def test_train_steering_then_export(tiny_recording, tmp_path, contracts):
             "--patch-size applies to prenet",
         ),
         (["train-steering", "--data", "{tmp}", "--out", "{tmp}/r", "--lr", "0"], "--lr must be positive"),
+        (
+            ["train-steering", "--data", "{tmp}", "--out", "{tmp}/r", "--validate-extra"],
+            "--validate-extra needs --extra-data",
+        ),
     ],
 )
 def test_bad_input_is_a_clear_error(tmp_path, capsys, argv, message):

@@ -169,7 +169,15 @@ def bench_core_rows(derain_model: Path, steering_model: Path) -> list[dict[str, 
     spec = importlib.util.spec_from_file_location("bench_core", script)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    cmd = [sys.executable, str(script), "--derain", str(derain_model), "--steering", str(steering_model)]
+    cmd = [
+        sys.executable,
+        str(script),
+        "--derain",
+        str(derain_model),
+        "--steering",
+        str(steering_model),
+        "--cargo",
+    ]
     subprocess.run(cmd, check=True)
     means = module.criterion_means(list(BENCH_CORE_ROWS))
     return [
