@@ -121,17 +121,34 @@ def _prepare_images(
     return rainy, clear
 
 
-def extra_train_towns(settings: TrainSettings, split: str = "train") -> list[tuple[str, list[str]]]:
-    """--extra-data: more recordings (e.g. rainified real footage) whose ``split`` towns (train, or
-    val with --validate-extra) join training (or validation)."""
+def extra_train_towns(settings: TrainSettings) -> list[tuple[str, list[str]]]:
+    """--extra-data: more recordings (e.g. rainified real footage) whose train towns join training."""
     from derain.data.datasets import open_recording
 
     more = []
     for root in settings.extra_data:
-        towns = open_recording(root).split_towns(split)
+        towns = open_recording(root).split_towns("train")
         if not towns:
-            raise ValueError(f"--extra-data {root}: its meta.json names no {split} towns")
+            raise ValueError(f"--extra-data {root}: its meta.json names no train towns")
         more.append((root, towns))
+    return more
+
+
+def extra_val_towns(settings: TrainSettings) -> list[tuple[str, list[str]]]:
+    """--validate-extra: the val towns of the --extra-data recordings that have them (a recording of
+    train towns only adds none); refused when none has any, since validation would not change."""
+    from derain.data.datasets import open_recording
+
+    if not settings.extra_validation:
+        return []
+    more = [
+        (root, towns) for root in settings.extra_data if (towns := open_recording(root).split_towns("val"))
+    ]
+    if not more:
+        raise ValueError(
+            "--validate-extra: none of the --extra-data recordings has val towns "
+            f"({', '.join(settings.extra_data)})"
+        )
     return more
 
 

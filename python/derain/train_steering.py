@@ -22,7 +22,7 @@ import torch
 
 from derain.data.layout import LANE_FOLLOWING_SEGMENTS
 from derain.settings import TrainSettings, resolve
-from derain.train import Task, add_common_arguments, extra_train_towns, fit, saved_config
+from derain.train import Task, add_common_arguments, extra_train_towns, extra_val_towns, fit, saved_config
 
 # Where PilotNet's defaults differ from TrainSettings' (the paper's deraining ones).
 STEERING_DEFAULTS: dict[str, Any] = {
@@ -104,8 +104,7 @@ def steering_task(settings: TrainSettings, device: torch.device) -> Task:
     if "output_scale" not in settings.arch:
         raise ValueError("PilotNet's arch needs its output_scale (steering_config sets it from the labels)")
     held_out = {"max_frames_per_town": settings.max_eval_frames_per_town, "segments": settings.eval_segments}
-    more_val = extra_train_towns(settings, "val") if settings.extra_validation else []
-    val = SteeringFrames(towns=towns["val"], more=more_val, **held_out, **common)
+    val = SteeringFrames(towns=towns["val"], more=extra_val_towns(settings), **held_out, **common)
     test = SteeringFrames(towns=towns["test"], **held_out, **common)
     return Task(
         train=train,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 import torch
@@ -109,6 +110,17 @@ def test_validate_extra_adds_the_extra_recordings_val_towns(tiny_recording, tmp_
     assert len(validated.val) == 2 * len(alone.val)
     assert len(validated.test) == len(alone.test)  # testing never leaves --data's test towns
     assert len(validated.train) == len(trained_only.train) == 2 * len(alone.train)
+    # a recording of train towns only adds no validation; with no extra val town at all it is refused
+    train_only = tmp_path / "train-only"
+    shutil.copytree(tiny_recording, train_only)
+    meta = json.loads((train_only / "meta.json").read_text())
+    meta["splits"]["val"] = []
+    (train_only / "meta.json").write_text(json.dumps(meta))
+    mixed = {**base, "extra_data": [str(train_only), str(tiny_recording)], "extra_validation": True}
+    assert len(steering_task(steering_config(mixed, None), torch.device("cpu")).val) == len(validated.val)
+    with pytest.raises(ValueError, match="none of the --extra-data recordings has val towns"):
+        only = {**base, "extra_data": [str(train_only)], "extra_validation": True}
+        steering_task(steering_config(only, None), torch.device("cpu"))
 
 
 @pytest.mark.parametrize(
