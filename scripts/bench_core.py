@@ -70,13 +70,9 @@ def export_standins() -> tuple[Path, Path]:
 
 def onnxruntime_call(path: Path) -> Callable[[], object]:
     """One-thread, sequential onnxruntime session on ``path``, fed a constant input."""
-    import onnxruntime as ort
+    from derain.experiments.engines import onnxruntime_session
 
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 1
-    options.inter_op_num_threads = 1
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    session = onnxruntime_session(path)
     (inp,) = session.get_inputs()
     feed = {inp.name: np.full(inp.shape, 0.5, dtype=np.float32)}
     return lambda: session.run(None, feed)

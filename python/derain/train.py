@@ -86,13 +86,19 @@ def image_metrics(prediction: torch.Tensor, target: torch.Tensor) -> dict[str, t
 #: the ``ssim_l1`` loss's weight on 1 - SSIM (Zhao et al. 2017, "Loss functions for image restoration
 #: with neural networks": 0.84 SSIM + 0.16 L1 gave sharper, higher-PSNR restorations than L2 alone)
 SSIM_L1_WEIGHT = 0.84
-LOSSES = ("mse", "ssim", "ssim_l1")
+#: the ``mse_ssim`` loss's weight on 1 - SSIM. Measured on product-w16s's outputs (sim heavy and light
+#: rain, 256x256): the gradient of 1 - SSIM is 60-85x that of MSE, so ``ssim_l1`` is almost pure
+#: structure and loses the smooth regions' brightness (the sky), which MSE holds. At 0.02 the two
+#: gradients are about equal, so neither term drowns the other.
+MSE_SSIM_WEIGHT = 0.02
+LOSSES = ("mse", "ssim", "ssim_l1", "mse_ssim")
 
 
 def make_loss(name: str) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
     """The training loss by name: ``mse`` (the paper's), ``ssim`` (PReNet's own, 1 - SSIM) or
     ``ssim_l1``, which weighs structure (1 - SSIM, blind to the 5-pixel border its window cannot
-    centre on) and per-pixel error (L1, which covers that border) as Zhao et al. did."""
+    centre on) and per-pixel error (L1, which covers that border) as Zhao et al. did, or
+    ``mse_ssim``: MSE plus a structure term weighted so that both pull about equally."""
     if name == "mse":
         return lambda y, t: nn.functional.mse_loss(y.float(), t.float())
     if name == "ssim":
@@ -108,6 +114,15 @@ def make_loss(name: str) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
             return SSIM_L1_WEIGHT * structure + (1.0 - SSIM_L1_WEIGHT) * nn.functional.l1_loss(y, t)
 
         return ssim_l1
+    if name == "mse_ssim":
+        from derain.metrics import ssim
+
+        def mse_ssim(y: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            y, t = y.float(), t.float()
+            structure = 1.0 - ssim(y, t).mean()
+            return nn.functional.mse_loss(y, t) + MSE_SSIM_WEIGHT * structure
+
+        return mse_ssim
     raise ValueError(f"unknown loss {name!r}; choose one of {', '.join(LOSSES)}")
 
 
@@ -795,7 +810,8 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
     parser.add_argument(
         "--loss",
         choices=LOSSES,
-        help="default mse (derain_net), ssim (prenet); ssim_l1 = 0.84 (1 - SSIM) + 0.16 L1 (Zhao et al.)",
+        help="default mse (derain_net), ssim (prenet); ssim_l1 = 0.84 (1 - SSIM) + 0.16 L1 (Zhao et al.); "
+        "mse_ssim = MSE + 0.02 (1 - SSIM), the two gradients about equal",
     )
     parser.add_argument(
         "--residual",

@@ -12,7 +12,14 @@ from derain import checkpoint as run_files
 from derain.metrics import ssim
 from derain.models import build_model
 from derain.settings import TrainSettings, resolve
-from derain.train import SSIM_L1_WEIGHT, evaluate, fit, image_metrics, make_loss
+from derain.train import (
+    MSE_SSIM_WEIGHT,
+    SSIM_L1_WEIGHT,
+    evaluate,
+    fit,
+    image_metrics,
+    make_loss,
+)
 
 torch.set_num_threads(1)
 
@@ -142,6 +149,23 @@ def test_ssim_l1_loss_weighs_structure_and_pixel_error():
     assert loss((target + 0.05).clamp(0, 1), target).item() > 0.005
     with pytest.raises(ValueError, match="ssim_l1"):
         make_loss("l2")
+
+
+def test_mse_ssim_loss_adds_a_structure_term_to_mse():
+    torch.manual_seed(0)
+    target = torch.rand(2, 3, 24, 24)
+    noisy = (target + 0.1 * torch.randn_like(target)).clamp(0, 1).requires_grad_(True)
+    loss = make_loss("mse_ssim")
+    assert loss(target, target).item() == pytest.approx(0.0, abs=1e-6)
+    expected = ((noisy - target) ** 2).mean() + MSE_SSIM_WEIGHT * (1 - ssim(noisy, target).mean())
+    value = loss(noisy, target)
+    assert value.item() == pytest.approx(expected.item(), rel=1e-5)
+    value.backward()
+    assert noisy.grad is not None and noisy.grad.abs().sum() > 0
+    # both terms pull: the loss is above MSE alone and above the weighted structure term alone
+    mse_only = ((noisy - target) ** 2).mean().item()
+    assert value.item() > mse_only > 0
+    assert value.item() > MSE_SSIM_WEIGHT * (1 - ssim(noisy, target).mean()).item() > 0
 
 
 def test_prenet_trains_through_the_same_loop(tmp_path):

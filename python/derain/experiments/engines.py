@@ -106,16 +106,24 @@ def _load_rust(path: Path, kind: str, threads: int | None) -> Engine:
     return Engine(lambda frame: float(model.steer(frame)), "rust", path, provenance)
 
 
-def _load_onnxruntime(path: Path, kind: str, threads: int | None) -> Engine:
+def onnxruntime_session(path: Path, threads: int = 1):
+    """An onnxruntime CPU session on ``path`` with ``threads`` intra-op threads, run sequentially:
+    the reference the Rust engine is compared with (one thread unless told), here and in the
+    benchmarks."""
     import onnxruntime as ort
 
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = int(threads)
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
+def _load_onnxruntime(path: Path, kind: str, threads: int | None) -> Engine:
     _check_file(path, "onnxruntime")
     provenance = read_provenance(path, kind)
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = int(threads or 1)
-    options.inter_op_num_threads = 1
     try:
-        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        session = onnxruntime_session(path, int(threads or 1))
     except Exception as exc:
         raise EngineError(f"{path}: onnxruntime cannot load it: {exc}") from exc
     input_name = session.get_inputs()[0].name

@@ -92,12 +92,9 @@ def measure_derain_speed(
         return lambda: derainer.derain(frame)
 
     def onnxruntime_network():
-        import onnxruntime as ort
+        from derain.experiments.engines import onnxruntime_session
 
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = 1
-        options.inter_op_num_threads = 1
-        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        session = onnxruntime_session(path)
         name = session.get_inputs()[0].name
         return lambda: session.run(None, {name: tensor})
 
