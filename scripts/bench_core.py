@@ -13,7 +13,12 @@ median what a busy machine gave.
   extra build. The frame row prepares a 1280x720 camera frame (the contract's centre crop + resize).
 - ``--cargo`` also runs the release build's criterion benchmarks (``cargo bench -p derain-core``:
   ``inference`` and ``frame_path``, fat LTO; a cold build takes minutes) and prints their medians,
-  including the JPEG decode of a 1280x720 frame.
+  including the JPEG decode of a 1280x720 frame (synthetic, and a real dashcam frame when
+  ``../shared/real/`` is beside the checkout).
+- ``--server`` also runs ``derain-loadgen`` (the release build; ``cargo build --release -p
+  derain-server`` first) with camera-sized JPEG frames, real ones from ``../shared/real/`` when
+  present: one sequential HTTP client against the core (the HTTP overhead) and one WebSocket
+  stream (frames/s derain + steer), and prints its table.
 
 Without ``models/derain.onnx`` / ``models/pilotnet.onnx`` (and no flags) it exports random-initialised
 stand-ins (derain_net width 32, PilotNet) to ``target/bench-models/``: speed does not depend on the
@@ -47,6 +52,8 @@ CRITERION_ROWS = (
     "frame/decode_jpeg_1280x720",
     "frame/prepare_1280x720",
     "frame/decode_and_prepare_1280x720",
+    "frame/decode_real_jpeg",
+    "frame/decode_and_prepare_real_jpeg",
 )
 
 
@@ -135,6 +142,29 @@ def run_criterion(derain: Path, steering: Path, core: int | None) -> dict[str, f
     return criterion_means(CRITERION_ROWS)
 
 
+#: real 1280x720 dashcam frames the server rows send, when the shared footage is beside the checkout
+REAL_CAMERA = ROOT.parent / "shared" / "real" / "udacity_highway_1280x720"
+
+
+def run_loadgen(derain: Path, steering: Path, frames: int) -> None:
+    """One sequential HTTP client and one WebSocket stream of camera-sized JPEGs, through the
+    release ``derain-loadgen`` (server in-process on 127.0.0.1); prints its table as it comes."""
+    loadgen = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "release" / "derain-loadgen"
+    if not loadgen.exists():
+        raise SystemExit(f"{loadgen} not found: run `cargo build --release -p derain-server` first")
+    real = sorted(REAL_CAMERA.glob("*.jpg"), key=lambda p: int(p.stem) if p.stem.isdigit() else 0)[:8]
+    source = [arg for path in real for arg in ("--frame", str(path))] or [
+        "--size",
+        "1280x720",
+        "--format",
+        "jpeg",
+    ]
+    cmd = [str(loadgen), "--model", str(derain), "--steering-model", str(steering), "--frames", str(frames)]
+    cmd += ["--streams", "1", "--http-clients", "1", *source]
+    print(f"\n$ {' '.join(cmd)}", flush=True)
+    subprocess.run(cmd, cwd=ROOT, check=True)
+
+
 def cpu_line() -> str:
     from derain.experiments.speed import cpu_name
 
@@ -159,6 +189,12 @@ def main() -> int:
     parser.add_argument("--runs", type=int, default=10, help="calls per engine and round (default 10)")
     parser.add_argument("--core", type=int, default=1, help="CPU core to pin both engines to (default 1)")
     parser.add_argument("--cargo", action="store_true", help="also run the release build's criterion benches")
+    parser.add_argument(
+        "--server",
+        action="store_true",
+        help="also run derain-loadgen: HTTP overhead and one 1280x720 JPEG stream",
+    )
+    parser.add_argument("--server-frames", type=int, default=64, help="frames per loadgen stage (default 64)")
     args = parser.parse_args()
 
     derain, steering = args.derain, args.steering
@@ -214,6 +250,10 @@ def main() -> int:
             ratio = f"{ours / theirs:.2f}" if ours and theirs else ""
             theirs_cell = f"{theirs:.2f}" if theirs else ""
             print(f"| {name} | {ours if ours else float('nan'):.2f} | {theirs_cell} | {ratio} |")
+    if args.server:
+        if core is not None:  # the server's workers and its clients get every core back
+            os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
+        run_loadgen(derain, steering, args.server_frames)
     return 0
 
 

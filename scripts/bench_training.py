@@ -121,13 +121,16 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     caps = cpu_capability()
     print(
-        f"CPU: {cpu_name()}; torch {torch.__version__}, ISA {caps['isa']}, bf16 {caps['bf16']}, "
-        f"AMX {caps['amx']}; {args.threads} torch threads\n"
+        f"CPU: {cpu_name()}; torch {torch.__version__}, ISA {caps['isa']}, bf16 {caps['bf16']} "
+        f"(oneDNN's, emulated where not native: {caps['bf16_emulated']}), AMX {caps['amx']}; "
+        f"{args.threads} torch threads\n"
     )
     peaks = {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
     print(f"matmul peak (2048^2): fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s\n")
 
-    variants = {k: v for k, v in VARIANTS.items() if caps["bf16"] or not v[1]}
+    # bf16 rows where oneDNN runs bf16 at all, emulated included: they show what emulation costs
+    # (the trainer only picks bf16 where it is native).
+    variants = {k: v for k, v in VARIANTS.items() if caps["bf16_emulated"] or not v[1]}
     models = [("derain_net", {"width": w}, args.batch) for w in args.widths]
     models.append(("pilotnet", {}, args.steering_batch))
     best: dict[tuple[int, str], float] = {}

@@ -158,7 +158,7 @@ def load_run_for_export(run_dir: Path) -> tuple[nn.Module, dict[str, Any]]:
             f"{run_dir} has not finished training (no complete {SUMMARY}); "
             f"resume it with --resume before exporting"
         )
-    data_meta = config.get("data_meta", {})
+    data_meta = config.get("data_meta") or {}
     provenance = {
         "model": state["model"],
         "arch": state["arch"],

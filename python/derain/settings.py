@@ -40,7 +40,7 @@ class TrainSettings:
     #: the --extra-data recordings' val towns join validation too (PilotNet: one town's 200 frames
     #: are too few to choose an epoch by; their test towns never join)
     extra_validation: bool = False
-    init_from: str | None = None  # start from this run folder's final weights (fine-tuning)
+    init_from: str | None = None  # start from a run folder's final weights or an exported .onnx (fine-tuning)
 
     # -- the optimisation (the paper: 100 epochs, batch 10, Adam 2e-4, betas 0.5/0.999, MSE)
     epochs: int = 100
@@ -49,7 +49,7 @@ class TrainSettings:
     beta1: float = 0.5
     beta2: float = 0.999
     lr_schedule: str = "constant"  # the paper's; cosine decays to LR_FLOOR x lr over the run
-    loss: str | None = None  # mse (derain_net) | ssim (PReNet's own) | ssim_l1; resolved per model
+    loss: str | None = None  # mse (derain_net) | ssim (PReNet's own) | ssim_l1 | mse_ssim; resolved per model
     seed: int = 0
     scheme: str = "strb"  # batching scheme: stsb | strb | rtrb
     bn_batches: int = 20  # training batches that re-estimate BatchNorm statistics after each epoch

@@ -36,6 +36,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from derain import checkpoint as run_files
 from derain.data.samplers import SCHEMES, SchemeBatchSampler
+from derain.models.from_onnx import calibrate_folded_batch_norms, load_onnx_weights, onnx_provenance
 from derain.provenance import git_commit, utc_now
 from derain.settings import PRECISIONS, TrainSettings, resolve
 
@@ -268,18 +269,29 @@ def _all_sum(values: list[float], device: torch.device) -> list[float]:
 
 
 def cpu_capability() -> dict[str, Any]:
-    """What this CPU offers torch: its model name, the vector ISA its kernels use, bf16 and AMX."""
+    """What this CPU offers torch: its model name, the vector ISA its kernels use, bf16 and AMX.
+
+    ``bf16`` means native bfloat16 arithmetic (AVX512-BF16 or AMX). oneDNN also reports bf16
+    support on plain AVX-512 (``bf16_emulated``), where it converts in software: measured on a
+    2-core Intel Xeon with AVX-512 and no AVX512-BF16, derain_net width 16 trained at 17.4 frames/s
+    in bf16 + channels_last against 32.1 in fp32 (``scripts/bench_training.py``), so emulation is
+    never chosen."""
     from derain.experiments.speed import cpu_name
 
     info: dict[str, Any] = {"name": cpu_name(), "isa": torch.backends.cpu.get_cpu_capability()}
     try:
-        info["bf16"] = bool(
+        info["bf16_emulated"] = bool(
             torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
         )
     except (AttributeError, RuntimeError):
-        info["bf16"] = False
-    amx = getattr(torch._C._cpu, "_is_amx_tile_supported", None)
+        info["bf16_emulated"] = False
+    probe = getattr(torch.cpu, "_is_avx512_bf16_supported", None)
+    amx = getattr(torch.cpu, "_is_amx_tile_supported", None) or getattr(
+        torch._C._cpu, "_is_amx_tile_supported", None
+    )
     info["amx"] = bool(amx()) if amx is not None else False
+    native = bool(probe()) if probe is not None else False
+    info["bf16"] = info["bf16_emulated"] and (native or info["amx"])
     return info
 
 
@@ -438,6 +450,7 @@ def fit(
     use_scaler = settings.precision_used == "fp16"
     scaler = torch.amp.GradScaler("cuda", enabled=use_scaler)
     start_epoch = 0
+    folded_norms: list[str] = []
     if resume:
         state = run_files.load_checkpoint(run_dir, map_location=device)
         model.load_state_dict(state["state_dict"])
@@ -448,7 +461,10 @@ def fit(
         if is_main():
             run_files.truncate_metrics(run_dir, start_epoch)
     else:
-        if settings.init_from:
+        if settings.init_from and Path(settings.init_from).suffix == ".onnx":
+            # fine-tuning an exported model (e.g. the shipped one): its provenance names the network
+            folded_norms, settings = init_from_onnx(model, settings)
+        elif settings.init_from:
             # fine-tuning: start from another run's weights (same architecture), fresh optimiser
             source = run_files.load_checkpoint(Path(settings.init_from), map_location=device)
             if source.get("model") != settings.model or source.get("arch") != settings.arch:
@@ -487,6 +503,16 @@ def fit(
         identity_sequences=task.identity_sequences,
         identity_share=float(settings.identity_share or 0.0),
     )
+    if folded_norms:
+        frames = calibrate_folded_batch_norms(
+            model,
+            folded_norms,
+            _prepared_batches(task, sampler, settings, device, int(settings.bn_batches or 20)),
+        )
+        if is_main():
+            print(
+                f"--init-from {settings.init_from}: {len(folded_norms)} folded BatchNorms fitted on {frames} frames"
+            )
     train_model: nn.Module = model
     if distributed:
         train_model = nn.parallel.DistributedDataParallel(
@@ -642,6 +668,36 @@ def train_epoch(model, task, sampler, optimizer, scaler, settings, device, epoch
 
 
 @torch.no_grad()
+def init_from_onnx(model: nn.Module, settings: TrainSettings) -> tuple[list[str], TrainSettings]:
+    """Loads an exported model's weights into ``model`` (``--init-from FILE.onnx``); returns the
+    BatchNorms the export had folded away, and the settings with the file's training budget."""
+    path = Path(settings.init_from or "")
+    if not path.is_file():
+        raise ValueError(f"--init-from {path}: no such file")
+    provenance = onnx_provenance(path)
+    if provenance.get("model") != settings.model or provenance.get("arch") != settings.arch:
+        raise ValueError(
+            f"--init-from {path}: it holds {provenance.get('model')} {provenance.get('arch')}, "
+            f"this run trains {settings.model} {settings.arch}"
+        )
+    folded = load_onnx_weights(model, path)
+    return folded, settings.replace(init_budget=provenance.get("training"))
+
+
+def _prepared_batches(task: Task, sampler, settings: TrainSettings, device: torch.device, limit: int):
+    """The first ``limit`` training batches' inputs, as the model reads them."""
+    batches = train_batches(task, sampler, settings.workers, device)
+    try:
+        for used, batch in enumerate(batches):
+            if used >= limit:
+                break
+            x, _ = task.prepare(batch, device)
+            yield to_layout(x, settings)
+    finally:
+        if hasattr(batches, "close"):
+            batches.close()
+
+
 def recalibrate_batchnorm(
     model: nn.Module, task: Task, sampler, settings: TrainSettings, device: torch.device
 ) -> int:
@@ -825,7 +881,10 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
         help="K > 1: the temporal variant, whose input is the current frame and the K-1 before it "
         "(default 1: one frame)",
     )
-    parser.add_argument("--init-from", help="start from the final weights of this run folder (fine-tuning)")
+    parser.add_argument(
+        "--init-from",
+        help="start from the final weights of this run folder, or of an exported model FILE.onnx (fine-tuning)",
+    )
     parser.add_argument(
         "--extra-data",
         nargs="+",

@@ -215,11 +215,17 @@ def test_batchnorm_recalibration_makes_eval_mode_follow_training(tmp_path):
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_both_precisions_train_and_are_recorded(tmp_path, precision):
-    from derain.train import cpu_capability
+def test_both_precisions_train_and_are_recorded(tmp_path, monkeypatch, precision):
+    import derain.train as train
 
-    if precision == "bf16" and not cpu_capability()["bf16"]:
-        pytest.skip("this CPU has no bfloat16 support (AVX512-BF16 / AMX): the bf16 path cannot run here")
+    caps = train.cpu_capability()
+    if precision == "bf16" and not caps["bf16"]:
+        if not caps["bf16_emulated"]:
+            pytest.skip(
+                "oneDNN runs no bfloat16 on this CPU, not even emulated: the bf16 path cannot run here"
+            )
+        # Plain AVX-512: oneDNN emulates bf16 (slowly, so the trainer never picks it); the path still runs.
+        monkeypatch.setattr(train, "cpu_capability", lambda: {**caps, "bf16": True})
     run = tmp_path / precision
     fit(streak_config(run, epochs=3, lr=1e-3, precision=precision), streak_task, resume=False)
     rows = run_files.read_metrics(run)
@@ -228,10 +234,27 @@ def test_both_precisions_train_and_are_recorded(tmp_path, precision):
     assert config["precision_used"] == precision and "isa" in config["cpu"]
 
 
+def test_bf16_counts_only_where_the_cpu_has_it_natively(monkeypatch):
+    """oneDNN says bf16 on plain AVX-512, where it emulates it at half fp32's speed: not bf16."""
+    import derain.train as train
+
+    monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: True)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    caps = train.cpu_capability()
+    assert caps["bf16_emulated"] and not caps["bf16"]
+    assert train.resolve_precision("auto", torch.device("cpu")) == "fp32"
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: True)
+    assert train.cpu_capability()["bf16"]
+    assert train.resolve_precision("auto", torch.device("cpu")) == "bf16"
+
+
 def test_auto_precision_falls_back_to_fp32_without_bf16(monkeypatch):
     import derain.train as train
 
-    monkeypatch.setattr(train, "cpu_capability", lambda: {"isa": "AVX2", "bf16": False, "amx": False})
+    monkeypatch.setattr(
+        train, "cpu_capability", lambda: {"isa": "AVX2", "bf16": False, "bf16_emulated": False, "amx": False}
+    )
     assert train.resolve_precision("auto", torch.device("cpu")) == "fp32"
     with pytest.raises(ValueError, match="no bfloat16"):
         train.resolve_precision("bf16", torch.device("cpu"))

@@ -2,8 +2,11 @@
 //! frame, then the contract's centre crop + resize to 256 (the SIMD path and the reference it is
 //! tested against), and the steering model's road crop + YUV.
 //!
-//! `cargo bench -p derain-core --bench frame_path`. The frame is synthetic but camera-like
-//! (gradients, edges and noise, JPEG quality 90), so the decoder does real work.
+//! `cargo bench -p derain-core --bench frame_path`. The first frame is synthetic but camera-like
+//! (gradients, edges and noise, JPEG quality 90): its noise makes it about three times the size of a
+//! real dashcam JPEG, so its decode is the worst case. A real camera frame is timed beside it when one
+//! is at hand: `DERAIN_BENCH_JPEG=FILE`, or else the first frame of the shared 1280x720 Udacity clip
+//! (`../shared/real/`) when this checkout sits beside it.
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use derain_core::image::codecs::jpeg::JpegEncoder;
@@ -31,6 +34,18 @@ fn camera_jpeg(width: u32, height: u32) -> Vec<u8> {
         .encode_image(&image)
         .expect("encodes");
     bytes
+}
+
+/// A real camera JPEG to time beside the synthetic one, if one is at hand (see the module doc).
+fn real_camera_jpeg() -> Option<(String, Vec<u8>)> {
+    let path = std::env::var("DERAIN_BENCH_JPEG").unwrap_or_else(|_| {
+        concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../../shared/real/udacity_highway_1280x720/1.jpg"
+        )
+        .to_string()
+    });
+    std::fs::read(&path).ok().map(|bytes| (path, bytes))
 }
 
 fn benches(c: &mut Criterion) {
@@ -71,6 +86,28 @@ fn benches(c: &mut Criterion) {
                 .unwrap()
         })
     });
+    match real_camera_jpeg() {
+        Some((path, real)) => {
+            let frame = decode_image(&real, &limits).expect("the real camera frame decodes");
+            eprintln!(
+                "real camera frame: {path} ({}x{}, {} bytes)",
+                frame.width(),
+                frame.height(),
+                real.len()
+            );
+            c.bench_function("frame/decode_real_jpeg", |b| {
+                b.iter(|| decode_image(&real, &limits).unwrap())
+            });
+            c.bench_function("frame/decode_and_prepare_real_jpeg", |b| {
+                b.iter(|| {
+                    derain
+                        .prepare_frame(&decode_image(&real, &limits).unwrap())
+                        .unwrap()
+                })
+            });
+        }
+        None => eprintln!("no real camera frame (DERAIN_BENCH_JPEG): its rows are skipped"),
+    }
     let prepared = derain.prepare_frame(&decoded).unwrap();
     c.bench_function("frame/steering_input", |b| {
         b.iter(|| steering.steering_input(&prepared).unwrap())

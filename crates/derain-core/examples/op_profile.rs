@@ -2,7 +2,8 @@
 //!
 //! `cargo run --release -p derain-core --example op_profile -- MODEL.onnx [derain|steering] [RUNS]`
 //!
-//! With `DERAIN_PROFILE_NODES=1` it lists every node in plan order instead of totals per op.
+//! With `DERAIN_PROFILE_NODES=1` it lists every node in plan order instead of totals per op, and
+//! for each matrix product its m, k, n, the kernel tract chose and the GFLOP/s it reached.
 //! `DERAIN_TRACT_DEFAULTS=1` profiles tract's own lowering instead of the crate's default plan.
 
 use derain_core::profile::{node_profile, op_profile};
@@ -20,16 +21,25 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     };
     let runs: usize = args.next().map(|r| r.parse()).transpose()?.unwrap_or(10);
     // DERAIN_TRACT_DEFAULTS=1 profiles tract's own lowering, the baseline of `optimize.rs`;
-    // DERAIN_NO_SUBPIXEL=1 or DERAIN_NO_IM2COL=1 turn off one of the crate's choices.
+    // DERAIN_NO_SUBPIXEL=1 or DERAIN_NO_IM2COL=1 turn off one of the crate's choices;
+    // DERAIN_MIN_PHASE_CHANNELS=N moves the sub-pixel rewrite's threshold (1: every layer).
     let flag = |name: &str| std::env::var_os(name).is_some();
     let options = if flag("DERAIN_TRACT_DEFAULTS") {
         LoadOptions::tract_defaults()
     } else {
+        let defaults = LoadOptions::default();
+        let min_phase_channels = std::env::var("DERAIN_MIN_PHASE_CHANNELS")
+            .ok()
+            .map(|v| v.parse())
+            .transpose()?
+            .unwrap_or(defaults.subpixel_min_phase_channels);
         LoadOptions {
             subpixel_conv_transpose: !flag("DERAIN_NO_SUBPIXEL"),
+            subpixel_min_phase_channels: min_phase_channels,
             prefer_im2col: !flag("DERAIN_NO_IM2COL"),
         }
     };
+    println!("kernels: {}", derain_core::apply_kernel_policy());
     if std::env::var_os("DERAIN_PROFILE_NODES").is_some() {
         let nodes = node_profile(&path, kind, &options, runs)?;
         let total: f64 = nodes.iter().map(|n| n.per_run.as_secs_f64()).sum();
@@ -37,6 +47,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         for node in nodes {
             let ms = node.per_run.as_secs_f64() * 1e3;
             println!("{ms:8.3} ms  {:<22} {}", node.op, node.name);
+            if let Some(product) = node.detail.iter().find(|d| d.starts_with("Mult: m:")) {
+                let gflops = matmul_flops(product).map(|f| f / node.per_run.as_secs_f64() / 1e9);
+                let rate = gflops
+                    .map(|g| format!("{g:6.1} GFLOP/s  "))
+                    .unwrap_or_default();
+                println!("             {rate}{product}");
+            }
         }
         return Ok(());
     }
@@ -53,4 +70,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         );
     }
     Ok(())
+}
+
+/// 2·m·k·n of tract's "Mult: m:M k:K n:N with ..." description, when all three are numbers.
+fn matmul_flops(description: &str) -> Option<f64> {
+    let dim = |key: &str| -> Option<f64> {
+        let rest = description.split(key).nth(1)?;
+        rest.split_whitespace().next()?.parse().ok()
+    };
+    Some(2.0 * dim("m:")? * dim("k:")? * dim("n:")?)
 }

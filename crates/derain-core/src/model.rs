@@ -38,6 +38,9 @@ pub struct ModelInfo {
 pub struct LoadOptions {
     /// Rewrite eligible `ConvTranspose` nodes as one convolution over all output phases.
     pub subpixel_conv_transpose: bool,
+    /// The fewest output channels (phases × Cout) a rewritten `ConvTranspose` may have: below it
+    /// the node keeps tract's own lowering (see `optimize.rs`).
+    pub subpixel_min_phase_channels: usize,
     /// Lower convolutions to im2col and a matrix product, lazily packed for 2×2 kernels too,
     /// rather than tract's direct spatial convolution.
     pub prefer_im2col: bool,
@@ -47,6 +50,7 @@ impl Default for LoadOptions {
     fn default() -> Self {
         LoadOptions {
             subpixel_conv_transpose: true,
+            subpixel_min_phase_channels: crate::optimize::MIN_PHASE_CHANNELS,
             prefer_im2col: true,
         }
     }
@@ -59,6 +63,7 @@ impl LoadOptions {
         LoadOptions {
             subpixel_conv_transpose: false,
             prefer_im2col: false,
+            ..LoadOptions::default()
         }
     }
 }
@@ -82,6 +87,8 @@ impl LoadedModel {
         expected: ContractKind,
         options: &LoadOptions,
     ) -> Result<LoadedModel> {
+        // Before tract plans anything in this process: which of its matrix kernels run here.
+        crate::kernels::apply_kernel_policy();
         let bytes = read_model_file(path)?;
         let framework = tract_onnx::onnx();
         let mut proto = framework
@@ -114,7 +121,10 @@ impl LoadedModel {
         };
 
         if options.subpixel_conv_transpose {
-            crate::optimize::rewrite_conv_transposes(&mut proto);
+            crate::optimize::rewrite_conv_transposes(
+                &mut proto,
+                options.subpixel_min_phase_channels,
+            );
         }
         // tract has a few `unimplemented!`s for exotic tensor types; a hostile file must not take
         // the process down, so a panic while building the plan becomes a refusal.

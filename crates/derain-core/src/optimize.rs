@@ -51,7 +51,7 @@ pub(crate) fn optimize(
 /// has too few rows to fill its tiles. Measured on derain_net's 3-channel output layer (12 phase
 /// channels): 2.3 ms rewritten against 1.8 ms in tract's own lowering; every layer with 64 or
 /// more phase channels was faster rewritten.
-const MIN_PHASE_CHANNELS: usize = 16;
+pub(crate) const MIN_PHASE_CHANNELS: usize = 16;
 
 /// ONNX's `TensorProto.DataType` codes for float32 and int64.
 const FLOAT: i32 = 1;
@@ -60,15 +60,18 @@ const INT64: i32 = 7;
 /// Rewrites every eligible `ConvTranspose` of `proto` into one all-phase `Conv`, a
 /// `DepthToSpace` and a `Slice`; returns how many were rewritten. Nodes that do not fit the
 /// pattern exactly (groups, dilation, output padding, non-constant weights, uneven strides, fewer
-/// than [`MIN_PHASE_CHANNELS`] phase channels...) are left alone.
-pub(crate) fn rewrite_conv_transposes(proto: &mut pb::ModelProto) -> usize {
+/// than `min_phase_channels` phase channels, [`MIN_PHASE_CHANNELS`] by default...) are left alone.
+pub(crate) fn rewrite_conv_transposes(
+    proto: &mut pb::ModelProto,
+    min_phase_channels: usize,
+) -> usize {
     let Some(graph) = proto.graph.as_mut() else {
         return 0;
     };
     let mut rewritten = 0;
     let mut index = 0;
     while index < graph.node.len() {
-        match subpixel_nodes(graph, index) {
+        match subpixel_nodes(graph, index, min_phase_channels) {
             Some(Replacement {
                 nodes,
                 initializers,
@@ -193,7 +196,11 @@ struct Replacement {
 }
 
 /// The replacement of node `index`, or `None` when it is not an eligible `ConvTranspose`.
-fn subpixel_nodes(graph: &pb::GraphProto, index: usize) -> Option<Replacement> {
+fn subpixel_nodes(
+    graph: &pb::GraphProto,
+    index: usize,
+    min_phase_channels: usize,
+) -> Option<Replacement> {
     let node = graph.node.get(index)?;
     if node.op_type != "ConvTranspose" || !(node.domain.is_empty() || node.domain == "ai.onnx") {
         return None;
@@ -256,7 +263,7 @@ fn subpixel_nodes(graph: &pb::GraphProto, index: usize) -> Option<Replacement> {
     let rows = axis_phases(kh, s, pt as usize)?;
     let cols = axis_phases(kw, s, pl as usize)?;
     let (th, tw) = (rows[0].taps.len(), cols[0].taps.len());
-    if s * s * cout < MIN_PHASE_CHANNELS {
+    if s * s * cout < min_phase_channels {
         return None;
     }
     // Nodes are topologically sorted, so a reader comes after what it reads.
@@ -605,7 +612,7 @@ mod tests {
         };
         let batch_norms = count(&proto, "BatchNormalization");
         assert_eq!(count(&proto, "ConvTranspose"), 7);
-        assert_eq!(rewrite_conv_transposes(&mut proto), 5);
+        assert_eq!(rewrite_conv_transposes(&mut proto, MIN_PHASE_CHANNELS), 5);
         assert_eq!(count(&proto, "ConvTranspose"), 2);
         assert_eq!(count(&proto, "DepthToSpace"), 5);
         assert_eq!(count(&proto, "BatchNormalization"), batch_norms - 5);

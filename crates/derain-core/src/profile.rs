@@ -27,6 +27,9 @@ pub struct NodeTime {
     pub name: String,
     pub op: String,
     pub per_run: Duration,
+    /// What tract says about the node (`TypedOp::info`): for a matrix product, its m, k, n and
+    /// the kernel its cost model chose on this CPU, which is what differs between CPU families.
+    pub detail: Vec<String>,
 }
 
 /// Profiles the optimised plan of a model of `kind` at `path` over `runs` runs on a constant
@@ -89,6 +92,13 @@ pub fn node_profile(
             totals = seen
                 .into_iter()
                 .map(|(name, op, _)| NodeTime {
+                    detail: plan
+                        .model()
+                        .nodes()
+                        .iter()
+                        .find(|node| node.name == name)
+                        .and_then(|node| node.op().info().ok())
+                        .unwrap_or_default(),
                     name,
                     op,
                     per_run: Duration::ZERO,

@@ -95,12 +95,17 @@ fn every_lowering_matches_torch_and_onnxruntime() {
     for options in [
         LoadOptions::tract_defaults(),
         LoadOptions {
-            subpixel_conv_transpose: true,
             prefer_im2col: false,
+            ..LoadOptions::default()
         },
         LoadOptions {
             subpixel_conv_transpose: false,
-            prefer_im2col: true,
+            ..LoadOptions::default()
+        },
+        // every ConvTranspose rewritten, the 3-channel output layer too
+        LoadOptions {
+            subpixel_min_phase_channels: 1,
+            ..LoadOptions::default()
         },
     ] {
         for entry in &manifest.fixtures {

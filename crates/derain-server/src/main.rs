@@ -97,6 +97,7 @@ async fn main() -> anyhow::Result<()> {
         addr = %listener.local_addr()?,
         workers,
         queue = args.queue,
+        kernels = %derain_core::apply_kernel_policy(),
         "derain-server listening"
     );
     serve(listener, state, shutdown).await?;

@@ -1,0 +1,98 @@
+"""An exported model's weights back in PyTorch (``--init-from FILE.onnx``), folded BatchNorms included."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import pytest
+import torch
+from _synthetic import streak_config, streak_task
+
+from derain import checkpoint as run_files
+from derain.export import export_onnx, export_run
+from derain.models import build_model
+from derain.models.from_onnx import OnnxWeightsError, calibrate_folded_batch_norms, load_onnx_weights
+from derain.train import fit
+
+ARCH = {"width": 4, "residual": True}
+
+
+def _trained_looking_net(seed: int) -> torch.nn.Module:
+    """A small derain_net whose BatchNorms have non-trivial statistics and affine parameters, so
+    the exporter's folding changes the weights it writes."""
+    torch.manual_seed(seed)
+    net = build_model("derain_net", ARCH)
+    with torch.no_grad():
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.1, 0.1)
+        # the residual head starts at zero (the identity); give it weights so the test sees it
+        for p in net.head.parameters():
+            p.normal_(0, 0.05)
+    return net.eval()
+
+
+def test_weights_come_back_exactly_folded_batch_norms_included(tmp_path):
+    source = _trained_looking_net(0)
+    path = tmp_path / "model.onnx"
+    export_onnx(source, "derain", path, {"run": "test"})
+    target = _trained_looking_net(1)
+    folded = load_onnx_weights(target, path)
+    assert folded and all(name.endswith(".1") for name in folded)  # the Conv's BatchNorm successor
+    x = torch.rand(2, 3, 256, 256)
+    with torch.no_grad():
+        assert torch.allclose(target.eval()(x), source(x), atol=1e-5)
+
+
+def test_calibration_keeps_eval_outputs_and_makes_training_mode_start_where_eval_is(tmp_path):
+    source = _trained_looking_net(0)
+    path = tmp_path / "model.onnx"
+    export_onnx(source, "derain", path, {"run": "test"})
+    target = build_model("derain_net", ARCH)
+    folded = load_onnx_weights(target, path)
+    torch.manual_seed(2)
+    batches = [torch.rand(4, 3, 256, 256) for _ in range(3)]
+    with torch.no_grad():
+        expected = source(batches[0])
+        uncalibrated = copy.deepcopy(target).train()(batches[0])  # a copy: train mode moves running stats
+    assert calibrate_folded_batch_norms(target, folded, batches) == 12
+    with torch.no_grad():
+        assert torch.allclose(target.eval()(batches[0]), expected, atol=1e-5)
+        calibrated = copy.deepcopy(target).train()(batches[0])
+    # batch statistics of one batch against those of three: close, and far closer than before
+    before, after = (uncalibrated - expected).abs().mean(), (calibrated - expected).abs().mean()
+    assert after < 0.25 * before, (before, after)
+
+
+def test_a_different_network_is_refused_with_the_file_named(tmp_path):
+    path = tmp_path / "model.onnx"
+    export_onnx(_trained_looking_net(0), "derain", path, {"run": "test"})
+    with pytest.raises(OnnxWeightsError, match="model.onnx"):
+        load_onnx_weights(build_model("derain_net", {"width": 8, "residual": True}), path)
+
+
+def test_the_trainer_fine_tunes_an_exported_model_and_carries_its_budget(tmp_path):
+    parent, child = tmp_path / "parent", tmp_path / "child"
+    fit(streak_config(parent, epochs=2, lr=1e-3, precision="fp32"), streak_task, resume=False)
+    exported = tmp_path / "parent.onnx"
+    export_run(parent, exported)
+    fit(
+        streak_config(child, epochs=1, lr=1e-5, precision="fp32", init_from=str(exported)),
+        streak_task,
+        resume=False,
+    )
+    config = json.loads((child / "config.json").read_text())
+    assert config["init_budget"]["frames_seen"] == sum(r["frames"] for r in run_files.read_metrics(parent))
+    # the child starts where its parent ended, not from scratch (at lr 1e-5 a fresh net barely moves)
+    parent_rows, child_rows = run_files.read_metrics(parent), run_files.read_metrics(child)
+    assert child_rows[0]["train_loss"] <= 1.1 * parent_rows[-1]["train_loss"] < parent_rows[0]["train_loss"]
+    with pytest.raises(ValueError, match="no such file"):
+        fit(
+            streak_config(tmp_path / "x", epochs=1, init_from=str(tmp_path / "absent.onnx")),
+            streak_task,
+            resume=False,
+        )
