@@ -15,8 +15,8 @@ median what a busy machine gave.
   ``inference`` and ``frame_path``, fat LTO; a cold build takes minutes) and prints their medians,
   including the JPEG decode of a 1280x720 frame (synthetic, and a real dashcam frame when
   ``../shared/real/`` is beside the checkout).
-- ``--server`` also runs ``derain-loadgen`` (the release build; ``cargo build --release -p
-  derain-server`` first) with camera-sized JPEG frames, real ones from ``../shared/real/`` when
+- ``--server`` also runs ``derain-loadgen`` (the release build, ``cargo build --release -p
+  derain-server``, or else the dev build ``cargo test`` leaves) with camera-sized JPEG frames, real ones from ``../shared/real/`` when
   present: one sequential HTTP client against the core (the HTTP overhead) and one WebSocket
   stream (frames/s derain + steer), and prints its table.
 
@@ -149,9 +149,15 @@ REAL_CAMERA = ROOT.parent / "shared" / "real" / "udacity_highway_1280x720"
 def run_loadgen(derain: Path, steering: Path, frames: int) -> None:
     """One sequential HTTP client and one WebSocket stream of camera-sized JPEGs, through the
     release ``derain-loadgen`` (server in-process on 127.0.0.1); prints its table as it comes."""
-    loadgen = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "release" / "derain-loadgen"
-    if not loadgen.exists():
-        raise SystemExit(f"{loadgen} not found: run `cargo build --release -p derain-server` first")
+    target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target"))
+    # the release build (fat LTO) when there is one, else the dev build `cargo test` leaves
+    # (dependencies at opt-level 3, no LTO), and say which
+    found = [target / profile / "derain-loadgen" for profile in ("release", "debug")]
+    loadgen = next((p for p in found if p.exists()), None)
+    if loadgen is None:
+        raise SystemExit(
+            f"derain-loadgen not found in {target}: run `cargo build --release -p derain-server` first"
+        )
     real = sorted(REAL_CAMERA.glob("*.jpg"), key=lambda p: int(p.stem) if p.stem.isdigit() else 0)[:8]
     source = [arg for path in real for arg in ("--frame", str(path))] or [
         "--size",
