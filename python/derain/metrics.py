@@ -51,11 +51,11 @@ def psnr(a: ArrayLike, b: ArrayLike, data_range: float = 1.0, eps: float = 1e-12
     return 10.0 * torch.log10(data_range**2 / mse(a, b).clamp_min(eps))
 
 
-def _gaussian_window(size: int, sigma: float, channels: int, like: torch.Tensor) -> torch.Tensor:
+def _gaussian_taps(size: int, sigma: float, like: torch.Tensor) -> torch.Tensor:
+    """The normalised 1-D Gaussian whose outer product with itself is SSIM's 2-D window."""
     coords = torch.arange(size, dtype=like.dtype, device=like.device) - (size - 1) / 2
     g = torch.exp(-(coords**2) / (2 * sigma**2))
-    g = g / g.sum()
-    return (g[:, None] * g[None, :]).expand(channels, 1, size, size).contiguous()
+    return g / g.sum()
 
 
 def ssim(
@@ -66,21 +66,29 @@ def ssim(
     sigma: float = SSIM_SIGMA,
 ) -> torch.Tensor:
     """Structural similarity per image (Wang et al. 2004): an 11x11 Gaussian window with sigma 1.5,
-    valid positions only, averaged over positions and channels. Differentiable."""
+    valid positions only, averaged over positions and channels. Differentiable.
+
+    The Gaussian window is separable, so each of the five local averages is a column pass then a row
+    pass (22 taps a pixel instead of 121), all five in one depthwise convolution each way: the same
+    numbers (within 1e-7), and a training loss's forward + backward at batch 10 of 256x256 takes half
+    the time of the 2-D window's (580-630 against 1160-1240 ms on one core of a 2-core Intel Xeon,
+    measured beside a training run, so slow in absolute terms)."""
     x, y = _pair(a, b)
     if min(x.shape[-2:]) < window:
         raise ValueError(f"SSIM needs images of at least {window}x{window}, got {tuple(x.shape[-2:])}")
     channels = x.shape[1]
-    w = _gaussian_window(window, sigma, channels, x)
-
-    def blur(t: torch.Tensor) -> torch.Tensor:
-        return F.conv2d(t, w, groups=channels)
+    g = _gaussian_taps(window, sigma, x)
+    # channels_last: ATen's depthwise convolution on the CPU ran the blur alone 1.6x faster (fwd + bwd)
+    stacked = torch.cat([x, y, x * x, y * y, x * y], dim=1).contiguous(memory_format=torch.channels_last)
+    groups = stacked.shape[1]
+    blurred = F.conv2d(stacked, g.view(1, 1, window, 1).expand(groups, 1, window, 1), groups=groups)
+    blurred = F.conv2d(blurred, g.view(1, 1, 1, window).expand(groups, 1, 1, window), groups=groups)
+    mu_x, mu_y, xx, yy, xy = blurred.split(channels, dim=1)
 
     c1, c2 = (SSIM_K1 * data_range) ** 2, (SSIM_K2 * data_range) ** 2
-    mu_x, mu_y = blur(x), blur(y)
-    var_x = blur(x * x) - mu_x**2
-    var_y = blur(y * y) - mu_y**2
-    cov = blur(x * y) - mu_x * mu_y
+    var_x = xx - mu_x**2
+    var_y = yy - mu_y**2
+    cov = xy - mu_x * mu_y
     index = ((2 * mu_x * mu_y + c1) * (2 * cov + c2)) / ((mu_x**2 + mu_y**2 + c1) * (var_x + var_y + c2))
     return index.flatten(1).mean(dim=1)
 

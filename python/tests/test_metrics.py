@@ -82,3 +82,24 @@ def test_steering_metric_errors():
         r2_score([1, float("nan")], [1, 2])
     with pytest.raises(ValueError, match="distinct x"):
         linear_regression([1, 1, 1], [1, 2, 3])
+
+
+def test_ssim_separable_window_equals_the_2d_gaussian_window():
+    """Wang et al.'s SSIM written out with the 11x11 window, against the separable implementation."""
+    from torch.nn import functional as F
+
+    torch.manual_seed(0)
+    x, y = torch.rand(2, 3, 40, 32), torch.rand(2, 3, 40, 32)
+    coords = torch.arange(11, dtype=torch.float32) - 5
+    g = torch.exp(-(coords**2) / (2 * 1.5**2))
+    g = g / g.sum()
+    window = (g[:, None] * g[None, :]).expand(3, 1, 11, 11)
+
+    def blur(t):
+        return F.conv2d(t, window, groups=3)
+
+    mu_x, mu_y = blur(x), blur(y)
+    var_x, var_y, cov = blur(x * x) - mu_x**2, blur(y * y) - mu_y**2, blur(x * y) - mu_x * mu_y
+    c1, c2 = 0.01**2, 0.03**2
+    index = ((2 * mu_x * mu_y + c1) * (2 * cov + c2)) / ((mu_x**2 + mu_y**2 + c1) * (var_x + var_y + c2))
+    assert torch.allclose(ssim(x, y), index.flatten(1).mean(1), atol=1e-6)
