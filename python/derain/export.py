@@ -20,11 +20,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from derain.contract import CONTRACT_KEY, PROVENANCE_KEY
 from derain.models import model_config, model_frames, model_kind, model_name
 from derain.provenance import git_commit, utc_now
 
-CONTRACT_KEY = "derain.contract"
-PROVENANCE_KEY = "derain.provenance"
 OPSET = 17
 PARITY_ATOL = 1e-4
 

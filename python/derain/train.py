@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import math
 import os
 import time
@@ -688,14 +689,12 @@ def _prepared_batches(task: Task, sampler, settings: TrainSettings, device: torc
     """The first ``limit`` training batches' inputs, as the model reads them."""
     batches = train_batches(task, sampler, settings.workers, device)
     try:
-        for used, batch in enumerate(batches):
-            if used >= limit:
-                break
+        for batch in itertools.islice(batches, limit):  # no batch loaded past the last one used
             x, _ = task.prepare(batch, device)
             yield to_layout(x, settings)
     finally:
         if hasattr(batches, "close"):
-            batches.close()
+            batches.close()  # stop the loader's workers early
 
 
 def recalibrate_batchnorm(
@@ -720,16 +719,10 @@ def recalibrate_batchnorm(
         m.momentum = None  # cumulative average over the recalibration batches
     model.train()
     used = 0
-    batches = train_batches(task, sampler, settings.workers, device)
-    for batch in batches:
-        x, _ = task.prepare(batch, device)
+    for x in _prepared_batches(task, sampler, settings, device, limit):
         with autocast(device, settings.precision_used):
-            model(to_layout(x, settings))
+            model(x)
         used += 1
-        if used >= limit:
-            break
-    if hasattr(batches, "close"):
-        batches.close()  # stop the loader's workers early
     for m, momentum in zip(norms, momenta, strict=True):
         m.momentum = momentum
     if dist.is_available() and dist.is_initialized():

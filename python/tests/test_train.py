@@ -131,37 +131,36 @@ def test_image_metrics_clamp_like_the_service():
     assert scores["mse"].item() == pytest.approx(expected.item(), rel=1e-5)
 
 
-def test_ssim_l1_loss_weighs_structure_and_pixel_error():
+def _check_loss(name: str, formula) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The loss ``name`` is zero on identical images, equals ``formula(noisy, target)`` on noisy ones
+    and passes a gradient; returns (noisy, target, value) for the loss's own checks."""
     torch.manual_seed(0)
     target = torch.rand(2, 3, 24, 24)
     noisy = (target + 0.1 * torch.randn_like(target)).clamp(0, 1).requires_grad_(True)
-    loss = make_loss("ssim_l1")
+    loss = make_loss(name)
     assert loss(target, target).item() == pytest.approx(0.0, abs=1e-6)
-    expected = (
-        SSIM_L1_WEIGHT * (1 - ssim(noisy, target).mean())
-        + (1 - SSIM_L1_WEIGHT) * (noisy - target).abs().mean()
-    )
     value = loss(noisy, target)
-    assert value.item() == pytest.approx(expected.item(), rel=1e-5)
+    assert value.item() == pytest.approx(formula(noisy, target).item(), rel=1e-5)
     value.backward()
     assert noisy.grad is not None and noisy.grad.abs().sum() > 0
+    return noisy, target, value
+
+
+def test_ssim_l1_loss_weighs_structure_and_pixel_error():
+    _, target, _ = _check_loss(
+        "ssim_l1",
+        lambda y, t: SSIM_L1_WEIGHT * (1 - ssim(y, t).mean()) + (1 - SSIM_L1_WEIGHT) * (y - t).abs().mean(),
+    )
     # a flat shift of brightness keeps structure but not pixels: L1 still sees it
-    assert loss((target + 0.05).clamp(0, 1), target).item() > 0.005
+    assert make_loss("ssim_l1")((target + 0.05).clamp(0, 1), target).item() > 0.005
     with pytest.raises(ValueError, match="ssim_l1"):
         make_loss("l2")
 
 
 def test_mse_ssim_loss_adds_a_structure_term_to_mse():
-    torch.manual_seed(0)
-    target = torch.rand(2, 3, 24, 24)
-    noisy = (target + 0.1 * torch.randn_like(target)).clamp(0, 1).requires_grad_(True)
-    loss = make_loss("mse_ssim")
-    assert loss(target, target).item() == pytest.approx(0.0, abs=1e-6)
-    expected = ((noisy - target) ** 2).mean() + MSE_SSIM_WEIGHT * (1 - ssim(noisy, target).mean())
-    value = loss(noisy, target)
-    assert value.item() == pytest.approx(expected.item(), rel=1e-5)
-    value.backward()
-    assert noisy.grad is not None and noisy.grad.abs().sum() > 0
+    noisy, target, value = _check_loss(
+        "mse_ssim", lambda y, t: ((y - t) ** 2).mean() + MSE_SSIM_WEIGHT * (1 - ssim(y, t).mean())
+    )
     # both terms pull: the loss is above MSE alone and above the weighted structure term alone
     mse_only = ((noisy - target) ** 2).mean().item()
     assert value.item() > mse_only > 0

@@ -14,9 +14,9 @@
 //! 1×1 convolutions and the output layer, whose matrix products have the pixels as rows, the
 //! AVX-512 cost model picks tall tiles (`40x2`, `80x2`) whose run-time packing of the activations
 //! takes 2-4× as long as that of the FMA model's picks (`24x4`, `16x6`), and the strided encoder
-//! convolutions reach 11 GFLOP/s with `avx512 16x12` against 16 with `fma 16x6`. So on an Intel CPU with AVX-512 the
-//! engine takes AVX-512 out of tract's kernel pool, once per process, before the first plan
-//! (tract reads its instruction set once). Elsewhere (AMD, including AVX-512 Zen parts, where
+//! convolutions reach 11 GFLOP/s with `avx512 16x12` against 16 with `fma 16x6`. So on an Intel
+//! CPU with AVX-512 the engine takes AVX-512 out of tract's kernel pool, once per process, before
+//! the first plan (tract reads its instruction set once). Elsewhere (AMD, including AVX-512 Zen parts, where
 //! nothing was measured) tract's choice stands. The deployer's word wins: with `TRACT_CPU_ISA`
 //! in the environment, or `DERAIN_TRACT_AVX512=1`, nothing is changed. Both kernel families are
 //! exact fp32, so outputs agree within the parity tests' 1e-4.

@@ -14,7 +14,6 @@ fine-tuning starts from the exported model's outputs instead of from a renormali
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -23,8 +22,6 @@ import numpy as np
 import torch
 from torch import nn
 
-PROVENANCE_KEY = "derain.provenance"
-
 
 class OnnxWeightsError(ValueError):
     """The ONNX file cannot give this module its weights (and says which file and why)."""
@@ -32,19 +29,12 @@ class OnnxWeightsError(ValueError):
 
 def onnx_provenance(path: Path) -> dict[str, Any]:
     """The provenance an exported model carries (network, config, data, training budget)."""
-    import onnx
+    from derain.export import read_metadata
 
     try:
-        proto = onnx.load(str(path), load_external_data=False)
-    except Exception as exc:  # onnx raises DecodeError, OSError, ...
-        raise OnnxWeightsError(f"{path}: not a readable ONNX file ({exc})") from exc
-    meta = {p.key: p.value for p in proto.metadata_props}
-    if PROVENANCE_KEY not in meta:
-        raise OnnxWeightsError(f"{path}: no {PROVENANCE_KEY} metadata (not exported by `derain export`)")
-    try:
-        return json.loads(meta[PROVENANCE_KEY])
-    except json.JSONDecodeError as exc:
-        raise OnnxWeightsError(f"{path}: its {PROVENANCE_KEY} is not JSON ({exc})") from exc
+        return read_metadata(path)["provenance"]
+    except Exception as exc:  # ExportError (no metadata), onnx's DecodeError, OSError, bad JSON
+        raise OnnxWeightsError(f"{path}: no provenance to fine-tune from ({exc})") from exc
 
 
 def load_onnx_weights(model: nn.Module, path: Path) -> list[str]:
