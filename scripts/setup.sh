@@ -31,6 +31,19 @@ fi
 
 command -v cargo >/dev/null 2>&1 || { log "error: cargo not found: install Rust (rustup) first"; exit 1; }
 
+# derain-core decodes camera JPEGs with libjpeg-turbo, built from the turbojpeg crate's bundled
+# source: cmake drives it and nasm assembles its SIMD code (the build refuses to go without it).
+if ! command -v nasm >/dev/null 2>&1 || ! command -v cmake >/dev/null 2>&1; then
+  if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+    log "installing nasm and cmake (libjpeg-turbo's build)"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nasm cmake >/dev/null
+  else
+    log "error: nasm and cmake are needed to build libjpeg-turbo (apt-get install nasm cmake),"
+    log "       or build without it: cargo build --no-default-features -p derain-core"
+    exit 1
+  fi
+fi
+
 PYTHON=${PYTHON:-python3}
 if [ ! -x .venv/bin/python ]; then
   log "creating .venv"

@@ -53,6 +53,13 @@ def validate_contract_json(json: str) -> str:
 
     Raises ContractError naming the problem."""
 
+def decode_image(data: bytes, max_pixels: int | None = None) -> Frame:
+    """PNG or JPEG bytes decoded by the engine (the service's decoder: JPEG through libjpeg-turbo,
+    the library Pillow uses) to an (H, W, 3) uint8 RGB array; grey and RGBA are converted.
+
+    Raises ImageError for corrupt, unsupported or empty data, or more than ``max_pixels`` pixels
+    (default: the engine's limit, an 8K frame), InputError for ``max_pixels`` = 0."""
+
 def prepare_frame(frame: Frame) -> Frame:
     """Centre crop to a square and triangle resize to (256, 256, 3) uint8 RGB.
 

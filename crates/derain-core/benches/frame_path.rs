@@ -1,5 +1,5 @@
 //! Milliseconds from a camera's encoded frame to the network's input: JPEG decode of a 1280x720
-//! frame, then the contract's centre crop + resize to 256 (the SIMD path and the reference it is
+//! frame (libjpeg-turbo, and the `image` crate's decoder beside it), then the contract's centre crop + resize to 256 (the SIMD path and the reference it is
 //! tested against), and the steering model's road crop + YUV.
 //!
 //! `cargo bench -p derain-core --bench frame_path`. The first frame is synthetic but camera-like
@@ -65,6 +65,15 @@ fn benches(c: &mut Criterion) {
     c.bench_function("frame/decode_jpeg_1280x720", |b| {
         b.iter(|| decode_image(&jpeg, &limits).unwrap())
     });
+    c.bench_function("frame/decode_jpeg_1280x720_image_crate", |b| {
+        b.iter(|| {
+            derain_core::image::load_from_memory_with_format(
+                &jpeg,
+                derain_core::image::ImageFormat::Jpeg,
+            )
+            .unwrap()
+        })
+    });
     c.bench_function("frame/prepare_1280x720", |b| {
         b.iter(|| derain.prepare_frame(&decoded).unwrap())
     });
@@ -97,6 +106,17 @@ fn benches(c: &mut Criterion) {
             );
             c.bench_function("frame/decode_real_jpeg", |b| {
                 b.iter(|| decode_image(&real, &limits).unwrap())
+            });
+            // The `image` crate's pure-Rust decoder: what `decode_image` used before libjpeg-turbo
+            // (and still uses without the `libjpeg-turbo` feature).
+            c.bench_function("frame/decode_real_jpeg_image_crate", |b| {
+                b.iter(|| {
+                    derain_core::image::load_from_memory_with_format(
+                        &real,
+                        derain_core::image::ImageFormat::Jpeg,
+                    )
+                    .unwrap()
+                })
             });
             c.bench_function("frame/decode_and_prepare_real_jpeg", |b| {
                 b.iter(|| {

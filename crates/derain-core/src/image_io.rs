@@ -74,6 +74,9 @@ impl Default for Limits {
 
 /// Decodes a PNG or JPEG image, refusing anything over `limits` before decoding its pixels.
 ///
+/// JPEG goes through libjpeg-turbo where the `libjpeg-turbo` feature is on (the default; see
+/// `jpeg.rs`), everything else through the `image` crate.
+///
 /// The format is taken from the bytes (never from a file name or a content type), so a JPEG
 /// sent as `image/png` still decodes and a text file is refused as unsupported.
 pub fn decode_image(bytes: &[u8], limits: &Limits) -> Result<DynamicImage> {
@@ -104,6 +107,12 @@ pub fn decode_image(bytes: &[u8], limits: &Limits) -> Result<DynamicImage> {
             return Err(Error::UnsupportedFormat {
                 reason: "the data is not a recognised image".into(),
             })
+        }
+    }
+    #[cfg(feature = "libjpeg-turbo")]
+    if reader.format() == Some(ImageFormat::Jpeg) {
+        if let Some(image) = crate::jpeg::decode_jpeg(bytes, limits)? {
+            return Ok(image);
         }
     }
     let mut reader = reader;

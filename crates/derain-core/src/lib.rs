@@ -24,6 +24,8 @@ mod derain;
 mod error;
 mod history;
 mod image_io;
+#[cfg(feature = "libjpeg-turbo")]
+mod jpeg;
 mod kernels;
 mod model;
 mod optimize;

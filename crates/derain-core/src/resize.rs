@@ -89,20 +89,15 @@ pub fn resize(
         // Nearest picks pixels by its own rounding rule; the reference's is the contract's.
         ResizeFilter::Nearest => return Ok(reference_resize(image, crop, width, height, filter)),
     };
-    // The crop is copied out first: a crop box inside the resizer would let the filter read the
+    // The crop is a view over the frame's rows, not a copy (a 720x720 square of a 1280x720 frame
+    // is 1.5 MB). A view, not the resizer's own crop option: that one lets the filter read the
     // pixels just outside the box, where the contract (crop, then resize) clamps at its edge.
-    let cropped;
-    let source = if crop == CropBox::whole(image) {
-        image
-    } else {
-        cropped =
-            imageops::crop_imm(image, crop.left, crop.top, crop.width, crop.height).to_image();
-        &cropped
-    };
+    let source = fr::images::CroppedImage::new(image, crop.left, crop.top, crop.width, crop.height)
+        .map_err(|e| Error::invalid_input(format!("crop failed: {e}")))?;
     let options = fr::ResizeOptions::new().resize_alg(algorithm);
     let mut out = RgbImage::new(width, height);
     RESIZER
-        .with(|resizer| resizer.borrow_mut().resize(source, &mut out, &options))
+        .with(|resizer| resizer.borrow_mut().resize(&source, &mut out, &options))
         .map_err(|e| Error::invalid_input(format!("resize failed: {e}")))?;
     Ok(out)
 }
@@ -230,6 +225,29 @@ mod tests {
             reference_resize(&frame, crop, 256, 256, ResizeFilter::Triangle)
         );
         assert_eq!(same.get_pixel(0, 0), frame.get_pixel(10, 20));
+    }
+
+    /// The crop clamps at its own edge: nothing outside the box leaks into the result, however
+    /// different it is (a flat square inside a white frame comes out flat).
+    #[test]
+    fn nothing_outside_the_crop_box_reaches_the_result() {
+        let crop = CropBox {
+            left: 280,
+            top: 3,
+            width: 714,
+            height: 714,
+        };
+        let frame = RgbImage::from_fn(1280, 720, |x, y| {
+            let inside = (crop.left..crop.left + crop.width).contains(&x)
+                && (crop.top..crop.top + crop.height).contains(&y);
+            if inside {
+                Rgb([90, 128, 30])
+            } else {
+                Rgb([255, 255, 255])
+            }
+        });
+        let out = resize(&frame, crop, 256, 256, ResizeFilter::Triangle).unwrap();
+        assert!(out.pixels().all(|p| *p == Rgb([90, 128, 30])));
     }
 
     #[test]

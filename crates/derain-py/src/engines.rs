@@ -18,7 +18,7 @@ use pyo3::types::PyDict;
 use crate::arrays::{image_from_array, rgb_to_array, tensor_from_array, tensor_to_array};
 use crate::errors::{invalid_input, to_py_err};
 
-fn limits(max_pixels: Option<u64>) -> PyResult<Limits> {
+pub(crate) fn limits(max_pixels: Option<u64>) -> PyResult<Limits> {
     match max_pixels {
         Some(0) => Err(invalid_input("max_pixels must be positive".to_owned())),
         Some(max_pixels) => Ok(Limits {

@@ -1,0 +1,27 @@
+//! Encoded frames (JPEG, PNG bytes) to arrays with the core's decoder, the one the service runs.
+//!
+//! A camera recording of JPEG files decoded here gives the pixels `derain-server` sees for the
+//! same bytes, size limits and refusals included.
+
+use derain_core::decode_image as core_decode_image;
+use numpy::PyArray3;
+use pyo3::prelude::*;
+
+use crate::arrays::rgb_to_array;
+use crate::engines::limits;
+use crate::errors::to_py_err;
+
+/// Decodes PNG or JPEG bytes to an HxWx3 uint8 RGB array (grey and RGBA converted).
+#[pyfunction]
+#[pyo3(signature = (data, max_pixels = None))]
+pub(crate) fn decode_image<'py>(
+    py: Python<'py>,
+    data: &[u8],
+    max_pixels: Option<u64>,
+) -> PyResult<Bound<'py, PyArray3<u8>>> {
+    let limits = limits(max_pixels)?;
+    let rgb = py
+        .detach(|| core_decode_image(data, &limits).map(|image| image.into_rgb8()))
+        .map_err(|err| to_py_err(py, err))?;
+    Ok(rgb_to_array(py, rgb))
+}
