@@ -10,7 +10,9 @@ median what a busy machine gave.
 
 - ``tract (bindings)`` is the Rust core as Python loads it (``derain._native``, built by
   ``scripts/setup.sh`` in the dev profile with dependencies at opt-level 3; no LTO), so it needs no
-  extra build. The frame row prepares a 1280x720 camera frame (the contract's centre crop + resize).
+  extra build. The frame rows prepare a 1280x720 camera frame (the contract's centre crop + resize),
+  decode a 1280x720 camera JPEG (``derain.decode_image``: libjpeg-turbo; Pillow's decode of the
+  same bytes beside it) and do both in one go.
 - ``--cargo`` also runs the release build's criterion benchmarks (``cargo bench -p derain-core``:
   ``inference`` and ``frame_path``, fat LTO; a cold build takes minutes) and prints their medians,
   including the JPEG decode of a 1280x720 frame (synthetic, and a real dashcam frame when
@@ -52,7 +54,9 @@ CRITERION_ROWS = (
     "frame/decode_jpeg_1280x720",
     "frame/prepare_1280x720",
     "frame/decode_and_prepare_1280x720",
+    "frame/decode_jpeg_1280x720_image_crate",
     "frame/decode_real_jpeg",
+    "frame/decode_real_jpeg_image_crate",
     "frame/decode_and_prepare_real_jpeg",
 )
 
@@ -94,11 +98,47 @@ def tract_calls(derain: Path, steering: Path) -> dict[str, Callable[[], object]]
     d_in = np.full(derainer.info()["input_shape"], 0.5, dtype=np.float32)
     s_in = np.full(steerer.info()["input_shape"], 0.5, dtype=np.float32)
     camera = np.random.default_rng(0).integers(0, 256, size=(720, 1280, 3), dtype=np.uint8)
+    jpeg = camera_jpeg()
     return {
         "derain/network": lambda: derainer.run_tensor(d_in),
         "steer/network": lambda: steerer.run_tensor(s_in),
         "frame/prepare_1280x720": lambda: _native.prepare_frame(camera),
+        "frame/decode_jpeg": lambda: _native.decode_image(jpeg),
+        "frame/decode_and_prepare_jpeg": lambda: _native.prepare_frame(_native.decode_image(jpeg)),
     }
+
+
+def camera_jpeg() -> bytes:
+    """A camera's 1280x720 JPEG: the shared Udacity clip's first frame when it is beside the
+    checkout, else a synthetic frame (gradients and noise) Pillow encodes at quality 90."""
+    real = REAL_CAMERA / "1.jpg"
+    if real.exists():
+        return real.read_bytes()
+    import io
+
+    from PIL import Image
+
+    y, x = np.mgrid[0:720, 0:1280]
+    noise = np.random.default_rng(1).integers(0, 16, size=(720, 1280))
+    rgb = np.stack([x % 256, (y + noise) % 256, (x + y) % 256], axis=-1).astype(np.uint8)
+    out = io.BytesIO()
+    Image.fromarray(rgb).save(out, format="JPEG", quality=90)
+    return out.getvalue()
+
+
+def pillow_decode_call(jpeg: bytes) -> Callable[[], object]:
+    """Pillow decoding the same bytes (libjpeg-turbo too), its decode alone (``Image.load``: no copy
+    into numpy, which costs Pillow more than the decode): the reference row."""
+    import io
+
+    from PIL import Image
+
+    def decode() -> object:
+        image = Image.open(io.BytesIO(jpeg))
+        image.load()
+        return image
+
+    return decode
 
 
 def time_interleaved(
@@ -220,6 +260,9 @@ def main() -> int:
         ("steer/network", "tract"): tract["steer/network"],
         ("steer/network", "ort"): onnxruntime_call(steering),
         ("frame/prepare_1280x720", "tract"): tract["frame/prepare_1280x720"],
+        ("frame/decode_jpeg", "tract"): tract["frame/decode_jpeg"],
+        ("frame/decode_jpeg", "ort"): pillow_decode_call(camera_jpeg()),
+        ("frame/decode_and_prepare_jpeg", "tract"): tract["frame/decode_and_prepare_jpeg"],
     }
     times = time_interleaved(calls, args.rounds, args.runs)
 
@@ -228,11 +271,20 @@ def main() -> int:
         f"models: {derain} , {steering}; one thread, pinned to core {core if core is not None else '(unpinned)'}"
     )
     print(f"{args.rounds} interleaved rounds x {args.runs} calls per engine")
+    source = "the shared Udacity frame" if (REAL_CAMERA / "1.jpg").exists() else "synthetic, quality 90"
+    print(f"JPEG rows: a 1280x720 camera JPEG ({source}); their reference column is Pillow's decode")
     print(
-        "| measurement | tract (bindings) min / median ms | onnxruntime min / median ms | tract / ort (min) |"
+        "| measurement | tract (bindings) min / median ms | onnxruntime (Pillow) min / median ms | tract / ref (min) |"
     )
     print("|---|---:|---:|---:|")
-    for name in ("derain/network", "steer/network", "frame/prepare_1280x720"):
+    rows = (
+        "derain/network",
+        "steer/network",
+        "frame/prepare_1280x720",
+        "frame/decode_jpeg",
+        "frame/decode_and_prepare_jpeg",
+    )
+    for name in rows:
         ours, theirs = times[(name, "tract")], times.get((name, "ort"))
         cells = [f"{min(ours):.2f} / {statistics.median(ours):.2f}"]
         if theirs:
