@@ -89,16 +89,15 @@ def onnxruntime_call(path: Path) -> Callable[[], object]:
     return lambda: session.run(None, feed)
 
 
-def tract_calls(derain: Path, steering: Path) -> dict[str, Callable[[], object]]:
-    """The Rust core through the bindings: each network on a constant input, and a camera frame's
-    preparation (1280x720 RGB -> the contract's 256x256 square)."""
+def tract_calls(derain: Path, steering: Path, jpeg: bytes) -> dict[str, Callable[[], object]]:
+    """The Rust core through the bindings: each network on a constant input, a camera frame's
+    preparation (1280x720 RGB -> the contract's 256x256 square), and the decode of ``jpeg``."""
     from derain import _native
 
     derainer, steerer = _native.Derainer(str(derain)), _native.Steerer(str(steering))
     d_in = np.full(derainer.info()["input_shape"], 0.5, dtype=np.float32)
     s_in = np.full(steerer.info()["input_shape"], 0.5, dtype=np.float32)
     camera = np.random.default_rng(0).integers(0, 256, size=(720, 1280, 3), dtype=np.uint8)
-    jpeg = camera_jpeg()
     return {
         "derain/network": lambda: derainer.run_tensor(d_in),
         "steer/network": lambda: steerer.run_tensor(s_in),
@@ -108,12 +107,12 @@ def tract_calls(derain: Path, steering: Path) -> dict[str, Callable[[], object]]
     }
 
 
-def camera_jpeg() -> bytes:
-    """A camera's 1280x720 JPEG: the shared Udacity clip's first frame when it is beside the
-    checkout, else a synthetic frame (gradients and noise) Pillow encodes at quality 90."""
+def camera_jpeg() -> tuple[bytes, str]:
+    """A camera's 1280x720 JPEG and what it is: the shared Udacity clip's first frame when it is
+    beside the checkout, else a synthetic frame (gradients and noise) Pillow encodes at quality 90."""
     real = REAL_CAMERA / "1.jpg"
     if real.exists():
-        return real.read_bytes()
+        return real.read_bytes(), "the shared Udacity frame"
     import io
 
     from PIL import Image
@@ -123,7 +122,7 @@ def camera_jpeg() -> bytes:
     rgb = np.stack([x % 256, (y + noise) % 256, (x + y) % 256], axis=-1).astype(np.uint8)
     out = io.BytesIO()
     Image.fromarray(rgb).save(out, format="JPEG", quality=90)
-    return out.getvalue()
+    return out.getvalue(), "synthetic, quality 90"
 
 
 def pillow_decode_call(jpeg: bytes) -> Callable[[], object]:
@@ -253,7 +252,8 @@ def main() -> int:
     if hasattr(os, "sched_setaffinity") and args.core in os.sched_getaffinity(0):
         os.sched_setaffinity(0, {args.core})
         core = args.core
-    tract = tract_calls(derain, steering)
+    jpeg, jpeg_source = camera_jpeg()
+    tract = tract_calls(derain, steering, jpeg)
     calls = {
         ("derain/network", "tract"): tract["derain/network"],
         ("derain/network", "ort"): onnxruntime_call(derain),
@@ -261,7 +261,7 @@ def main() -> int:
         ("steer/network", "ort"): onnxruntime_call(steering),
         ("frame/prepare_1280x720", "tract"): tract["frame/prepare_1280x720"],
         ("frame/decode_jpeg", "tract"): tract["frame/decode_jpeg"],
-        ("frame/decode_jpeg", "ort"): pillow_decode_call(camera_jpeg()),
+        ("frame/decode_jpeg", "ort"): pillow_decode_call(jpeg),
         ("frame/decode_and_prepare_jpeg", "tract"): tract["frame/decode_and_prepare_jpeg"],
     }
     times = time_interleaved(calls, args.rounds, args.runs)
@@ -271,8 +271,7 @@ def main() -> int:
         f"models: {derain} , {steering}; one thread, pinned to core {core if core is not None else '(unpinned)'}"
     )
     print(f"{args.rounds} interleaved rounds x {args.runs} calls per engine")
-    source = "the shared Udacity frame" if (REAL_CAMERA / "1.jpg").exists() else "synthetic, quality 90"
-    print(f"JPEG rows: a 1280x720 camera JPEG ({source}); their reference column is Pillow's decode")
+    print(f"JPEG rows: a 1280x720 camera JPEG ({jpeg_source}); their reference column is Pillow's decode")
     print(
         "| measurement | tract (bindings) min / median ms | onnxruntime (Pillow) min / median ms | tract / ref (min) |"
     )

@@ -1,6 +1,7 @@
 //! Milliseconds from a camera's encoded frame to the network's input: JPEG decode of a 1280x720
-//! frame (libjpeg-turbo, and the `image` crate's decoder beside it), then the contract's centre crop + resize to 256 (the SIMD path and the reference it is
-//! tested against), and the steering model's road crop + YUV.
+//! frame (libjpeg-turbo, and the `image` crate's decoder beside it), then the contract's centre
+//! crop + resize to 256 (the SIMD path and the reference it is tested against), and the steering
+//! model's road crop + YUV.
 //!
 //! `cargo bench -p derain-core --bench frame_path`. The first frame is synthetic but camera-like
 //! (gradients, edges and noise, JPEG quality 90): its noise makes it about three times the size of a
@@ -48,6 +49,13 @@ fn real_camera_jpeg() -> Option<(String, Vec<u8>)> {
     std::fs::read(&path).ok().map(|bytes| (path, bytes))
 }
 
+/// The `image` crate's pure-Rust decoder: what `decode_image` used before libjpeg-turbo (and
+/// still uses without the `libjpeg-turbo` feature), timed beside it.
+fn image_crate_decode(jpeg: &[u8]) -> derain_core::image::DynamicImage {
+    derain_core::image::load_from_memory_with_format(jpeg, derain_core::image::ImageFormat::Jpeg)
+        .expect("decodes")
+}
+
 fn benches(c: &mut Criterion) {
     let jpeg = camera_jpeg(1280, 720);
     let limits = Limits::default();
@@ -66,13 +74,7 @@ fn benches(c: &mut Criterion) {
         b.iter(|| decode_image(&jpeg, &limits).unwrap())
     });
     c.bench_function("frame/decode_jpeg_1280x720_image_crate", |b| {
-        b.iter(|| {
-            derain_core::image::load_from_memory_with_format(
-                &jpeg,
-                derain_core::image::ImageFormat::Jpeg,
-            )
-            .unwrap()
-        })
+        b.iter(|| image_crate_decode(&jpeg))
     });
     c.bench_function("frame/prepare_1280x720", |b| {
         b.iter(|| derain.prepare_frame(&decoded).unwrap())
@@ -107,16 +109,8 @@ fn benches(c: &mut Criterion) {
             c.bench_function("frame/decode_real_jpeg", |b| {
                 b.iter(|| decode_image(&real, &limits).unwrap())
             });
-            // The `image` crate's pure-Rust decoder: what `decode_image` used before libjpeg-turbo
-            // (and still uses without the `libjpeg-turbo` feature).
             c.bench_function("frame/decode_real_jpeg_image_crate", |b| {
-                b.iter(|| {
-                    derain_core::image::load_from_memory_with_format(
-                        &real,
-                        derain_core::image::ImageFormat::Jpeg,
-                    )
-                    .unwrap()
-                })
+                b.iter(|| image_crate_decode(&real))
             });
             c.bench_function("frame/decode_and_prepare_real_jpeg", |b| {
                 b.iter(|| {

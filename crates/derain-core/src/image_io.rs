@@ -54,6 +54,18 @@ impl Limits {
         Ok(())
     }
 
+    /// A header's declared size, checked before any pixel buffer exists: over the pixel limit,
+    /// or empty. Every decoder here calls it (`image` crate and libjpeg-turbo alike).
+    pub(crate) fn check_header(&self, width: u32, height: u32) -> Result<()> {
+        self.check_pixels(width, height)?;
+        if width == 0 || height == 0 {
+            return Err(Error::CorruptImage {
+                reason: format!("the header declares an empty {width}x{height} image"),
+            });
+        }
+        Ok(())
+    }
+
     /// The decoder's allocation ceiling: the largest output buffer we accept (16-bit RGBA at the
     /// pixel limit) plus working room.
     fn max_alloc(&self) -> u64 {
@@ -122,12 +134,7 @@ pub fn decode_image(bytes: &[u8], limits: &Limits) -> Result<DynamicImage> {
 
     let decoder = reader.into_decoder().map_err(|e| classify(e, None))?;
     let (width, height) = decoder.dimensions();
-    limits.check_pixels(width, height)?;
-    if width == 0 || height == 0 {
-        return Err(Error::CorruptImage {
-            reason: format!("the header declares an empty {width}x{height} image"),
-        });
-    }
+    limits.check_header(width, height)?;
     DynamicImage::from_decoder(decoder).map_err(|e| classify(e, Some((width, height, limits))))
 }
 

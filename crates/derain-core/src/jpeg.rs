@@ -56,12 +56,7 @@ fn decode_with(
     let header = decompressor.read_header(bytes).map_err(corrupt)?;
     let (width, height) = (header.width, header.height);
     let (width_u32, height_u32) = (dimension(width)?, dimension(height)?);
-    limits.check_pixels(width_u32, height_u32)?;
-    if width == 0 || height == 0 {
-        return Err(Error::CorruptImage {
-            reason: format!("the header declares an empty {width}x{height} image"),
-        });
-    }
+    limits.check_header(width_u32, height_u32)?;
     let format = match header.colorspace {
         Colorspace::Gray => PixelFormat::GRAY,
         Colorspace::RGB | Colorspace::YCbCr => PixelFormat::RGB,
@@ -111,8 +106,9 @@ mod tests {
     use super::*;
     use crate::decode_image;
     use crate::error::ErrorKind;
+    use crate::resize::tests::differences;
     use image::codecs::jpeg::JpegEncoder;
-    use image::{ImageDecoder, Rgb};
+    use image::Rgb;
 
     fn camera_like(width: u32, height: u32) -> RgbImage {
         RgbImage::from_fn(width, height, |x, y| {
@@ -135,9 +131,7 @@ mod tests {
 
     /// The `image` crate's own decoder, the one this replaces (and falls back to).
     fn image_crate_decode(bytes: &[u8]) -> DynamicImage {
-        let decoder = image::codecs::jpeg::JpegDecoder::new(std::io::Cursor::new(bytes)).unwrap();
-        assert!(decoder.dimensions().0 > 0);
-        DynamicImage::from_decoder(decoder).unwrap()
+        image::load_from_memory_with_format(bytes, image::ImageFormat::Jpeg).unwrap()
     }
 
     /// Two conforming decoders differ only in rounding (IDCT, chroma upsampling): within a few
@@ -149,15 +143,7 @@ mod tests {
             let bytes = jpeg(&source, quality);
             let ours = decode_image(&bytes, &Limits::default()).unwrap().to_rgb8();
             let theirs = image_crate_decode(&bytes).to_rgb8();
-            assert_eq!(ours.dimensions(), theirs.dimensions());
-            let diffs: Vec<u8> = ours
-                .as_raw()
-                .iter()
-                .zip(theirs.as_raw())
-                .map(|(a, b)| a.abs_diff(*b))
-                .collect();
-            let max = diffs.iter().copied().max().unwrap();
-            let mean = diffs.iter().map(|&d| f64::from(d)).sum::<f64>() / diffs.len() as f64;
+            let (max, mean) = differences(&ours, &theirs);
             assert!(
                 max <= 8 && mean < 0.75,
                 "quality {quality}: max {max}, mean {mean}"

@@ -119,7 +119,7 @@ pub fn reference_resize(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use image::Rgb;
     use proptest::prelude::*;
@@ -141,7 +141,8 @@ mod tests {
         })
     }
 
-    fn differences(a: &RgbImage, b: &RgbImage) -> (u8, f64) {
+    /// Largest and mean per-channel difference of two images of one size, in 8-bit levels.
+    pub(crate) fn differences(a: &RgbImage, b: &RgbImage) -> (u8, f64) {
         assert_eq!(a.dimensions(), b.dimensions());
         let mut max = 0u8;
         let mut sum = 0u64;
