@@ -1,4 +1,4 @@
-"""`derain experiment batching|steering|report`: regenerate the paper's tables and figures in reports/.
+"""`derain experiment batching|steering|steering-ceiling|real|temporal|report`: regenerate the paper's tables and figures in reports/.
 
 Importing this module is cheap: the experiments (torch, matplotlib) are imported by the handlers.
 """
@@ -127,6 +127,20 @@ def register(subparsers: argparse._SubParsersAction, name: str = "experiment", h
     real.add_argument("--seed", type=int, default=0, help="seed of the 2-D filter rain")
     real.set_defaults(func=_real)
 
+    c = commands.add_parser(
+        "steering-ceiling",
+        help="how well one frame can predict the recorded steering angle (from the generator's state)",
+        description="Regress the recorded steering angles on the generator's true state (lane offset, heading "
+        "error, curvature ahead) on the training towns and score the test towns' lane-following frames: "
+        "the error a perfect reader of one frame would make, beside a constant's.",
+    )
+    c.add_argument("--data", type=Path, required=True, help="a recording made by `derain data generate`")
+    c.add_argument(
+        "--every", type=int, default=3, help="score one lane-following frame in every N (default 3)"
+    )
+    c.add_argument("--json", type=Path, help="also write the result as JSON here")
+    c.set_defaults(func=_steering_ceiling)
+
     t = commands.add_parser(
         "temporal",
         help="single-frame vs temporal deraining on the test town (reports/temporal.md)",
@@ -212,6 +226,13 @@ def _real(args: argparse.Namespace) -> int:
         "derain experiment real " + " ".join(sys.argv[3:]) if len(sys.argv) > 3 else "derain experiment real"
     )
     run_real(args.data, models, args.out, every=args.every, seed=args.seed, command=command)
+    return 0
+
+
+def _steering_ceiling(args: argparse.Namespace) -> int:
+    from derain.experiments.steering_ceiling import run
+
+    run(args.data, every=args.every, json_out=args.json)
     return 0
 
 

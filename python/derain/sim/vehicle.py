@@ -44,20 +44,23 @@ def _wander(s: np.ndarray, rng: np.random.Generator, amplitude: float) -> np.nda
     return amplitude * out / sum(weights)
 
 
+def lane_centre(town: Town) -> np.ndarray:
+    """The ego lane's centre, metres right of the route, per route sample (before the wander).
+
+    A lane change happens smoothly over ~40 m rather than as a jump in the target."""
+    route = town.route
+    lane = np.array([(d.ego_lane + 0.5) * d.road.lane_width for d in town.spec.districts])[route.district]
+    k = 80
+    return np.convolve(np.pad(lane, (k // 2, k - k // 2 - 1), mode="edge"), np.ones(k) / k, mode="valid")
+
+
 def drive(town: Town, frames: int, dt: float, seed: int, wander_m: float = 0.45) -> list[EgoState]:
     """Drive ``frames`` frames along the town's route; deterministic for a given seed."""
     route: Route = town.route
     rng = np.random.default_rng([seed, 17])
     wander = _wander(route.s, rng, wander_m)
     districts = town.spec.districts
-    lane_offset = np.array([(d.ego_lane + 0.5) * d.road.lane_width for d in districts])[route.district]
-    # a lane change happens smoothly over ~40 m rather than as a jump in the target
-    k = 80
-    kernel = np.ones(k) / k
-    lane_offset = np.convolve(
-        np.pad(lane_offset, (k // 2, k - k // 2 - 1), mode="edge"), kernel, mode="valid"
-    )
-    target_lat = lane_offset + wander
+    target_lat = lane_centre(town) + wander
     cruise = np.array([d.speed for d in districts])[route.district]
     # slow for curvature ahead: the speed at each sample is capped by the tightest curve within 40 m
     cap = np.sqrt(LATERAL_ACCEL_LIMIT / np.maximum(np.abs(route.curvature), 1e-4))
