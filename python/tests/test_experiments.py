@@ -316,6 +316,21 @@ def test_readme_says_what_has_not_run_and_assembles_what_has(tmp_path):
         report.write_readme(tmp_path)
 
 
+def test_readme_shows_the_steering_ceiling_under_table_2_when_it_has_one():
+    ceiling = {
+        "test_frames": 84,
+        "train_frames": 2000,
+        "label_sd_deg": 3.77,
+        "every": 3,
+        "mae_deg": {"constant (training median)": 4.17, "curvature": 1.26, "geometry": 1.99, "speed": 1.91},
+    }
+    without = report.readme_markdown(None, fixed_steering_results(), None)
+    text = report.readme_markdown(None, fixed_steering_results(), None, None, ceiling)
+    assert "steering-ceiling" not in without
+    assert "| curvature: the road's curvature 0-30 m ahead | 1.26 |" in text
+    assert text.index("## Table 2") < text.index("| constant (training median) | 4.17 |")
+
+
 def test_readme_from_a_partial_table_and_an_older_steering_file_says_what_it_has():
     b = fake_batching_results({"stsb": [0.03, 0.032], "strb": [0.010, 0.012], "rtrb": [0.011]})
     b["missing"] = ["rtrb-s1"]

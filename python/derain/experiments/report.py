@@ -253,7 +253,9 @@ def _real_section(r: dict | None) -> list[str]:
     return [*lines, ""]
 
 
-def readme_markdown(b: dict | None, s: dict | None, table: dict | None, r: dict | None = None) -> str:
+def readme_markdown(
+    b: dict | None, s: dict | None, table: dict | None, r: dict | None = None, ceiling: dict | None = None
+) -> str:
     lines = [
         "# Reproduction report",
         "",
@@ -315,6 +317,17 @@ def readme_markdown(b: dict | None, s: dict | None, table: dict | None, r: dict 
             f"![regression, light rain]({steering.FIG_REGRESSION_LIGHT})",
             "",
         ]
+    if ceiling is not None:
+        from derain.experiments.steering_ceiling import ceiling_markdown
+
+        lines += [
+            "How low PilotNet's error can go on these frames: the recorded angle regressed on the "
+            "generator's own state behind each frame (`derain experiment steering-ceiling`, no image "
+            "involved), beside a constant.",
+            "",
+            *ceiling_markdown(ceiling),
+            "",
+        ]
     lines += _real_section(r)
     lines += ["## Inference speed (deraining model, this machine)", ""]
     if table is None:
@@ -355,12 +368,14 @@ def write_readme(out: Path) -> Path:
     s = _load(out / steering.RESULTS_FILE)
     table = _load(out / steering.SPEED_FILE)
     from derain.experiments.real import RESULTS_FILE as REAL_FILE
+    from derain.experiments.steering_ceiling import RESULTS_FILE as CEILING_FILE
 
     r = _load(out / REAL_FILE)
+    ceiling = _load(out / CEILING_FILE)
     if b is None and s is None and table is None:
         raise FileNotFoundError(
             f"{out} holds no results ({batching.RESULTS_FILE}, {steering.RESULTS_FILE}, "
             f"{steering.SPEED_FILE}); "
             "run `derain experiment batching` and `derain experiment steering` first"
         )
-    return write_text(out / README, readme_markdown(b, s, table, r))
+    return write_text(out / README, readme_markdown(b, s, table, r, ceiling))

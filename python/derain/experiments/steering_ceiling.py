@@ -26,6 +26,9 @@ import numpy as np
 #: route distances ahead of the car at which the road's curvature is read (m): what the frame shows
 LOOK_AHEAD_M = (0.0, 5.0, 10.0, 15.0, 20.0, 30.0)
 
+#: where `derain experiment report` looks for the result (beside steering.json)
+RESULTS_FILE = "steering_ceiling.json"
+
 #: feature groups, each a superset of the one before, and what they stand for
 GROUPS = {
     "curvature": "the road's curvature 0-30 m ahead",
@@ -138,15 +141,24 @@ def run(data: Path, every: int = 3, json_out: Path | None = None) -> dict:
         return [town_state(t, len(recording.frames(t)), meta) for t in splits[split]]
 
     result = ceiling(states("train"), states("test"), every)
-    result["data"] = str(data)
-    print(
-        f"{result['test_frames']} lane-following test frames (every {every}), labels sd "
-        f"{result['label_sd_deg']:.2f} deg; fitted on {result['train_frames']} training frames\n"
-    )
-    print("| predictor | MAE (deg) |\n|---|---:|")
-    for name, mae in result["mae_deg"].items():
-        print(f"| {name}{': ' + GROUPS[name] if name in GROUPS else ''} | {mae:.2f} |")
+    result |= {"data": str(data), "every": every, "test_towns": list(splits["test"])}
+    print("\n".join(ceiling_markdown(result)))
     if json_out is not None:
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(result, indent=2) + "\n")
     return result
+
+
+def ceiling_markdown(result: dict) -> list[str]:
+    """The result as a short markdown table, for the terminal and reports/README.md."""
+    lines = [
+        f"{result['test_frames']} lane-following test frames (every {result.get('every', 1)}), recorded "
+        f"angles' sd {result['label_sd_deg']:.2f} deg; least squares on {result['train_frames']} "
+        "training frames:",
+        "",
+        "| predictor of the recorded angle | MAE (deg) |",
+        "|---|---:|",
+    ]
+    for name, mae in result["mae_deg"].items():
+        lines.append(f"| {name}{': ' + GROUPS[name] if name in GROUPS else ''} | {mae:.2f} |")
+    return lines
