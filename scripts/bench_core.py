@@ -58,6 +58,10 @@ CRITERION_ROWS = (
     "frame/decode_real_jpeg",
     "frame/decode_real_jpeg_image_crate",
     "frame/decode_and_prepare_real_jpeg",
+    "frame/decode_jpeg_1280x720_centre",
+    "frame/decode_and_prepare_1280x720_centre",
+    "frame/decode_real_jpeg_centre",
+    "frame/decode_and_prepare_real_jpeg_centre",
 )
 
 

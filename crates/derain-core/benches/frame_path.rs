@@ -1,7 +1,8 @@
 //! Milliseconds from a camera's encoded frame to the network's input: JPEG decode of a 1280x720
 //! frame (libjpeg-turbo, and the `image` crate's decoder beside it), then the contract's centre
 //! crop + resize to 256 (the SIMD path and the reference it is tested against), and the steering
-//! model's road crop + YUV.
+//! model's road crop + YUV. `*_centre` rows decode only around the contract's centre square
+//! (`decode_frame`, what the service does); the others decode the whole frame (`decode_image`).
 //!
 //! `cargo bench -p derain-core --bench frame_path`. The first frame is synthetic but camera-like
 //! (gradients, edges and noise, JPEG quality 90): its noise makes it about three times the size of a
@@ -13,7 +14,7 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use derain_core::image::codecs::jpeg::JpegEncoder;
 use derain_core::image::{Rgb, RgbImage};
 use derain_core::resize::{reference_resize, CropBox};
-use derain_core::{decode_image, Contract, Limits};
+use derain_core::{decode_frame, decode_image, Contract, Limits};
 
 fn camera_jpeg(width: u32, height: u32) -> Vec<u8> {
     let mut state = 12345u32;
@@ -97,6 +98,16 @@ fn benches(c: &mut Criterion) {
                 .unwrap()
         })
     });
+    c.bench_function("frame/decode_jpeg_1280x720_centre", |b| {
+        b.iter(|| decode_frame(&jpeg, &limits).unwrap())
+    });
+    c.bench_function("frame/decode_and_prepare_1280x720_centre", |b| {
+        b.iter(|| {
+            derain
+                .prepare_frame(&decode_frame(&jpeg, &limits).unwrap())
+                .unwrap()
+        })
+    });
     match real_camera_jpeg() {
         Some((path, real)) => {
             let frame = decode_image(&real, &limits).expect("the real camera frame decodes");
@@ -116,6 +127,16 @@ fn benches(c: &mut Criterion) {
                 b.iter(|| {
                     derain
                         .prepare_frame(&decode_image(&real, &limits).unwrap())
+                        .unwrap()
+                })
+            });
+            c.bench_function("frame/decode_real_jpeg_centre", |b| {
+                b.iter(|| decode_frame(&real, &limits).unwrap())
+            });
+            c.bench_function("frame/decode_and_prepare_real_jpeg_centre", |b| {
+                b.iter(|| {
+                    derain
+                        .prepare_frame(&decode_frame(&real, &limits).unwrap())
                         .unwrap()
                 })
             });

@@ -499,12 +499,7 @@ impl Contract {
                 min_side: size,
             });
         }
-        let crop = CropBox {
-            left: (width - side) / 2,
-            top: (height - side) / 2,
-            width: side,
-            height: side,
-        };
+        let crop = CropBox::centre_square(width, height);
         match image {
             // An RGB frame (every JPEG) goes straight in: no conversion, one copy of the square.
             DynamicImage::ImageRgb8(rgb) => resize(rgb, crop, size, size, self.frame.filter),

@@ -92,6 +92,29 @@ impl Default for Limits {
 /// The format is taken from the bytes (never from a file name or a content type), so a JPEG
 /// sent as `image/png` still decodes and a text file is refused as unsupported.
 pub fn decode_image(bytes: &[u8], limits: &Limits) -> Result<DynamicImage> {
+    decode(bytes, limits, Wanted::Whole)
+}
+
+/// Decodes a camera frame for the contract ([`crate::Contract::prepare_frame`]): the same
+/// checks and errors as [`decode_image`], and every pixel of the contract's centre square
+/// ([`crate::resize::CropBox::centre_square`]) the same, but a JPEG's columns (or rows) well outside the
+/// square may be left undecoded, black. What the service's frame path reads: on a 1280x720
+/// camera JPEG it skips the inverse DCT and colour conversion of 40% of the frame.
+pub fn decode_frame(bytes: &[u8], limits: &Limits) -> Result<DynamicImage> {
+    decode(bytes, limits, Wanted::CentreSquare)
+}
+
+/// Which pixels a decode must produce (JPEG only; other formats always decode whole).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Wanted {
+    /// Every pixel.
+    Whole,
+    /// The contract's centre square; pixels well outside it may be left black.
+    CentreSquare,
+}
+
+#[cfg_attr(not(feature = "libjpeg-turbo"), allow(unused_variables))]
+fn decode(bytes: &[u8], limits: &Limits, wanted: Wanted) -> Result<DynamicImage> {
     if bytes.len() > limits.max_bytes {
         return Err(Error::EncodedTooLarge {
             bytes: bytes.len(),
@@ -123,7 +146,7 @@ pub fn decode_image(bytes: &[u8], limits: &Limits) -> Result<DynamicImage> {
     }
     #[cfg(feature = "libjpeg-turbo")]
     if reader.format() == Some(ImageFormat::Jpeg) {
-        if let Some(image) = crate::jpeg::decode_jpeg(bytes, limits)? {
+        if let Some(image) = crate::jpeg::decode_jpeg(bytes, limits, wanted)? {
             return Ok(image);
         }
     }

@@ -38,7 +38,7 @@ pub use contract::{Contract, ContractKind, FrameSpec, RoadCrop};
 pub use derain::Derainer;
 pub use error::{Error, ErrorKind, Result};
 pub use history::{FrameHistory, HistoryReset};
-pub use image_io::{decode_image, Limits};
+pub use image_io::{decode_frame, decode_image, Limits};
 pub use kernels::{apply_kernel_policy, KernelPolicy};
 pub use model::{LoadOptions, ModelInfo};
 pub use pipeline::{Pipeline, PipelineOutput, Timings};

@@ -43,6 +43,18 @@ impl CropBox {
         }
     }
 
+    /// The contract's crop of a `width` x `height` frame: the centred square of its short side
+    /// (odd leftovers go to the right and bottom).
+    pub fn centre_square(width: u32, height: u32) -> CropBox {
+        let side = width.min(height);
+        CropBox {
+            left: (width - side) / 2,
+            top: (height - side) / 2,
+            width: side,
+            height: side,
+        }
+    }
+
     fn check(&self, image: &RgbImage) -> Result<()> {
         let fits = self.width > 0
             && self.height > 0

@@ -12,7 +12,7 @@ use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Instant;
 
 use axum::body::Bytes;
-use derain_core::{decode_image, Limits, Pipeline, PipelineOutput};
+use derain_core::{decode_frame, Limits, Pipeline, PipelineOutput};
 use image::DynamicImage;
 use tokio::sync::{mpsc, oneshot};
 
@@ -274,7 +274,7 @@ impl Worker {
 
     fn process(&self, job: &Job, turn: Option<Turn>, queue: std::time::Duration) -> Reply {
         let started = Instant::now();
-        let frame = decode_image(&job.frame, &self.limits)?;
+        let frame = decode_frame(&job.frame, &self.limits)?;
         let decode = started.elapsed();
 
         let inference_started = Instant::now();
