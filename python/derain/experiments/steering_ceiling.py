@@ -68,46 +68,48 @@ def town_state(town: str, frames: int, meta: dict) -> TownState:
     centre = lane_centre(built)
     kept = {r.frame for r in lane_following(records)}
     near = 0
-    rows = []
-    for state, record in zip(states, records, strict=True):
+    offset, heading_error, curvature = [], [], []
+    for state in states:
         near = route.project(state.x, state.y, near)
         h = route.heading[near]
         right = (state.x - route.x[near]) * np.sin(h) - (state.y - route.y[near]) * np.cos(h)
-        error = np.radians(state.yaw_deg) - h
-        ahead = [route.curvature[route.index_at(route.s[near] + d)] for d in LOOK_AHEAD_M]
-        rows.append((right - centre[near], (error + np.pi) % (2 * np.pi) - np.pi, state.speed, ahead, record))
+        offset.append(right - centre[near])
+        heading_error.append((np.radians(state.yaw_deg) - h + np.pi) % (2 * np.pi) - np.pi)
+        curvature.append([route.curvature[route.index_at(route.s[near] + d)] for d in LOOK_AHEAD_M])
     return TownState(
         town=town,
-        frames=np.array([r[4].frame for r in rows]),
-        lane_following=np.array([r[4].frame in kept for r in rows]),
-        curvature=np.array([r[3] for r in rows], dtype=np.float64),
-        offset_m=np.array([r[0] for r in rows]),
-        heading_error_rad=np.array([r[1] for r in rows]),
-        speed=np.array([r[2] for r in rows]),
-        steering_deg=np.array([r[4].steering_wheel_deg for r in rows]),
+        frames=np.array([r.frame for r in records]),
+        lane_following=np.array([r.frame in kept for r in records]),
+        curvature=np.array(curvature, dtype=np.float64),
+        offset_m=np.array(offset),
+        heading_error_rad=np.array(heading_error),
+        speed=np.array([state.speed for state in states]),
+        steering_deg=np.array([r.steering_wheel_deg for r in records]),
     )
 
 
-def design(state: TownState, group: str, rows: np.ndarray | None = None) -> np.ndarray:
-    """The regression's design matrix (intercept first) of ``group`` for the selected rows."""
+def design(state: TownState, group: str) -> np.ndarray:
+    """The regression's design matrix (intercept first) of ``group``, a row per frame."""
     if group not in GROUPS:
         raise ValueError(f"unknown feature group {group!r}; choose one of {', '.join(GROUPS)}")
-    sel = slice(None) if rows is None else rows
-    columns = [np.ones(len(state.frames))[sel], *state.curvature[sel].T]
+    columns = [np.ones(len(state.frames)), *state.curvature.T]
     if group in ("geometry", "speed"):
-        columns += [state.offset_m[sel], state.heading_error_rad[sel]]
+        columns += [state.offset_m, state.heading_error_rad]
     if group == "speed":
-        v = state.speed[sel]
-        columns += [v, *(c * v for c in columns[1:])]
+        columns += [state.speed, *(c * state.speed for c in columns[1:])]
     return np.stack(columns, axis=1)
 
 
 def ceiling(train: list[TownState], test: list[TownState], every: int = 1) -> dict:
-    """MAE on the test towns' lane-following frames of a constant and of each feature group."""
+    """MAE on the test towns' lane-following frames of a constant and of each feature group; every
+    ``every``-th of those frames, counted over the towns in order, as the steering test picks them."""
     if every < 1:
         raise ValueError(f"every must be at least 1, got {every}")
-    picks = [np.flatnonzero(s.lane_following)[::every] for s in test]
-    truth = np.concatenate([s.steering_deg[p] for s, p in zip(test, picks, strict=True)])
+
+    def scored(per_town: list[np.ndarray]) -> np.ndarray:
+        return np.concatenate([x[s.lane_following] for s, x in zip(test, per_town, strict=True)])[::every]
+
+    truth = scored([s.steering_deg for s in test])
     if truth.size == 0:
         raise CeilingError("the test towns have no lane-following frames")
     labels = np.concatenate([s.steering_deg for s in train])
@@ -120,7 +122,7 @@ def ceiling(train: list[TownState], test: list[TownState], every: int = 1) -> di
     for group in GROUPS:
         x = np.concatenate([design(s, group) for s in train])
         beta, *_ = np.linalg.lstsq(x, labels, rcond=None)
-        predicted = np.concatenate([design(s, group, p) @ beta for s, p in zip(test, picks, strict=True)])
+        predicted = scored([design(s, group) for s in test]) @ beta
         result["mae_deg"][group] = float(np.abs(predicted - truth).mean())
     return result
 
