@@ -57,6 +57,34 @@ fn image_crate_decode(jpeg: &[u8]) -> derain_core::image::DynamicImage {
         .expect("decodes")
 }
 
+/// The decode row and the decode + prepare row of one JPEG, each for the whole frame
+/// (`decode_image`) and, with `_centre` appended, for the centre square alone (`decode_frame`).
+fn decode_rows(
+    c: &mut Criterion,
+    derain: &Contract,
+    jpeg: &[u8],
+    decode_row: &str,
+    prepare_row: &str,
+) {
+    let limits = Limits::default();
+    type Decode = fn(&[u8], &Limits) -> derain_core::Result<derain_core::image::DynamicImage>;
+    for (suffix, decode) in [
+        ("", decode_image as Decode),
+        ("_centre", decode_frame as Decode),
+    ] {
+        c.bench_function(&format!("{decode_row}{suffix}"), |b| {
+            b.iter(|| decode(jpeg, &limits).unwrap())
+        });
+        c.bench_function(&format!("{prepare_row}{suffix}"), |b| {
+            b.iter(|| {
+                derain
+                    .prepare_frame(&decode(jpeg, &limits).unwrap())
+                    .unwrap()
+            })
+        });
+    }
+}
+
 fn benches(c: &mut Criterion) {
     let jpeg = camera_jpeg(1280, 720);
     let limits = Limits::default();
@@ -64,16 +92,15 @@ fn benches(c: &mut Criterion) {
     let steering = Contract::default_steering();
     let decoded = decode_image(&jpeg, &limits).expect("decodes");
     let rgb = decoded.to_rgb8();
-    let square = CropBox {
-        left: 280,
-        top: 0,
-        width: 720,
-        height: 720,
-    };
+    let square = CropBox::centre_square(1280, 720);
 
-    c.bench_function("frame/decode_jpeg_1280x720", |b| {
-        b.iter(|| decode_image(&jpeg, &limits).unwrap())
-    });
+    decode_rows(
+        c,
+        &derain,
+        &jpeg,
+        "frame/decode_jpeg_1280x720",
+        "frame/decode_and_prepare_1280x720",
+    );
     c.bench_function("frame/decode_jpeg_1280x720_image_crate", |b| {
         b.iter(|| image_crate_decode(&jpeg))
     });
@@ -91,23 +118,6 @@ fn benches(c: &mut Criterion) {
             )
         })
     });
-    c.bench_function("frame/decode_and_prepare_1280x720", |b| {
-        b.iter(|| {
-            derain
-                .prepare_frame(&decode_image(&jpeg, &limits).unwrap())
-                .unwrap()
-        })
-    });
-    c.bench_function("frame/decode_jpeg_1280x720_centre", |b| {
-        b.iter(|| decode_frame(&jpeg, &limits).unwrap())
-    });
-    c.bench_function("frame/decode_and_prepare_1280x720_centre", |b| {
-        b.iter(|| {
-            derain
-                .prepare_frame(&decode_frame(&jpeg, &limits).unwrap())
-                .unwrap()
-        })
-    });
     match real_camera_jpeg() {
         Some((path, real)) => {
             let frame = decode_image(&real, &limits).expect("the real camera frame decodes");
@@ -117,28 +127,15 @@ fn benches(c: &mut Criterion) {
                 frame.height(),
                 real.len()
             );
-            c.bench_function("frame/decode_real_jpeg", |b| {
-                b.iter(|| decode_image(&real, &limits).unwrap())
-            });
+            decode_rows(
+                c,
+                &derain,
+                &real,
+                "frame/decode_real_jpeg",
+                "frame/decode_and_prepare_real_jpeg",
+            );
             c.bench_function("frame/decode_real_jpeg_image_crate", |b| {
                 b.iter(|| image_crate_decode(&real))
-            });
-            c.bench_function("frame/decode_and_prepare_real_jpeg", |b| {
-                b.iter(|| {
-                    derain
-                        .prepare_frame(&decode_image(&real, &limits).unwrap())
-                        .unwrap()
-                })
-            });
-            c.bench_function("frame/decode_real_jpeg_centre", |b| {
-                b.iter(|| decode_frame(&real, &limits).unwrap())
-            });
-            c.bench_function("frame/decode_and_prepare_real_jpeg_centre", |b| {
-                b.iter(|| {
-                    derain
-                        .prepare_frame(&decode_frame(&real, &limits).unwrap())
-                        .unwrap()
-                })
             });
         }
         None => eprintln!("no real camera frame (DERAIN_BENCH_JPEG): its rows are skipped"),

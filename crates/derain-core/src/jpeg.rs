@@ -95,11 +95,12 @@ fn decode_with(
     let imcu = usize::try_from(handle.get(raw::TJPARAM_TJPARAM_SUBSAMP))
         .ok()
         .and_then(|subsamp| IMCU_WIDTH.get(subsamp).copied());
-    let region = match (wanted, imcu) {
-        (Wanted::CentreSquare, Some(imcu)) if !lossless => centre_region(width, height, imcu),
-        _ => whole,
+    let crop = match (wanted, imcu) {
+        (Wanted::CentreSquare, Some(imcu)) if !lossless => Some(centre_region(width, height, imcu)),
+        _ => None,
     };
-    handle.set_cropping_region(region, width, height)?;
+    handle.set_cropping_region(crop)?;
+    let region = crop.unwrap_or(whole);
 
     let (w, h) = (width as usize, height as usize);
     let pitch = w * channels;
@@ -198,24 +199,22 @@ impl Handle {
         })
     }
 
-    /// The region of the next decode (after [`Handle::read_header`]); the whole frame resets it.
-    fn set_cropping_region(&mut self, region: CropBox, width: u32, height: u32) -> Result<()> {
-        let whole =
-            region.left == 0 && region.top == 0 && region.width == width && region.height == height;
-        let region = if whole {
-            raw::tjregion {
+    /// The region of the next decode (after [`Handle::read_header`]); `None` decodes it whole.
+    fn set_cropping_region(&mut self, crop: Option<CropBox>) -> Result<()> {
+        let region = match crop {
+            Some(crop) => raw::tjregion {
+                x: crop.left as c_int,
+                y: crop.top as c_int,
+                w: crop.width as c_int,
+                h: crop.height as c_int,
+            },
+            // TurboJPEG's TJUNCROPPED
+            None => raw::tjregion {
                 x: 0,
                 y: 0,
                 w: 0,
                 h: 0,
-            }
-        } else {
-            raw::tjregion {
-                x: region.left as c_int,
-                y: region.top as c_int,
-                w: region.width as c_int,
-                h: region.height as c_int,
-            }
+            },
         };
         // SAFETY: a live handle whose header has been read; the region is passed by value.
         self.status(unsafe { raw::tj3SetCroppingRegion(self.0, region) })
