@@ -19,8 +19,8 @@ median what a busy machine gave.
   ``../shared/real/`` is beside the checkout).
 - ``--server`` also runs ``derain-loadgen`` (the release build, ``cargo build --release -p
   derain-server``, or else the dev build ``cargo test`` leaves) with camera-sized JPEG frames, real ones from ``../shared/real/`` when
-  present: one sequential HTTP client against the core (the HTTP overhead) and one WebSocket
-  stream (frames/s derain + steer), and prints its table.
+  present: one sequential HTTP client against the core (the HTTP overhead, also from 5 rounds in
+  which the two take turns) and one WebSocket stream (frames/s derain + steer), and prints its table.
 
 Without ``models/derain.onnx`` / ``models/pilotnet.onnx`` (and no flags) it exports random-initialised
 stand-ins (derain_net width 32, PilotNet) to ``target/bench-models/``: speed does not depend on the
@@ -209,7 +209,8 @@ def run_loadgen(derain: Path, steering: Path, frames: int) -> None:
         "jpeg",
     ]
     cmd = [str(loadgen), "--model", str(derain), "--steering-model", str(steering), "--frames", str(frames)]
-    cmd += ["--streams", "1", "--http-clients", "1", *source]
+    # the overhead from alternating rounds too: the stages alone run a minute apart and drift
+    cmd += ["--streams", "1", "--http-clients", "1", "--overhead-rounds", "5", *source]
     print(f"\n$ {' '.join(cmd)}", flush=True)
     subprocess.run(cmd, cwd=ROOT, check=True)
 

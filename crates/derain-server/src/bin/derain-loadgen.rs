@@ -20,7 +20,7 @@ use anyhow::{bail, Context};
 use clap::Parser;
 use derain_core::image::codecs::jpeg::JpegEncoder;
 use derain_core::image::{DynamicImage, ImageFormat, Rgb, RgbImage};
-use derain_core::{decode_image, Derainer, Limits, Pipeline, Steerer};
+use derain_core::{decode_frame, decode_image, Derainer, Limits, Pipeline, Steerer};
 use derain_server::{serve, AppState, Settings};
 use futures_util::{SinkExt, StreamExt};
 use tokio_tungstenite::tungstenite::Message;
@@ -64,6 +64,11 @@ struct Args {
     soak_secs: f64,
     #[arg(long, default_value_t = 8)]
     soak_streams: usize,
+    /// After the stages, this many rounds in which the core (one thread) and one sequential HTTP
+    /// client take turns, `--frames` frames each: the sequential overhead from stages seconds
+    /// apart instead of minutes, the best p50 of each beside the median of the rounds (0: off).
+    #[arg(long, default_value_t = 0)]
+    overhead_rounds: usize,
     /// Frames each WebSocket client keeps in flight (sent, result not yet read) [default: 2 per
     /// worker, the server's own per-stream window]. A camera sends at its frame rate and never
     /// far ahead, so latency is measured from a bounded window, not from a TCP backlog.
@@ -241,6 +246,17 @@ async fn run(args: Args) -> anyhow::Result<()> {
         print_rss(&format!("after ws x{streams}"));
     }
     print_table(&stages, workers);
+    if args.overhead_rounds > 0 {
+        overhead_rounds(
+            &pipeline,
+            addr,
+            &frames,
+            args.frames,
+            args.overhead_rounds,
+            stage_cap,
+        )
+        .await?;
+    }
 
     if args.soak_secs > 0.0 {
         soak(
@@ -314,7 +330,8 @@ fn file_frames(paths: &[PathBuf]) -> anyhow::Result<Vec<Frame>> {
         .collect()
 }
 
-/// The core alone: decode + pipeline on `threads` OS threads, each sequential.
+/// The core alone: decode + pipeline on `threads` OS threads, each sequential. The decode is the
+/// server's own (`decode_frame`: a JPEG's centre square), so the overhead rows compare equal work.
 async fn core_stage(
     pipeline: &Arc<Pipeline>,
     frames: &Arc<Vec<Frame>>,
@@ -335,7 +352,7 @@ async fn core_stage(
                     }
                     let t0 = Instant::now();
                     let frame = &frames[(i + thread) % frames.len()];
-                    let image = decode_image(&frame.bytes, &Limits::default())?;
+                    let image = decode_frame(&frame.bytes, &Limits::default())?;
                     pipeline.run(&image)?;
                     latencies.push(t0.elapsed());
                 }
@@ -557,6 +574,79 @@ async fn soak(
     Ok(())
 }
 
+/// The core and one sequential HTTP client, taking turns round by round. On a shared machine the
+/// speed drifts between stages run minutes apart (the table's overhead row moved by +-8 points
+/// between runs); alternating puts each pair seconds apart. Prints each round and the summary.
+async fn overhead_rounds(
+    pipeline: &Arc<Pipeline>,
+    addr: SocketAddr,
+    frames: &Arc<Vec<Frame>>,
+    per_round: usize,
+    rounds: usize,
+    cap: Duration,
+) -> anyhow::Result<()> {
+    println!("\n| round | core p50 ms | HTTP POST p50 ms | overhead |");
+    println!("|---:|---:|---:|---:|");
+    let (mut core_p50s, mut http_p50s) = (Vec::with_capacity(rounds), Vec::with_capacity(rounds));
+    for round in 1..=rounds {
+        let core = core_stage(pipeline, frames, 1, per_round, cap).await?;
+        let http = http_stage(addr, frames, 1, per_round, cap).await?;
+        if core.frames() == 0 || http.frames() == 0 || http.tally.errors > 0 {
+            bail!(
+                "overhead round {round}: {} core frames, {} HTTP frames, {} HTTP errors",
+                core.frames(),
+                http.frames(),
+                http.tally.errors
+            );
+        }
+        let (core_p50, http_p50) = (core.percentile(0.5), http.percentile(0.5));
+        println!(
+            "| {round} | {core_p50:.2} | {http_p50:.2} | {:+.1}% |",
+            (http_p50 / core_p50 - 1.0) * 100.0
+        );
+        core_p50s.push(core_p50);
+        http_p50s.push(http_p50);
+    }
+    let summary = overhead_summary(&core_p50s, &http_p50s);
+    println!(
+        "sequential HTTP overhead over {rounds} alternating rounds: {:+.1}% of the best p50s ({:.2} vs {:.2} ms), median of the rounds {:+.1}%",
+        summary.best_percent, summary.best_http_ms, summary.best_core_ms, summary.median_percent
+    );
+    Ok(())
+}
+
+/// The overhead of the rounds: best (lowest) p50 of each side, and the median of the per-round
+/// ratios, in percent of the core's time.
+#[derive(Debug, PartialEq)]
+struct OverheadSummary {
+    best_core_ms: f64,
+    best_http_ms: f64,
+    best_percent: f64,
+    median_percent: f64,
+}
+
+fn overhead_summary(core_p50s: &[f64], http_p50s: &[f64]) -> OverheadSummary {
+    let best = |values: &[f64]| values.iter().copied().fold(f64::INFINITY, f64::min);
+    let (best_core_ms, best_http_ms) = (best(core_p50s), best(http_p50s));
+    let mut ratios: Vec<f64> = core_p50s
+        .iter()
+        .zip(http_p50s)
+        .map(|(core, http)| (http / core - 1.0) * 100.0)
+        .collect();
+    ratios.sort_by(f64::total_cmp);
+    let median_percent = match ratios.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => ratios[n / 2],
+        n => (ratios[n / 2 - 1] + ratios[n / 2]) / 2.0,
+    };
+    OverheadSummary {
+        best_core_ms,
+        best_http_ms,
+        best_percent: (best_http_ms / best_core_ms - 1.0) * 100.0,
+        median_percent,
+    }
+}
+
 fn print_table(stages: &[Stage], workers: usize) {
     let core_1 = stages.first().map(|core| core.percentile(0.5));
     let core_n_fps = stages.get(1).map(Stage::fps);
@@ -606,6 +696,19 @@ fn print_rss(label: &str) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn overhead_is_the_best_p50s_and_the_median_of_the_rounds() {
+        let summary = overhead_summary(&[20.0, 22.0, 21.0], &[21.0, 22.0, 23.1]);
+        assert_eq!(summary.best_core_ms, 20.0);
+        assert_eq!(summary.best_http_ms, 21.0);
+        assert!((summary.best_percent - 5.0).abs() < 1e-9);
+        // rounds: +5%, 0%, +10%: the median is +5%
+        assert!((summary.median_percent - 5.0).abs() < 1e-9);
+        let even = overhead_summary(&[10.0, 10.0], &[11.0, 10.0]);
+        assert!((even.median_percent - 5.0).abs() < 1e-9);
+        assert!(overhead_summary(&[], &[]).median_percent.is_nan());
+    }
 
     #[test]
     fn sizes_parse_as_a_side_or_width_by_height() {
