@@ -68,6 +68,9 @@ class TrainSettings:
     augment_share: float = 1.0  # share of training images the augmentation touches
     residual: bool = False  # derain_net's product variant: output = input + correction
     frames: int = 1  # K > 1: the temporal variant, input = the current frame and the K-1 before it
+    #: how the temporal variant uses its window: stack (input channels only) | gates (also per-pixel
+    #: gates over the earlier frames and their median; needs --residual); None = stack
+    fusion: str | None = None
 
     # -- the steering data (PilotNet)
     weather: str = "clear"
@@ -145,6 +148,13 @@ class TrainSettings:
             )
         if self.frames > 16:
             raise ValueError(f"--frames must be at most 16, got {self.frames}")
+        if self.fusion is not None:
+            if self.fusion not in ("stack", "gates"):
+                raise ValueError(f"--fusion must be stack or gates, got {self.fusion!r}")
+            if self.frames < 2:
+                raise ValueError("--fusion applies to the temporal variant only (--frames 2 or more)")
+            if self.fusion == "gates" and not self.residual:
+                raise ValueError("--fusion gates needs --residual: the gates blend into the current frame")
         if not self.lr > 0:
             raise ValueError(f"--lr must be positive, got {self.lr}")
         if not 0.0 <= self.weight_decay < 1.0:

@@ -772,6 +772,8 @@ def derain_config(args: dict[str, Any], saved: dict[str, Any] | None) -> TrainSe
             arch["residual"] = True
         if settings.frames > 1:
             arch["frames"] = settings.frames
+        if settings.fusion == "gates":
+            arch["fusion"] = "gates"
         settings = settings.replace(arch=arch, loss=settings.loss or "mse")
     elif settings.model == "prenet":
         if settings.residual:
@@ -873,6 +875,12 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
         type=int,
         help="K > 1: the temporal variant, whose input is the current frame and the K-1 before it "
         "(default 1: one frame)",
+    )
+    parser.add_argument(
+        "--fusion",
+        choices=["stack", "gates"],
+        help="how a temporal model uses its window: stack = channel-stacked input (default); gates = "
+        "also per-pixel gates that take pixels from the earlier frames and their median (needs --residual)",
     )
     parser.add_argument(
         "--init-from",

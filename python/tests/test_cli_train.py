@@ -140,6 +140,14 @@ def test_validate_extra_adds_the_extra_recordings_val_towns(tiny_recording, tmp_
             ["train", "--data", "{tmp}", "--out", "{tmp}/r", "--patch-size", "64"],
             "--patch-size applies to prenet",
         ),
+        (
+            ["train", "--data", "{tmp}", "--out", "{tmp}/r", "--fusion", "gates"],
+            "--fusion applies to the temporal variant only",
+        ),
+        (
+            ["train", "--data", "{tmp}", "--out", "{tmp}/r", "--frames", "3", "--fusion", "gates"],
+            "--fusion gates needs --residual",
+        ),
         (["train-steering", "--data", "{tmp}", "--out", "{tmp}/r", "--lr", "0"], "--lr must be positive"),
         (
             ["train-steering", "--data", "{tmp}", "--out", "{tmp}/r", "--validate-extra"],

@@ -14,6 +14,7 @@ from derain.models import (
     model_name,
     parameter_count,
 )
+from derain.models.derain_net import window_median
 
 torch.set_num_threads(1)
 
@@ -148,3 +149,43 @@ def test_temporal_variant_derains_the_last_frame_of_its_window_at_little_extra_c
     assert flops_per_frame(single) < flops_per_frame(temporal) <= 1.5 * flops_per_frame(single)
     with pytest.raises(ValueError, match="frames must be in 1..16"):
         DerainNetConfig(frames=0)
+
+
+def test_window_median_is_the_per_pixel_median():
+    torch.manual_seed(0)
+    for count in (2, 3, 4, 5):
+        frames = [torch.rand(2, 3, 5, 7) for _ in range(count)]
+        expected = torch.stack(frames).median(dim=0).values  # torch's is the lower median too
+        assert torch.equal(window_median(frames), expected)
+
+
+def test_gated_temporal_variant_starts_as_the_identity_and_learns_to_take_earlier_pixels():
+    torch.manual_seed(0)
+    model = build_model("derain_net", {"width": 4, "residual": True, "frames": 3, "fusion": "gates"})
+    window = torch.rand(2, 9, 256, 256)
+    with torch.no_grad():
+        assert torch.equal(model.eval()(window), window[:, 6:])
+    assert model.head[0].out_channels == 3 + 3  # a correction, two earlier frames and the median
+    # the target is the window's median, which only the gates can give: training moves toward it
+    target = window_median([window[:, 3 * k : 3 * k + 3] for k in range(3)])
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-2)
+    losses = []
+    for _ in range(30):
+        optimizer.zero_grad()
+        loss = torch.nn.functional.mse_loss(model.train()(window), target)
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.5 * losses[0]
+    single = build_model("derain_net", {"width": 16, "residual": True})
+    gated = build_model("derain_net", {"width": 16, "residual": True, "frames": 3, "fusion": "gates"})
+    assert flops_per_frame(gated) <= 1.5 * flops_per_frame(single)
+
+
+def test_gated_fusion_needs_a_residual_temporal_network():
+    with pytest.raises(ValueError, match="fusion='gates' needs residual=True and frames >= 2"):
+        DerainNetConfig(residual=True, fusion="gates")
+    with pytest.raises(ValueError, match="fusion='gates' needs residual=True"):
+        DerainNetConfig(frames=3, fusion="gates")
+    with pytest.raises(ValueError, match="fusion must be"):
+        DerainNetConfig(frames=3, residual=True, fusion="attention")

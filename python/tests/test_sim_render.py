@@ -120,3 +120,13 @@ def test_drops_are_reproducible_per_frame(scene):
     a = _render(renderer, states[2], "light_rain")
     b = _render(renderer, states[2], "light_rain")
     np.testing.assert_array_equal(a, b)
+
+
+def test_a_frame_renders_without_its_drops_in_the_same_light(scene):
+    renderer, state = scene[0], scene[1][3]
+    with_drops, _ = render_frame(renderer, state, SEED, TOWN)
+    without, _ = render_frame(renderer, state, SEED, TOWN, drops=False)
+    assert np.array_equal(with_drops["clear"], without["clear"])
+    for rain in ("light_rain", "heavy_rain"):
+        changed = np.any(with_drops[rain] != without[rain], axis=-1)
+        assert 0 < changed.mean() < 0.5  # only the streaks' pixels

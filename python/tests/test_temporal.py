@@ -126,7 +126,14 @@ def test_the_temporal_experiment_writes_its_report_and_numbers(
     )
     out = tmp_path / "report"
     results = run_temporal(
-        tiny_recording, single, temporal_onnx[1], pilotnet_onnx, out, "test", log=lambda *_: None
+        tiny_recording,
+        single,
+        temporal_onnx[1],
+        pilotnet_onnx,
+        out,
+        "test",
+        ceiling=True,
+        log=lambda *_: None,
     )
     data = json.loads((out / "temporal.json").read_text())
     for name in ("single", "temporal"):
@@ -135,8 +142,51 @@ def test_the_temporal_experiment_writes_its_report_and_numbers(
     # the single model is the identity at initialisation: it returns the rainy input unchanged
     assert data["single"]["psnr_heavy"] == pytest.approx(data["inputs"]["psnr_heavy"], abs=1e-9)
     assert data["temporal"]["frames_per_window"] == 3 and results["frames"] == data["frames"]
+    # the ceiling: the drop-free twins are other frames than the rainy ones, and the identity model
+    # returns them unchanged
+    ceiling = data["ceiling"]
+    assert np.isfinite(ceiling["psnr_heavy_drops"]) and ceiling["psnr_heavy_drops"] > 15
+    assert ceiling["psnr_heavy_single_without_drops"] == pytest.approx(ceiling["psnr_heavy_without_drops"])
+    assert ceiling["clear_rerender_min_psnr_db"] is None or ceiling["clear_rerender_min_psnr_db"] >= 50
     text = (out / "temporal.md").read_text()
     assert "temporal, K = 3" in text and "temporal_heavy_rain.gif" in text
+    assert "The ceiling: the same rain without its drops" in text
     assert (out / "temporal_heavy_rain.gif").stat().st_size > 0
     with pytest.raises(ValueError, match="needs a temporal model"):
         run_temporal(tiny_recording, single, single, pilotnet_onnx, out, "test", log=lambda *_: None)
+
+
+def test_the_rain_is_rendered_again_without_its_drops_and_checked_against_the_recording(
+    tiny_recording, tmp_path
+):
+    import shutil
+
+    from derain.data.layout import Recording
+    from derain.experiments.temporal_ceiling import check_matches_recording, render_without_drops
+
+    recording = Recording.open(tiny_recording)
+    twins = render_without_drops(recording, "town05", ("heavy_rain",))
+    assert len(twins["clear"]) == len(twins["heavy_rain"]) == len(recording.frames("town05"))
+    for frame, (clear, twin) in enumerate(zip(twins["clear"], twins["heavy_rain"], strict=True)):
+        assert np.array_equal(clear, recording.load_image("town05", "clear", frame))  # deterministic
+        rainy = recording.load_image("town05", "heavy_rain", frame)
+        assert not np.array_equal(twin, rainy)  # the drops are gone ...
+        assert np.abs(twin.astype(int) - rainy.astype(int)).mean() < 10  # ... and nothing else changed
+    assert check_matches_recording(recording, "town05", twins["clear"]) == np.inf
+    with pytest.raises(ValueError, match="another generator version"):
+        check_matches_recording(recording, "town05", [255 - c for c in twins["clear"]])
+    # a recording the built-in generator did not make is refused, naming its meta.json
+    other = tmp_path / "other"
+    shutil.copytree(tiny_recording, other)
+    meta = json.loads((other / "meta.json").read_text())
+    (other / "meta.json").write_text(json.dumps({**meta, "generator": "carla"}))
+    with pytest.raises(ValueError, match="meta.json.*only the built-in generator"):
+        render_without_drops(Recording.open(other), "town05", ("heavy_rain",))
+
+
+def test_the_drops_error_budget():
+    from derain.experiments.temporal import drop_bound_db, drop_share
+
+    assert drop_share(30.0, 20.0) == pytest.approx(0.1)  # 1e-3 of 1e-2
+    assert drop_bound_db(30.0, 20.0) == pytest.approx(-10 * np.log10(0.9))
+    assert drop_bound_db(20.0, 20.0) == float("inf")  # the drops are all of the error

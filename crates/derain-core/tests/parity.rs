@@ -79,7 +79,8 @@ fn every_fixture_matches_torch_and_onnxruntime() {
             "prenet",
             "pilotnet",
             "derain_residual",
-            "derain_temporal"
+            "derain_temporal",
+            "derain_temporal_gates"
         ]
     );
     for entry in &manifest.fixtures {

@@ -21,6 +21,12 @@ def register(subparsers, name: str = "data", help: str = "generate, inspect and 
     gen.add_argument("--steering-ratio", type=float, default=None, help="steering wheel / road wheel angle")
     gen.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     gen.add_argument(
+        "--fps",
+        type=float,
+        default=None,
+        help="camera frames per second (default 10, CARLA's 0.1 s step; a dashcam records 25-30)",
+    )
+    gen.add_argument(
         "--random-weather",
         action="store_true",
         help="rain folders get a weather drawn per stretch of road from continuous ranges (not the presets)",
@@ -58,8 +64,11 @@ def register(subparsers, name: str = "data", help: str = "generate, inspect and 
 
 
 def _generate(args: argparse.Namespace) -> int:
-    from derain.sim.generate import DEFAULT_SEED, DEFAULT_STEERING_RATIO, generate
+    from derain.sim.generate import DEFAULT_DT_S, DEFAULT_SEED, DEFAULT_STEERING_RATIO, generate
 
+    if args.fps is not None and not 0.5 <= args.fps <= 120:
+        print(f"error: --fps must be between 0.5 and 120, got {args.fps}", file=sys.stderr)
+        return 2
     summary = generate(
         args.out,
         preset=args.preset,
@@ -67,6 +76,7 @@ def _generate(args: argparse.Namespace) -> int:
         frames=args.frames,
         seed=DEFAULT_SEED if args.seed is None else args.seed,
         steering_ratio=DEFAULT_STEERING_RATIO if args.steering_ratio is None else args.steering_ratio,
+        dt=DEFAULT_DT_S if args.fps is None else 1.0 / args.fps,
         workers=args.workers,
         random_weather=args.random_weather,
     )

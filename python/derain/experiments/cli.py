@@ -155,6 +155,12 @@ def register(subparsers: argparse._SubParsersAction, name: str = "experiment", h
     t.add_argument("--pilotnet", type=Path, default=Path("models/pilotnet.onnx"), help="steering ONNX file")
     t.add_argument("--out", type=Path, default=Path("reports"), help="report folder (default reports/)")
     t.add_argument("--no-gif", action="store_true", help="skip the side-by-side GIF")
+    t.add_argument(
+        "--ceiling",
+        action="store_true",
+        help="also render the test town's rain again without its drops and derain that with the "
+        "single-frame model: the most the frames before can add (a recording of the built-in generator)",
+    )
     t.set_defaults(func=_temporal)
 
     r = commands.add_parser(
@@ -242,7 +248,16 @@ def _temporal(args: argparse.Namespace) -> int:
     from derain.experiments.temporal import run_temporal
 
     command = "derain experiment temporal " + " ".join(sys.argv[3:])
-    run_temporal(args.data, args.single, args.temporal, args.pilotnet, args.out, command, gif=not args.no_gif)
+    run_temporal(
+        args.data,
+        args.single,
+        args.temporal,
+        args.pilotnet,
+        args.out,
+        command,
+        gif=not args.no_gif,
+        ceiling=args.ceiling,
+    )
     return 0
 
 

@@ -85,6 +85,13 @@ def _as_float(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(image.transpose(2, 0, 1), dtype=np.float32)[None] / 255.0
 
 
+def image_psnr(image: np.ndarray, clear: np.ndarray) -> float:
+    """PSNR of one uint8 RGB frame against another, dB."""
+    from derain.metrics import psnr
+
+    return float(psnr(_as_float(image), _as_float(clear))[0])
+
+
 def image_scores(image: np.ndarray, clear: np.ndarray) -> dict[str, float]:
     """PSNR and SSIM of the whole frame against the clear one, and PSNR of two regions: the road
     PilotNet reads (the steering contract's road crop rows) and what lies above it (sky and far

@@ -160,12 +160,142 @@ def temporal_markdown(results: dict[str, Any]) -> str:
         f"- Steering on derained heavy rain: {single['mae_heavy_deg']:.2f}° single vs {temporal['mae_heavy_deg']:.2f}° "
         f"temporal (heavy rain itself {inputs['mae_heavy_deg']:.2f}°, clear {inputs['mae_clear_deg']:.2f}°).",
         "",
+    ]
+    if results.get("ceiling"):
+        lines += _ceiling_markdown(results)
+    lines += [
         f"![heavy rain | single-frame | temporal | clear]({GIF_FILE})",
         "",
         "Columns of the GIF: heavy rain, single-frame derained, temporal derained, clear.",
         "",
     ]
     return "\n".join(lines)
+
+
+def _ceiling_scores(
+    recording, town: str, sequences: dict[str, list[np.ndarray]], clear: list[np.ndarray], single
+) -> dict[str, list[float]]:
+    """Per frame of one town: how far each rain's drops take a frame from its drop-free twin, the
+    twin against the clear frame, and the single-frame model on the twin (see temporal_ceiling)."""
+    from derain import contract
+    from derain.experiments.steering import image_psnr, image_scores
+    from derain.experiments.temporal_ceiling import check_matches_recording, render_without_drops
+
+    twins = render_without_drops(recording, town, RAINS)
+    scores: dict[str, list[float]] = {
+        "match_psnr_db": [check_matches_recording(recording, town, twins["clear"])]
+    }
+    for rain in RAINS:
+        short = SHORT[rain]
+        prepared = [contract.prepare_frame(image) for image in twins[rain]]
+        derained = [np.asarray(single.derain(f)) for f in prepared]
+        scores[f"psnr_{short}_drops"] = [
+            image_psnr(r, t) for r, t in zip(sequences[rain], prepared, strict=True)
+        ]
+        outputs = [image_scores(d, c) for d, c in zip(derained, clear, strict=True)]
+        scores[f"psnr_{short}_without_drops"] = [
+            image_psnr(t, c) for t, c in zip(prepared, clear, strict=True)
+        ]
+        scores[f"psnr_{short}_single_without_drops"] = [s["psnr"] for s in outputs]
+        scores[f"ssim_{short}_single_without_drops"] = [s["ssim"] for s in outputs]
+    return scores
+
+
+def _ceiling_markdown(results: dict[str, Any]) -> list[str]:
+    ceiling, single, temporal = results["ceiling"], results["single"], results["temporal"]
+    lines = [
+        "## The ceiling: the same rain without its drops",
+        "",
+        "Frames of one weather differ only in where the drops fall (new every frame); light, fog and "
+        "wet road are the same in each. So the frames before can tell the model only where this "
+        "frame's drops are and what they hide. The generator renders the test town again in the same "
+        "weathers without the drops (its clear frames re-rendered "
+        + (
+            "identical to the recorded ones"
+            if ceiling.get("clear_rerender_min_psnr_db") is None
+            else f"at least {ceiling['clear_rerender_min_psnr_db']:.1f} dB from the recorded ones"
+        )
+        + "), and the single-frame model derains those too: what it would score had every drop "
+        "been removed perfectly before it, the most any use of the frames before can reach with it.",
+        "",
+        "| | heavy rain | light rain |",
+        "|---|---:|---:|",
+    ]
+
+    def gain(short: str) -> float:  # what the drop-free twin is worth to the single-frame model
+        return ceiling[f"psnr_{short}_single_without_drops"] - single[f"psnr_{short}"]
+
+    def bound(short: str) -> float:  # the same from the error budget
+        return drop_bound_db(ceiling[f"psnr_{short}_drops"], single[f"psnr_{short}"])
+
+    rows = [  # (label, value of a rain, format)
+        (
+            "PSNR of the rainy frame against its drop-free twin (dB)",
+            lambda r: ceiling[f"psnr_{r}_drops"],
+            ".2f",
+        ),
+        (
+            "PSNR of the drop-free twin against the clear frame (dB)",
+            lambda r: ceiling[f"psnr_{r}_without_drops"],
+            ".2f",
+        ),
+        ("single-frame model on the rain, PSNR (dB)", lambda r: single[f"psnr_{r}"], ".2f"),
+        (
+            "single-frame model on the drop-free twin, PSNR (dB)",
+            lambda r: ceiling[f"psnr_{r}_single_without_drops"],
+            ".2f",
+        ),
+        ("ceiling of the frames before: the difference (dB)", gain, "+.2f"),
+        ("single-frame model on the rain, SSIM", lambda r: single[f"ssim_{r}"], ".3f"),
+        (
+            "single-frame model on the drop-free twin, SSIM",
+            lambda r: ceiling[f"ssim_{r}_single_without_drops"],
+            ".3f",
+        ),
+        (
+            "the drops' error as a share of the single-frame model's (%)",
+            lambda r: 100 * drop_share(ceiling[f"psnr_{r}_drops"], single[f"psnr_{r}"]),
+            ".2f",
+        ),
+        ("gain if all of it were taken off (dB)", bound, "+.2f"),
+        (
+            "temporal model's gain over the single-frame model (dB)",
+            lambda r: temporal[f"psnr_{r}"] - single[f"psnr_{r}"],
+            "+.2f",
+        ),
+    ]
+    for label, value, spec in rows:
+        lines.append(f"| {label} | {format(value('heavy'), spec)} | {format(value('light'), spec)} |")
+    lines += [
+        "",
+        "The share and its gain estimate the same from the error budget (mean PSNRs as MSEs): the drops' "
+        "whole difference from the drop-free frame, against what the single-frame model leaves wrong. "
+        "The drops weigh more in SSIM, which reads structure: that is where the frames before can help.",
+        "",
+        f"On heavy rain, removing every drop perfectly is worth {gain('heavy'):+.2f} dB to the "
+        f"single-frame model (and at most {bound('heavy'):+.2f} dB by the error budget): "
+        + (
+            "below the +1 dB target, so on this generator's rain no temporal model reaches it; what is "
+            "left after the single-frame model is the weather's light, the same in every frame."
+            if max(gain("heavy"), bound("heavy")) < 1.0
+            else "the ceiling leaves room for the +1 dB target."
+        ),
+        "",
+    ]
+    return lines
+
+
+def drop_share(psnr_drops: float, psnr_single: float) -> float:
+    """The drops' mean squared difference from the drop-free frame as a share of the single-frame
+    model's mean squared error, from the two (mean) PSNRs."""
+    return 10 ** (-psnr_drops / 10) / 10 ** (-psnr_single / 10)
+
+
+def drop_bound_db(psnr_drops: float, psnr_single: float) -> float:
+    """PSNR gained if the drops' whole squared error came off the single-frame model's (inf if it
+    would leave none)."""
+    share = drop_share(psnr_drops, psnr_single)
+    return float("inf") if share >= 1 else -10 * np.log10(1 - share)
 
 
 def _gflops(provenance: dict[str, Any]) -> float:
@@ -197,8 +327,12 @@ def run_temporal(
     out: Path,
     command: str,
     gif: bool = True,
+    ceiling: bool = False,
     log=print,
 ) -> dict[str, Any]:
+    """``ceiling``: also render the test town's rain again without its drops and score the
+    single-frame model on it (``derain.experiments.temporal_ceiling``): the most the frames before can
+    add at that model's level. Needs a recording made by the built-in generator."""
     import torch
 
     from derain import _native, contract
@@ -236,6 +370,7 @@ def run_temporal(
     lane_all: list[bool] = []
     recorded_all: list[float] = []
     input_flicker: dict[str, list[tuple[int, float]]] = {r: [] for r in RAINS}
+    ceiling_scores: dict[str, list[float]] = {}
     for town in towns:  # each town is its own sequence: windows never cross towns
         records = recording.frames(town)
         lane_ids = {r.frame for r in lane_following(records)}
@@ -253,6 +388,10 @@ def run_temporal(
             # only the GIF's frames are kept (the first of the heavy-rain sequence), not every output
             shown = per_model[name].setdefault("heavy_rain", [])
             shown.extend(outputs["heavy_rain"][: max(GIF_FRAMES - len(shown), 0)])
+        if ceiling:
+            log(f"temporal: {town}, rendering its rain again without the drops")
+            for key, values in _ceiling_scores(recording, town, sequences, clear, single).items():
+                ceiling_scores.setdefault(key, []).extend(values)
         clear_all += clear
         for rain in RAINS:
             rainy_all[rain] += sequences[rain]
@@ -295,6 +434,10 @@ def run_temporal(
         budgets={name: _budget(p) for name, p in provenance.items()},
         command=command,
     )
+    if ceiling:
+        match = min(ceiling_scores.pop("match_psnr_db"))
+        results["ceiling"] = {k: float(np.mean(v)) for k, v in ceiling_scores.items()}
+        results["ceiling"]["clear_rerender_min_psnr_db"] = None if np.isinf(match) else match
     out.mkdir(parents=True, exist_ok=True)
     if gif:
         write_gif(

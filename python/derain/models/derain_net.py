@@ -27,6 +27,15 @@ derained. Rain streaks are new in every frame while the road moves slowly, so th
 what this frame's streaks hide. Only the first convolution sees the extra channels, so a frame costs
 about 8% more than the single-frame network at width 16 (0.66 vs 0.61 GFLOPs for K = 3); with ``residual`` the correction is added
 to the current (last) frame.
+
+``fusion="gates"`` (with ``residual`` and K > 1) lets the network take pixels from the frames before
+instead of only predicting a correction through its stride-2 encoder, which squeezes the window's 36
+values of every 2x2 block into ``width`` channels. The head also predicts, per pixel, one gate for each
+earlier frame and one for the window's per-pixel median (rain is rarely at the same pixel in most of
+the frames, the road behind it is): ``derained = x_K + sum_j g_j (b_j - x_K) + correction``, with
+``b_j`` the earlier frames and the median. This is the per-pixel case of the kernel-prediction networks
+of burst denoising (Mildenhall et al., 2018). The gates start at zero, so the untrained network is
+still the identity on the current frame; the median is a min/max sorting network, plain ONNX Min/Max.
 """
 
 from __future__ import annotations
@@ -48,6 +57,9 @@ class DerainNetConfig:
     encoder_activation: str = "relu"  # "relu" | "leaky_relu"
     residual: bool = False  # output = input + correction (the product variant), not tanh(...)
     frames: int = 1  # K: the current frame and the K-1 before it, channel-stacked oldest first
+    #: how a temporal window is used: "stack" = channel-stacked input only; "gates" = also per-pixel
+    #: gates that take pixels from the earlier frames and the window's median (needs residual, K > 1)
+    fusion: str = "stack"
 
     def __post_init__(self) -> None:
         if self.width < 1:
@@ -56,11 +68,19 @@ class DerainNetConfig:
             raise ValueError(f"DerainNetConfig.code_channels must be >= 1, got {self.code_channels}")
         if not 1 <= self.frames <= 16:
             raise ValueError(f"DerainNetConfig.frames must be in 1..16, got {self.frames}")
+        if self.fusion not in ("stack", "gates"):
+            raise ValueError(f"DerainNetConfig.fusion must be 'stack' or 'gates', got {self.fusion!r}")
+        if self.fusion == "gates" and (self.frames < 2 or not self.residual):
+            raise ValueError("DerainNetConfig.fusion='gates' needs residual=True and frames >= 2")
         if self.encoder_activation not in ("relu", "leaky_relu"):
             raise ValueError(
                 f"DerainNetConfig.encoder_activation must be 'relu' or 'leaky_relu', "
                 f"got {self.encoder_activation!r}"
             )
+
+    def gate_count(self) -> int:
+        """Per-pixel gates the head predicts: one per earlier frame and one for the median."""
+        return self.frames if self.fusion == "gates" else 0
 
     def stage_channels(self) -> list[int]:
         """Channels of each encoder stage (128 px ... 4 px); the decoder mirrors them."""
@@ -130,7 +150,7 @@ class DerainNet(nn.Module):
         self.decoder = nn.ModuleList(decoder)
         self.fuse = nn.ModuleList(fuse)
         # No BatchNorm on the decoder's output layer (DCGAN).
-        upsample = nn.ConvTranspose2d(channels[0], 3, 4, 2, 1)
+        upsample = nn.ConvTranspose2d(channels[0], 3 + self.config.gate_count(), 4, 2, 1)
         self.head = nn.Sequential(upsample) if self.config.residual else nn.Sequential(upsample, nn.Tanh())
         _init_dcgan(self)
         if self.config.residual:  # start as the identity: the correction is zero until it is learnt
@@ -146,9 +166,29 @@ class DerainNet(nn.Module):
         x = self.code(x)
         for stage, fuse, skip in zip(self.decoder, self.fuse, reversed(skips), strict=True):
             x = fuse(stage(x), skip)
-        if self.config.residual:
-            return rainy[:, -3:] + self.head(x)  # the current frame is the window's last
-        return self.head(x)
+        if not self.config.residual:
+            return self.head(x)
+        current = rainy[:, -3:]  # the current frame is the window's last
+        head = self.head(x)
+        if not self.config.gate_count():
+            return current + head
+        frames = [rainy[:, 3 * k : 3 * k + 3] for k in range(self.config.frames)]
+        bases = frames[:-1] + [window_median(frames)]
+        derained = current + head[:, :3]
+        for j, base in enumerate(bases):
+            derained = derained + head[:, 3 + j : 4 + j] * (base - current)
+        return derained
+
+
+def window_median(frames: list[torch.Tensor]) -> torch.Tensor:
+    """Per-pixel median of the frames (the lower median for an even count), by an odd-even
+    transposition sorting network of elementwise min/max, which exports to plain ONNX Min/Max."""
+    values = list(frames)
+    for round_ in range(len(values)):
+        for i in range(round_ % 2, len(values) - 1, 2):
+            low, high = torch.minimum(values[i], values[i + 1]), torch.maximum(values[i], values[i + 1])
+            values[i], values[i + 1] = low, high
+    return values[(len(values) - 1) // 2]
 
 
 def _init_dcgan(model: nn.Module) -> None:

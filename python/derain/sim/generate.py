@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -174,17 +174,23 @@ def render_frame(
     want_depth: bool = False,
     segment: int | None = None,
     randomised: bool = False,
+    drops: bool = True,
 ):
     """{weather: image} for one frame, plus {weather: depth} when asked (geometry checks). With
-    ``randomised`` the rain folders get the stretch's drawn weather instead of the named preset."""
+    ``randomised`` the rain folders get the stretch's drawn weather instead of the named preset.
+    ``drops=False`` renders the same weathers without their rain drops (light, fog and wet road
+    unchanged): what the frames before cannot differ in (``derain experiment temporal --ceiling``)."""
+    from derain.sim.rain import WEATHER_PRESETS
     from derain.sim.renderer import camera_for
 
     cam = camera_for(state.x, state.y, state.yaw_deg, state.speed)
 
     def weather_of(w: str):
         if randomised and w != "clear":
-            return segment_weather(seed, town_name, segment or 0, w)
-        return w
+            weather = segment_weather(seed, town_name, segment or 0, w)
+        else:
+            weather = WEATHER_PRESETS[w]
+        return weather if drops else replace(weather, drops=0)
 
     out = renderer.render_weathers(
         cam,
