@@ -71,6 +71,10 @@ class TrainSettings:
     #: how the temporal variant uses its window: stack (input channels only) | gates (also per-pixel
     #: gates over the earlier frames and their median; needs --residual); None = stack
     fusion: str | None = None
+    #: r > 0: the residual correction passes a guided filter of radius r guided by the rainy input
+    #: (derain.models.guided); None = off
+    guided_radius: int | None = None
+    guided_eps: float | None = None  # the guided filter's flat-window variance (default 3e-5)
 
     # -- the steering data (PilotNet)
     weather: str = "clear"
@@ -155,6 +159,15 @@ class TrainSettings:
                 raise ValueError("--fusion applies to the temporal variant only (--frames 2 or more)")
             if self.fusion == "gates" and not self.residual:
                 raise ValueError("--fusion gates needs --residual: the gates blend into the current frame")
+        if self.guided_radius is not None:
+            if not 0 <= self.guided_radius <= 16:
+                raise ValueError(f"--guided-radius must be in 0..16, got {self.guided_radius}")
+            if self.guided_radius and not self.residual:
+                raise ValueError("--guided-radius needs --residual: the guided filter acts on the correction")
+        if self.guided_eps is not None and not self.guided_eps > 0:
+            raise ValueError(f"--guided-eps must be positive, got {self.guided_eps}")
+        if self.guided_eps is not None and not self.guided_radius:
+            raise ValueError("--guided-eps applies with --guided-radius only")
         if not self.lr > 0:
             raise ValueError(f"--lr must be positive, got {self.lr}")
         if not 0.0 <= self.weight_decay < 1.0:

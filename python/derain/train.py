@@ -468,7 +468,7 @@ def fit(
         elif settings.init_from:
             # fine-tuning: start from another run's weights (same architecture), fresh optimiser
             source = run_files.load_checkpoint(Path(settings.init_from), map_location=device)
-            if source.get("model") != settings.model or source.get("arch") != settings.arch:
+            if source.get("model") != settings.model or not same_weights(source.get("arch"), settings.arch):
                 raise ValueError(
                     f"--init-from {settings.init_from}: it holds {source.get('model')} {source.get('arch')}, "
                     f"this run trains {settings.model} {settings.arch}"
@@ -668,6 +668,18 @@ def train_epoch(model, task, sampler, optimizer, scaler, settings, device, epoch
     }
 
 
+#: Architecture settings that hold no weights: a model may be fine-tuned with them changed.
+WEIGHTLESS_ARCH = ("guided_radius", "guided_eps")
+
+
+def same_weights(arch: Any, other: Any) -> bool:
+    """Whether two architectures have the same weights (they differ at most in ``WEIGHTLESS_ARCH``)."""
+    if not isinstance(arch, dict) or not isinstance(other, dict):
+        return arch == other
+    strip = lambda a: {k: v for k, v in a.items() if k not in WEIGHTLESS_ARCH}  # noqa: E731
+    return strip(arch) == strip(other)
+
+
 @torch.no_grad()
 def init_from_onnx(model: nn.Module, settings: TrainSettings) -> tuple[list[str], TrainSettings]:
     """Loads an exported model's weights into ``model`` (``--init-from FILE.onnx``); returns the
@@ -676,7 +688,7 @@ def init_from_onnx(model: nn.Module, settings: TrainSettings) -> tuple[list[str]
     if not path.is_file():
         raise ValueError(f"--init-from {path}: no such file")
     provenance = onnx_provenance(path)
-    if provenance.get("model") != settings.model or provenance.get("arch") != settings.arch:
+    if provenance.get("model") != settings.model or not same_weights(provenance.get("arch"), settings.arch):
         raise ValueError(
             f"--init-from {path}: it holds {provenance.get('model')} {provenance.get('arch')}, "
             f"this run trains {settings.model} {settings.arch}"
@@ -774,6 +786,9 @@ def derain_config(args: dict[str, Any], saved: dict[str, Any] | None) -> TrainSe
             arch["frames"] = settings.frames
         if settings.fusion == "gates":
             arch["fusion"] = "gates"
+        if settings.guided_radius:
+            arch["guided_radius"] = int(settings.guided_radius)
+            arch["guided_eps"] = float(settings.guided_eps if settings.guided_eps is not None else 3e-5)
         settings = settings.replace(arch=arch, loss=settings.loss or "mse")
     elif settings.model == "prenet":
         if settings.residual:
@@ -881,6 +896,17 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
         choices=["stack", "gates"],
         help="how a temporal model uses its window: stack = channel-stacked input (default); gates = "
         "also per-pixel gates that take pixels from the earlier frames and their median (needs --residual)",
+    )
+    parser.add_argument(
+        "--guided-radius",
+        type=int,
+        help="with --residual: pass the correction through a guided filter of this radius, guided by "
+        "the rainy input, so it keeps only what is locally an affine function of the frame (default 0: off)",
+    )
+    parser.add_argument(
+        "--guided-eps",
+        type=float,
+        help="the guided filter's flat-window variance, [0, 1] units squared (default 3e-5)",
     )
     parser.add_argument(
         "--init-from",

@@ -148,6 +148,14 @@ def test_validate_extra_adds_the_extra_recordings_val_towns(tiny_recording, tmp_
             ["train", "--data", "{tmp}", "--out", "{tmp}/r", "--frames", "3", "--fusion", "gates"],
             "--fusion gates needs --residual",
         ),
+        (
+            ["train", "--data", "{tmp}", "--out", "{tmp}/r", "--guided-radius", "3"],
+            "--guided-radius needs --residual",
+        ),
+        (
+            ["train", "--data", "{tmp}", "--out", "{tmp}/r", "--residual", "--guided-eps", "1e-4"],
+            "--guided-eps applies with --guided-radius only",
+        ),
         (["train-steering", "--data", "{tmp}", "--out", "{tmp}/r", "--lr", "0"], "--lr must be positive"),
         (
             ["train-steering", "--data", "{tmp}", "--out", "{tmp}/r", "--validate-extra"],

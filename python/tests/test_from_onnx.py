@@ -13,7 +13,7 @@ from derain import checkpoint as run_files
 from derain.export import export_onnx, export_run
 from derain.models import build_model
 from derain.models.from_onnx import OnnxWeightsError, calibrate_folded_batch_norms, load_onnx_weights
-from derain.train import fit
+from derain.train import fit, same_weights
 
 ARCH = {"width": 4, "residual": True}
 
@@ -96,3 +96,20 @@ def test_the_trainer_fine_tunes_an_exported_model_and_carries_its_budget(tmp_pat
             streak_task,
             resume=False,
         )
+
+
+def test_an_exported_residual_model_is_fine_tuned_with_a_guided_output(tmp_path):
+    parent, child = tmp_path / "parent", tmp_path / "child"
+    residual = {"width": 4, "residual": True}
+    fit(streak_config(parent, arch=residual, epochs=1, precision="fp32"), streak_task, resume=False)
+    exported = tmp_path / "parent.onnx"
+    export_run(parent, exported)
+    guided = {**residual, "guided_radius": 2, "guided_eps": 3e-5}
+    fit(
+        streak_config(child, arch=guided, epochs=1, lr=1e-5, precision="fp32", init_from=str(exported)),
+        streak_task,
+        resume=False,
+    )
+    assert json.loads((child / "config.json").read_text())["arch"] == guided
+    # the filter holds no weights; the network's own architecture must still match
+    assert same_weights(residual, guided) and not same_weights(residual, {**guided, "width": 8})

@@ -80,7 +80,8 @@ fn every_fixture_matches_torch_and_onnxruntime() {
             "pilotnet",
             "derain_residual",
             "derain_temporal",
-            "derain_temporal_gates"
+            "derain_temporal_gates",
+            "derain_guided"
         ]
     );
     for entry in &manifest.fixtures {

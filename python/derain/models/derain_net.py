@@ -36,6 +36,13 @@ the frames, the road behind it is): ``derained = x_K + sum_j g_j (b_j - x_K) + c
 ``b_j`` the earlier frames and the median. This is the per-pixel case of the kernel-prediction networks
 of burst denoising (Mildenhall et al., 2018). The gates start at zero, so the untrained network is
 still the identity on the current frame; the median is a min/max sorting network, plain ONNX Min/Max.
+
+``guided_radius=r`` (with ``residual``) passes the correction through a guided filter guided by the
+current rainy frame (``derain.models.guided``): what remains is, in every (2r+1)^2 window, an affine
+function of the input (a streak removed in proportion, a veil lifted by a gain and offset), and texture
+or halos the network paints where the input has none are dropped. It has no weights, so it can be put
+on a trained model; on the held-out real clip it turned the shipped model's SSIM loss on light rain
+into a gain.
 """
 
 from __future__ import annotations
@@ -44,6 +51,8 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+
+from derain.models.guided import guided_correction
 
 IMAGE_SIZE = 256
 #: Spatial sizes of the encoder's stage outputs, from the input side down to the 4x4 map.
@@ -60,6 +69,10 @@ class DerainNetConfig:
     #: how a temporal window is used: "stack" = channel-stacked input only; "gates" = also per-pixel
     #: gates that take pixels from the earlier frames and the window's median (needs residual, K > 1)
     fusion: str = "stack"
+    #: r > 0 (with residual): the correction passes the guided filter of ``derain.models.guided``,
+    #: guided by the current rainy frame, so only what is locally an affine function of it remains
+    guided_radius: int = 0
+    guided_eps: float = 3e-5  # the guided filter's flat-window variance, in [0, 1] units squared
 
     def __post_init__(self) -> None:
         if self.width < 1:
@@ -72,6 +85,12 @@ class DerainNetConfig:
             raise ValueError(f"DerainNetConfig.fusion must be 'stack' or 'gates', got {self.fusion!r}")
         if self.fusion == "gates" and (self.frames < 2 or not self.residual):
             raise ValueError("DerainNetConfig.fusion='gates' needs residual=True and frames >= 2")
+        if self.guided_radius < 0 or self.guided_radius > 16:
+            raise ValueError(f"DerainNetConfig.guided_radius must be in 0..16, got {self.guided_radius}")
+        if self.guided_radius and not self.residual:
+            raise ValueError("DerainNetConfig.guided_radius needs residual=True: it filters the correction")
+        if not self.guided_eps > 0:
+            raise ValueError(f"DerainNetConfig.guided_eps must be positive, got {self.guided_eps}")
         if self.encoder_activation not in ("relu", "leaky_relu"):
             raise ValueError(
                 f"DerainNetConfig.encoder_activation must be 'relu' or 'leaky_relu', "
@@ -171,13 +190,18 @@ class DerainNet(nn.Module):
         current = rainy[:, -3:]  # the current frame is the window's last
         head = self.head(x)
         if not self.config.gate_count():
-            return current + head
-        frames = [rainy[:, 3 * k : 3 * k + 3] for k in range(self.config.frames)]
-        bases = frames[:-1] + [window_median(frames)]
-        derained = current + head[:, :3]
-        for j, base in enumerate(bases):
-            derained = derained + head[:, 3 + j : 4 + j] * (base - current)
-        return derained
+            correction = head
+        else:
+            frames = [rainy[:, 3 * k : 3 * k + 3] for k in range(self.config.frames)]
+            bases = frames[:-1] + [window_median(frames)]
+            correction = head[:, :3]
+            for j, base in enumerate(bases):
+                correction = correction + head[:, 3 + j : 4 + j] * (base - current)
+        if self.config.guided_radius:
+            correction = guided_correction(
+                current, correction, self.config.guided_radius, self.config.guided_eps
+            )
+        return current + correction
 
 
 def window_median(frames: list[torch.Tensor]) -> torch.Tensor:
