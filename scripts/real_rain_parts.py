@@ -1,0 +1,82 @@
+"""Where does a deraining model lose on real rain? Takes the held-out clip's rainify rain apart into its
+atmosphere (overcast, wet road, veil) and its streaks (re-drawn with the recorded weather), adds the
+2-D streak filter and its affine part alone, and scores the model's input and output on each against
+the clean frame (onnxruntime, the contract's 256x256 frame).
+
+    .venv/bin/python scripts/real_rain_parts.py [MODEL.onnx] [EVERY]   # defaults: models/derain.onnx 10
+
+Streaks alone are drawn as a flat 0.85 grey over the clean frame (rainify tints them by the weather's
+light), so the parts are close to, not exactly, the recorded rain.
+"""
+
+import sys
+
+import numpy as np
+import onnxruntime as ort
+
+from derain import contract
+from derain.data import layout
+from derain.experiments.real import streak_filter_rain
+from derain.metrics import psnr, ssim
+from derain.sim import rain
+from derain.sim import rainify as rz
+
+model = sys.argv[1] if len(sys.argv) > 1 else "models/derain.onnx"
+every = int(sys.argv[2]) if len(sys.argv) > 2 else 10
+sess = ort.InferenceSession(model)
+inp = sess.get_inputs()[0].name
+
+
+def run(img):
+    return contract.output_to_image(sess.run(None, {inp: contract.frame_tensor(img)[None]})[0][0])
+
+
+def f(a):
+    return a.astype(np.float32)[None].transpose(0, 3, 1, 2) / 255.0
+
+
+def sc(a, b):
+    return np.array([float(psnr(f(a), f(b))[0]), float(ssim(f(a), f(b))[0])])
+
+
+rec = layout.Recording.open("data/real-test")  # derain data rainify ... --out data/real-test --seed 1
+town = rec.meta["splits"]["train"][0]
+seq = rec.meta["sequences"][town]
+cam = rz.CameraModel(**seq["camera"])
+rows = {}
+for level in ("light_rain", "heavy_rain"):
+    w = seq["weathers"][level]
+    weather = rain.Weather(
+        **{**w, "drop_diameter_mm": tuple(w["drop_diameter_mm"]), "wind_mps": tuple(w["wind_mps"])}
+    )
+    for rec_ in rec.frames(town)[::every]:
+        clean_full = rec.load_image(town, "clear", rec_.frame)
+        clean = contract.prepare_frame(clean_full)
+        rng = np.random.default_rng([7, rec_.frame])
+        atm = (
+            (np.clip(rz.atmosphere(clean_full.astype(np.float32) / 255.0, weather, cam), 0, 1) * 255)
+            .round()
+            .astype(np.uint8)
+        )
+        alpha = rz.streak_layer(weather, cam, rng)[..., None]
+        streak = np.float32(0.85)
+        only_streaks = ((clean_full / 255.0 * (1 - alpha) + streak * alpha) * 255).round().astype(np.uint8)
+        cases = {
+            "full": contract.prepare_frame(rec.load_image(town, level, rec_.frame)),
+            "atmosphere": contract.prepare_frame(atm),
+            "streaks": contract.prepare_frame(only_streaks),
+        }
+        if level == "light_rain":
+            cases["filter"] = streak_filter_rain(clean, np.random.default_rng([1, rec_.frame]))
+            img = clean.astype(np.float32) / 255.0
+            cases["filter_affine_only"] = (np.clip(0.85 * img + 0.06, 0, 1) * 255).round().astype(np.uint8)
+            cases["clean"] = clean
+        for name, image in cases.items():
+            out = run(image)
+            r = rows.setdefault(f"{level}:{name}", [])
+            r.append(np.concatenate([sc(image, clean), sc(out, clean)]))
+print(f"model {model}")
+print(f"{'case':34s} input PSNR/SSIM   output PSNR/SSIM")
+for k, v in rows.items():
+    m = np.mean(v, axis=0)
+    print(f"{k:34s} {m[0]:6.2f} / {m[1]:.3f}   {m[2]:6.2f} / {m[3]:.3f}")
