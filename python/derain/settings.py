@@ -74,7 +74,7 @@ class TrainSettings:
     #: r > 0: the residual correction passes a guided filter of radius r guided by the rainy input
     #: (derain.models.guided); None = off
     guided_radius: int | None = None
-    guided_eps: float | None = None  # the guided filter's flat-window variance (default 3e-5)
+    guided_eps: float | None = None  # the guided filter's flat-window variance (None: DerainNetConfig's)
 
     # -- the steering data (PilotNet)
     weather: str = "clear"

@@ -37,6 +37,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from derain import checkpoint as run_files
 from derain.data.samplers import SCHEMES, SchemeBatchSampler
+from derain.models.derain_net import DerainNetConfig
 from derain.models.from_onnx import calibrate_folded_batch_norms, load_onnx_weights, onnx_provenance
 from derain.provenance import git_commit, utc_now
 from derain.settings import PRECISIONS, TrainSettings, resolve
@@ -788,7 +789,10 @@ def derain_config(args: dict[str, Any], saved: dict[str, Any] | None) -> TrainSe
             arch["fusion"] = "gates"
         if settings.guided_radius:
             arch["guided_radius"] = int(settings.guided_radius)
-            arch["guided_eps"] = float(settings.guided_eps if settings.guided_eps is not None else 3e-5)
+            default_eps = DerainNetConfig.guided_eps  # the one default, the network's own
+            arch["guided_eps"] = float(
+                settings.guided_eps if settings.guided_eps is not None else default_eps
+            )
         settings = settings.replace(arch=arch, loss=settings.loss or "mse")
     elif settings.model == "prenet":
         if settings.residual:
