@@ -16,8 +16,9 @@ its edges, is not, and goes. ``eps`` is the variance below which a window counts
 shrinks towards 0 and only the window's mean correction remains).
 
 Every step is a box mean (running sums along each axis and a constant count map) or elementwise
-arithmetic, so the filter exports as plain ONNX (Pad, CumSum, Slice, Concat, Split, Mul, Div, Add) and costs a few
-percent of the network. It has no weights: it can be put on an already trained model and trained
+arithmetic, so the filter exports as plain ONNX (CumSum, Slice, Concat, Split, Mul, Div, Add). It is
+not free: at radius 3 on the 256x256 frame it took the width-16 network from 22 to 32-35 ms a frame in
+tract (one thread). It has no weights: it can be put on an already trained model and trained
 through (it is differentiable in the correction).
 """
 
@@ -32,7 +33,7 @@ def box_mean(x: torch.Tensor, radius: int, inverse_counts: torch.Tensor | None =
     same size. Sums are differences of running sums along each axis, O(1) per pixel whatever the
     radius, and built from slices and concatenations, no padding: in tract a CumSum, a Slice and a
     Concat cost a fraction of a Pad (measured on 12 channels of 256x256: 0.7-1.5 ms against 6.5),
-    and AveragePool or depthwise convolutions made the whole network 2-4x slower."""
+    and AveragePool or depthwise convolutions made the whole network 3.6x or 1.8x slower."""
     height, width = int(x.shape[2]), int(x.shape[3])  # constants in the exported graph
     x = _window_sums(x, radius, dim=3)
     x = _window_sums(x, radius, dim=2)
