@@ -75,6 +75,8 @@ class TrainSettings:
     #: (derain.models.guided); None = off
     guided_radius: int | None = None
     guided_eps: float | None = None  # the guided filter's flat-window variance (None: DerainNetConfig's)
+    #: the resolution the guided filter fits at (1 = full, 2 = half: the fast guided filter); None = 1
+    guided_scale: int | None = None
 
     # -- the steering data (PilotNet)
     weather: str = "clear"
@@ -168,6 +170,11 @@ class TrainSettings:
             raise ValueError(f"--guided-eps must be positive, got {self.guided_eps}")
         if self.guided_eps is not None and not self.guided_radius:
             raise ValueError("--guided-eps applies with --guided-radius only")
+        if self.guided_scale is not None:
+            if self.guided_scale not in (1, 2):
+                raise ValueError(f"--guided-scale must be 1 or 2, got {self.guided_scale}")
+            if not self.guided_radius:
+                raise ValueError("--guided-scale applies with --guided-radius only")
         if not self.lr > 0:
             raise ValueError(f"--lr must be positive, got {self.lr}")
         if not 0.0 <= self.weight_decay < 1.0:

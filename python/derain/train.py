@@ -670,7 +670,7 @@ def train_epoch(model, task, sampler, optimizer, scaler, settings, device, epoch
 
 
 #: Architecture settings that hold no weights: a model may be fine-tuned with them changed.
-WEIGHTLESS_ARCH = ("guided_radius", "guided_eps")
+WEIGHTLESS_ARCH = ("guided_radius", "guided_eps", "guided_scale")
 
 
 def same_weights(arch: Any, other: Any) -> bool:
@@ -793,6 +793,8 @@ def derain_config(args: dict[str, Any], saved: dict[str, Any] | None) -> TrainSe
             arch["guided_eps"] = float(
                 settings.guided_eps if settings.guided_eps is not None else default_eps
             )
+            if settings.guided_scale and settings.guided_scale != 1:
+                arch["guided_scale"] = int(settings.guided_scale)
         settings = settings.replace(arch=arch, loss=settings.loss or "mse")
     elif settings.model == "prenet":
         if settings.residual:
@@ -911,6 +913,12 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
         "--guided-eps",
         type=float,
         help="the guided filter's flat-window variance, [0, 1] units squared (default 3e-5)",
+    )
+    parser.add_argument(
+        "--guided-scale",
+        type=int,
+        help="with --guided-radius: 2 fits the filter on the half-resolution frame (the fast guided "
+        "filter, a quarter of its cost; the radius then counts half-resolution pixels); default 1",
     )
     parser.add_argument(
         "--init-from",

@@ -156,6 +156,25 @@ def test_validate_extra_adds_the_extra_recordings_val_towns(tiny_recording, tmp_
             ["train", "--data", "{tmp}", "--out", "{tmp}/r", "--residual", "--guided-eps", "1e-4"],
             "--guided-eps applies with --guided-radius only",
         ),
+        (
+            [
+                "train",
+                "--data",
+                "{tmp}",
+                "--out",
+                "{tmp}/r",
+                "--residual",
+                "--guided-radius",
+                "1",
+                "--guided-scale",
+                "3",
+            ],
+            "--guided-scale must be 1 or 2",
+        ),
+        (
+            ["train", "--data", "{tmp}", "--out", "{tmp}/r", "--residual", "--guided-scale", "2"],
+            "--guided-scale applies with --guided-radius only",
+        ),
         (["train-steering", "--data", "{tmp}", "--out", "{tmp}/r", "--lr", "0"], "--lr must be positive"),
         (
             ["train-steering", "--data", "{tmp}", "--out", "{tmp}/r", "--validate-extra"],

@@ -81,7 +81,8 @@ fn every_fixture_matches_torch_and_onnxruntime() {
             "derain_residual",
             "derain_temporal",
             "derain_temporal_gates",
-            "derain_guided"
+            "derain_guided",
+            "derain_guided_fast"
         ]
     );
     for entry in &manifest.fixtures {

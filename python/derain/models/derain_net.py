@@ -42,7 +42,8 @@ current rainy frame (``derain.models.guided``): what remains is, in every (2r+1)
 function of the input (a streak removed in proportion, a veil lifted by a gain and offset), and texture
 or halos the network paints where the input has none are dropped. It has no weights, so it can be put
 on a trained model; on the held-out real clip it turned the shipped model's SSIM loss on light rain
-into a gain.
+into a gain. ``guided_scale=2`` fits it on the half-resolution frame (the fast guided filter, a
+quarter of the cost).
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from derain.models.guided import guided_correction
+from derain.models.guided import GUIDED_SCALES, guided_correction
 
 IMAGE_SIZE = 256
 #: Spatial sizes of the encoder's stage outputs, from the input side down to the 4x4 map.
@@ -73,6 +74,9 @@ class DerainNetConfig:
     #: guided by the current rainy frame, so only what is locally an affine function of it remains
     guided_radius: int = 0
     guided_eps: float = 3e-5  # the guided filter's flat-window variance, in [0, 1] units squared
+    #: the resolution the guided filter fits at: 1 = the frame's, 2 = half (the fast guided filter;
+    #: guided_radius then counts half-resolution pixels)
+    guided_scale: int = 1
 
     def __post_init__(self) -> None:
         if self.width < 1:
@@ -91,6 +95,12 @@ class DerainNetConfig:
             raise ValueError("DerainNetConfig.guided_radius needs residual=True: it filters the correction")
         if not self.guided_eps > 0:
             raise ValueError(f"DerainNetConfig.guided_eps must be positive, got {self.guided_eps}")
+        if self.guided_scale not in GUIDED_SCALES:
+            raise ValueError(
+                f"DerainNetConfig.guided_scale must be one of {GUIDED_SCALES}, got {self.guided_scale}"
+            )
+        if self.guided_scale != 1 and not self.guided_radius:
+            raise ValueError("DerainNetConfig.guided_scale needs guided_radius > 0")
         if self.encoder_activation not in ("relu", "leaky_relu"):
             raise ValueError(
                 f"DerainNetConfig.encoder_activation must be 'relu' or 'leaky_relu', "
@@ -198,8 +208,9 @@ class DerainNet(nn.Module):
             for j, base in enumerate(bases):
                 correction = correction + head[:, 3 + j : 4 + j] * (base - current)
         if self.config.guided_radius:
+            config = self.config
             correction = guided_correction(
-                current, correction, self.config.guided_radius, self.config.guided_eps
+                current, correction, config.guided_radius, config.guided_eps, config.guided_scale
             )
         return current + correction
 

@@ -20,6 +20,14 @@ arithmetic, so the filter exports as plain ONNX (CumSum, Slice, Concat, Split, M
 not free: at radius 3 on the 256x256 frame it took the width-16 network from 22 to 32-35 ms a frame in
 tract (one thread). It has no weights: it can be put on an already trained model and trained
 through (it is differentiable in the correction).
+
+``scale=2`` is He & Sun's fast guided filter (2015): the fit's ``a`` and ``b`` vary slowly, so they are
+computed from 2x2-averaged guide and correction on the 128x128 frame (a quarter of the box sums) and
+upsampled bilinearly before ``a * input + b`` is formed at full resolution, so the output keeps the
+input's full-resolution edges. The radius then counts half-resolution pixels (r = 1: 6x6 input
+pixels, close to the full-resolution filter's r = 3). The down- and upsampling are written as
+reshapes, slices and weighted sums (exactly ``avg_pool2d`` and ``interpolate(..., "bilinear",
+align_corners=False)``), so the export stays in the same few ONNX operators.
 """
 
 from __future__ import annotations
@@ -35,11 +43,34 @@ def box_mean(x: torch.Tensor, radius: int, inverse_counts: torch.Tensor | None =
     Concat cost a fraction of a Pad (measured on 12 channels of 256x256: 0.7-1.5 ms against 6.5),
     and AveragePool or depthwise convolutions made the whole network 3.6x or 1.8x slower."""
     height, width = int(x.shape[2]), int(x.shape[3])  # constants in the exported graph
-    x = _window_sums(x, radius, dim=3)
-    x = _window_sums(x, radius, dim=2)
     if inverse_counts is None:
         inverse_counts = window_inverse_counts(height, width, radius)
-    return x * inverse_counts.to(dtype=x.dtype, device=x.device)
+    inverse_counts = inverse_counts.to(dtype=x.dtype, device=x.device)
+    if torch.onnx.is_in_onnx_export():
+        return _box_sum(x, radius) * inverse_counts
+    return _BoxMean.apply(x, radius, inverse_counts)
+
+
+def _box_sum(x: torch.Tensor, radius: int) -> torch.Tensor:
+    return _window_sums(_window_sums(x, radius, dim=3), radius, dim=2)
+
+
+class _BoxMean(torch.autograd.Function):
+    """The box mean with its gradient written out: the window sum is symmetric, so the gradient of
+    ``sum(x) * inverse`` is ``sum(grad * inverse)``, one more pass of running sums. Autograd through
+    the slices and running sums instead zero-fills and flips whole tensors: 2-3x the time of a
+    training step's filter (measured in torch's profiler, batch 10 at 256x256)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, radius: int, inverse_counts: torch.Tensor) -> torch.Tensor:
+        ctx.radius = radius
+        ctx.save_for_backward(inverse_counts)
+        return _box_sum(x, radius) * inverse_counts
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (inverse_counts,) = ctx.saved_tensors
+        return _box_sum(grad * inverse_counts, ctx.radius), None, None
 
 
 def window_inverse_counts(height: int, width: int, radius: int) -> torch.Tensor:
@@ -70,22 +101,65 @@ def _inverse_counts(size: int, radius: int) -> torch.Tensor:
     return 1.0 / inside.float()
 
 
-def guided_correction(guide: torch.Tensor, correction: torch.Tensor, radius: int, eps: float) -> torch.Tensor:
+def guided_correction(
+    guide: torch.Tensor, correction: torch.Tensor, radius: int, eps: float, scale: int = 1
+) -> torch.Tensor:
     """The part of ``correction`` that is, window by window, an affine function of ``guide`` (the
     rainy input), per channel: He et al.'s guided filter with ``correction`` as the filtering input.
-    Both are N x C x H x W; a correction of zero stays zero, so the identity stays the identity."""
+    Both are N x C x H x W; a correction of zero stays zero, so the identity stays the identity.
+    ``scale=2`` fits the windows on the half-resolution frame (the fast guided filter; H and W even)
+    and ``radius`` counts its pixels."""
     if radius < 1:
         raise ValueError(f"guided filter radius must be at least 1, got {radius}")
     if not eps > 0:
         raise ValueError(f"guided filter eps must be positive, got {eps}")
+    if scale not in GUIDED_SCALES:
+        raise ValueError(f"guided filter scale must be one of {GUIDED_SCALES}, got {scale}")
+    if scale == 2 and (int(guide.shape[2]) % 2 or int(guide.shape[3]) % 2):
+        raise ValueError(f"guided filter scale 2 needs an even frame size, got {tuple(guide.shape[2:])}")
     channels = int(guide.shape[1])
-    inverse = window_inverse_counts(int(guide.shape[2]), int(guide.shape[3]), radius)  # shared constant
+    small_guide = guide if scale == 1 else downsample2(guide)
+    small_correction = correction if scale == 1 else downsample2(correction)
+    height, width = int(small_guide.shape[2]), int(small_guide.shape[3])
+    inverse = window_inverse_counts(height, width, radius)  # one constant shared by both box means
     # the four window means in one pass (fewer, larger operations for an inference engine)
-    means = box_mean(
-        torch.cat([guide, correction, guide * correction, guide * guide], dim=1), radius, inverse
+    stacked = torch.cat(
+        [small_guide, small_correction, small_guide * small_correction, small_guide * small_guide], dim=1
     )
-    mean_guide, mean_correction, mean_product, mean_square = torch.split(means, channels, dim=1)
+    mean_guide, mean_correction, mean_product, mean_square = torch.split(
+        box_mean(stacked, radius, inverse), channels, dim=1
+    )
     a = (mean_product - mean_guide * mean_correction) / (mean_square - mean_guide * mean_guide + eps)
     b = mean_correction - a * mean_guide
-    mean_a, mean_b = torch.split(box_mean(torch.cat([a, b], dim=1), radius, inverse), channels, dim=1)
+    mean_ab = box_mean(torch.cat([a, b], dim=1), radius, inverse)
+    if scale == 2:
+        mean_ab = upsample2_bilinear(mean_ab)
+    mean_a, mean_b = torch.split(mean_ab, channels, dim=1)
     return mean_a * guide + mean_b
+
+
+#: The resolutions the fit can run at: 1 = the frame's own, 2 = half (the fast guided filter).
+GUIDED_SCALES = (1, 2)
+
+
+def downsample2(x: torch.Tensor) -> torch.Tensor:
+    """Mean of every 2x2 block (``avg_pool2d(x, 2)``), as a reshape and a mean: N x C x H/2 x W/2."""
+    n, c, h, w = (int(d) for d in x.shape)
+    return x.reshape(n, c, h // 2, 2, w // 2, 2).mean(dim=(3, 5))
+
+
+def upsample2_bilinear(x: torch.Tensor) -> torch.Tensor:
+    """Twice the size, bilinear with half-pixel centres and the edge repeated, exactly
+    ``interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)``: along each axis output
+    2k is 3/4 of input k and 1/4 of k - 1, output 2k + 1 is 3/4 of k and 1/4 of k + 1."""
+    return _upsample2_axis(_upsample2_axis(x, dim=3), dim=2)
+
+
+def _upsample2_axis(x: torch.Tensor, dim: int) -> torch.Tensor:
+    n = int(x.shape[dim])
+    before = torch.cat([x.narrow(dim, 0, 1), x.narrow(dim, 0, n - 1)], dim=dim)
+    after = torch.cat([x.narrow(dim, 1, n - 1), x.narrow(dim, n - 1, 1)], dim=dim)
+    even, odd = 0.75 * x + 0.25 * before, 0.75 * x + 0.25 * after
+    shape = list(x.shape)
+    shape[dim] = 2 * n
+    return torch.stack([even, odd], dim=dim + 1).reshape(shape)
