@@ -118,6 +118,10 @@ def guided_correction(
     if scale == 2 and (int(guide.shape[2]) % 2 or int(guide.shape[3]) % 2):
         raise ValueError(f"guided filter scale 2 needs an even frame size, got {tuple(guide.shape[2:])}")
     channels = int(guide.shape[1])
+    # The fit is the same for the guide shifted by a constant; centred on mid-grey its squares and
+    # running sums stay small, and the window variances (differences of such means) keep their digits
+    # in float32 (uncentred, onnxruntime and PyTorch drifted apart by 1.2e-4 at half resolution).
+    guide = guide - 0.5
     small_guide = guide if scale == 1 else downsample2(guide)
     small_correction = correction if scale == 1 else downsample2(correction)
     height, width = int(small_guide.shape[2]), int(small_guide.shape[3])
