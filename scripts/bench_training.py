@@ -5,7 +5,8 @@
 Prints, with the CPU it ran on (model name, torch's vector ISA, bf16/AMX support):
 - this machine's matrix-multiply peak in fp32 and bf16 (GFLOP/s, a large square matmul),
 - the bare training step (forward, backward, Adam; batches already in memory) of derain_net widths 16
-  and 32 (paper and residual variants cost the same) and PilotNet, in frames/s and achieved GFLOP/s,
+  and 32 (paper and residual variants cost the same), with ``--guided`` the residual variant with a
+  guided output, and PilotNet, in frames/s and achieved GFLOP/s,
   for today's step (fp32, NCHW) and each change on its own and together: ``channels_last``, bf16
   autocast, both;
 - the loader: PNG decode + the contract's crop and resize in worker processes (what the first epoch
@@ -117,6 +118,14 @@ def main() -> None:
     parser.add_argument("--loader-batches", type=int, default=30)
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--guided",
+        nargs="+",
+        default=[],
+        metavar="R[:S]",
+        help="also the residual network of the first width with a guided output of radius R at scale S "
+        "(1 = full resolution, 2 = half), e.g. --guided 3 1:2",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     caps = cpu_capability()
@@ -132,6 +141,10 @@ def main() -> None:
     # (the trainer only picks bf16 where it is native).
     variants = {k: v for k, v in VARIANTS.items() if caps["bf16_emulated"] or not v[1]}
     models = [("derain_net", {"width": w}, args.batch) for w in args.widths]
+    for spec in args.guided:  # the guided output's cost on top of the residual network
+        radius, _, scale = spec.partition(":")
+        arch = {"width": args.widths[0], "residual": True, "guided_radius": int(radius)}
+        models.append(("derain_net", {**arch, "guided_scale": int(scale or 1)}, args.batch))
     models.append(("pilotnet", {}, args.steering_batch))
     best: dict[tuple[int, str], float] = {}
     steps = {}
@@ -147,6 +160,8 @@ def main() -> None:
     print("|---|---:|---|---:|---:|---:|---:|")
     for m, (name, arch, batch) in enumerate(models):
         label = f"{name} width {arch['width']}" if arch else name
+        if arch.get("guided_radius"):
+            label += f", guided r={arch['guided_radius']} at 1/{arch['guided_scale']} resolution"
         before = best[(m, "fp32 NCHW (before)")]
         for variant, (_, bf16) in variants.items():
             seconds = best[(m, variant)]
