@@ -58,8 +58,9 @@ def _box_sum(x: torch.Tensor, radius: int) -> torch.Tensor:
 class _BoxMean(torch.autograd.Function):
     """The box mean with its gradient written out: the window sum is symmetric, so the gradient of
     ``sum(x) * inverse`` is ``sum(grad * inverse)``, one more pass of running sums. Autograd through
-    the slices and running sums instead zero-fills and flips whole tensors: 2-3x the time of a
-    training step's filter (measured in torch's profiler, batch 10 at 256x256)."""
+    the slices and running sums instead zero-fills, flips and negates whole tensors: 43% of the
+    filter's time in torch's profiler (batch 10 at 256x256, radius 3); the width-16 training step
+    went from 18.3 to 20.6 frames/s with it."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, radius: int, inverse_counts: torch.Tensor) -> torch.Tensor:
