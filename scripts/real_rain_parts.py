@@ -17,7 +17,7 @@ import onnxruntime as ort
 from derain import contract
 from derain.data import layout
 from derain.experiments.real import streak_filter_rain
-from derain.metrics import psnr, ssim
+from derain.experiments.steering import image_scores
 from derain.sim import rain
 from derain.sim import rainify as rz
 
@@ -31,12 +31,9 @@ def run(img):
     return contract.output_to_image(sess.run(None, {inp: contract.frame_tensor(img)[None]})[0][0])
 
 
-def f(a):
-    return a.astype(np.float32)[None].transpose(0, 3, 1, 2) / 255.0
-
-
 def sc(a, b):
-    return np.array([float(psnr(f(a), f(b))[0]), float(ssim(f(a), f(b))[0])])
+    scores = image_scores(a, b)
+    return np.array([scores["psnr"], scores["ssim"]])
 
 
 rec = layout.Recording.open("data/real-test")  # derain data rainify ... --out data/real-test --seed 1
