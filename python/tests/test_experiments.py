@@ -269,6 +269,11 @@ def test_steering_summary_matches_hand_computed_values():
     assert s["mae_deg"]["derained_heavy"] == pytest.approx(1.0)
     assert s["mae_deg"]["light_rain"] == pytest.approx(1.0)  # mean of i/2
     assert s["max_abs_error_deg"]["prenet_heavy"] == pytest.approx(4.0)
+    # clear is off by +0.5 on every frame: all offset, no spread; heavy rain's errors are -0..-4
+    assert (s["mean_error_deg"]["clear"], s["error_sd_deg"]["clear"]) == pytest.approx((0.5, 0.0))
+    assert (s["mean_error_deg"]["heavy_rain"], s["error_sd_deg"]["heavy_rain"]) == pytest.approx(
+        (-2.0, 2**0.5)
+    )
     # clear = derained_heavy + 1.5 exactly: slope 1, intercept 1.5, R² 1
     fit = s["regression"]["derained_heavy"]
     assert (fit["slope"], fit["intercept"], fit["r2"]) == pytest.approx((1.0, 1.5, 1.0))
@@ -280,7 +285,8 @@ def test_steering_summary_matches_hand_computed_values():
 def test_steering_markdown_and_findings_on_fixed_numbers():
     results = fixed_steering_results()
     text = steering.steering_markdown(results)
-    assert "| Clear | 0.500 | 0.356 | 0.50 |" in text
+    assert "| Clear | 0.500 | 0.356 | 0.50 | +0.50 | 0.00 |" in text
+    assert "| Heavy rain | 2.000 | 1.204 | 4.00 | -2.00 | 1.41 |" in text
     assert "| Heavy rain | 2.000 | 1.204 |" in text
     assert "| Derained light rain (ours) | 0.000 | — |" in text
     assert "| Derained heavy rain (ours) | 1.000 | 1.500 | 1.000 | 0.956 |" in text
@@ -295,6 +301,7 @@ def test_steering_markdown_and_findings_on_fixed_numbers():
     )
     assert "PReNet's derained heavy rain left it unchanged (2.000°)" in findings
     assert "Heavy-rain MAE is 2.00× the light-rain MAE" in findings
+    assert "On clear frames PilotNet's error has a mean of +0.500° (a constant offset)" in findings
 
 
 def test_order_text_marks_ties():

@@ -151,9 +151,20 @@ def steering_summary(frames: Sequence[FrameResult]) -> dict[str, Any]:
     recorded = np.array([f.recorded_deg for f in frames])
     preds = {c: np.array([f.predictions[c] for f in frames]) for c in CONDITIONS}
     errors = {c: preds[c] - recorded for c in CONDITIONS}
-    out: dict[str, Any] = {"frames": len(frames), "mae_deg": {}, "max_abs_error_deg": {}, "regression": {}}
+    out: dict[str, Any] = {
+        "frames": len(frames),
+        "mae_deg": {},
+        "mean_error_deg": {},
+        "error_sd_deg": {},
+        "max_abs_error_deg": {},
+        "regression": {},
+    }
     for c in CONDITIONS:
         out["mae_deg"][c] = mae(preds[c], recorded)
+        # The MAE mixes a constant offset (one town's look read as a turn) with frame-to-frame scatter;
+        # the two call for different fixes, so both are kept.
+        out["mean_error_deg"][c] = float(np.mean(errors[c]))
+        out["error_sd_deg"][c] = float(np.std(errors[c]))
         out["max_abs_error_deg"][c] = float(np.max(np.abs(errors[c])))
     for c in CONDITIONS:
         if c == "clear":
@@ -390,6 +401,13 @@ def steering_findings(results: dict[str, Any]) -> list[str]:
     facts.append(
         f"Clear-frame MAE (PilotNet's inherent error): ours {mae['clear']:.3f}°, paper {p['clear']:.3f}°."
     )
+    bias = results["summary"].get("mean_error_deg", {}).get("clear")
+    spread = results["summary"].get("error_sd_deg", {}).get("clear")
+    if bias is not None and spread is not None:
+        facts.append(
+            f"On clear frames PilotNet's error has a mean of {bias:+.3f}° (a constant offset) and a standard "
+            f"deviation of {spread:.3f}° about it."
+        )
     if mae["clear"] > 0:
         facts.append(
             f"Derained heavy rain steers at {mae['derained_heavy'] / mae['clear']:.2f}× the clear-frame MAE "
@@ -473,19 +491,22 @@ def steering_markdown(results: dict[str, Any]) -> str:
         "",
         "## Table 2: mean absolute steering error (degrees)",
         "",
-        "| Condition | Ours | Paper | Max abs error (ours) |",
-        "|---|---:|---:|---:|",
+        "| Condition | Ours | Paper | Max abs error (ours) | Mean error (ours) | SD of the error (ours) |",
+        "|---|---:|---:|---:|---:|---:|",
     ]
     for c, label in CONDITIONS.items():
         p = paper.TABLE2_MAE_DEG.get(c)
+        bias, spread = s.get("mean_error_deg", {}).get(c), s.get("error_sd_deg", {}).get(c)
         lines.append(
             f"| {label} | {s['mae_deg'][c]:.3f} | {f'{p:.3f}' if p is not None else '—'} | "
-            f"{s['max_abs_error_deg'][c]:.2f} |"
+            f"{s['max_abs_error_deg'][c]:.2f} | {'—' if bias is None else f'{bias:+.2f}'} | "
+            f"{'—' if spread is None else f'{spread:.2f}'} |"
         )
     lines += [
         "",
         'The paper\'s "Derained" row is derained heavy rain; '
-        "it has no row for derained light rain or PReNet.",
+        "it has no row for derained light rain or PReNet. Mean error: the signed mean (positive = PilotNet "
+        "steers further right than recorded); SD: the errors' standard deviation about it.",
         "",
         "## Regression of clear-frame predictions on each condition's (Figures 15-16)",
         "",
