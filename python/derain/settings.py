@@ -83,6 +83,8 @@ class TrainSettings:
     max_shift: int = 8  # largest horizontal shift in pixels of the augmentation
     shift_correction: float | None = None  # steering degrees per pixel of shift; from meta.json
     brightness: tuple[float, float] = (0.6, 1.4)
+    contrast: tuple[float, float] = (1.0, 1.0)  # factor about the frame's mean; (1, 1) = off
+    saturation: tuple[float, float] = (1.0, 1.0)  # factor about each pixel's grey; (1, 1) = off
     segments: tuple[str, ...] | None = None  # only these segment kinds; None = all
     #: validate and test only on these segment kinds (PilotNet: the lane-following frames the
     #: steering test scores); None = every frame
@@ -127,7 +129,7 @@ class TrainSettings:
         given = {k: v for k, v in values.items() if k in names}
         if values.get("amp") is False and "precision" not in values:  # runs made before --precision
             given["precision"] = "fp32"
-        for name in ("extra_data", "segments", "eval_segments", "brightness"):
+        for name in ("extra_data", "segments", "eval_segments", "brightness", "contrast", "saturation"):
             if isinstance(given.get(name), list):
                 given[name] = tuple(given[name])
         return cls(**given)
@@ -175,6 +177,10 @@ class TrainSettings:
                 raise ValueError(f"--guided-scale must be 1 or 2, got {self.guided_scale}")
             if not self.guided_radius:
                 raise ValueError("--guided-scale applies with --guided-radius only")
+        for name in ("contrast", "saturation"):
+            low, high = getattr(self, name)
+            if not 0 < low <= high:
+                raise ValueError(f"--{name} must be a range 0 < LOW <= HIGH, got {low} {high}")
         if not self.lr > 0:
             raise ValueError(f"--lr must be positive, got {self.lr}")
         if not 0.0 <= self.weight_decay < 1.0:

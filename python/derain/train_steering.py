@@ -3,7 +3,7 @@
 PilotNet predicts the recorded steering-wheel angle (degrees) from the contract's YUV road crop. As
 in Bojarski et al. 2016, training frames are augmented with random horizontal shifts, whose label is
 corrected by the steering the recording's controller would add for that change of heading, and with
-random brightness. It validates on the validation town's clear lane-following frames and reports
+random brightness (``--contrast`` and ``--saturation`` add those, off by default). It validates on the validation town's clear lane-following frames and reports
 test MAE on the test town's (``eval_segments``); the full steering evaluation (segment filter, rainy and derained conditions) is
 ``derain experiment steering``. Same run folder, checkpoints, ``--resume`` and torchrun support as
 ``derain train`` (it is the same loop).
@@ -95,6 +95,8 @@ def steering_task(settings: TrainSettings, device: torch.device) -> Task:
         max_shift=settings.max_shift,
         shift_correction_deg_per_px=settings.shift_correction,
         brightness=tuple(settings.brightness),
+        contrast=tuple(settings.contrast),
+        saturation=tuple(settings.saturation),
         segments=settings.segments,
         more=more,
         **common,
@@ -178,6 +180,22 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
         "--shift-correction",
         type=float,
         help="steering-wheel degrees per pixel of shift (default: from meta)",
+    )
+    parser.add_argument(
+        "--contrast",
+        type=float,
+        nargs=2,
+        metavar=("LOW", "HIGH"),
+        help="scale each frame's contrast about its mean by a factor drawn in [LOW, HIGH] "
+        "(default 1 1: off; e.g. 0.6 1.4 so that PilotNet does not read contrast as a turn)",
+    )
+    parser.add_argument(
+        "--saturation",
+        type=float,
+        nargs=2,
+        metavar=("LOW", "HIGH"),
+        help="scale each frame's saturation about each pixel's grey by a factor in [LOW, HIGH] "
+        "(default 1 1: off)",
     )
     parser.add_argument(
         "--segments",

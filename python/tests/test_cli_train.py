@@ -84,10 +84,17 @@ def test_train_steering_then_export(tiny_recording, tmp_path, contracts):
         "0.3",
         "--weight-decay",
         "1e-4",
+        "--contrast",
+        "0.6",
+        "1.4",
+        "--saturation",
+        "0.5",
+        "1.5",
     ]
     assert main(["train-steering", *argv, "--keep-best", *FAST]) == 0
     config = json.loads((regularised / "config.json").read_text())
     assert config["arch"]["dropout"] == 0.3 and config["weight_decay"] == 1e-4 and config["keep_best"]
+    assert config["contrast"] == [0.6, 1.4] and config["saturation"] == [0.5, 1.5]
     assert (regularised / "best.pt").is_file()
     several = tmp_path / "several-towns"
     more = ["--extra-data", str(tiny_recording), "--validate-extra"]
@@ -176,6 +183,10 @@ def test_validate_extra_adds_the_extra_recordings_val_towns(tiny_recording, tmp_
             "--guided-scale applies with --guided-radius only",
         ),
         (["train-steering", "--data", "{tmp}", "--out", "{tmp}/r", "--lr", "0"], "--lr must be positive"),
+        (
+            ["train-steering", "--data", "{tmp}", "--out", "{tmp}/r", "--contrast", "1.4", "0.6"],
+            "--contrast must be a range 0 < LOW <= HIGH, got 1.4 0.6",
+        ),
         (
             ["train-steering", "--data", "{tmp}", "--out", "{tmp}/r", "--validate-extra"],
             "--validate-extra needs --extra-data",

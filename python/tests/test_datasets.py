@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from derain.data.datasets import PairedFrames, SteeringFrames, rain_weathers, shift_horizontally
+from derain.data.datasets import (
+    PairedFrames,
+    SteeringAugmentation,
+    SteeringFrames,
+    rain_weathers,
+    shift_horizontally,
+)
 
 
 def test_paired_frames_follow_the_recording(tiny_recording):
@@ -68,11 +74,43 @@ def test_steering_frames_and_their_augmentation(tiny_recording):
     shifts = []
     for epoch in range(8):
         augmented.set_epoch(epoch)
-        shift, factor = augmented.augmentation(3)
-        shifts.append(shift)
-        assert augmented[3]["steering"].item() == pytest.approx(plain.angles[3] + 2.0 * shift, abs=1e-4)
-        assert 0.6 <= factor <= 1.4 and abs(shift) <= 16
+        draw = augmented.augmentation(3)
+        shifts.append(draw.shift)
+        assert augmented[3]["steering"].item() == pytest.approx(plain.angles[3] + 2.0 * draw.shift, abs=1e-4)
+        assert 0.6 <= draw.brightness <= 1.4 and abs(draw.shift) <= 16
+        assert draw.contrast == draw.saturation == 1.0  # off unless asked for
     assert len(set(shifts)) > 1
+
+
+def test_steering_contrast_and_saturation_draws(tiny_recording):
+    kwargs = {"augment": True, "shift_correction_deg_per_px": 2.0, "seed": 1}
+    before = SteeringFrames(tiny_recording, ["town01"], **kwargs)
+    jittered = SteeringFrames(
+        tiny_recording, ["town01"], contrast=(0.5, 1.5), saturation=(0.2, 0.8), **kwargs
+    )
+    contrasts = set()
+    for epoch in range(6):
+        before.set_epoch(epoch)
+        jittered.set_epoch(epoch)
+        old, new = before.augmentation(2), jittered.augmentation(2)
+        # the same shift and brightness as a run without them: a seed's draws stay comparable
+        assert (new.shift, new.brightness) == (old.shift, old.brightness)
+        assert 0.5 <= new.contrast <= 1.5 and 0.2 <= new.saturation <= 0.8
+        contrasts.add(new.contrast)
+        assert jittered[2]["steering"].item() == pytest.approx(before[2]["steering"].item())
+        assert not torch.equal(jittered[2]["yuv"], before[2]["yuv"])
+    assert len(contrasts) > 1
+
+
+def test_steering_photometric_factors_by_hand():
+    frame = np.array([[[10, 20, 30], [110, 120, 130]]], dtype=np.uint8)  # mean 70
+    assert SteeringAugmentation().photometric(frame) is frame
+    flat = SteeringAugmentation(contrast=0.5).photometric(frame)
+    assert flat.tolist() == [[[40, 45, 50], [90, 95, 100]]]
+    grey = SteeringAugmentation(saturation=0.0).photometric(frame)
+    assert grey.tolist() == [[[20, 20, 20], [120, 120, 120]]]
+    bright = SteeringAugmentation(brightness=3.0).photometric(frame)
+    assert bright.tolist() == [[[30, 60, 90], [255, 255, 255]]]  # clipped
 
 
 def test_preloaded_steering_frames_equal_the_lazy_ones(tiny_recording):

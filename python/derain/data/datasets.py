@@ -287,8 +287,11 @@ class SteeringFrames(Dataset):
     With ``augment`` (training), each item is shifted horizontally by up to ``max_shift`` pixels of the
     256x256 frame, with the label corrected by ``shift_correction_deg_per_px`` per pixel (a scene
     shifted right means the car points left of its path, so it must steer right, i.e. positive), and
-    its brightness scaled by a factor in ``brightness``; the draw is a pure function of
-    ``(seed, epoch, index)``. ``segments`` keeps only frames of those segment kinds (e.g. lane
+    its brightness scaled by a factor in ``brightness``, and (when their ranges are not (1, 1)) its
+    contrast about the frame's mean by a factor in ``contrast`` and its saturation about each pixel's
+    grey by a factor in ``saturation``; the draw is a pure function of ``(seed, epoch, index)``. The
+    two are there because a PilotNet trained with brightness alone reads global contrast as a turn
+    (the shipped one: contrast x 0.6 adds +6.6 deg of right steering on the test town's clear frames). ``segments`` keeps only frames of those segment kinds (e.g. lane
     following: straight and gradual_turn). ``more`` adds the towns of other recordings (more roads for
     the same camera), as in :class:`PairedFrames`. Items: ``{"yuv": float32 (3, 66, 200), "steering":
     float32 (1,)}``.
@@ -307,6 +310,8 @@ class SteeringFrames(Dataset):
         seed: int = 0,
         segments: Sequence[str] | None = None,
         more: Sequence[tuple[str | Path, Sequence[str]]] = (),
+        contrast: tuple[float, float] = (1.0, 1.0),
+        saturation: tuple[float, float] = (1.0, 1.0),
     ) -> None:
         from derain import contract
         from derain.data.layout import SEGMENTS
@@ -325,6 +330,8 @@ class SteeringFrames(Dataset):
         self.max_shift = max_shift
         self.shift_correction = shift_correction_deg_per_px
         self.brightness = brightness
+        self.contrast = contrast
+        self.saturation = saturation
         self.seed = seed
         self.epoch = 0
         self.refs: list[FrameRef] = []
@@ -382,23 +389,25 @@ class SteeringFrames(Dataset):
     def __len__(self) -> int:
         return len(self.refs)
 
-    def augmentation(self, index: int) -> tuple[int, float]:
-        """(horizontal shift in pixels, brightness factor) of an item this epoch."""
+    def augmentation(self, index: int) -> SteeringAugmentation:
+        """The draw of an item this epoch (the identity without ``augment``)."""
         if not self.augment:
-            return 0, 1.0
+            return SteeringAugmentation()
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, self.epoch, index]))
+        # drawn in this order so the shift and brightness of a seed are those of runs before contrast
         shift = int(rng.integers(-self.max_shift, self.max_shift + 1))
         factor = float(rng.uniform(*self.brightness))
-        return shift, factor
+        contrast = float(rng.uniform(*self.contrast))
+        saturation = float(rng.uniform(*self.saturation))
+        return SteeringAugmentation(shift, factor, contrast, saturation)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         frame = self.frame(index)
-        shift, factor = self.augmentation(index)
-        angle = self.angles[index] + shift * self.shift_correction
-        if shift:
-            frame = shift_horizontally(frame, shift)
-        if factor != 1.0:
-            frame = np.clip(frame.astype(np.float32) * factor, 0, 255).round().astype(np.uint8)
+        draw = self.augmentation(index)
+        angle = self.angles[index] + draw.shift * self.shift_correction
+        if draw.shift:
+            frame = shift_horizontally(frame, draw.shift)
+        frame = draw.photometric(frame)
         yuv = self._contract.steering_input(np.ascontiguousarray(frame))
         return {
             "yuv": torch.from_numpy(np.asarray(yuv, dtype=np.float32)),
@@ -416,6 +425,32 @@ class _Prepared(Dataset):
 
     def __getitem__(self, index: int) -> np.ndarray:
         return self.source.frame(index)
+
+
+@dataclass(frozen=True)
+class SteeringAugmentation:
+    """One PilotNet training frame's augmentation: a horizontal shift (pixels, label corrected by the
+    caller) and three photometric factors; 1.0 leaves that property as recorded."""
+
+    shift: int = 0
+    brightness: float = 1.0
+    contrast: float = 1.0  # about the frame's mean
+    saturation: float = 1.0  # about each pixel's grey (the mean of its channels)
+
+    def photometric(self, frame: np.ndarray) -> np.ndarray:
+        """The uint8 HxWx3 frame with contrast, saturation and brightness applied (in that order)."""
+        if self.brightness == self.contrast == self.saturation == 1.0:
+            return frame
+        out = frame.astype(np.float32)
+        if self.contrast != 1.0:
+            mean = out.mean()
+            out = mean + self.contrast * (out - mean)
+        if self.saturation != 1.0:
+            grey = out.mean(axis=2, keepdims=True)
+            out = grey + self.saturation * (out - grey)
+        if self.brightness != 1.0:
+            out = out * self.brightness
+        return np.clip(out, 0, 255).round().astype(np.uint8)
 
 
 def shift_horizontally(frame: np.ndarray, shift: int) -> np.ndarray:
