@@ -483,7 +483,7 @@ def steering_markdown(results: dict[str, Any]) -> str:
         + ").",
         f"- Engine: `--backend {results['backend']}`"
         + (" (the Rust core the service runs, through the bindings)" if results["backend"] == "rust" else "")
-        + f"; {results['jobs']} frames in parallel; {results['seconds']:.0f} s.",
+        + f"; {results['jobs']} frame{'s' if results['jobs'] != 1 else ''} in parallel; {results['seconds']:.0f} s.",
         _model_line("Deraining model (ours)", results["models"]["derain"]),
         _model_line("PReNet", results["models"]["prenet"]),
         _model_line("PilotNet", results["models"]["pilotnet"]),
