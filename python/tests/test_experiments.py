@@ -633,3 +633,62 @@ def test_a_recording_from_before_random_weather_is_the_same_data_as_one_that_say
     old = {"generator": "derain-sim", "generator_version": "3", "preset": "cpu", "seed": 2024}
     assert batching.recording_identity(old) == batching.recording_identity({**old, "random_weather": False})
     assert batching.recording_identity(old) != batching.recording_identity({**old, "random_weather": True})
+
+
+# ------------------------------------------------------------------------------ two steering reports
+
+
+def test_bootstrap_interval_brackets_the_mean_and_repeats():
+    from derain.experiments import stats
+
+    values = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0]
+    low, high = stats.bootstrap_interval(values, draws=4000, seed=1)
+    assert low < 4.5 < high and 2.5 < low and high < 6.5
+    assert stats.bootstrap_interval(values, draws=4000, seed=1) == (low, high)  # seeded: a report repeats
+    assert stats.bootstrap_interval([2.0, 2.0, 2.0]) == (2.0, 2.0)  # no spread, no width
+    assert stats.bootstrap_interval([1.0]) is None
+    with pytest.raises(ValueError, match="level"):
+        stats.bootstrap_interval(values, level=1.0)
+
+
+def _frames_file(path, offsets):
+    """A steering_frames.csv of fixed_frames() whose derained heavy predictions move by ``offsets``."""
+    frames = fixed_frames()
+    for f, offset in zip(frames, offsets, strict=True):
+        f.predictions["derained_heavy"] += offset
+    path.mkdir(parents=True, exist_ok=True)
+    (path / steering.FRAMES_FILE).write_text(steering.frames_csv(frames))
+    return path
+
+
+def test_steering_compare_pairs_frames(tmp_path):
+    from derain.experiments import steering_compare as sc
+
+    # fixed_frames(): derained heavy is off by -1 everywhere; the candidate is exact on 4 of 5 frames
+    base = sc.read_frames(_frames_file(tmp_path / "base", [0.0] * 5))
+    candidate = sc.read_frames(_frames_file(tmp_path / "cand", [1.0, 1.0, 1.0, 1.0, 0.0]))
+    result = sc.compare(base, candidate, draws=2000)
+    heavy = next(r for r in result["rows"] if "Derained heavy" in r["name"] and "PilotNet" in r["name"])
+    assert (heavy["base"], heavy["candidate"]) == pytest.approx((1.0, 0.2))
+    assert heavy["mean_diff"] == pytest.approx(-0.8) and heavy["candidate_better_in"] == 4
+    low, high = heavy["interval95"]
+    assert low <= -0.8 <= high and high <= 0.0
+    light = next(r for r in result["rows"] if "Derained light" in r["name"])
+    assert light["mean_diff"] == 0.0 and light["candidate_better_in"] == 0
+    text = sc.compare_markdown(result, "base", "cand")
+    assert "| PilotNet absolute error (deg): Derained heavy rain (ours) | 1.000 | 0.200 | -0.800 [" in text
+    assert "better | 4 of 5 |" in text
+
+
+def test_steering_compare_refuses_other_frames(tmp_path):
+    from derain.experiments import steering_compare as sc
+
+    base = sc.read_frames(_frames_file(tmp_path / "base", [0.0] * 5))
+    with pytest.raises(ValueError, match="different frames"):
+        sc.compare(base, base[:4])
+    with pytest.raises(FileNotFoundError, match="nowhere does not exist"):
+        sc.read_frames(tmp_path / "nowhere")
+    (tmp_path / "nowhere").mkdir()
+    (tmp_path / "nowhere" / "steering_frames.csv").write_text("a,b\n1,2\n")
+    with pytest.raises(ValueError, match="not a steering frames file"):
+        sc.read_frames(tmp_path / "nowhere")

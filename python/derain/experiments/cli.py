@@ -1,4 +1,4 @@
-"""`derain experiment batching|steering|steering-ceiling|real|temporal|report`: regenerate the paper's tables and figures in reports/.
+"""`derain experiment batching|steering|steering-compare|steering-ceiling|real|temporal|report`: regenerate the paper's tables and figures in reports/.
 
 Importing this module is cheap: the experiments (torch, matplotlib) are imported by the handlers.
 """
@@ -127,6 +127,20 @@ def register(subparsers: argparse._SubParsersAction, name: str = "experiment", h
     real.add_argument("--seed", type=int, default=0, help="seed of the 2-D filter rain")
     real.set_defaults(func=_real)
 
+    sc = commands.add_parser(
+        "steering-compare",
+        help="two steering reports on the same frames, paired frame by frame (is a candidate better?)",
+        description="Pair two `derain experiment steering` runs made on the same frames with different "
+        "deraining models: per frame, the candidate's absolute PilotNet error and PSNR minus the base's, "
+        "with a bootstrap interval of the mean difference.",
+    )
+    sc.add_argument("base", type=Path, help="the base report folder or its steering_frames.csv")
+    sc.add_argument("candidate", type=Path, help="the candidate's report folder or steering_frames.csv")
+    sc.add_argument("--draws", type=int, default=10_000, help="bootstrap draws (default 10,000)")
+    sc.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (default 0)")
+    sc.add_argument("--out", type=Path, help="also write the table here (markdown)")
+    sc.set_defaults(func=_steering_compare)
+
     c = commands.add_parser(
         "steering-ceiling",
         help="how well one frame can predict the recorded steering angle (from the generator's state)",
@@ -232,6 +246,19 @@ def _real(args: argparse.Namespace) -> int:
         "derain experiment real " + " ".join(sys.argv[3:]) if len(sys.argv) > 3 else "derain experiment real"
     )
     run_real(args.data, models, args.out, every=args.every, seed=args.seed, command=command)
+    return 0
+
+
+def _steering_compare(args: argparse.Namespace) -> int:
+    from derain.experiments.steering_compare import compare, compare_markdown, read_frames
+
+    if args.draws < 1:
+        raise ValueError(f"--draws must be at least 1, got {args.draws}")
+    result = compare(read_frames(args.base), read_frames(args.candidate), draws=args.draws, seed=args.seed)
+    text = compare_markdown(result, str(args.base), str(args.candidate))
+    print(text, end="")
+    if args.out is not None:
+        args.out.write_text(text)
     return 0
 
 

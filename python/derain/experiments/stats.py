@@ -85,3 +85,26 @@ def curve_spread(curves: Sequence[Sequence[float]]) -> dict[str, float | None]:
         spread = statistics.fmean(per_epoch)
     jumps = [abs(c[e] - c[e - 1]) / c[e - 1] for c in cut for e in range(1, length) if c[e - 1]]
     return {"seed_spread": spread, "roughness": statistics.fmean(jumps) if jumps else None}
+
+
+def bootstrap_interval(
+    values: Sequence[float], draws: int = 10_000, seed: int = 0, level: float = 0.95
+) -> tuple[float, float] | None:
+    """The percentile bootstrap interval of the mean of ``values`` (resampled with replacement,
+    ``draws`` times, from a seeded generator so a report repeats); None for fewer than two values.
+
+    For paired per-frame differences (one model's error minus another's on the same frames), where
+    no normal shape can be assumed: steering errors have heavy tails at the turns."""
+    import numpy as np
+
+    clean = np.asarray([float(v) for v in values], dtype=np.float64)
+    if clean.size < 2:
+        return None
+    if draws < 1:
+        raise ValueError(f"draws must be at least 1, got {draws}")
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    rng = np.random.default_rng(seed)
+    means = clean[rng.integers(0, clean.size, size=(draws, clean.size))].mean(axis=1)
+    tail = (1.0 - level) / 2.0
+    return float(np.quantile(means, tail)), float(np.quantile(means, 1.0 - tail))
