@@ -686,6 +686,9 @@ def test_steering_compare_refuses_other_frames(tmp_path):
     base = sc.read_frames(_frames_file(tmp_path / "base", [0.0] * 5))
     with pytest.raises(ValueError, match="different frames"):
         sc.compare(base, base[:4])
+    other_pilotnet = [{**row, "clear": str(float(row["clear"]) + 1.0)} for row in base]
+    with pytest.raises(ValueError, match="different steering models"):
+        sc.compare(base, other_pilotnet)
     with pytest.raises(FileNotFoundError, match="nowhere does not exist"):
         sc.read_frames(tmp_path / "nowhere")
     (tmp_path / "nowhere").mkdir()

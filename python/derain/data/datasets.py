@@ -290,9 +290,10 @@ class SteeringFrames(Dataset):
     its brightness scaled by a factor in ``brightness``, and (when their ranges are not (1, 1)) its
     contrast about the frame's mean by a factor in ``contrast`` and its saturation about each pixel's
     grey by a factor in ``saturation``; the draw is a pure function of ``(seed, epoch, index)``. The
-    two are there because a PilotNet trained with brightness alone reads global contrast as a turn
-    (the shipped one: contrast x 0.6 adds +6.6 deg of right steering on the test town's clear frames). ``segments`` keeps only frames of those segment kinds (e.g. lane
-    following: straight and gradual_turn). ``more`` adds the towns of other recordings (more roads for
+    last two are there because a PilotNet trained with brightness alone reads global contrast as a
+    turn (the shipped one: contrast x 0.6 moves its mean error on the test town's clear frames from
+    +2.3 to +6.6 deg, `scripts/steering_sensitivity.py`). ``segments`` keeps only frames of those
+    segment kinds (e.g. lane following: straight and gradual_turn). ``more`` adds the towns of other recordings (more roads for
     the same camera), as in :class:`PairedFrames`. Items: ``{"yuv": float32 (3, 66, 200), "steering":
     float32 (1,)}``.
     """

@@ -18,6 +18,8 @@ from derain.experiments.steering import CONDITIONS, FRAMES_FILE, IMAGES
 #: the rows that depend on the deraining model (the others are the same PilotNet on the same frames)
 MODEL_CONDITIONS = ("derained_heavy", "derained_light", "derained_clear")
 MODEL_IMAGES = ("derained_heavy", "derained_light", "derained_clear")
+#: PilotNet on the recorded frames: the same in both reports when the steering model is the same
+STEERING_ONLY = ("clear", "light_rain", "heavy_rain")
 
 
 def read_frames(path: str | Path) -> list[dict[str, str]]:
@@ -29,7 +31,14 @@ def read_frames(path: str | Path) -> list[dict[str, str]]:
         raise FileNotFoundError(f"{path} does not exist (made by `derain experiment steering --out ...`)")
     with path.open(newline="") as f:
         rows = list(csv.DictReader(f))
-    needed = {"town", "frame", "recorded_deg", *MODEL_CONDITIONS, *(f"{i}_psnr" for i in MODEL_IMAGES)}
+    needed = {
+        "town",
+        "frame",
+        "recorded_deg",
+        *STEERING_ONLY,
+        *MODEL_CONDITIONS,
+        *(f"{i}_psnr" for i in MODEL_IMAGES),
+    }
     missing = sorted(needed - set(rows[0] if rows else ()))
     if not rows or missing:
         raise ValueError(
@@ -57,6 +66,13 @@ def compare(
     for k in keys:
         if abs(float(base_by[k]["recorded_deg"]) - float(cand_by[k]["recorded_deg"])) > 1e-3:
             raise ValueError(f"frame {k}: the recorded angles differ: not the same recording")
+        # the rows no deraining model touches must agree, or the steering models differ
+        for c in STEERING_ONLY:
+            if abs(float(base_by[k][c]) - float(cand_by[k][c])) > 1e-2:
+                raise ValueError(
+                    f"frame {k}: PilotNet's {c} predictions differ ({base_by[k][c]} vs {cand_by[k][c]}): "
+                    "the two reports used different steering models, so their deraining rows do not pair"
+                )
 
     def summary(name: str, values_base: list[float], values_cand: list[float], lower_is_better: bool):
         diffs = [c - b for b, c in zip(values_base, values_cand, strict=True)]
