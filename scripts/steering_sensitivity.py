@@ -20,20 +20,28 @@ import numpy as np
 Transform = Callable[[np.ndarray], np.ndarray]
 
 
-def _grey(frame: np.ndarray) -> np.ndarray:
-    return frame.mean(axis=2, keepdims=True)
+def _photometric(**factors: float) -> Transform:
+    """The training augmentation's own transform (derain.data.datasets.SteeringAugmentation), so the
+    probe changes a frame exactly as ``train-steering --contrast/--saturation`` does."""
+    from derain.data.datasets import SteeringAugmentation
+
+    return SteeringAugmentation(**factors).photometric
 
 
-#: name -> a transform of a float32 HxWx3 frame in 0..255 (clipped and rounded afterwards)
+def _veil(frame: np.ndarray) -> np.ndarray:
+    return np.clip(frame.astype(np.float32) * 0.7 + 0.3 * 150, 0, 255).round().astype(np.uint8)
+
+
+#: name -> a transform of a uint8 HxWx3 frame
 TRANSFORMS: dict[str, Transform] = {
     "as recorded": lambda f: f,
-    "exposure x0.7": lambda f: f * 0.7,
-    "exposure x1.3": lambda f: f * 1.3,
-    "contrast x0.6": lambda f: (f - f.mean()) * 0.6 + f.mean(),
-    "contrast x1.4": lambda f: (f - f.mean()) * 1.4 + f.mean(),
-    "saturation x0.45": lambda f: f * 0.45 + _grey(f) * 0.55,
-    "grey": lambda f: np.repeat(_grey(f), 3, axis=2),
-    "veil (0.7 f + 45)": lambda f: f * 0.7 + 0.3 * 150,
+    "exposure x0.7": _photometric(brightness=0.7),
+    "exposure x1.3": _photometric(brightness=1.3),
+    "contrast x0.6": _photometric(contrast=0.6),
+    "contrast x1.4": _photometric(contrast=1.4),
+    "saturation x0.45": _photometric(saturation=0.45),
+    "grey": _photometric(saturation=0.0),
+    "veil (0.7 f + 45)": _veil,
 }
 
 
@@ -45,17 +53,12 @@ def sensitivity(steerer, recording, town: str, every: int) -> list[dict]:
     records = lane_following(recording.frames(town))[::every]
     if not records:
         raise ValueError(f"{recording.root / town} has no lane-following frames")
-    frames = [
-        contract.prepare_frame(recording.load_image(town, "clear", r.frame)).astype(np.float32)
-        for r in records
-    ]
+    frames = [contract.prepare_frame(recording.load_image(town, "clear", r.frame)) for r in records]
     truth = np.array([r.steering_wheel_deg for r in records])
     straight = np.array([r.segment == "straight" for r in records])
     rows = []
     for name, transform in TRANSFORMS.items():
-        predictions = np.array(
-            [float(steerer.run(np.clip(transform(f), 0, 255).round().astype(np.uint8))) for f in frames]
-        )
+        predictions = np.array([float(steerer.run(np.ascontiguousarray(transform(f)))) for f in frames])
         error = predictions - truth
         rows.append(
             {
