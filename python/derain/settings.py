@@ -85,6 +85,10 @@ class TrainSettings:
     brightness: tuple[float, float] = (0.6, 1.4)
     contrast: tuple[float, float] = (1.0, 1.0)  # factor about the frame's mean; (1, 1) = off
     saturation: tuple[float, float] = (1.0, 1.0)  # factor about each pixel's grey; (1, 1) = off
+    #: share of training frames mirrored left-right with the label negated (0 = off)
+    mirror_share: float = 0.0
+    #: scale the shift correction per frame to the recording controller's gain at that frame's speed
+    shift_by_speed: bool = False
     segments: tuple[str, ...] | None = None  # only these segment kinds; None = all
     #: validate and test only on these segment kinds (PilotNet: the lane-following frames the
     #: steering test scores); None = every frame
@@ -187,6 +191,8 @@ class TrainSettings:
             raise ValueError(f"--weight-decay must be in [0, 1), got {self.weight_decay}")
         if not 0.0 <= self.identity_share < 1.0:
             raise ValueError(f"--identity-share must be in [0, 1), got {self.identity_share}")
+        if not 0.0 <= self.mirror_share <= 1.0:
+            raise ValueError(f"--mirror-share must be in [0, 1], got {self.mirror_share}")
         if not 0.0 <= self.augment_share <= 1.0:
             raise ValueError(f"--augment-share must be in [0, 1], got {self.augment_share}")
         if self.extra_validation and not self.extra_data:

@@ -3,12 +3,14 @@
 PilotNet predicts the recorded steering-wheel angle (degrees) from the contract's YUV road crop. As
 in Bojarski et al. 2016, training frames are augmented with random horizontal shifts, whose label is
 corrected by the steering the recording's controller would add for that change of heading, and with
-random brightness (``--contrast`` and ``--saturation`` add those, off by default). It validates on the validation town's clear lane-following frames and reports
-test MAE on the test town's (``eval_segments``); the full steering evaluation (segment filter, rainy and derained conditions) is
-``derain experiment steering``. Same run folder, checkpoints, ``--resume`` and torchrun support as
+random brightness (``--contrast`` and ``--saturation`` add those, ``--mirror-share`` left-right mirrors
+with negated labels, ``--shift-by-speed`` a shift correction at each frame's own speed; all off by
+default). It validates on the validation town's clear lane-following frames and reports test MAE on
+the test town's (``eval_segments``); the full steering evaluation (segment filter, rainy and derained
+conditions) is ``derain experiment steering``. Same run folder, checkpoints, ``--resume`` and torchrun support as
 ``derain train`` (it is the same loop).
 
-Defaults: 30 epochs, batch 64, Adam lr 1e-3 (betas 0.9/0.999), MSE loss on degrees, frames in random
+Defaults: 30 epochs, batch 64, Adam lr 1e-3 (betas 0.9/0.999), MSE loss on degrees (``--loss l1``: L1), frames in random
 order (the RTRB sampler: PilotNet sees single frames, not pairs).
 """
 
@@ -22,6 +24,7 @@ import torch
 
 from derain.data.layout import LANE_FOLLOWING_SEGMENTS
 from derain.settings import TrainSettings, resolve
+from derain.sim.vehicle import heading_gain
 from derain.train import Task, add_common_arguments, extra_train_towns, extra_val_towns, fit, saved_config
 
 # Where PilotNet's defaults differ from TrainSettings' (the paper's deraining ones).
@@ -36,6 +39,7 @@ STEERING_DEFAULTS: dict[str, Any] = {
     "beta1": 0.9,
     "beta2": 0.999,
     "cache": "cpu",
+    "loss": "mse",
     # PilotNet is 0.05 GFLOPs a frame, so bf16 buys little, and a regression in degrees loses to its
     # 8-bit mantissa: a tiny run trained measurably slower under bf16 autocast than in fp32.
     "precision": "fp32",
@@ -45,9 +49,11 @@ STEERING_DEFAULTS: dict[str, Any] = {
 }
 
 # The generator's lane keeping is pure pursuit, road wheel = atan(2 L sin(alpha) / d), with wheelbase
-# L = 2.9 m and look-ahead d = 0.9 v (about 13 m at its ~14 m/s cruise): a gain of 2 L / d per radian
-# of heading error.
-PURE_PURSUIT_GAIN = 2 * 2.9 / 13.0
+# L = 2.9 m and look-ahead d = 0.9 v: a gain of 2 L / d per radian of heading error. The one constant
+# shift correction is the gain at a look-ahead of 13 m (the ~14 m/s cruise); ``--shift-by-speed``
+# scales it per frame to that frame's speed (1.6x at a 9 m/s street, 0.8x on an 18 m/s highway).
+REFERENCE_SPEED_MS = 13.0 / 0.9
+PURE_PURSUIT_GAIN = heading_gain(REFERENCE_SPEED_MS)
 
 
 def shift_correction_from_meta(meta: dict[str, Any]) -> float:
@@ -64,6 +70,21 @@ def shift_correction_from_meta(meta: dict[str, Any]) -> float:
     focal_256 = (256 / 2) / (math.tan(hfov / 2) * side / width)
     ratio = float(meta.get("steering_ratio", 14.0))
     return math.degrees(ratio * PURE_PURSUIT_GAIN / focal_256)
+
+
+#: PilotNet's losses on degrees: ``mse`` (Bojarski et al.'s) or ``l1``, the absolute error the steering
+#: test scores, which does not let the few tens-of-degrees intersection frames outweigh the
+#: lane-following frames' few degrees
+STEERING_LOSSES = ("mse", "l1")
+
+
+def steering_loss(name: str | None):
+    """PilotNet's training loss by name (None: ``mse``)."""
+    if name in (None, "mse"):
+        return lambda y, t: torch.nn.functional.mse_loss(y.float(), t.float())
+    if name == "l1":
+        return lambda y, t: torch.nn.functional.l1_loss(y.float(), t.float())
+    raise ValueError(f"unknown steering loss {name!r}; choose one of {', '.join(STEERING_LOSSES)}")
 
 
 def steering_metrics(prediction: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -97,6 +118,8 @@ def steering_task(settings: TrainSettings, device: torch.device) -> Task:
         brightness=tuple(settings.brightness),
         contrast=tuple(settings.contrast),
         saturation=tuple(settings.saturation),
+        mirror_share=settings.mirror_share,
+        shift_speed_reference=REFERENCE_SPEED_MS if settings.shift_by_speed else None,
         segments=settings.segments,
         more=more,
         **common,
@@ -112,10 +135,11 @@ def steering_task(settings: TrainSettings, device: torch.device) -> Task:
         train=train,
         val=val,
         test=test,
-        loss=lambda y, t: torch.nn.functional.mse_loss(y.float(), t.float()),
+        loss=steering_loss(settings.loss),
         metrics=steering_metrics,
         prepare=_prepare_steering,
-        val_loss_metric="mse",
+        # --keep-best chooses the epoch by the metric the loss optimises
+        val_loss_metric="mae" if settings.loss == "l1" else "mse",
         metric_names=("mae", "mse"),
         train_lengths=[len(train)],
     )
@@ -196,6 +220,23 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
         metavar=("LOW", "HIGH"),
         help="scale each frame's saturation about each pixel's grey by a factor in [LOW, HIGH] "
         "(default 1 1: off)",
+    )
+    parser.add_argument(
+        "--mirror-share",
+        type=float,
+        help="share of training frames mirrored left-right with the label negated (default 0: off)",
+    )
+    parser.add_argument(
+        "--shift-by-speed",
+        action="store_const",
+        const=True,
+        help="scale the shift correction per frame to the controller's gain at that frame's speed "
+        "(from frames.csv positions) instead of one constant",
+    )
+    parser.add_argument(
+        "--loss",
+        choices=STEERING_LOSSES,
+        help="mse (default, Bojarski et al.) or l1 (the absolute error the steering test scores)",
     )
     parser.add_argument(
         "--segments",

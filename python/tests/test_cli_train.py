@@ -90,11 +90,20 @@ def test_train_steering_then_export(tiny_recording, tmp_path, contracts):
         "--saturation",
         "0.5",
         "1.5",
+        "--mirror-share",
+        "0.5",
+        "--shift-by-speed",
+        "--loss",
+        "l1",
     ]
     assert main(["train-steering", *argv, "--keep-best", *FAST]) == 0
     config = json.loads((regularised / "config.json").read_text())
     assert config["arch"]["dropout"] == 0.3 and config["weight_decay"] == 1e-4 and config["keep_best"]
     assert config["contrast"] == [0.6, 1.4] and config["saturation"] == [0.5, 1.5]
+    assert config["mirror_share"] == 0.5 and config["shift_by_speed"] is True and config["loss"] == "l1"
+    # --keep-best chose by the validation MAE, the metric an L1 loss optimises
+    rows = [json.loads(line) for line in (regularised / "metrics.jsonl").read_text().splitlines()]
+    assert all(r["val_loss"] == pytest.approx(r["val_mae"]) for r in rows if r.get("val_loss") is not None)
     assert (regularised / "best.pt").is_file()
     several = tmp_path / "several-towns"
     more = ["--extra-data", str(tiny_recording), "--validate-extra"]
@@ -186,6 +195,10 @@ def test_validate_extra_adds_the_extra_recordings_val_towns(tiny_recording, tmp_
         (
             ["train-steering", "--data", "{tmp}", "--out", "{tmp}/r", "--contrast", "1.4", "0.6"],
             "--contrast must be a range 0 < LOW <= HIGH, got 1.4 0.6",
+        ),
+        (
+            ["train-steering", "--data", "{tmp}", "--out", "{tmp}/r", "--mirror-share", "1.5"],
+            "--mirror-share must be in [0, 1], got 1.5",
         ),
         (
             ["train-steering", "--data", "{tmp}", "--out", "{tmp}/r", "--validate-extra"],

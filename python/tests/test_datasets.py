@@ -113,6 +113,91 @@ def test_steering_photometric_factors_by_hand():
     assert bright.tolist() == [[[30, 60, 90], [255, 255, 255]]]  # clipped
 
 
+def test_a_mirrored_steering_frame_is_the_frame_flipped_with_its_label_negated(tiny_recording):
+    from derain import contract
+
+    kwargs = {"augment": True, "shift_correction_deg_per_px": 2.0, "seed": 3}
+    plain = SteeringFrames(tiny_recording, ["town01"], **kwargs)
+    mirrored = SteeringFrames(tiny_recording, ["town01"], mirror_share=0.5, **kwargs)
+    seen = set()
+    for epoch in range(12):
+        plain.set_epoch(epoch)
+        mirrored.set_epoch(epoch)
+        old, new = plain.augmentation(4), mirrored.augmentation(4)
+        # the mirror is drawn last: shift and photometric draws of a seed stay those of a run without it
+        assert (new.shift, new.brightness) == (old.shift, old.brightness)
+        seen.add(new.mirror)
+        sign = -1.0 if new.mirror else 1.0
+        assert mirrored[4]["steering"].item() == pytest.approx(sign * plain[4]["steering"].item(), abs=1e-4)
+        if new.mirror:
+            frame = old.photometric(shift_horizontally(plain.frame(4), old.shift)[:, ::-1])
+            expected = contract.steering_input(np.ascontiguousarray(frame))
+            assert np.allclose(mirrored[4]["yuv"].numpy(), expected)
+    assert seen == {False, True}
+    every = SteeringFrames(tiny_recording, ["town01"], mirror_share=1.0, **kwargs)
+    assert all(every.augmentation(i).mirror for i in range(len(every)))
+    assert not SteeringFrames(tiny_recording, ["town01"], mirror_share=1.0).augmentation(0).mirror
+    with pytest.raises(ValueError, match="mirror_share must be in"):
+        SteeringFrames(tiny_recording, ["town01"], mirror_share=1.5)
+
+
+def test_frame_speeds_come_from_consecutive_positions():
+    from derain.data.datasets import frame_speeds
+    from derain.data.layout import FrameRecord
+
+    def record(frame: int, x: float) -> FrameRecord:
+        return FrameRecord(frame, 0.1 * frame, x, 0.0, 0.0, 0.0, 0.0, 0.0, "straight")
+
+    speeds = frame_speeds([record(0, 0.0), record(1, 1.0), record(2, 2.5)])
+    assert speeds.tolist() == pytest.approx([10.0, 15.0, 15.0])
+    assert np.isnan(frame_speeds([record(0, 0.0), record(1, float("nan"))])).all()
+
+
+def test_the_shift_correction_follows_each_frames_speed(tiny_recording):
+    from derain.data.datasets import frame_speeds
+    from derain.data.layout import Recording
+    from derain.sim.vehicle import heading_gain
+
+    speeds = frame_speeds(Recording.open(tiny_recording).frames("town01"))
+    reference = 13.0 / 0.9
+    kwargs = {"augment": True, "shift_correction_deg_per_px": 2.0, "seed": 1}
+    constant = SteeringFrames(tiny_recording, ["town01"], **kwargs)
+    by_speed = SteeringFrames(tiny_recording, ["town01"], shift_speed_reference=reference, **kwargs)
+    assert constant.shift_scales == [1.0] * len(constant)
+    for i in range(len(by_speed)):
+        scale = heading_gain(float(speeds[i])) / heading_gain(reference)
+        assert by_speed.shift_scales[i] == pytest.approx(scale)
+        draw = by_speed.augmentation(i)
+        expected = by_speed.angles[i] + 2.0 * draw.shift * scale
+        assert by_speed[i]["steering"].item() == pytest.approx(expected, abs=1e-4)
+    # the controller steers harder for the same heading error when slower
+    assert heading_gain(9.0) / heading_gain(reference) == pytest.approx(13.0 / 8.1)
+    assert heading_gain(18.0) / heading_gain(reference) == pytest.approx(13.0 / 16.2)
+
+
+def test_the_shift_correction_by_speed_refuses_a_recording_without_positions(tiny_recording, tmp_path):
+    import csv
+    import json
+
+    meta = json.loads((tiny_recording / "meta.json").read_text())
+    meta["towns"] = {"town01": meta["towns"]["town01"]}
+    meta["splits"] = {"train": ["town01"], "val": [], "test": []}
+    (tmp_path / "meta.json").write_text(json.dumps(meta))
+    (tmp_path / "town01").mkdir()
+    (tmp_path / "town01" / "clear").symlink_to(tiny_recording / "town01" / "clear")
+    with open(tiny_recording / "town01" / "frames.csv") as f:
+        rows = list(csv.DictReader(f))
+    for row in rows:
+        row["x"] = row["y"] = ""
+    with open(tmp_path / "town01" / "frames.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    assert len(SteeringFrames(tmp_path, ["town01"])) == len(rows)  # fine without the option
+    with pytest.raises(ValueError, match="town01: frames.csv has no usable x, y, time_s"):
+        SteeringFrames(tmp_path, ["town01"], shift_speed_reference=13.0 / 0.9)
+
+
 def test_preloaded_steering_frames_equal_the_lazy_ones(tiny_recording):
     lazy = SteeringFrames(tiny_recording, ["town02"], max_frames_per_town=3)
     cached = SteeringFrames(tiny_recording, ["town02"], max_frames_per_town=3).preload()

@@ -17,11 +17,14 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from torch.utils.data import Dataset
+
+if TYPE_CHECKING:
+    from derain.data.layout import FrameRecord
 
 RAIN_CHOICES = ("heavy_rain", "light_rain", "both")
 
@@ -292,7 +295,13 @@ class SteeringFrames(Dataset):
     grey by a factor in ``saturation``; the draw is a pure function of ``(seed, epoch, index)``. The
     last two are there because a PilotNet trained with brightness alone reads global contrast as a
     turn (the shipped one: contrast x 0.6 moves its mean error on the test town's clear frames from
-    +2.3 to +6.6 deg, `scripts/steering_sensitivity.py`). ``segments`` keeps only frames of those
+    +2.3 to +6.6 deg, `scripts/steering_sensitivity.py`). With ``mirror_share`` > 0 that share of the
+    items is mirrored left-right with its label negated (a road that bends right becomes one that
+    bends left), so the training labels are balanced between left and right by construction. With
+    ``shift_speed_reference`` (m/s) each frame's shift correction is scaled by the recording's
+    controller gain at that frame's speed over its gain at the reference speed, the speed the
+    constant correction was computed for (the generator steers harder for the same heading error at
+    low speed). ``segments`` keeps only frames of those
     segment kinds (e.g. lane following: straight and gradual_turn). ``more`` adds the towns of other recordings (more roads for
     the same camera), as in :class:`PairedFrames`. Items: ``{"yuv": float32 (3, 66, 200), "steering":
     float32 (1,)}``.
@@ -313,6 +322,8 @@ class SteeringFrames(Dataset):
         more: Sequence[tuple[str | Path, Sequence[str]]] = (),
         contrast: tuple[float, float] = (1.0, 1.0),
         saturation: tuple[float, float] = (1.0, 1.0),
+        mirror_share: float = 0.0,
+        shift_speed_reference: float | None = None,
     ) -> None:
         from derain import contract
         from derain.data.layout import SEGMENTS
@@ -333,19 +344,29 @@ class SteeringFrames(Dataset):
         self.brightness = brightness
         self.contrast = contrast
         self.saturation = saturation
+        if not 0.0 <= mirror_share <= 1.0:
+            raise ValueError(f"mirror_share must be in [0, 1], got {mirror_share}")
+        self.mirror_share = mirror_share
         self.seed = seed
         self.epoch = 0
         self.refs: list[FrameRef] = []
         self.angles: list[float] = []
+        #: per item, the factor on ``shift_correction`` (1 unless ``shift_speed_reference``)
+        self.shift_scales: list[float] = []
         sources = [(0, town) for town in towns]
         sources += [(i + 1, town) for i, (_, extra) in enumerate(more) for town in extra]
         for source, town in sources:
             recording = self.recordings[source]
             records = recording.frames(town)
-            if max_frames_per_town is not None:
-                records = records[:max_frames_per_town]
+            scales = (
+                controller_gain_scales(records, shift_speed_reference, recording.root / town)
+                if shift_speed_reference is not None
+                else np.ones(len(records))
+            )
+            kept = list(zip(records, (float(g) for g in scales), strict=True))[:max_frames_per_town]
             if segments is not None:
-                records = [r for r in records if r.segment in segments]
+                kept = [(r, g) for r, g in kept if r.segment in segments]
+            records = [r for r, _ in kept]
             if not records:
                 raise ValueError(
                     f"{recording.root / town} has no frames" + (f" of {list(segments)}" if segments else "")
@@ -356,9 +377,10 @@ class SteeringFrames(Dataset):
                     f"{recording.root / town}: frames.csv has no steering angle for {len(unknown_angles)} "
                     f"frame(s) (first: frame {unknown_angles[0]}); steering needs recorded angles"
                 )
-            for record in records:
+            for record, scale in kept:
                 self.refs.append(FrameRef(town, weather, int(record.frame), source))
                 self.angles.append(float(record.steering_wheel_deg))
+                self.shift_scales.append(scale)
 
         self._frames: list[np.ndarray] | None = None
 
@@ -400,14 +422,23 @@ class SteeringFrames(Dataset):
         factor = float(rng.uniform(*self.brightness))
         contrast = float(rng.uniform(*self.contrast))
         saturation = float(rng.uniform(*self.saturation))
-        return SteeringAugmentation(shift, factor, contrast, saturation)
+        mirror = bool(rng.random() < self.mirror_share) if self.mirror_share > 0 else False
+        return SteeringAugmentation(shift, factor, contrast, saturation, mirror)
+
+    def label(self, index: int, draw: SteeringAugmentation) -> float:
+        """The steering label of an item under ``draw``: the recorded angle, plus the shift's
+        correction at this frame's gain, negated when mirrored."""
+        angle = self.angles[index] + draw.shift * self.shift_correction * self.shift_scales[index]
+        return -angle if draw.mirror else angle
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         frame = self.frame(index)
         draw = self.augmentation(index)
-        angle = self.angles[index] + draw.shift * self.shift_correction
+        angle = self.label(index, draw)
         if draw.shift:
             frame = shift_horizontally(frame, draw.shift)
+        if draw.mirror:
+            frame = frame[:, ::-1]
         frame = draw.photometric(frame)
         yuv = self._contract.steering_input(np.ascontiguousarray(frame))
         return {
@@ -431,12 +462,14 @@ class _Prepared(Dataset):
 @dataclass(frozen=True)
 class SteeringAugmentation:
     """One PilotNet training frame's augmentation: a horizontal shift (pixels, label corrected by the
-    caller) and three photometric factors; 1.0 leaves that property as recorded."""
+    caller), three photometric factors (1.0 leaves that property as recorded) and a left-right mirror
+    (label negated by the caller)."""
 
     shift: int = 0
     brightness: float = 1.0
     contrast: float = 1.0  # about the frame's mean
     saturation: float = 1.0  # about each pixel's grey (the mean of its channels)
+    mirror: bool = False  # applied after the shift
 
     def photometric(self, frame: np.ndarray) -> np.ndarray:
         """The uint8 HxWx3 frame with contrast, saturation and brightness applied (in that order)."""
@@ -452,6 +485,35 @@ class SteeringAugmentation:
         if self.brightness != 1.0:
             out = out * self.brightness
         return np.clip(out, 0, 255).round().astype(np.uint8)
+
+
+def frame_speeds(records: Sequence[FrameRecord]) -> np.ndarray:
+    """Each frame's speed (m/s) from the positions of consecutive frames of one town's drive (the
+    last frame takes the interval before it); NaN where the recording has no positions or times."""
+    if len(records) < 2:
+        return np.full(len(records), np.nan)
+    x = np.array([r.x for r in records])
+    y = np.array([r.y for r in records])
+    t = np.array([r.time_s for r in records])
+    dt = np.diff(t)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        step = np.hypot(np.diff(x), np.diff(y)) / np.where(dt > 0, dt, np.nan)
+    return np.append(step, step[-1])
+
+
+def controller_gain_scales(records: Sequence[FrameRecord], reference_speed: float, where: Path) -> np.ndarray:
+    """Per frame, the generator controller's gain at the frame's speed over its gain at
+    ``reference_speed``; refuses recordings without positions (real footage has no speeds)."""
+    from derain.sim.vehicle import heading_gain
+
+    speeds = frame_speeds(records)
+    if speeds.size and not np.isfinite(speeds).all():
+        raise ValueError(
+            f"{where}: frames.csv has no usable x, y, time_s for every frame; "
+            "--shift-by-speed needs the recording's positions"
+        )
+    reference = heading_gain(reference_speed)
+    return np.array([heading_gain(float(v)) / reference for v in speeds])
 
 
 def shift_horizontally(frame: np.ndarray, shift: int) -> np.ndarray:

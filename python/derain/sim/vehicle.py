@@ -20,6 +20,18 @@ LATERAL_ACCEL_LIMIT = 2.5  # m/s^2, slows the car for tight corners
 SUBSTEPS = 5
 
 
+def lookahead_m(speed: float) -> float:
+    """How far ahead (m) the pure-pursuit controller aims at ``speed`` m/s: its gain on a heading
+    error, 2 L / look-ahead, falls as the car goes faster (PilotNet's shift correction uses it)."""
+    return max(5.0, 0.9 * speed)
+
+
+def heading_gain(speed: float) -> float:
+    """Road-wheel radians the controller steers per radian of heading error at ``speed`` m/s (small
+    angles: atan(2 L sin(a) / d) ~ 2 L a / d)."""
+    return 2 * WHEELBASE_M / lookahead_m(speed)
+
+
 @dataclass(frozen=True)
 class EgoState:
     frame: int
@@ -94,7 +106,7 @@ def drive(town: Town, frames: int, dt: float, seed: int, wander_m: float = 0.45)
         )
         for _ in range(SUBSTEPS):
             near = route.project(x, y, near)
-            lookahead = max(5.0, 0.9 * v)
+            lookahead = lookahead_m(v)
             j = route.index_at(route.s[near] + lookahead)
             tx, ty = route.points(float(target_lat[j]), np.array([j]))[0]
             # angle from the car's heading to the target, positive when the target is to the right
