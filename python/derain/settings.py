@@ -54,6 +54,9 @@ class TrainSettings:
     scheme: str = "strb"  # batching scheme: stsb | strb | rtrb
     bn_batches: int = 20  # training batches that re-estimate BatchNorm statistics after each epoch
     weight_decay: float = 0.0  # > 0: AdamW's decoupled weight decay (0 = the paper's plain Adam)
+    #: decay of an exponential moving average of the weights, which is then what is validated,
+    #: kept and exported (e.g. 0.998); None = the optimiser's own weights (the paper's)
+    ema: float | None = None
     #: keep the weights of the epoch with the lowest validation loss (``best.pt``) and test and export
     #: those; False keeps the last epoch's (the paper's)
     keep_best: bool = False
@@ -191,6 +194,8 @@ class TrainSettings:
             raise ValueError(f"--weight-decay must be in [0, 1), got {self.weight_decay}")
         if not 0.0 <= self.identity_share < 1.0:
             raise ValueError(f"--identity-share must be in [0, 1), got {self.identity_share}")
+        if self.ema is not None and not 0.0 < self.ema < 1.0:
+            raise ValueError(f"--ema must be in (0, 1), got {self.ema}")
         if not 0.0 <= self.mirror_share <= 1.0:
             raise ValueError(f"--mirror-share must be in [0, 1], got {self.mirror_share}")
         if not 0.0 <= self.augment_share <= 1.0:

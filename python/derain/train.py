@@ -455,7 +455,8 @@ def fit(
     folded_norms: list[str] = []
     if resume:
         state = run_files.load_checkpoint(run_dir, map_location=device)
-        model.load_state_dict(state["state_dict"])
+        # with --ema the checkpoint's state_dict is the average; the optimiser's own weights beside it
+        model.load_state_dict(state.get("live_state_dict") or state["state_dict"])
         optimizer.load_state_dict(state["optimizer"])
         if state.get("scaler"):
             scaler.load_state_dict(state["scaler"])
@@ -515,6 +516,12 @@ def fit(
             print(
                 f"--init-from {settings.init_from}: {len(folded_norms)} folded BatchNorms fitted on {frames} frames"
             )
+    averaged = make_averaged(model, settings)
+    if averaged is not None and resume:
+        averaged.module.load_state_dict(state["state_dict"])
+        averaged.n_averaged.fill_(int(state.get("ema_updates", 1)))
+    # what is validated, saved as the run's weights and exported: the average with --ema
+    kept_model = averaged.module if averaged is not None else model
     train_model: nn.Module = model
     if distributed:
         train_model = nn.parallel.DistributedDataParallel(
@@ -533,9 +540,9 @@ def fit(
     for epoch in range(start_epoch, settings.epochs):
         sampler.set_epoch(epoch)
         task.train.set_epoch(epoch)
-        row = train_epoch(train_model, task, sampler, optimizer, scaler, settings, device, epoch)
-        row["bn_batches"] = recalibrate_batchnorm(model, task, sampler, settings, device)
-        val = evaluate(model, task, task.val, settings, device)
+        row = train_epoch(train_model, task, sampler, optimizer, scaler, settings, device, epoch, averaged)
+        row["bn_batches"] = recalibrate_batchnorm(kept_model, task, sampler, settings, device)
+        val = evaluate(kept_model, task, task.val, settings, device)
         row.update({f"val_{k}": v for k, v in val.items()})
         row["val_loss"] = val[task.val_loss_metric]
         if is_main():
@@ -544,11 +551,16 @@ def fit(
                 {
                     "model": settings.model,
                     "arch": settings.arch,
-                    "state_dict": model.state_dict(),
+                    "state_dict": kept_model.state_dict(),
                     "optimizer": optimizer.state_dict(),
                     "scaler": scaler.state_dict() if use_scaler else None,
                     "epoch": epoch + 1,
                     "settings": settings,
+                    **(
+                        {"live_state_dict": model.state_dict(), "ema_updates": int(averaged.n_averaged)}
+                        if averaged is not None
+                        else {}
+                    ),
                 },
             )
             run_files.append_metrics(run_dir, row)
@@ -560,7 +572,7 @@ def fit(
                     {
                         "model": settings.model,
                         "arch": settings.arch,
-                        "state_dict": model.state_dict(),
+                        "state_dict": kept_model.state_dict(),
                         "epoch": epoch + 1,
                     },
                 )
@@ -572,9 +584,9 @@ def fit(
         if distributed:
             dist.barrier()  # rank 0 has written best.pt
         best = run_files.load_checkpoint(run_dir, map_location=device, name=run_files.BEST)
-        model.load_state_dict(best["state_dict"])
+        kept_model.load_state_dict(best["state_dict"])
         kept = {"kept_epoch": int(best["epoch"])}
-    test = evaluate(model, task, task.test, settings, device)
+    test = evaluate(kept_model, task, task.test, settings, device)
     rows = run_files.read_metrics(run_dir) if is_main() else []
     summary = {
         "complete": True,
@@ -603,7 +615,21 @@ def make_optimizer(model: nn.Module, settings: TrainSettings) -> torch.optim.Opt
     return torch.optim.Adam(model.parameters(), lr=settings.lr, betas=betas)
 
 
-def train_epoch(model, task, sampler, optimizer, scaler, settings, device, epoch) -> dict[str, Any]:
+def make_averaged(model: nn.Module, settings: TrainSettings):
+    """With ``settings.ema``, an exponential moving average of the weights (and buffers), updated
+    after every step (torch's ``AveragedModel``); else None. At a CPU budget the last epoch's weights
+    jump from epoch to epoch (PilotNet's validation MAE by 1-2 deg), so ``--keep-best`` chooses among
+    noisy snapshots; the average is the steadier model to validate, keep and export."""
+    if settings.ema is None:
+        return None
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(settings.ema), use_buffers=True)
+
+
+def train_epoch(
+    model, task, sampler, optimizer, scaler, settings, device, epoch, averaged=None
+) -> dict[str, Any]:
     from torch.distributed.algorithms.join import Join
     from tqdm import tqdm
 
@@ -647,6 +673,8 @@ def train_epoch(model, task, sampler, optimizer, scaler, settings, device, epoch
             scaler.scale(loss).backward()
             scaler.step(optimizer)
             scaler.update()
+            if averaged is not None:
+                averaged.update_parameters(model.module if distributed else model)
             loss_sum += float(loss.detach()) * x.shape[0]
             frames += x.shape[0]
             steps += 1
@@ -859,6 +887,13 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", dest="progress", action="store_const", const=False)
     parser.add_argument(
         "--weight-decay", type=float, help="AdamW's decoupled weight decay (default 0: the paper's Adam)"
+    )
+    parser.add_argument(
+        "--ema",
+        type=float,
+        metavar="DECAY",
+        help="validate, keep and export an exponential moving average of the weights with this decay "
+        "per step (e.g. 0.998; default: off, the optimiser's own weights)",
     )
     parser.add_argument(
         "--keep-best",

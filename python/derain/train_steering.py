@@ -130,6 +130,9 @@ def steering_task(settings: TrainSettings, device: torch.device) -> Task:
         raise ValueError("PilotNet's arch needs its output_scale (steering_config sets it from the labels)")
     held_out = {"max_frames_per_town": settings.max_eval_frames_per_town, "segments": settings.eval_segments}
     val = SteeringFrames(towns=towns["val"], more=extra_val_towns(settings), **held_out, **common)
+    if settings.cache != "none":
+        # validated every epoch: decoding its PNGs again each time took twice the epoch's training
+        val.preload()
     test = SteeringFrames(towns=towns["test"], **held_out, **common)
     return Task(
         train=train,

@@ -95,12 +95,17 @@ def test_train_steering_then_export(tiny_recording, tmp_path, contracts):
         "--shift-by-speed",
         "--loss",
         "l1",
+        "--ema",
+        "0.99",
     ]
     assert main(["train-steering", *argv, "--keep-best", *FAST]) == 0
     config = json.loads((regularised / "config.json").read_text())
     assert config["arch"]["dropout"] == 0.3 and config["weight_decay"] == 1e-4 and config["keep_best"]
     assert config["contrast"] == [0.6, 1.4] and config["saturation"] == [0.5, 1.5]
     assert config["mirror_share"] == 0.5 and config["shift_by_speed"] is True and config["loss"] == "l1"
+    assert config["ema"] == 0.99 and "live_state_dict" in torch.load(
+        regularised / "checkpoint.pt", weights_only=False
+    )
     # --keep-best chose by the validation MAE, the metric an L1 loss optimises
     rows = [json.loads(line) for line in (regularised / "metrics.jsonl").read_text().splitlines()]
     assert all(r["val_loss"] == pytest.approx(r["val_mae"]) for r in rows if r.get("val_loss") is not None)

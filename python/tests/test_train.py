@@ -331,3 +331,23 @@ def test_weight_decay_selects_adamw_and_shrinks_weights_the_plain_adam_keeps():
     assert torch.allclose(model.weight, before * (1 - 0.1 * 0.1))
     with pytest.raises(ValueError, match="--weight-decay"):
         TrainSettings(weight_decay=-1.0).check()
+
+
+def test_ema_weights_are_what_the_run_validates_keeps_and_resumes_exactly(tmp_path):
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    fit(streak_config(straight, epochs=2, lr=1e-3, ema=0.9), streak_task, resume=False)
+    fit(streak_config(split, epochs=1, lr=1e-3, ema=0.9), streak_task, resume=False)
+    fit(streak_config(split, epochs=2, lr=1e-3, ema=0.9), streak_task, resume=True)
+    a, b = run_files.load_checkpoint(straight), run_files.load_checkpoint(split)
+    assert a["ema_updates"] == b["ema_updates"] == 6  # 3 steps an epoch, one update after each
+    for key in ("state_dict", "live_state_dict"):
+        for name, value in a[key].items():
+            assert torch.allclose(value.float(), b[key][name].float(), atol=1e-6), (key, name)
+    # the average trails the optimiser's weights: the two differ, and the run's weights are the average
+    live, average = a["live_state_dict"], a["state_dict"]
+    assert any(not torch.equal(live[k], average[k]) for k in live if live[k].is_floating_point())
+    model, _ = run_files.load_model(straight)
+    for name, value in model.state_dict().items():
+        assert torch.equal(value, average[name]), name
+    with pytest.raises(ValueError, match="--ema must be in"):
+        streak_config(tmp_path / "bad", ema=1.0).check()
