@@ -583,6 +583,35 @@ def test_steering_refuses_wrong_models_with_the_file_named(tiny_recording, tiny_
     assert not (tmp_path / steering.RESULTS_FILE).exists()
 
 
+def test_steering_takes_the_test_towns_of_more_recordings(tiny_recording, tiny_models, tmp_path, capsys):
+    second = tmp_path / "second-draw"
+    second.symlink_to(tiny_recording, target_is_directory=True)
+    base = [
+        "experiment", "steering", "--data", str(tiny_recording), "--derain", str(tiny_models["derain"]),
+        "--prenet", str(tiny_models["prenet"]), "--pilotnet", str(tiny_models["pilotnet"]),
+        "--backend", "onnxruntime", "--jobs", "2", "--no-progress", "--speed-seconds", "0",
+    ]  # fmt: skip
+    assert main([*base, "--out", str(tmp_path / "one")]) == 0
+    assert main([*base, "--out", str(tmp_path / "two"), "--more-test", str(second)]) == 0
+    one = json.loads((tmp_path / "one" / steering.RESULTS_FILE).read_text())
+    two = json.loads((tmp_path / "two" / steering.RESULTS_FILE).read_text())
+    towns = one["towns"]
+    assert two["towns"] == towns + [f"second-draw/{t}" for t in towns]
+    assert two["summary"]["frames"] == 2 * one["summary"]["frames"]
+    assert two["frames_total"] == 2 * one["frames_total"] and two["more_test"] == [str(second)]
+    # the same frames twice: the same errors, so the same MAE; each frame is in the CSV under its town
+    assert two["summary"]["mae_deg"] == pytest.approx(one["summary"]["mae_deg"])
+    rows = (tmp_path / "two" / steering.FRAMES_FILE).read_text().splitlines()[1:]
+    assert {r.split(",")[0] for r in rows} == set(two["towns"])
+    assert f"and the test towns of `{second}`" in (tmp_path / "two" / steering.REPORT_FILE).read_text()
+    # two recordings in folders of one name would mix two draws under one name
+    (tmp_path / "elsewhere").mkdir()
+    third = tmp_path / "elsewhere" / "second-draw"
+    third.symlink_to(tiny_recording, target_is_directory=True)
+    assert main([*base, "--out", str(tmp_path / "three"), "--more-test", str(second), str(third)]) == 1
+    assert "two test towns would share a name" in capsys.readouterr().err
+
+
 def test_speed_table_and_its_difference_line_on_fixed_rows():
     from derain.experiments.speed import speed_markdown
 

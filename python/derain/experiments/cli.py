@@ -92,6 +92,15 @@ def register(subparsers: argparse._SubParsersAction, name: str = "experiment", h
         "--every", type=int, default=1, help="evaluate every K-th lane-following test frame (default 1: all)"
     )
     s.add_argument("--max-frames", type=int, help="then evaluate only the first N of them")
+    s.add_argument(
+        "--more-test",
+        type=Path,
+        nargs="+",
+        default=[],
+        metavar="DATA",
+        help="more recordings whose test towns join --data's (e.g. other seeds of the test town: "
+        "one route's frames alone rank two steering models by its share of turns)",
+    )
     s.add_argument("--jobs", type=int, help="frames evaluated in parallel (default: one per CPU)")
     s.add_argument(
         "--speed-seconds",
@@ -224,6 +233,7 @@ def _steering(args: argparse.Namespace) -> int:
         max_frames=args.max_frames,
         every=args.every,
         jobs=args.jobs,
+        more_test=args.more_test,
         speed_seconds=args.speed_seconds,
         bench_core=args.bench_core,
         progress=not args.no_progress,

@@ -110,8 +110,11 @@ def image_scores(image: np.ndarray, clear: np.ndarray) -> dict[str, float]:
     }
 
 
-def evaluate_frame(recording, town: str, record, derainer, prenet, steerer, keep_images: bool) -> FrameResult:
-    """Every condition of one frame: derain, steer, and score the derained images."""
+def evaluate_frame(
+    recording, town: str, record, derainer, prenet, steerer, keep_images: bool, label: str | None = None
+) -> FrameResult:
+    """Every condition of one frame: derain, steer, and score the derained images. ``label`` names
+    the town in the results (default ``town``; a second recording's towns carry its folder name)."""
     from derain import contract
 
     frames = {
@@ -125,7 +128,7 @@ def evaluate_frame(recording, town: str, record, derainer, prenet, steerer, keep
     predictions = {c: float(steerer.run(frames[c])) for c in CONDITIONS}
     scores = {name: image_scores(frames[name], frames["clear"]) for name in IMAGES}
     return FrameResult(
-        town=town,
+        town=label or town,
         frame=int(record.frame),
         segment=record.segment,
         recorded_deg=float(record.steering_wheel_deg),
@@ -185,8 +188,35 @@ def steering_summary(frames: Sequence[FrameResult]) -> dict[str, Any]:
     return out
 
 
+@dataclass(frozen=True)
+class EvaluatedTown:
+    """A test town of one of the evaluated recordings, and the name its frames carry in the results."""
+
+    recording: Any
+    town: str
+    label: str
+
+
+def evaluated_towns(recording, more: Sequence[Any] = ()) -> list[EvaluatedTown]:
+    """The test towns of ``recording`` (named as they are) and of each recording in ``more`` (named
+    ``FOLDER/town``, so that two draws of one town stay apart in the per-frame file)."""
+    towns = []
+    for rec in (recording, *more):
+        names = rec.split_towns("test")
+        if not names:
+            raise ValueError(f"{rec.root / 'meta.json'} names no test town present in the recording")
+        prefix = "" if rec is recording else f"{rec.root.name}/"
+        towns += [EvaluatedTown(rec, town, prefix + town) for town in names]
+    labels = [t.label for t in towns]
+    if len(set(labels)) != len(labels):
+        raise ValueError(
+            f"two test towns would share a name in the results: {labels}; give each recording its own folder name"
+        )
+    return towns
+
+
 def evaluate_all(
-    recording, selected: list[tuple[str, Any]], derainer, prenet, steerer, jobs: int, progress: bool
+    selected: list[tuple[EvaluatedTown, Any]], derainer, prenet, steerer, jobs: int, progress: bool
 ) -> list[FrameResult]:
     """Evaluate the frames in driving order on ``jobs`` threads (the engines release the GIL)."""
     from tqdm import tqdm
@@ -194,8 +224,17 @@ def evaluate_all(
     keep = set(scene_positions(len(selected)))
 
     def one(item):
-        i, (town, record) = item
-        return evaluate_frame(recording, town, record, derainer, prenet, steerer, keep_images=i in keep)
+        i, (where, record) = item
+        return evaluate_frame(
+            where.recording,
+            where.town,
+            record,
+            derainer,
+            prenet,
+            steerer,
+            keep_images=i in keep,
+            label=where.label,
+        )
 
     bar = tqdm(total=len(selected), unit="frame", desc="steering", disable=not progress)
     results = []
@@ -474,7 +513,13 @@ def steering_markdown(results: dict[str, Any]) -> str:
         "",
         "## Set-up",
         "",
-        f"- Data: `{results['data']}` (preset `{results['data_preset']}`), test town(s) "
+        f"- Data: `{results['data']}` (preset `{results['data_preset']}`)"
+        + (
+            f" and the test towns of {', '.join(f'`{m}`' for m in results['more_test'])}"
+            if results.get("more_test")
+            else ""
+        )
+        + ", test town(s) "
         f"{', '.join(results['towns'])}: {s['frames']} lane-following frames evaluated "
         f"(of {results['frames_total']}; left out as the paper did: "
         + (", ".join(f"{n} {k}" for k, n in sorted(excluded.items())) or "none")
@@ -580,13 +625,15 @@ def run_steering(
     max_frames: int | None = None,
     every: int = 1,
     jobs: int | None = None,
+    more_test: Sequence[Path] = (),
     speed_seconds: float = 3.0,
     bench_core: bool = False,
     progress: bool = True,
     log=print,
 ) -> dict[str, Any]:
     """Evaluate, draw, and write ``steering.json``, ``steering.md``, the per-frame CSV, the figures
-    and ``speed.json``."""
+    and ``speed.json``. ``more_test``: recordings whose test towns join ``data``'s (e.g. other seeds of
+    the test town, so that one route's few frames do not decide)."""
     from derain.data.datasets import open_recording, recording_meta
     from derain.experiments import engines, speed
     from derain.experiments.figures import write_text
@@ -598,14 +645,13 @@ def run_steering(
     started = time.perf_counter()
     data, out = Path(data), Path(out)
     recording = open_recording(data)
-    towns = recording.split_towns("test")
-    if not towns:
-        raise ValueError(f"{data / 'meta.json'} names no test town present in the recording")
+    sources = evaluated_towns(recording, [open_recording(p) for p in more_test])
+    towns = [t.label for t in sources]
     derainer = engines.load(derain_model, "derain", backend)
     prenet = engines.load(prenet_model, "derain", backend)
     steerer = engines.load(pilotnet_model, "steering", backend)
-    all_records = [(t, r) for t in towns for r in recording.frames(t)]
-    kept = [(t, r) for t in towns for r in lane_following(recording.frames(t))]
+    all_records = [(t, r) for t in sources for r in t.recording.frames(t.town)]
+    kept = [(t, r) for t in sources for r in lane_following(t.recording.frames(t.town))]
     excluded: dict[str, int] = {}
     for _, r in all_records:
         if r.segment in EXCLUDED_SEGMENTS:
@@ -625,7 +671,7 @@ def run_steering(
         f"steering: {len(kept)} lane-following frames of {', '.join(towns)} "
         f"on --backend {backend}, {jobs} jobs"
     )
-    frames = evaluate_all(recording, kept, derainer, prenet, steerer, jobs, progress)
+    frames = evaluate_all(kept, derainer, prenet, steerer, jobs, progress)
     summary = steering_summary(frames)
     out.mkdir(parents=True, exist_ok=True)
     log("drawing figures")
@@ -662,6 +708,7 @@ def run_steering(
         "data": str(data),
         "data_preset": recording_meta(data).get("preset", "unknown"),
         "towns": towns,
+        "more_test": [str(p) for p in more_test],
         "frames_total": len(all_records),
         "excluded_by_segment": excluded,
         "max_frames": max_frames,
