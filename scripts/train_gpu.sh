@@ -96,7 +96,9 @@ train_run product train --residual --width "$PRODUCT_WIDTH" --rain both --identi
 export_run product "$OUT/models/product.onnx"
 cp "$OUT/models/product.onnx" "$OUT/models/derain.onnx"
 
-train_run pilotnet train-steering --epochs "$STEER_EPOCHS" --lr-schedule cosine
+# the shipped PilotNet's recipe (models/README.md): no shift augmentation, half the frames mirrored
+train_run pilotnet train-steering --epochs "$STEER_EPOCHS" --lr-schedule cosine --dropout 0.3 --weight-decay 1e-4 \
+    --keep-best --max-shift 0 --mirror-share 0.5
 export_run pilotnet "$OUT/models/pilotnet.onnx"
 
 # shellcheck disable=SC2086  # EXTRA is a list of words on purpose
