@@ -23,15 +23,10 @@ import numpy as np
 
 def town_frames(root: str, town: str, every: int) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
     """The prepared clear frames of a town's lane-following frames, their angles and straight flags."""
-    from derain import contract
     from derain.data.datasets import open_recording
-    from derain.experiments.steering import lane_following
+    from derain.experiments.steering import clear_lane_following
 
-    recording = open_recording(root)
-    records = lane_following(recording.frames(town))[::every]
-    if not records:
-        raise ValueError(f"{recording.root / town} has no lane-following frames")
-    frames = [contract.prepare_frame(recording.load_image(town, "clear", r.frame)) for r in records]
+    frames, records = clear_lane_following(open_recording(root), town, every)
     angles = np.array([r.steering_wheel_deg for r in records])
     straight = np.array([r.segment == "straight" for r in records])
     return frames, angles, straight

@@ -47,13 +47,9 @@ TRANSFORMS: dict[str, Transform] = {
 
 def sensitivity(steerer, recording, town: str, every: int) -> list[dict]:
     """One row per transform: MAE and mean error (all, straight, gradual turns) in degrees."""
-    from derain import contract
-    from derain.experiments.steering import lane_following
+    from derain.experiments.steering import clear_lane_following
 
-    records = lane_following(recording.frames(town))[::every]
-    if not records:
-        raise ValueError(f"{recording.root / town} has no lane-following frames")
-    frames = [contract.prepare_frame(recording.load_image(town, "clear", r.frame)) for r in records]
+    frames, records = clear_lane_following(recording, town, every)
     truth = np.array([r.steering_wheel_deg for r in records])
     straight = np.array([r.segment == "straight" for r in records])
     rows = []

@@ -63,6 +63,30 @@ def test_missing_data_folder_is_named(tmp_path):
         PairedFrames(tmp_path / "empty", ["town01"])
 
 
+def one_town_copy(tiny_recording, out, edit_row) -> list[dict]:
+    """A one-town (town01) copy of the recording in ``out``: images linked, each frames.csv row
+    passed through ``edit_row`` (which changes it in place); returns the rows written."""
+    import csv
+    import json
+
+    meta = json.loads((tiny_recording / "meta.json").read_text())
+    meta["towns"] = {"town01": meta["towns"]["town01"]}
+    meta["splits"] = {"train": ["town01"], "val": [], "test": []}
+    (out / "meta.json").write_text(json.dumps(meta))
+    (out / "town01").mkdir()
+    for weather in ("clear", "light_rain", "heavy_rain"):
+        (out / "town01" / weather).symlink_to(tiny_recording / "town01" / weather)
+    with open(tiny_recording / "town01" / "frames.csv") as f:
+        rows = list(csv.DictReader(f))
+    for row in rows:
+        edit_row(row)
+    with open(out / "town01" / "frames.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    return rows
+
+
 def test_steering_frames_and_their_augmentation(tiny_recording):
     plain = SteeringFrames(tiny_recording, ["town01"])
     item = plain[3]
@@ -176,23 +200,7 @@ def test_the_shift_correction_follows_each_frames_speed(tiny_recording):
 
 
 def test_the_shift_correction_by_speed_refuses_a_recording_without_positions(tiny_recording, tmp_path):
-    import csv
-    import json
-
-    meta = json.loads((tiny_recording / "meta.json").read_text())
-    meta["towns"] = {"town01": meta["towns"]["town01"]}
-    meta["splits"] = {"train": ["town01"], "val": [], "test": []}
-    (tmp_path / "meta.json").write_text(json.dumps(meta))
-    (tmp_path / "town01").mkdir()
-    (tmp_path / "town01" / "clear").symlink_to(tiny_recording / "town01" / "clear")
-    with open(tiny_recording / "town01" / "frames.csv") as f:
-        rows = list(csv.DictReader(f))
-    for row in rows:
-        row["x"] = row["y"] = ""
-    with open(tmp_path / "town01" / "frames.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    rows = one_town_copy(tiny_recording, tmp_path, lambda row: row.update(x="", y=""))
     assert len(SteeringFrames(tmp_path, ["town01"])) == len(rows)  # fine without the option
     with pytest.raises(ValueError, match="town01: frames.csv has no usable x, y, time_s"):
         SteeringFrames(tmp_path, ["town01"], shift_speed_reference=13.0 / 0.9)
@@ -215,25 +223,11 @@ def test_shift_horizontally_repeats_the_edge():
 
 
 def test_steering_frames_keep_only_the_asked_segments(tiny_recording, tmp_path):
-    import csv
-    import json
-
-    # a one-town copy of the recording (images linked) whose odd frames are gradual turns
-    meta = json.loads((tiny_recording / "meta.json").read_text())
-    meta["towns"] = {"town01": meta["towns"]["town01"]}
-    meta["splits"] = {"train": ["town01"], "val": [], "test": []}
-    (tmp_path / "meta.json").write_text(json.dumps(meta))
-    (tmp_path / "town01").mkdir()
-    for weather in ("clear", "light_rain", "heavy_rain"):
-        (tmp_path / "town01" / weather).symlink_to(tiny_recording / "town01" / weather)
-    with open(tiny_recording / "town01" / "frames.csv") as f:
-        rows = list(csv.DictReader(f))
-    for row in rows:
+    # a one-town copy of the recording whose odd frames are gradual turns
+    def odd_frames_turn(row: dict) -> None:
         row["segment"] = "gradual_turn" if int(row["frame"]) % 2 else "straight"
-    with open(tmp_path / "town01" / "frames.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+
+    rows = one_town_copy(tiny_recording, tmp_path, odd_frames_turn)
 
     turns = SteeringFrames(tmp_path, ["town01"], segments=["gradual_turn"])
     assert [ref.frame for ref in turns.refs] == [int(r["frame"]) for r in rows if int(r["frame"]) % 2]

@@ -81,6 +81,18 @@ class FrameResult:
     images: dict[str, np.ndarray] | None = None  # kept only for the scene figure
 
 
+def clear_lane_following(recording, town: str, every: int = 1) -> tuple[list[np.ndarray], list]:
+    """The prepared (256x256) clear frames of every ``every``-th lane-following frame of a town, and
+    their records: what the steering scripts score a PilotNet on."""
+    from derain import contract
+
+    records = lane_following(recording.frames(town))[::every]
+    if not records:
+        raise ValueError(f"{recording.root / town} has no lane-following frames")
+    frames = [contract.prepare_frame(recording.load_image(town, "clear", r.frame)) for r in records]
+    return frames, records
+
+
 def _as_float(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(image.transpose(2, 0, 1), dtype=np.float32)[None] / 255.0
 
