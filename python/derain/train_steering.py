@@ -25,7 +25,15 @@ import torch
 from derain.data.layout import LANE_FOLLOWING_SEGMENTS
 from derain.settings import TrainSettings, resolve
 from derain.sim.vehicle import heading_gain
-from derain.train import Task, add_common_arguments, extra_train_towns, extra_val_towns, fit, saved_config
+from derain.train import (
+    Task,
+    add_common_arguments,
+    extra_train_towns,
+    extra_val_towns,
+    fit,
+    make_loss,
+    saved_config,
+)
 
 # Where PilotNet's defaults differ from TrainSettings' (the paper's deraining ones).
 STEERING_DEFAULTS: dict[str, Any] = {
@@ -81,7 +89,7 @@ STEERING_LOSSES = ("mse", "l1")
 def steering_loss(name: str | None):
     """PilotNet's training loss by name (None: ``mse``)."""
     if name in (None, "mse"):
-        return lambda y, t: torch.nn.functional.mse_loss(y.float(), t.float())
+        return make_loss("mse")
     if name == "l1":
         return lambda y, t: torch.nn.functional.l1_loss(y.float(), t.float())
     raise ValueError(f"unknown steering loss {name!r}; choose one of {', '.join(STEERING_LOSSES)}")
