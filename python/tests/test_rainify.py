@@ -83,6 +83,42 @@ def test_heavy_rain_veils_more_than_light_rain():
     assert 0 < contrast["heavy_rain"] < contrast["light_rain"] < 195
 
 
+def test_rain_without_atmosphere_changes_only_the_streaked_pixels(tmp_path):
+    """--no-atmosphere: the same drops over the frame's own light (no veil, overcast or wet road)."""
+    camera = CameraModel(128, 72)
+    frame = np.full((72, 128, 3), 90, np.uint8)
+    frame[:36] = 200
+    heavy = rain.WEATHER_PRESETS["heavy_rain"]
+    sunny = rainify_frame(frame, heavy, camera, np.random.default_rng(0), with_atmosphere=False)
+    full = rainify_frame(frame, heavy, camera, np.random.default_rng(0))
+    alpha = streak_layer(heavy, camera, np.random.default_rng(0))
+    unstreaked = alpha < 1e-4
+    assert unstreaked.mean() > 0.2 and (~unstreaked).mean() > 0.05
+    assert np.array_equal(sunny[unstreaked], frame[unstreaked]), "the light is left as it was"
+    assert not np.array_equal(sunny, frame) and not np.array_equal(full[unstreaked], frame[unstreaked])
+    # the option reaches the recording and its meta.json
+    clean_folder(tmp_path / "drive")
+    meta = rainify([tmp_path / "drive"], tmp_path / "out", with_atmosphere=False, log=lambda *_: None)
+    assert meta["sequences"]["drive"]["atmosphere"] is False
+    assert (
+        cli_main(
+            [
+                "data",
+                "rainify",
+                "--in",
+                str(tmp_path / "drive"),
+                "--out",
+                str(tmp_path / "cli"),
+                "--no-atmosphere",
+            ]
+        )
+        == 0
+    )
+    assert (tmp_path / "cli" / "drive" / "heavy_rain" / "000001.png").read_bytes() == (
+        tmp_path / "out" / "drive" / "heavy_rain" / "000001.png"
+    ).read_bytes()
+
+
 def test_random_weather_stays_in_its_ranges_and_is_reproducible():
     for level in ("light", "heavy", "any"):
         draws = [rain.random_weather(np.random.default_rng(s), level) for s in range(200)]

@@ -11,7 +11,8 @@ evaluator reads it unchanged:
 
 ``--intensity random`` (default) draws one light and one heavy weather per town from the continuous
 ranges of ``derain.sim.rain.random_weather``; ``light`` / ``heavy`` use the named preset and write
-only that rain folder. Output is a pure function of the input pixels, the options and ``--seed``.
+only that rain folder. ``--no-atmosphere`` keeps the frame's own light and adds only the streaks (and
+lens drops): rain in sunshine. Output is a pure function of the input pixels, the options and ``--seed``.
 """
 
 from __future__ import annotations
@@ -137,6 +138,7 @@ def rainify(
     width: int | None = None,
     every: int = 1,
     max_frames: int | None = None,
+    with_atmosphere: bool = True,
     log=print,
 ) -> dict:
     """Write one town per source into ``out``; returns the meta.json written."""
@@ -186,7 +188,9 @@ def rainify(
                 out / town / "clear" / layout.image_name(frame), layout.encode_png(clean)
             )
             for k, (folder, weather) in enumerate(weathers.items()):
-                rainy = rainify_frame(clean, weather, camera, _rng(seed, town, 2 + k, frame), lens_drops)
+                rainy = rainify_frame(
+                    clean, weather, camera, _rng(seed, town, 2 + k, frame), lens_drops, with_atmosphere
+                )
                 layout.atomic_write_bytes(
                     out / town / folder / layout.image_name(frame), layout.encode_png(rainy)
                 )
@@ -207,6 +211,7 @@ def rainify(
             "intensity": intensity,
             "weathers": {f: asdict(w) for f, w in weathers.items()},
             "lens_drops": lens_drops,
+            "atmosphere": with_atmosphere,
             "every": every,
         }
         # the weathers present: the presets' parameters where used, else the draws (per sequence)
@@ -242,6 +247,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--width", type=int, help="resize frames to this width first (keeps the aspect)")
     r.add_argument("--every", type=int, default=1, help="keep every N-th input frame")
     r.add_argument("--max-frames", type=int, help="stop after N frames per input")
+    r.add_argument(
+        "--no-atmosphere",
+        dest="with_atmosphere",
+        action="store_false",
+        help="streaks (and lens drops) only, over the frame's own light: no overcast, veil or wet road",
+    )
     r.set_defaults(func=_main)
 
 
@@ -261,5 +272,6 @@ def _main(args: argparse.Namespace) -> int:
         width=args.width,
         every=args.every,
         max_frames=args.max_frames,
+        with_atmosphere=args.with_atmosphere,
     )
     return 0

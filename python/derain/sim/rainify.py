@@ -227,15 +227,22 @@ def rainify_frame(
     camera: CameraModel,
     rng: np.random.Generator,
     lens_drop_count: int = 0,
+    with_atmosphere: bool = True,
 ) -> np.ndarray:
-    """A clean (H, W, 3) uint8 RGB frame with this weather's rain; a new rng per frame, new drops."""
+    """A clean (H, W, 3) uint8 RGB frame with this weather's rain; a new rng per frame, new drops.
+
+    ``with_atmosphere=False`` draws the streaks (and lens drops) over the frame's own light, without
+    the overcast, veil and wet road: rain in sunshine, so that a model also learns to take streaks
+    out of a frame whose light needs no change (the drops drawn are the same either way)."""
     if clean.ndim != 3 or clean.shape[2] != 3 or clean.dtype != np.uint8:
         raise ValueError(f"expected an (H, W, 3) uint8 RGB frame, got {clean.shape} {clean.dtype}")
     if (clean.shape[1], clean.shape[0]) != (camera.width, camera.height):
         raise ValueError(
             f"frame is {clean.shape[1]}x{clean.shape[0]} but the camera model is {camera.width}x{camera.height}"
         )
-    image = atmosphere(clean.astype(np.float32) / 255.0, weather, camera)
+    image = clean.astype(np.float32) / 255.0
+    if with_atmosphere:
+        image = atmosphere(image, weather, camera)
     alpha = streak_layer(weather, camera, rng)[..., None]
     tint = 0.80 + 0.1 * weather.ambient * (1 - weather.overcast * 0.3)
     streak = np.array([tint, tint, min(1.0, tint + 0.02)], np.float32)
