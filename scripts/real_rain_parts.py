@@ -5,8 +5,9 @@ the clean frame (onnxruntime, the contract's 256x256 frame).
 
     .venv/bin/python scripts/real_rain_parts.py [MODEL.onnx] [EVERY]   # defaults: models/derain.onnx 10
 
-Streaks alone are drawn as a flat 0.85 grey over the clean frame (rainify tints them by the weather's
-light), so the parts are close to, not exactly, the recorded rain.
+Streaks alone are rainify's own rain in sunshine (`rainify_frame(..., with_atmosphere=False)`: the
+recorded weather's drops, tinted by its light, over the clean frame's own light); the drops are a new
+draw, so the parts are close to, not exactly, the recorded rain.
 """
 
 import sys
@@ -55,9 +56,7 @@ for level in ("light_rain", "heavy_rain"):
             .round()
             .astype(np.uint8)
         )
-        alpha = rz.streak_layer(weather, cam, rng)[..., None]
-        streak = np.float32(0.85)
-        only_streaks = ((clean_full / 255.0 * (1 - alpha) + streak * alpha) * 255).round().astype(np.uint8)
+        only_streaks = rz.rainify_frame(clean_full, weather, cam, rng, with_atmosphere=False)
         cases = {
             "full": contract.prepare_frame(rec.load_image(town, level, rec_.frame)),
             "atmosphere": contract.prepare_frame(atm),
