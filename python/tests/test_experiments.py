@@ -612,6 +612,35 @@ def test_steering_takes_the_test_towns_of_more_recordings(tiny_recording, tiny_m
     assert "two test towns would share a name" in capsys.readouterr().err
 
 
+def test_steering_skip_prenet_leaves_its_row_out_and_keeps_ours(tiny_recording, tiny_models, tmp_path):
+    base = [
+        "experiment", "steering", "--data", str(tiny_recording), "--derain", str(tiny_models["derain"]),
+        "--prenet", str(tiny_models["prenet"]), "--pilotnet", str(tiny_models["pilotnet"]),
+        "--backend", "onnxruntime", "--jobs", "2", "--no-progress", "--speed-seconds", "0",
+    ]  # fmt: skip
+    assert main([*base, "--out", str(tmp_path / "full")]) == 0
+    assert main([*base, "--out", str(tmp_path / "skip"), "--skip-prenet"]) == 0
+    full = json.loads((tmp_path / "full" / steering.RESULTS_FILE).read_text())
+    skip = json.loads((tmp_path / "skip" / steering.RESULTS_FILE).read_text())
+    assert "prenet_heavy" in full["summary"]["mae_deg"] and "prenet_heavy" not in skip["summary"]["mae_deg"]
+    assert "prenet_heavy" not in skip["summary"]["image_scores"] and skip["models"]["prenet"] is None
+    # every other row is the same frames through the same models
+    for section in ("mae_deg", "mean_error_deg"):
+        kept = {k: v for k, v in full["summary"][section].items() if k != "prenet_heavy"}
+        assert skip["summary"][section] == pytest.approx(kept)
+    assert skip["summary"]["regression"].keys() == full["summary"]["regression"].keys() - {"prenet_heavy"}
+    header = (tmp_path / "skip" / steering.FRAMES_FILE).read_text().splitlines()[0].split(",")
+    assert "prenet_heavy" not in header and "derained_heavy" in header
+    text = (tmp_path / "skip" / steering.REPORT_FILE).read_text()
+    assert "not evaluated (`--skip-prenet`)" in text and "(PReNet)" not in text
+    assert (tmp_path / "skip" / steering.FIG_SCENES).is_file()
+    # its frames file still pairs with a full run's for `steering-compare`
+    from derain.experiments import steering_compare as sc
+
+    result = sc.compare(sc.read_frames(tmp_path / "full"), sc.read_frames(tmp_path / "skip"), draws=200)
+    assert all(row["mean_diff"] == pytest.approx(0.0, abs=1e-3) for row in result["rows"])
+
+
 def test_speed_table_and_its_difference_line_on_fixed_rows():
     from derain.experiments.speed import speed_markdown
 
@@ -707,6 +736,38 @@ def test_steering_compare_pairs_frames(tmp_path):
     text = sc.compare_markdown(result, "base", "cand")
     assert "| PilotNet absolute error (deg): Derained heavy rain (ours) | 1.000 | 0.200 | -0.800 [" in text
     assert "better | 4 of 5 |" in text
+
+
+def test_steering_compare_r2_rows_and_town_by_town(tmp_path):
+    from derain.experiments import steering_compare as sc
+
+    assert sc.r_squared([0.0, 1.0, 2.0], [1.0, 3.0, 5.0]) == pytest.approx(1.0)
+    assert sc.r_squared([0.0, 1.0, 0.0, 1.0], [0.0, 0.0, 1.0, 1.0]) == pytest.approx(0.0)
+    # base: derained heavy on a line with clear (R² 1); the candidate breaks the line on the last frame
+    base = sc.read_frames(_frames_file(tmp_path / "base", [0.0] * 5))
+    candidate = sc.read_frames(_frames_file(tmp_path / "cand", [0.0, 0.0, 0.0, 0.0, -3.0]))
+    result = sc.compare(base, candidate, draws=500)
+    r2 = next(r for r in result["rows"] if r["name"].startswith("R² of clear on Derained heavy"))
+    assert r2["base"] == pytest.approx(1.0) and r2["candidate"] < 0.5
+    assert r2["mean_diff"] == pytest.approx(r2["candidate"] - r2["base"]) and r2["interval95"][0] < 0
+    light = next(r for r in result["rows"] if r["name"].startswith("R² of clear on Derained light"))
+    assert light["mean_diff"] == pytest.approx(0.0)
+    assert result["by_town"] == [result["by_town"][0]] and result["by_town"][0]["frames"] == 5
+    assert "Town by town" not in sc.compare_markdown(result, "b", "c")  # one town: nothing to split
+
+    # two draws of the test town: each gets its own row, and the pooled rows still pair every frame
+    def two_towns(rows):
+        return [{**r, "town": "test-s19/town05"} if int(r["frame"]) >= 3 else r for r in rows]
+
+    result = sc.compare(two_towns(base), two_towns(candidate), draws=500)
+    towns = {t["town"]: t for t in result["by_town"]}
+    assert set(towns) == {"town05", "test-s19/town05"} and towns["town05"]["frames"] == 3
+    assert towns["town05"]["derained_heavy"]["mean_diff"] == pytest.approx(0.0)
+    assert towns["test-s19/town05"]["derained_heavy"]["mean_diff"] == pytest.approx(
+        1.5
+    )  # |-4| - |-1| on one of 2
+    text = sc.compare_markdown(result, "b", "c")
+    assert "| test-s19/town05 | 2 | +1.500" in text and "| town05 | 3 | +0.000" in text
 
 
 def test_steering_compare_refuses_other_frames(tmp_path):

@@ -80,6 +80,12 @@ def register(subparsers: argparse._SubParsersAction, name: str = "experiment", h
     s.add_argument("--data", type=Path, required=True, help="recording folder")
     s.add_argument("--derain", type=Path, default=Path("models/derain.onnx"), help="our deraining model")
     s.add_argument("--prenet", type=Path, default=Path("models/prenet.onnx"), help="the PReNet baseline")
+    s.add_argument(
+        "--skip-prenet",
+        action="store_true",
+        help="leave PReNet's row out: it is the same for every deraining model compared and costs about "
+        "7 s a frame on tract, so comparing candidates on many frames runs 40 times faster without it",
+    )
     s.add_argument("--pilotnet", type=Path, default=Path("models/pilotnet.onnx"), help="the steering model")
     s.add_argument("--out", type=Path, default=Path("reports"), help="report folder (default reports/)")
     s.add_argument(
@@ -226,7 +232,7 @@ def _steering(args: argparse.Namespace) -> int:
     run_steering(
         args.data,
         args.derain,
-        args.prenet,
+        None if args.skip_prenet else args.prenet,
         args.pilotnet,
         args.out,
         backend=args.backend,

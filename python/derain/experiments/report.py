@@ -158,11 +158,12 @@ def steering_differences(s: dict[str, Any]) -> list[str]:
             f"({paper.TABLE2_MAE_DEG['clear']:.3f}°)."
         )
     quality = s["summary"]["image_scores"]
+    prenet = quality.get("prenet_heavy")
     facts.append(
         f"On these frames our derained heavy rain is {quality['derained_heavy']['psnr']:.2f} dB PSNR / "
         f"{quality['derained_heavy']['ssim']:.3f} SSIM from the clear frame (rainy input: "
-        f"{quality['heavy_rain']['psnr']:.2f} dB / {quality['heavy_rain']['ssim']:.3f}; PReNet: "
-        f"{quality['prenet_heavy']['psnr']:.2f} dB / {quality['prenet_heavy']['ssim']:.3f})."
+        f"{quality['heavy_rain']['psnr']:.2f} dB / {quality['heavy_rain']['ssim']:.3f}"
+        + (f"; PReNet: {prenet['psnr']:.2f} dB / {prenet['ssim']:.3f})." if prenet else "; PReNet not run).")
     )
     if s.get("every", 1) > 1:
         facts.append(f"Only one in every {s['every']} lane-following test frames was evaluated (`--every`).")

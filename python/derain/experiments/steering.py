@@ -60,6 +60,8 @@ FIG_ERROR_HEAVY = "steering_error_heavy.png"
 FIG_ERROR_LIGHT = "steering_error_light.png"
 FIG_REGRESSION_HEAVY = "steering_regression_heavy.png"
 FIG_REGRESSION_LIGHT = "steering_regression_light.png"
+#: what PReNet adds to a frame's evaluation; ``--skip-prenet`` leaves it out
+PRENET_CONDITION = "prenet_heavy"
 
 
 def lane_following(records: Iterable, excluded: Sequence[str] = EXCLUDED_SEGMENTS) -> list:
@@ -79,6 +81,14 @@ class FrameResult:
     predictions: dict[str, float]
     image_scores: dict[str, dict[str, float]]  # image -> {"psnr", "ssim"} against the clear frame
     images: dict[str, np.ndarray] | None = None  # kept only for the scene figure
+
+
+def evaluated_keys(frames: Sequence[FrameResult], table: Iterable[str]) -> list[str]:
+    """The keys of ``table`` (CONDITIONS or IMAGES) the frames were evaluated on, in its order:
+    all of them, or all but PReNet's when the run skipped it."""
+    if not frames:
+        return list(table)
+    return [k for k in table if k in frames[0].predictions or k in frames[0].image_scores]
 
 
 def clear_lane_following(recording, town: str, every: int = 1) -> tuple[list[np.ndarray], list]:
@@ -126,7 +136,8 @@ def evaluate_frame(
     recording, town: str, record, derainer, prenet, steerer, keep_images: bool, label: str | None = None
 ) -> FrameResult:
     """Every condition of one frame: derain, steer, and score the derained images. ``label`` names
-    the town in the results (default ``town``; a second recording's towns carry its folder name)."""
+    the town in the results (default ``town``; a second recording's towns carry its folder name);
+    ``prenet`` None leaves PReNet's condition out."""
     from derain import contract
 
     frames = {
@@ -136,9 +147,10 @@ def evaluate_frame(
     frames["derained_heavy"] = derainer.run(frames["heavy_rain"])
     frames["derained_light"] = derainer.run(frames["light_rain"])
     frames["derained_clear"] = derainer.run(frames["clear"])
-    frames["prenet_heavy"] = prenet.run(frames["heavy_rain"])
-    predictions = {c: float(steerer.run(frames[c])) for c in CONDITIONS}
-    scores = {name: image_scores(frames[name], frames["clear"]) for name in IMAGES}
+    if prenet is not None:
+        frames[PRENET_CONDITION] = prenet.run(frames["heavy_rain"])
+    predictions = {c: float(steerer.run(frames[c])) for c in CONDITIONS if c in frames}
+    scores = {name: image_scores(frames[name], frames["clear"]) for name in IMAGES if name in frames}
     return FrameResult(
         town=label or town,
         frame=int(record.frame),
@@ -164,8 +176,9 @@ def steering_summary(frames: Sequence[FrameResult]) -> dict[str, Any]:
     if not frames:
         raise ValueError("no frames to evaluate")
     recorded = np.array([f.recorded_deg for f in frames])
-    preds = {c: np.array([f.predictions[c] for f in frames]) for c in CONDITIONS}
-    errors = {c: preds[c] - recorded for c in CONDITIONS}
+    conditions = evaluated_keys(frames, CONDITIONS)
+    preds = {c: np.array([f.predictions[c] for f in frames]) for c in conditions}
+    errors = {c: preds[c] - recorded for c in conditions}
     out: dict[str, Any] = {
         "frames": len(frames),
         "mae_deg": {},
@@ -174,14 +187,14 @@ def steering_summary(frames: Sequence[FrameResult]) -> dict[str, Any]:
         "max_abs_error_deg": {},
         "regression": {},
     }
-    for c in CONDITIONS:
+    for c in conditions:
         out["mae_deg"][c] = mae(preds[c], recorded)
         # The MAE mixes a constant offset (one town's look read as a turn) with frame-to-frame scatter;
         # the two call for different fixes, so both are kept.
         out["mean_error_deg"][c] = float(np.mean(errors[c]))
         out["error_sd_deg"][c] = float(np.std(errors[c]))
         out["max_abs_error_deg"][c] = float(np.max(np.abs(errors[c])))
-    for c in CONDITIONS:
+    for c in conditions:
         if c == "clear":
             continue
         try:
@@ -195,7 +208,7 @@ def steering_summary(frames: Sequence[FrameResult]) -> dict[str, Any]:
             for metric in ("psnr", "ssim", "psnr_sky", "psnr_road")
             if all(metric in f.image_scores[name] for f in frames)
         }
-        for name in IMAGES
+        for name in evaluated_keys(frames, IMAGES)
     }
     return out
 
@@ -299,7 +312,7 @@ def figure_error_along_run(
         "derained_light": ("tab:green", "-"),
         "prenet_heavy": ("tab:purple", ":"),
     }
-    for c in conditions:
+    for c in (c for c in conditions if c in frames[0].predictions):
         error = np.array([f.predictions[c] for f in frames]) - recorded
         colour, style = styles[c]
         xs, ys = _break_gaps(x, error, step)
@@ -319,6 +332,7 @@ def figure_regression(
     from derain.experiments.figures import pyplot, save_figure
 
     plt = pyplot()
+    conditions = [c for c in conditions if c in summary["regression"]]
     clear = np.array([f.predictions["clear"] for f in frames])
     fig, axes = plt.subplots(1, len(conditions), figsize=(4.2 * len(conditions), 4.2), squeeze=False)
     for ax, c in zip(axes[0], conditions, strict=True):
@@ -347,32 +361,37 @@ def figure_regression(
     save_figure(fig, path)
 
 
+def _scene_caption(image: str, scores: dict[str, float] | None) -> str:
+    if image == "clear" or scores is None:
+        return ""
+    if image == "heavy_rain":
+        return f"PSNR {scores['psnr']:.1f} dB"
+    return f"PSNR {scores['psnr']:.1f} dB, SSIM {scores['ssim']:.2f}"
+
+
 def figure_scenes(frames: Sequence[FrameResult], path: Path) -> list[dict[str, Any]]:
     from derain.experiments.figures import image_grid
 
     shown = [f for f in frames if f.images is not None]
+    columns = {"heavy_rain": "heavy rain", "clear": "clear (ground truth)", "prenet_heavy": "PReNet"}
+    columns["derained_heavy"] = "ours"
+    if shown and PRENET_CONDITION not in shown[0].images:
+        del columns[PRENET_CONDITION]
     rows, cells, row_titles, scenes = [], [], [], []
     for n, f in enumerate(shown, 1):
-        rows.append([f.images[k] for k in ("heavy_rain", "clear", "prenet_heavy", "derained_heavy")])
+        rows.append([f.images[k] for k in columns])
         s = f.image_scores
-        cells.append(
-            [
-                f"PSNR {s['heavy_rain']['psnr']:.1f} dB",
-                "",
-                f"PSNR {s['prenet_heavy']['psnr']:.1f} dB, SSIM {s['prenet_heavy']['ssim']:.2f}",
-                f"PSNR {s['derained_heavy']['psnr']:.1f} dB, SSIM {s['derained_heavy']['ssim']:.2f}",
-            ]
-        )
+        cells.append([_scene_caption(k, s.get(k)) for k in columns])
         row_titles.append(f"scene {n}: {f.town} frame {f.frame}")
         scenes.append({"town": f.town, "frame": f.frame, "segment": f.segment})
     if rows:
         image_grid(
             rows,
             path,
-            column_titles=["heavy rain", "clear (ground truth)", "PReNet", "ours"],
+            column_titles=list(columns.values()),
             row_titles=row_titles,
             cell_titles=cells,
-            title="Three test scenes: rainy / clear / PReNet / ours (Figures 10-12 analogue)",
+            title=f"Three test scenes: {' / '.join(columns.values())} (Figures 10-12 analogue)",
             cell_inches=2.6,
         )
     return scenes
@@ -384,12 +403,13 @@ def figure_scenes(frames: Sequence[FrameResult], path: Path) -> list[dict[str, A
 def frames_csv(frames: Sequence[FrameResult]) -> str:
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(["town", "frame", "segment", "recorded_deg", *CONDITIONS, *(f"{n}_psnr" for n in IMAGES)])
+    conditions, images = evaluated_keys(frames, CONDITIONS), evaluated_keys(frames, IMAGES)
+    writer.writerow(["town", "frame", "segment", "recorded_deg", *conditions, *(f"{n}_psnr" for n in images)])
     for f in frames:
         writer.writerow(
             [f.town, f.frame, f.segment, f"{f.recorded_deg:.4f}"]
-            + [f"{f.predictions[c]:.4f}" for c in CONDITIONS]
-            + [f"{f.image_scores[n]['psnr']:.3f}" for n in IMAGES]
+            + [f"{f.predictions[c]:.4f}" for c in conditions]
+            + [f"{f.image_scores[n]['psnr']:.3f}" for n in images]
         )
     return buf.getvalue()
 
@@ -431,6 +451,7 @@ def steering_findings(results: dict[str, Any]) -> list[str]:
     facts = []
     label = lambda c: CONDITIONS[c].replace(" (ours)", "")  # noqa: E731
     ours_order, paper_order = order_text({c: mae[c] for c in p}, label), order_text(p, label)
+    # (the paper's Table 2 has no PReNet row, so the order is the same with or without it)
     facts.append(
         f"MAE order, lowest first: ours {ours_order}; paper {paper_order}"
         + (" (the same order)." if ours_order == paper_order else " (a different order).")
@@ -443,12 +464,12 @@ def steering_findings(results: dict[str, Any]) -> list[str]:
             f"({mae['heavy_rain']:.3f}° → {mae['derained_heavy']:.3f}°); in the paper it {_change(paper_cut)} "
             f"({p['heavy_rain']:.3f}° → {p['derained_heavy']:.3f}°)."
         )
-        prenet_cut = 1 - mae["prenet_heavy"] / mae["heavy_rain"]
-        effect = _change(prenet_cut)
-        facts.append(
-            f"PReNet's derained heavy rain {effect} ({mae['prenet_heavy']:.3f}°); "
-            "the paper reports no steering number for PReNet."
-        )
+        if PRENET_CONDITION in mae:
+            effect = _change(1 - mae[PRENET_CONDITION] / mae["heavy_rain"])
+            facts.append(
+                f"PReNet's derained heavy rain {effect} ({mae[PRENET_CONDITION]:.3f}°); "
+                "the paper reports no steering number for PReNet."
+            )
     facts.append(
         f"Clear-frame MAE (PilotNet's inherent error): ours {mae['clear']:.3f}°, paper {p['clear']:.3f}°."
     )
@@ -542,7 +563,9 @@ def steering_markdown(results: dict[str, Any]) -> str:
         + (" (the Rust core the service runs, through the bindings)" if results["backend"] == "rust" else "")
         + f"; {results['jobs']} frame{'s' if results['jobs'] != 1 else ''} in parallel; {results['seconds']:.0f} s.",
         _model_line("Deraining model (ours)", results["models"]["derain"]),
-        _model_line("PReNet", results["models"]["prenet"]),
+        _model_line("PReNet", results["models"]["prenet"])
+        if results["models"].get("prenet")
+        else "- PReNet: not evaluated (`--skip-prenet`)",
         _model_line("PilotNet", results["models"]["pilotnet"]),
         "- Error = PilotNet's predicted steering-wheel angle minus the recorded one, in degrees.",
         "",
@@ -552,6 +575,8 @@ def steering_markdown(results: dict[str, Any]) -> str:
         "|---|---:|---:|---:|---:|---:|",
     ]
     for c, label in CONDITIONS.items():
+        if c not in s["mae_deg"]:
+            continue
         p = paper.TABLE2_MAE_DEG.get(c)
         bias, spread = s.get("mean_error_deg", {}).get(c), s.get("error_sd_deg", {}).get(c)
         lines.append(
@@ -587,6 +612,8 @@ def steering_markdown(results: dict[str, Any]) -> str:
         "|---|---:|---:|---:|---:|",
     ]
     for name, (label, _) in IMAGES.items():
+        if name not in s["image_scores"]:
+            continue
         sc = s["image_scores"][name]
         regions = " | ".join(f"{sc[k]:.2f}" if k in sc else "—" for k in ("psnr_road", "psnr_sky"))
         lines.append(f"| {label} | {sc['psnr']:.2f} | {sc['ssim']:.3f} | {regions} |")
@@ -603,7 +630,8 @@ def steering_markdown(results: dict[str, Any]) -> str:
         )
         + ".",
         "",
-        f"![rainy, clear, PReNet and ours for three scenes]({FIG_SCENES})",
+        f"![rainy, clear{', PReNet' if PRENET_CONDITION in s['mae_deg'] else ''} and ours for three scenes]"
+        f"({FIG_SCENES})",
         "",
         "Figures 13-14 analogue: error along the run (grey bands: gradual turns).",
         "",
@@ -630,7 +658,7 @@ def _model_info(engine) -> dict[str, Any]:
 def run_steering(
     data: Path,
     derain_model: Path,
-    prenet_model: Path,
+    prenet_model: Path | None,
     pilotnet_model: Path,
     out: Path,
     backend: str = "rust",
@@ -645,7 +673,9 @@ def run_steering(
 ) -> dict[str, Any]:
     """Evaluate, draw, and write ``steering.json``, ``steering.md``, the per-frame CSV, the figures
     and ``speed.json``. ``more_test``: recordings whose test towns join ``data``'s (e.g. other seeds of
-    the test town, so that one route's few frames do not decide)."""
+    the test town, so that one route's few frames do not decide). ``prenet_model`` None leaves
+    PReNet's row out: it is the same for every deraining model compared, and on tract it costs
+    about 7 s a frame, 40 times the rest of a frame's evaluation."""
     from derain.data.datasets import open_recording, recording_meta
     from derain.experiments import engines, speed
     from derain.experiments.figures import write_text
@@ -660,7 +690,7 @@ def run_steering(
     sources = evaluated_towns(recording, [open_recording(p) for p in more_test])
     towns = [t.label for t in sources]
     derainer = engines.load(derain_model, "derain", backend)
-    prenet = engines.load(prenet_model, "derain", backend)
+    prenet = None if prenet_model is None else engines.load(prenet_model, "derain", backend)
     steerer = engines.load(pilotnet_model, "steering", backend)
     all_records = [(t, r) for t in sources for r in t.recording.frames(t.town)]
     kept = [(t, r) for t in sources for r in lane_following(t.recording.frames(t.town))]
@@ -729,7 +759,7 @@ def run_steering(
         "jobs": jobs,
         "models": {
             "derain": _model_info(derainer),
-            "prenet": _model_info(prenet),
+            "prenet": None if prenet is None else _model_info(prenet),
             "pilotnet": _model_info(steerer),
         },
         "summary": summary,

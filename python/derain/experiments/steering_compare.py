@@ -5,6 +5,13 @@ Two such files made on the same frames (the same recording, ``--every`` and Pilo
 in the deraining model, so each frame pairs them: the candidate's absolute steering error minus the
 base's, and its PSNR minus the base's, with a bootstrap interval of the mean difference. An interval
 that contains 0 means the 84 or so frames cannot tell the two apart.
+
+Two more views, because one draw of the test town has ranked deraining models by its own turns: the R²
+of the clear-frame predictions on each derained condition's (the paper's Figures 15-16 number, how
+closely PilotNet on derained frames follows PilotNet on clear ones), with a bootstrap over the same
+frame pairs; and the steering rows town by town, so a reader sees whether one draw (``--more-test``
+folders) decides the pooled difference. Consecutive frames are not independent, so a per-frame
+interval is narrower than the truth; draws that disagree in sign say more than any one interval.
 """
 
 from __future__ import annotations
@@ -20,6 +27,39 @@ MODEL_CONDITIONS = ("derained_heavy", "derained_light", "derained_clear")
 MODEL_IMAGES = ("derained_heavy", "derained_light", "derained_clear")
 #: PilotNet on the recorded frames: the same in both reports when the steering model is the same
 STEERING_ONLY = ("clear", "light_rain", "heavy_rain")
+#: conditions whose R² of the clear-frame predictions on theirs is compared (the paper's two)
+R2_CONDITIONS = ("derained_heavy", "derained_light")
+
+
+def r_squared(x, y):
+    """R² of the least-squares line of ``y`` on ``x`` along the last axis (the squared correlation),
+    for one sample or a stack of resamples at once; NaN where either side does not vary."""
+    import numpy as np
+
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    dx, dy = x - x.mean(axis=-1, keepdims=True), y - y.mean(axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (dx * dy).mean(axis=-1) ** 2 / ((dx * dx).mean(axis=-1) * (dy * dy).mean(axis=-1))
+
+
+def r_squared_difference(
+    clear, base, candidate, draws: int, seed: int
+) -> tuple[float, tuple[float, float] | None]:
+    """The candidate's R² (clear on its predictions) minus the base's, and the 95% percentile interval
+    of that difference over frame resamples (the same frames drawn for both: the pairs stay pairs)."""
+    import numpy as np
+
+    clear, base, candidate = (np.asarray(v, dtype=np.float64) for v in (clear, base, candidate))
+    diff = float(r_squared(candidate, clear) - r_squared(base, clear))
+    if clear.size < 2:
+        return diff, None
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(0, clear.size, size=(draws, clear.size))
+    diffs = r_squared(candidate[picks], clear[picks]) - r_squared(base[picks], clear[picks])
+    diffs = diffs[np.isfinite(diffs)]
+    if diffs.size == 0:
+        return diff, None
+    return diff, (float(np.quantile(diffs, 0.025)), float(np.quantile(diffs, 0.975)))
 
 
 def read_frames(path: str | Path) -> list[dict[str, str]]:
@@ -109,7 +149,51 @@ def compare(
                 lower_is_better=False,
             )
         )
-    return {"frames": len(keys), "draws": draws, "seed": seed, "rows": rows}
+    clear = [float(base_by[k]["clear"]) for k in keys]
+    for c in R2_CONDITIONS:
+        base_values = [float(base_by[k][c]) for k in keys]
+        cand_values = [float(cand_by[k][c]) for k in keys]
+        diff, interval = r_squared_difference(clear, base_values, cand_values, draws, seed)
+        rows.append(
+            {
+                "name": f"R² of clear on {CONDITIONS[c]} predictions",
+                "base": float(r_squared(base_values, clear)),
+                "candidate": float(r_squared(cand_values, clear)),
+                "mean_diff": diff,
+                "interval95": interval,
+                "candidate_better_in": None,
+                "lower_is_better": False,
+            }
+        )
+    by_town = []
+    for town in sorted({k[0] for k in keys}):
+        mine = [k for k in keys if k[0] == town]
+        town_clear = [float(base_by[k]["clear"]) for k in mine]
+        entry: dict[str, Any] = {"town": town, "frames": len(mine)}
+        for c in R2_CONDITIONS:
+            entry[c] = summary(
+                CONDITIONS[c],
+                [abs_error(base_by[k], c) for k in mine],
+                [abs_error(cand_by[k], c) for k in mine],
+                lower_is_better=True,
+            )
+            entry[f"{c}_r2"] = {
+                "base": float(r_squared([float(base_by[k][c]) for k in mine], town_clear)),
+                "candidate": float(r_squared([float(cand_by[k][c]) for k in mine], town_clear)),
+            }
+        by_town.append(entry)
+    return {"frames": len(keys), "draws": draws, "seed": seed, "rows": rows, "by_town": by_town}
+
+
+def _verdict(row: dict[str, Any]) -> str:
+    """' better' / ' worse' where the interval excludes 0, else ''."""
+    interval = row["interval95"]
+    if interval is None:
+        return ""
+    lower, upper = interval
+    better = upper < 0 if row["lower_is_better"] else lower > 0
+    worse = lower > 0 if row["lower_is_better"] else upper < 0
+    return " better" if better else " worse" if worse else ""
 
 
 def compare_markdown(result: dict[str, Any], base_name: str, candidate_name: str) -> str:
@@ -123,16 +207,36 @@ def compare_markdown(result: dict[str, Any], base_name: str, candidate_name: str
     ]
     for row in result["rows"]:
         interval = row["interval95"]
-        span = "" if interval is None else f" [{interval[0]:+.3f}, {interval[1]:+.3f}]"
-        verdict = ""
-        if interval is not None:
-            lower, upper = interval
-            better = upper < 0 if row["lower_is_better"] else lower > 0
-            worse = lower > 0 if row["lower_is_better"] else upper < 0
-            verdict = " better" if better else " worse" if worse else ""
+        digits = 4 if row["candidate_better_in"] is None else 3  # R² differences are small numbers
+        span = "" if interval is None else f" [{interval[0]:+.{digits}f}, {interval[1]:+.{digits}f}]"
+        count = (
+            "—"
+            if row["candidate_better_in"] is None
+            else f"{row['candidate_better_in']} of {result['frames']}"
+        )
         lines.append(
-            f"| {row['name']} | {row['base']:.3f} | {row['candidate']:.3f} | "
-            f"{row['mean_diff']:+.3f}{span}{verdict} | {row['candidate_better_in']} of {result['frames']} |"
+            f"| {row['name']} | {row['base']:.{digits}f} | {row['candidate']:.{digits}f} | "
+            f"{row['mean_diff']:+.{digits}f}{span}{_verdict(row)} | {count} |"
         )
     lines += ["", "better / worse: the interval excludes 0; no word: these frames cannot tell the two apart."]
+    by_town = result.get("by_town") or []
+    if len(by_town) > 1:
+        lines += [
+            "",
+            "Town by town (each `--more-test` draw apart): PilotNet's absolute error, candidate minus base, "
+            "with its interval over that town's frames, and each side's R² of clear on the derained predictions.",
+            "",
+            "| test town | frames | derained heavy: error difference | R² base / candidate | "
+            "derained light: error difference | R² base / candidate |",
+            "|---|---:|---:|---:|---:|---:|",
+        ]
+        for town in by_town:
+            cells = []
+            for c in R2_CONDITIONS:
+                row, r2 = town[c], town[f"{c}_r2"]
+                interval = row["interval95"]
+                span = "" if interval is None else f" [{interval[0]:+.3f}, {interval[1]:+.3f}]"
+                cells.append(f"{row['mean_diff']:+.3f}{span}{_verdict(row)}")
+                cells.append(f"{r2['base']:.3f} / {r2['candidate']:.3f}")
+            lines.append(f"| {town['town']} | {town['frames']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
