@@ -33,6 +33,7 @@ mod pipeline;
 pub mod profile;
 pub mod resize;
 mod steer;
+mod strided_conv;
 
 pub use contract::{Contract, ContractKind, FrameSpec, RoadCrop};
 pub use derain::Derainer;

@@ -44,6 +44,10 @@ pub struct LoadOptions {
     /// Lower convolutions to im2col and a matrix product, lazily packed for 2×2 kernels too,
     /// rather than tract's direct spatial convolution.
     pub prefer_im2col: bool,
+    /// Run the 4×4 stride-2 convolutions that fit it with this crate's direct, register-blocked
+    /// loop (`strided_conv.rs`) instead of tract's im2col matrix product. On by default; a
+    /// deployer (or a benchmark measuring it) turns it off with `DERAIN_NO_DIRECT_CONV=1`.
+    pub direct_strided_conv: bool,
 }
 
 impl Default for LoadOptions {
@@ -52,6 +56,7 @@ impl Default for LoadOptions {
             subpixel_conv_transpose: true,
             subpixel_min_phase_channels: crate::optimize::MIN_PHASE_CHANNELS,
             prefer_im2col: true,
+            direct_strided_conv: std::env::var_os("DERAIN_NO_DIRECT_CONV").is_none(),
         }
     }
 }
@@ -63,6 +68,7 @@ impl LoadOptions {
         LoadOptions {
             subpixel_conv_transpose: false,
             prefer_im2col: false,
+            direct_strided_conv: false,
             ..LoadOptions::default()
         }
     }

@@ -35,6 +35,13 @@ pub(crate) fn optimize(
     model: TypedModel,
     options: &LoadOptions,
 ) -> TractResult<Arc<TypedRunnableModel>> {
+    let mut model = model;
+    if options.direct_strided_conv {
+        // On the decluttered graph, where tract's `Conv` nodes have their final form, and before
+        // its codegen lowers them to matrix products.
+        model = model.into_decluttered()?;
+        crate::strided_conv::use_direct_strided_convs(&mut model)?;
+    }
     let plan = || model.into_optimized()?.into_runnable();
     if !options.prefer_im2col {
         return plan();

@@ -105,6 +105,10 @@ fn every_lowering_matches_torch_and_onnxruntime() {
             subpixel_conv_transpose: false,
             ..LoadOptions::default()
         },
+        LoadOptions {
+            direct_strided_conv: false,
+            ..LoadOptions::default()
+        },
         // every ConvTranspose rewritten, the 3-channel output layer too
         LoadOptions {
             subpixel_min_phase_channels: 1,
@@ -244,4 +248,29 @@ fn the_conv_transpose_rewrite_changes_nothing_but_speed() {
         &plain.run_tensor(&input).unwrap(),
     );
     assert!(diff <= 1e-5, "rewrite moved the output by {diff:e}");
+}
+
+/// The encoder's 4×4 stride-2 layers run in the crate's direct loop where they fit (eight or more
+/// output channels in eights, an output eight or more pixels wide in eights), tract's lowering
+/// everywhere else; `every_lowering_matches_torch_and_onnxruntime` checks both compute the same.
+#[test]
+fn the_direct_strided_convolution_is_in_the_plan_where_it_fits() {
+    let direct_nodes = |options: &LoadOptions| {
+        derain_core::profile::node_profile(
+            fixture("derain_net.onnx"),
+            derain_core::ContractKind::Derain,
+            options,
+            1,
+        )
+        .unwrap()
+        .into_iter()
+        .filter(|node| node.op == "DirectStridedConv4x4")
+        .count()
+    };
+    assert!(direct_nodes(&LoadOptions::default()) >= 1);
+    let off = LoadOptions {
+        direct_strided_conv: false,
+        ..LoadOptions::default()
+    };
+    assert_eq!(direct_nodes(&off), 0);
 }

@@ -1,0 +1,532 @@
+//! A direct convolution for the encoder's 4×4, stride-2, pad-1 layers, as a tract op.
+//!
+//! tract 0.23 runs these convolutions as a matrix product over a lazily gathered im2col matrix.
+//! For the first encoder layers of derain_net the product is wide and shallow (3 → 16 channels:
+//! 16 × 48 × 16384; 16 → 32: 32 × 256 × 4096), and the per-node profile puts them at 8-16 GFLOP/s,
+//! a fifth of what the same kernels reach on the 1×1 convolutions: the gathering and the tile
+//! overhead dominate when `k` is small. onnxruntime runs them as direct convolutions.
+//!
+//! This op computes them directly. The padded input is first split by column parity into two
+//! planes per channel (the even and the odd padded columns), so that for every kernel column the
+//! inputs of eight consecutive output pixels are eight *consecutive* floats of one plane: a stride-2
+//! window becomes a plain unaligned load. Eight output channels × eight output pixels are then
+//! accumulated in registers over the `C_in × 4 × 4` taps, each loaded input vector feeding eight
+//! fused multiply-adds (the register blocking of tract's own `BlockedConv`, which covers only
+//! kernels one pixel wide). The arithmetic is exact fp32; only the order of the sums differs from
+//! tract's, so outputs agree within the parity tests' tolerance.
+//!
+//! It replaces a `Conv` only where it fits exactly ([`eligible`]): f32, NCHW, one group, a 4×4
+//! kernel in OIHW with stride 2, no dilation, one pixel of padding on every side, an even input,
+//! a multiple of eight output channels and an output at least eight pixels wide and a multiple of
+//! eight. The x86-64 build picks an AVX2 + FMA copy of the loop at run time and falls back to the
+//! portable one elsewhere.
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat};
+use tract_onnx::tract_core::ops::nn::DataFormat;
+
+/// Output pixels computed together: eight f32, one 256-bit vector.
+const LANES: usize = 8;
+/// Output channels whose accumulators stay in registers together.
+const OC_BLOCK: usize = 8;
+/// The kernel's side (4×4 taps).
+const K: usize = 4;
+
+/// The shape of one eligible convolution: input `[1, c_in, h, w]`, kernel `[oc, c_in, 4, 4]`,
+/// output `[1, oc, h / 2, w / 2]`.
+#[derive(Debug, Clone, Copy, Hash, PartialEq, Eq)]
+pub struct StridedConvShape {
+    pub c_in: usize,
+    pub h: usize,
+    pub w: usize,
+    pub oc: usize,
+}
+
+impl StridedConvShape {
+    fn h_out(&self) -> usize {
+        self.h / 2
+    }
+    fn w_out(&self) -> usize {
+        self.w / 2
+    }
+    /// Padded rows, and the width of one column-parity plane of a padded row.
+    fn plane_dims(&self) -> (usize, usize) {
+        (self.h + 2, self.w_out() + 1)
+    }
+    /// Whether the direct loop handles this shape (the rest stays with tract).
+    fn supported(&self) -> bool {
+        self.c_in > 0
+            && self.h >= 2
+            && self.h % 2 == 0
+            && self.w % 2 == 0
+            && self.oc > 0
+            && self.oc % OC_BLOCK == 0
+            && self.w_out() >= LANES
+            && self.w_out() % LANES == 0
+    }
+}
+
+/// The 4×4 stride-2 convolution of one NCHW input, its constant weights laid out for the loop
+/// once, when the plan is made.
+#[derive(Debug, Clone, Hash, PartialEq, Eq)]
+pub struct DirectStridedConv {
+    pub shape: StridedConvShape,
+    /// The kernel as [`blocked_weights`] lays it out.
+    weights: Arc<Tensor>,
+    /// One bias per output channel.
+    bias: Arc<Tensor>,
+}
+
+impl DirectStridedConv {
+    /// The op for `shape` from an OIHW `kernel` and a `bias` of `oc` values, one value, or none.
+    pub fn new(shape: StridedConvShape, kernel: &Tensor, bias: &Tensor) -> TractResult<Self> {
+        ensure!(shape.supported(), "unsupported shape {shape:?}");
+        let kernel = kernel.cast_to::<f32>()?;
+        let bias = bias.cast_to::<f32>()?;
+        let kernel = kernel.try_as_plain_ram()?;
+        let bias = bias.try_as_plain_ram()?;
+        let (kernel, bias) = (kernel.as_slice::<f32>()?, bias.as_slice::<f32>()?);
+        ensure!(
+            kernel.len() == shape.oc * shape.c_in * K * K,
+            "kernel has {} values",
+            kernel.len()
+        );
+        let bias: Vec<f32> = match bias.len() {
+            0 => vec![0.0; shape.oc],
+            1 => vec![bias[0]; shape.oc],
+            n if n == shape.oc => bias.to_vec(),
+            n => bail!("bias has {n} values for {} output channels", shape.oc),
+        };
+        let weights = blocked_weights(&shape, kernel);
+        Ok(DirectStridedConv {
+            shape,
+            weights: Arc::new(Tensor::from_shape(&[weights.len()], &weights)?),
+            bias: Arc::new(Tensor::from_shape(&[shape.oc], &bias)?),
+        })
+    }
+}
+
+impl Op for DirectStridedConv {
+    fn name(&self) -> StaticName {
+        "DirectStridedConv4x4".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        let s = self.shape;
+        Ok(vec![format!(
+            "{}×{}×{} → {}×{}×{} (4×4, stride 2, pad 1)",
+            s.c_in,
+            s.h,
+            s.w,
+            s.oc,
+            s.h_out(),
+            s.w_out()
+        )])
+    }
+
+    tract_onnx::tract_core::op_as_typed_op!();
+}
+
+impl EvalOp for DirectStridedConv {
+    tract_onnx::tract_core::op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let s = self.shape;
+        let x = args_1!(inputs);
+        let x = x.cast_to::<f32>()?;
+        let x = x.try_as_plain_ram()?;
+        let x = x.as_slice::<f32>()?;
+        ensure!(
+            x.len() == s.c_in * s.h * s.w,
+            "input has {} values",
+            x.len()
+        );
+        let weights = self.weights.try_as_plain_ram()?;
+        let bias = self.bias.try_as_plain_ram()?;
+        let mut output = Tensor::zero::<f32>(&[1, s.oc, s.h_out(), s.w_out()])?;
+        {
+            let mut view = output.try_as_plain_ram_mut()?;
+            let out = view.as_slice_mut::<f32>()?;
+            run_blocked(
+                &s,
+                x,
+                weights.as_slice::<f32>()?,
+                bias.as_slice::<f32>()?,
+                out,
+            );
+        }
+        Ok(tvec!(output.into_tvalue()))
+    }
+}
+
+impl TypedOp for DirectStridedConv {
+    fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let s = self.shape;
+        Ok(tvec!(f32::fact([1, s.oc, s.h_out(), s.w_out()])))
+    }
+
+    tract_onnx::tract_core::as_op!();
+}
+
+/// The shape a tract `Conv` node would hand this op, or None where it does not fit exactly.
+pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<StridedConvShape> {
+    let conv = node.op_as::<Conv>()?;
+    let spec = &conv.pool_spec;
+    if conv.q_params.is_some()
+        || conv.group != 1
+        || conv.kernel_fmt != KernelFormat::OIHW
+        || spec.data_format != DataFormat::NCHW
+        || node.inputs.len() != 3
+        || spec.kernel_shape.as_slice() != [K, K]
+        || spec.strides().as_ref() != [2, 2]
+        || spec.dilations().as_ref() != [1, 1]
+    {
+        return None;
+    }
+    let input = model.outlet_fact(node.inputs[0]).ok()?;
+    if input.datum_type != f32::datum_type() {
+        return None;
+    }
+    let dims = input.shape.as_concrete()?;
+    let &[1, c_in, h, w] = dims else { return None };
+    let padding = spec.computed_padding(&[h, w]);
+    let symmetric_one = padding
+        .iter()
+        .all(|p| p.pad_before == 1 && p.pad_after == 1);
+    let shape = StridedConvShape {
+        c_in,
+        h,
+        w,
+        oc: conv.output_channels(),
+    };
+    let halves = padding.len() == 2
+        && padding[0].convoluted == shape.h_out()
+        && padding[1].convoluted == shape.w_out();
+    let kernel = model.outlet_fact(node.inputs[1]).ok()?;
+    let kernel_fits = kernel.shape.as_concrete() == Some(&[shape.oc, c_in, K, K][..]);
+    (symmetric_one && halves && kernel_fits && c_in == spec.input_channels && shape.supported())
+        .then_some(shape)
+}
+
+/// Replaces every eligible `Conv` of a decluttered `model` whose kernel and bias are constants by
+/// [`DirectStridedConv`]; returns how many were replaced.
+pub(crate) fn use_direct_strided_convs(model: &mut TypedModel) -> TractResult<usize> {
+    let mut replaced = 0;
+    for id in model.eval_order()? {
+        let node = model.node(id);
+        let Some(shape) = eligible(model, node) else {
+            continue;
+        };
+        let konst = |i: usize| model.outlet_fact(node.inputs[i]).map(|f| f.konst.clone());
+        let (Some(kernel), Some(bias)) = (konst(1)?, konst(2)?) else {
+            continue;
+        };
+        let op = DirectStridedConv::new(shape, &kernel, &bias)?;
+        let patch = TypedModelPatch::replace_single_op(model, node, &node.inputs[..1], op)?;
+        patch.apply(model)?;
+        replaced += 1;
+    }
+    Ok(replaced)
+}
+
+/// The convolution itself (the op's loop, for tests): `x` `[c_in, h, w]`, `kernel` `[oc, c_in, 4, 4]`, `bias` `[oc]`, into
+/// `out` `[oc, h / 2, w / 2]`. The shape must be [`StridedConvShape::supported`].
+#[cfg(test)]
+fn conv4x4_stride2(s: &StridedConvShape, x: &[f32], kernel: &[f32], bias: &[f32], out: &mut [f32]) {
+    assert_eq!(kernel.len(), s.oc * s.c_in * K * K);
+    run_blocked(s, x, &blocked_weights(s, kernel), bias, out);
+}
+
+/// [`conv4x4_stride2`] with the kernel already laid out by [`blocked_weights`].
+fn run_blocked(s: &StridedConvShape, x: &[f32], weights: &[f32], bias: &[f32], out: &mut [f32]) {
+    assert!(s.supported(), "unsupported shape {s:?}");
+    assert_eq!(x.len(), s.c_in * s.h * s.w);
+    assert_eq!(weights.len(), s.oc * s.c_in * K * K);
+    assert_eq!(bias.len(), s.oc);
+    assert_eq!(out.len(), s.oc * s.h_out() * s.w_out());
+    let planes = parity_planes(s, x);
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU has AVX2 and FMA, the only features the function is compiled for.
+            unsafe { accumulate_avx2_fma(s, &planes, weights, bias, out) };
+            return;
+        }
+    }
+    accumulate::<false>(s, &planes, weights, bias, out);
+}
+
+/// The zero-padded input split by padded column parity: `[c_in][parity][h + 2][w / 2 + 1]`.
+/// Output pixel `ox`'s kernel column `kx` reads padded column `2·ox + kx`, which is entry
+/// `ox + kx / 2` of plane `kx % 2`: eight neighbouring output pixels read eight neighbouring floats.
+fn parity_planes(s: &StridedConvShape, x: &[f32]) -> Vec<f32> {
+    let (rows, half) = s.plane_dims();
+    let mut planes = vec![0.0f32; s.c_in * 2 * rows * half];
+    for c in 0..s.c_in {
+        for y in 0..s.h {
+            let src = &x[(c * s.h + y) * s.w..][..s.w];
+            // padded column xp = x + 1: input pair (2j, 2j + 1) lands at odd[j] and even[j + 1]
+            let (before, after) = planes.split_at_mut(((c * 2 + 1) * rows + y + 1) * half);
+            let even = &mut before[((c * 2) * rows + y + 1) * half..][1..half];
+            let odd = &mut after[..half - 1];
+            for ((pair, e), o) in src.chunks_exact(2).zip(even).zip(odd) {
+                *o = pair[0];
+                *e = pair[1];
+            }
+        }
+    }
+    planes
+}
+
+/// The kernel as `[oc / 8][c_in][4][4][8]`: the eight weights one input vector meets, together.
+fn blocked_weights(s: &StridedConvShape, kernel: &[f32]) -> Vec<f32> {
+    let mut out = vec![0.0f32; kernel.len()];
+    for o in 0..s.oc {
+        let (block, lane) = (o / OC_BLOCK, o % OC_BLOCK);
+        for c in 0..s.c_in {
+            for tap in 0..K * K {
+                let dst = ((block * s.c_in + c) * K * K + tap) * OC_BLOCK + lane;
+                out[dst] = kernel[(o * s.c_in + c) * K * K + tap];
+            }
+        }
+    }
+    out
+}
+
+/// [`accumulate`] written with AVX2 + FMA intrinsics, so that the register blocking (eight 8-lane
+/// accumulators, each loaded input vector feeding eight FMAs) does not depend on the
+/// auto-vectoriser: 1.1 ms for the second encoder layer (32 × 256 × 4096, 59 GFLOP/s) on the 2-core
+/// Zen 4, where tract's lazy im2col product takes 3.0 ms and OpenBLAS's GEMM alone 1.4 ms.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA, and the slices the sizes [`conv4x4_stride2`] checks.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::needless_range_loop)] // constant-index accumulators stay in registers
+unsafe fn accumulate_avx2_fma(
+    s: &StridedConvShape,
+    planes: &[f32],
+    weights: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    const { assert!(LANES == 8 && OC_BLOCK == 8) };
+    let (rows, half) = s.plane_dims();
+    let (h_out, w_out) = (s.h_out(), s.w_out());
+    let taps = s.c_in * K * K;
+    let planes = planes.as_ptr();
+    for block in 0..s.oc / OC_BLOCK {
+        let block_weights = weights[block * taps * OC_BLOCK..][..taps * OC_BLOCK].as_ptr();
+        let block_bias = &bias[block * OC_BLOCK..][..OC_BLOCK];
+        for oy in 0..h_out {
+            for ox in (0..w_out).step_by(LANES) {
+                let mut acc = [_mm256_setzero_ps(); OC_BLOCK];
+                for o in 0..OC_BLOCK {
+                    acc[o] = _mm256_set1_ps(block_bias[o]);
+                }
+                let mut w = block_weights;
+                for c in 0..s.c_in {
+                    for ky in 0..K {
+                        // SAFETY (every pointer below): rows 2·oy + ky ≤ h + 1 < rows, and the
+                        // eight floats from ox + kx / 2 end at most at w_out < half.
+                        let row = 2 * oy + ky;
+                        let even = planes.add(((c * 2) * rows + row) * half + ox);
+                        let odd = planes.add(((c * 2 + 1) * rows + row) * half + ox);
+                        for input in [even, odd, even.add(1), odd.add(1)] {
+                            let v = _mm256_loadu_ps(input);
+                            for o in 0..OC_BLOCK {
+                                acc[o] =
+                                    _mm256_fmadd_ps(v, _mm256_broadcast_ss(&*w.add(o)), acc[o]);
+                            }
+                            w = w.add(OC_BLOCK);
+                        }
+                    }
+                }
+                for o in 0..OC_BLOCK {
+                    let dst =
+                        &mut out[((block * OC_BLOCK + o) * h_out + oy) * w_out + ox..][..LANES];
+                    _mm256_storeu_ps(dst.as_mut_ptr(), acc[o]);
+                }
+            }
+        }
+    }
+}
+
+/// The register-blocked loop. `FUSED`: multiply-add as one rounding (`mul_add`, an FMA
+/// instruction where the caller is compiled with it; a library call otherwise, so the portable
+/// path multiplies and adds).
+// Index loops over the constant-size accumulator keep it in registers (see tract's BlockedConv).
+#[allow(clippy::needless_range_loop)]
+#[inline(always)]
+fn accumulate<const FUSED: bool>(
+    s: &StridedConvShape,
+    planes: &[f32],
+    weights: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) {
+    let (rows, half) = s.plane_dims();
+    let (h_out, w_out) = (s.h_out(), s.w_out());
+    for block in 0..s.oc / OC_BLOCK {
+        let block_weights =
+            &weights[block * s.c_in * K * K * OC_BLOCK..][..s.c_in * K * K * OC_BLOCK];
+        let block_bias = &bias[block * OC_BLOCK..][..OC_BLOCK];
+        for oy in 0..h_out {
+            for ox in (0..w_out).step_by(LANES) {
+                let mut acc = [[0.0f32; LANES]; OC_BLOCK];
+                for o in 0..OC_BLOCK {
+                    acc[o] = [block_bias[o]; LANES];
+                }
+                for c in 0..s.c_in {
+                    for ky in 0..K {
+                        let row = 2 * oy + ky;
+                        for kx in 0..K {
+                            let plane = (c * 2 + kx % 2) * rows + row;
+                            let start = plane * half + ox + kx / 2;
+                            let v: &[f32; LANES] = planes[start..start + LANES]
+                                .try_into()
+                                .expect("a slice of LANES floats");
+                            let tap = ((c * K + ky) * K + kx) * OC_BLOCK;
+                            let wv: &[f32; OC_BLOCK] = block_weights[tap..tap + OC_BLOCK]
+                                .try_into()
+                                .expect("a slice of OC_BLOCK floats");
+                            for o in 0..OC_BLOCK {
+                                for l in 0..LANES {
+                                    acc[o][l] = if FUSED {
+                                        v[l].mul_add(wv[o], acc[o][l])
+                                    } else {
+                                        acc[o][l] + v[l] * wv[o]
+                                    };
+                                }
+                            }
+                        }
+                    }
+                }
+                for o in 0..OC_BLOCK {
+                    let dst = ((block * OC_BLOCK + o) * h_out + oy) * w_out + ox;
+                    out[dst..dst + LANES].copy_from_slice(&acc[o]);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The convolution by its definition, in f64.
+    fn reference(s: &StridedConvShape, x: &[f32], kernel: &[f32], bias: &[f32]) -> Vec<f32> {
+        let (ho, wo) = (s.h_out(), s.w_out());
+        let mut out = vec![0.0f32; s.oc * ho * wo];
+        for o in 0..s.oc {
+            for oy in 0..ho {
+                for ox in 0..wo {
+                    let mut sum = bias[o] as f64;
+                    for c in 0..s.c_in {
+                        for ky in 0..K {
+                            for kx in 0..K {
+                                let (y, xx) =
+                                    ((2 * oy + ky) as isize - 1, (2 * ox + kx) as isize - 1);
+                                if y < 0 || xx < 0 || y >= s.h as isize || xx >= s.w as isize {
+                                    continue;
+                                }
+                                let v = x[(c * s.h + y as usize) * s.w + xx as usize] as f64;
+                                sum += v * kernel[((o * s.c_in + c) * K + ky) * K + kx] as f64;
+                            }
+                        }
+                    }
+                    out[(o * ho + oy) * wo + ox] = sum as f32;
+                }
+            }
+        }
+        out
+    }
+
+    fn values(n: usize, seed: u32) -> Vec<f32> {
+        // a small deterministic generator: no test depends on a random crate's stream
+        let mut state = seed.wrapping_mul(2654435761).wrapping_add(1);
+        (0..n)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 17;
+                state ^= state << 5;
+                (state % 2001) as f32 / 1000.0 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn matches_the_definition_on_every_border() {
+        for s in [
+            StridedConvShape {
+                c_in: 3,
+                h: 16,
+                w: 16,
+                oc: 8,
+            },
+            StridedConvShape {
+                c_in: 5,
+                h: 6,
+                w: 32,
+                oc: 16,
+            },
+            StridedConvShape {
+                c_in: 1,
+                h: 2,
+                w: 16,
+                oc: 8,
+            },
+        ] {
+            let x = values(s.c_in * s.h * s.w, 1);
+            let kernel = values(s.oc * s.c_in * K * K, 2);
+            let bias = values(s.oc, 3);
+            let mut out = vec![f32::NAN; s.oc * s.h_out() * s.w_out()];
+            conv4x4_stride2(&s, &x, &kernel, &bias, &mut out);
+            let want = reference(&s, &x, &kernel, &bias);
+            let worst = out
+                .iter()
+                .zip(&want)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            assert!(worst <= 1e-5, "{s:?}: max abs difference {worst}");
+        }
+    }
+
+    #[test]
+    fn the_portable_loop_agrees_with_the_dispatched_one() {
+        let s = StridedConvShape {
+            c_in: 4,
+            h: 8,
+            w: 32,
+            oc: 8,
+        };
+        let (x, kernel, bias) = (values(4 * 8 * 32, 4), values(8 * 4 * 16, 5), values(8, 6));
+        let mut dispatched = vec![0.0; 8 * 4 * 16];
+        conv4x4_stride2(&s, &x, &kernel, &bias, &mut dispatched);
+        let mut portable = vec![0.0; 8 * 4 * 16];
+        let (planes, weights) = (parity_planes(&s, &x), blocked_weights(&s, &kernel));
+        accumulate::<false>(&s, &planes, &weights, &bias, &mut portable);
+        for (a, b) in dispatched.iter().zip(&portable) {
+            assert!((a - b).abs() <= 1e-5, "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn shapes_outside_the_loop_are_left_to_tract() {
+        let ok = StridedConvShape {
+            c_in: 3,
+            h: 256,
+            w: 256,
+            oc: 16,
+        };
+        assert!(ok.supported());
+        assert!(!StridedConvShape { oc: 12, ..ok }.supported()); // not a multiple of eight
+        assert!(!StridedConvShape { w: 8, ..ok }.supported()); // four output pixels
+        assert!(!StridedConvShape { w: 40, ..ok }.supported()); // twenty: not a multiple of eight
+        assert!(!StridedConvShape { h: 255, ..ok }.supported());
+    }
+}
