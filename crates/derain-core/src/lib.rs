@@ -34,6 +34,7 @@ pub mod profile;
 pub mod resize;
 mod steer;
 mod strided_conv;
+mod strided_conv_transpose;
 
 pub use contract::{Contract, ContractKind, FrameSpec, RoadCrop};
 pub use derain::Derainer;

@@ -44,8 +44,10 @@ pub struct LoadOptions {
     /// Lower convolutions to im2col and a matrix product, lazily packed for 2×2 kernels too,
     /// rather than tract's direct spatial convolution.
     pub prefer_im2col: bool,
-    /// Run the 4×4 stride-2 convolutions that fit it with this crate's direct, register-blocked
-    /// loop (`strided_conv.rs`) instead of tract's im2col matrix product. On by default; a
+    /// Run the 4×4 stride-2 convolutions that fit them with this crate's direct, register-blocked
+    /// loops instead of tract's lowering: the encoder's (`strided_conv.rs`, not im2col and a
+    /// matrix product) and the few-channel output layer's transposed one
+    /// (`strided_conv_transpose.rs`, not a product and a scatter-add). On by default; a
     /// deployer (or a benchmark measuring it) turns it off with `DERAIN_NO_DIRECT_CONV=1`.
     pub direct_strided_conv: bool,
 }

@@ -41,6 +41,7 @@ pub(crate) fn optimize(
         // its codegen lowers them to matrix products.
         model = model.into_decluttered()?;
         crate::strided_conv::use_direct_strided_convs(&mut model)?;
+        crate::strided_conv_transpose::use_direct_conv_transposes(&mut model)?;
     }
     let plan = || model.into_optimized()?.into_runnable();
     if !options.prefer_im2col {

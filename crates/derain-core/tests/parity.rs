@@ -250,12 +250,13 @@ fn the_conv_transpose_rewrite_changes_nothing_but_speed() {
     assert!(diff <= 1e-5, "rewrite moved the output by {diff:e}");
 }
 
-/// The encoder's 4×4 stride-2 layers run in the crate's direct loop where they fit (eight or more
-/// output channels in eights, an output eight or more pixels wide in eights), tract's lowering
-/// everywhere else; `every_lowering_matches_torch_and_onnxruntime` checks both compute the same.
+/// The encoder's 4×4 stride-2 layers (eight or more output channels in eights, an output eight or
+/// more pixels wide in eights) and the 3-channel output layer run in the crate's direct loops,
+/// tract's lowering everywhere else; `every_lowering_matches_torch_and_onnxruntime` checks both
+/// compute the same.
 #[test]
-fn the_direct_strided_convolution_is_in_the_plan_where_it_fits() {
-    let direct_nodes = |options: &LoadOptions| {
+fn the_direct_strided_convolutions_are_in_the_plan_where_they_fit() {
+    let direct_nodes = |options: &LoadOptions, op: &str| {
         derain_core::profile::node_profile(
             fixture("derain_net.onnx"),
             derain_core::ContractKind::Derain,
@@ -264,13 +265,30 @@ fn the_direct_strided_convolution_is_in_the_plan_where_it_fits() {
         )
         .unwrap()
         .into_iter()
-        .filter(|node| node.op == "DirectStridedConv4x4")
+        .filter(|node| node.op == op)
         .count()
     };
-    assert!(direct_nodes(&LoadOptions::default()) >= 1);
     let off = LoadOptions {
         direct_strided_conv: false,
         ..LoadOptions::default()
     };
-    assert_eq!(direct_nodes(&off), 0);
+    assert!(direct_nodes(&LoadOptions::default(), "DirectStridedConv4x4") >= 1);
+    assert_eq!(direct_nodes(&off, "DirectStridedConv4x4"), 0);
+    // the transposed loop needs AVX2 + FMA; elsewhere tract's lowering stays
+    if cfg!(target_arch = "x86_64") && avx2_fma() {
+        let op = "DirectStridedConvTranspose4x4";
+        assert_eq!(direct_nodes(&LoadOptions::default(), op), 1);
+        assert_eq!(direct_nodes(&off, op), 0);
+    }
+}
+
+fn avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }

@@ -1,0 +1,504 @@
+//! A direct 4×4, stride-2, pad-1 transposed convolution with few output channels, as a tract op:
+//! derain_net's output layer (16 → 3 channels, 128×128 → 256×256).
+//!
+//! tract 0.23 lowers `ConvTranspose` to a matrix product giving every (output channel, kernel tap,
+//! input pixel) triple and `DeconvSum`, a scatter-add of them into the output. `optimize.rs`
+//! rewrites the decoder's wide layers as one all-phase convolution, but the 3-channel output layer
+//! stays with tract (12 phase channels are too few rows for its matrix kernels), and on the 2-core
+//! Zen 4 it was the costliest node of the shipped model: 1.6 ms product + 0.7 ms packing + 1.2 ms
+//! scatter for 25 MFLOP.
+//!
+//! Each output pixel of phase `(a, b)` (row parity, column parity) sees 2×2 of the 16 taps: two
+//! input rows ([`phase_rows`]) and the input columns `x - 1, x` (b = 0) or `x, x + 1` (b = 1),
+//! for output column `2x + b`. So for eight consecutive input columns three loads of a zero-padded input row (at
+//! `x - 1`, `x`, `x + 1`) serve both column phases of eight output pixel pairs, which are then
+//! interleaved into sixteen consecutive output floats. Every output channel keeps its two 8-lane
+//! accumulators in registers over the `C_in × 2` input rows of its row phase; nothing is scattered.
+//! Exact fp32 apart from the order of the sums.
+//!
+//! It replaces a `ConvTranspose` only where it fits ([`eligible`]): f32, NCHW, one group, an ONNX
+//! kernel (`[C_in, C_out, 4, 4]`, which tract holds as OIHW `[C_out, C_in, 4, 4]`), stride 2, no dilation, one pixel of padding on every side and no
+//! output padding, one to four output channels, an input width that is a multiple of eight, and a
+//! CPU with AVX2 and FMA (elsewhere tract's lowering stays).
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::cnn::{Deconv, KernelFormat, PaddingSpec};
+use tract_onnx::tract_core::ops::nn::DataFormat;
+
+/// Input columns computed together: eight f32, one 256-bit vector.
+const LANES: usize = 8;
+/// The kernel's side.
+const K: usize = 4;
+/// The most output channels the loop keeps in registers (two accumulators each).
+const MAX_OC: usize = 4;
+
+/// Input `[1, c_in, h, w]`, kernel `[oc, c_in, 4, 4]` (tract's OIHW), output `[1, oc, 2h, 2w]`.
+#[derive(Debug, Clone, Copy, Hash, PartialEq, Eq)]
+pub struct TransposedShape {
+    pub c_in: usize,
+    pub h: usize,
+    pub w: usize,
+    pub oc: usize,
+}
+
+impl TransposedShape {
+    fn supported(&self) -> bool {
+        self.c_in > 0
+            && self.h > 0
+            && self.w >= LANES
+            && self.w % LANES == 0
+            && (1..=MAX_OC).contains(&self.oc)
+    }
+}
+
+/// The two (padded input row, kernel row) pairs an output row of parity `a` sums, for input row
+/// `y = oy / 2`; the padded input has one zero row above (padded row `r` is input row `r - 1`).
+/// Output row `2y` reads input row `y` with kernel row 1 and `y - 1` with row 3; output row
+/// `2y + 1` reads `y + 1` with row 0 and `y` with row 2 (ConvTranspose: `oy = 2 iy - 1 + ky`).
+fn phase_rows(a: usize, y: usize) -> [(usize, usize); 2] {
+    if a == 0 {
+        [(y + 1, 1), (y, 3)]
+    } else {
+        [(y + 2, 0), (y + 1, 2)]
+    }
+}
+
+/// The direct transposed convolution, its constant weights laid out once, at plan time.
+#[derive(Debug, Clone, Hash, PartialEq, Eq)]
+pub struct DirectStridedConvTranspose {
+    pub shape: TransposedShape,
+    /// `[a][c_in][j][4][oc]`: for row phase `a`, input channel `c` and its `j`-th row pair, the
+    /// weights of kernel columns 1 and 3 (even output columns, inputs `x` and `x - 1`), then 0 and
+    /// 2 (odd output columns, inputs `x + 1` and `x`), each for every output channel.
+    weights: Arc<Tensor>,
+    bias: Arc<Tensor>,
+}
+
+impl DirectStridedConvTranspose {
+    /// The op for `shape` from tract's OIHW `[oc, c_in, 4, 4]` `kernel` (ONNX's `[c_in, oc, 4, 4]`
+    /// transposed when tract loads the graph) and a `bias` of `oc` values, one value, or none.
+    pub fn new(shape: TransposedShape, kernel: &Tensor, bias: &Tensor) -> TractResult<Self> {
+        ensure!(shape.supported(), "unsupported shape {shape:?}");
+        let kernel = kernel.cast_to::<f32>()?;
+        let bias = bias.cast_to::<f32>()?;
+        let kernel = kernel.try_as_plain_ram()?;
+        let bias = bias.try_as_plain_ram()?;
+        let (kernel, bias) = (kernel.as_slice::<f32>()?, bias.as_slice::<f32>()?);
+        ensure!(
+            kernel.len() == shape.c_in * shape.oc * K * K,
+            "kernel has {} values",
+            kernel.len()
+        );
+        let bias: Vec<f32> = match bias.len() {
+            0 => vec![0.0; shape.oc],
+            1 => vec![bias[0]; shape.oc],
+            n if n == shape.oc => bias.to_vec(),
+            n => bail!("bias has {n} values for {} output channels", shape.oc),
+        };
+        let weights = phase_weights(&shape, kernel);
+        Ok(DirectStridedConvTranspose {
+            shape,
+            weights: Arc::new(Tensor::from_shape(&[weights.len()], &weights)?),
+            bias: Arc::new(Tensor::from_shape(&[shape.oc], &bias)?),
+        })
+    }
+}
+
+impl Op for DirectStridedConvTranspose {
+    fn name(&self) -> StaticName {
+        "DirectStridedConvTranspose4x4".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        let s = self.shape;
+        Ok(vec![format!(
+            "{}×{}×{} → {}×{}×{} (4×4, stride 2, pad 1)",
+            s.c_in,
+            s.h,
+            s.w,
+            s.oc,
+            2 * s.h,
+            2 * s.w
+        )])
+    }
+
+    tract_onnx::tract_core::op_as_typed_op!();
+}
+
+impl EvalOp for DirectStridedConvTranspose {
+    tract_onnx::tract_core::op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let s = self.shape;
+        let x = args_1!(inputs);
+        let x = x.cast_to::<f32>()?;
+        let x = x.try_as_plain_ram()?;
+        let x = x.as_slice::<f32>()?;
+        ensure!(
+            x.len() == s.c_in * s.h * s.w,
+            "input has {} values",
+            x.len()
+        );
+        let weights = self.weights.try_as_plain_ram()?;
+        let bias = self.bias.try_as_plain_ram()?;
+        let mut output = Tensor::zero::<f32>(&[1, s.oc, 2 * s.h, 2 * s.w])?;
+        {
+            let mut view = output.try_as_plain_ram_mut()?;
+            let out = view.as_slice_mut::<f32>()?;
+            run(
+                &s,
+                x,
+                weights.as_slice::<f32>()?,
+                bias.as_slice::<f32>()?,
+                out,
+            );
+        }
+        Ok(tvec!(output.into_tvalue()))
+    }
+}
+
+impl TypedOp for DirectStridedConvTranspose {
+    fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let s = self.shape;
+        Ok(tvec!(f32::fact([1, s.oc, 2 * s.h, 2 * s.w])))
+    }
+
+    tract_onnx::tract_core::as_op!();
+}
+
+/// Whether this CPU runs the loop (elsewhere tract's lowering is kept: the loop has no portable
+/// fast path).
+fn host_supported() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// The shape a tract `Deconv` node would hand this op, or None where it does not fit exactly.
+pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<TransposedShape> {
+    let deconv = node.op_as::<Deconv>()?;
+    let spec = &deconv.pool_spec;
+    let one_each_side = match &spec.padding {
+        PaddingSpec::Explicit(before, after) | PaddingSpec::ExplicitOnnxPool(before, after, _) => {
+            before.as_slice() == [1, 1] && after.as_slice() == [1, 1]
+        }
+        _ => false,
+    };
+    if !one_each_side
+        || deconv.group != 1
+        || deconv.kernel_format != KernelFormat::OIHW
+        || deconv.adjustments.iter().any(|&a| a != 0)
+        || spec.data_format != DataFormat::NCHW
+        || node.inputs.len() != 3
+        || spec.kernel_shape.as_slice() != [K, K]
+        || spec.strides().as_ref() != [2, 2]
+        || spec.dilations().as_ref() != [1, 1]
+    {
+        return None;
+    }
+    let input = model.outlet_fact(node.inputs[0]).ok()?;
+    if input.datum_type != f32::datum_type() {
+        return None;
+    }
+    let &[1, c_in, h, w] = input.shape.as_concrete()? else {
+        return None;
+    };
+    let output = model.outlet_fact(OutletId::new(node.id, 0)).ok()?;
+    let &[1, oc, ho, wo] = output.shape.as_concrete()? else {
+        return None;
+    };
+    let kernel = model.outlet_fact(node.inputs[1]).ok()?;
+    let shape = TransposedShape { c_in, h, w, oc };
+    (kernel.shape.as_concrete() == Some(&[oc, c_in, K, K][..])
+        && ho == 2 * h
+        && wo == 2 * w
+        && shape.supported()
+        && host_supported())
+    .then_some(shape)
+}
+
+/// Replaces every eligible `ConvTranspose` (tract's `Deconv`) of a decluttered `model` whose
+/// kernel and bias are constants by [`DirectStridedConvTranspose`]; returns how many.
+pub(crate) fn use_direct_conv_transposes(model: &mut TypedModel) -> TractResult<usize> {
+    let mut replaced = 0;
+    for id in model.eval_order()? {
+        let node = model.node(id);
+        let Some(shape) = eligible(model, node) else {
+            continue;
+        };
+        let konst = |i: usize| model.outlet_fact(node.inputs[i]).map(|f| f.konst.clone());
+        let (Some(kernel), Some(bias)) = (konst(1)?, konst(2)?) else {
+            continue;
+        };
+        let op = DirectStridedConvTranspose::new(shape, &kernel, &bias)?;
+        let patch = TypedModelPatch::replace_single_op(model, node, &node.inputs[..1], op)?;
+        patch.apply(model)?;
+        replaced += 1;
+    }
+    Ok(replaced)
+}
+
+/// The OIHW kernel `[oc][c_in][ky][kx]` as [`DirectStridedConvTranspose::weights`] lays it out.
+fn phase_weights(s: &TransposedShape, kernel: &[f32]) -> Vec<f32> {
+    let mut out = Vec::with_capacity(kernel.len());
+    for a in 0..2 {
+        for c in 0..s.c_in {
+            for (_, ky) in phase_rows(a, 0) {
+                for kx in [1, 3, 0, 2] {
+                    for o in 0..s.oc {
+                        out.push(kernel[((o * s.c_in + c) * K + ky) * K + kx]);
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The input with one zero pixel on every side: `[c_in][h + 2][w + 2]`.
+fn padded(s: &TransposedShape, x: &[f32]) -> Vec<f32> {
+    let (hp, wp) = (s.h + 2, s.w + 2);
+    let mut out = vec![0.0f32; s.c_in * hp * wp];
+    for c in 0..s.c_in {
+        for y in 0..s.h {
+            let dst = &mut out[(c * hp + y + 1) * wp + 1..][..s.w];
+            dst.copy_from_slice(&x[(c * s.h + y) * s.w..][..s.w]);
+        }
+    }
+    out
+}
+
+/// `x` `[c_in, h, w]` into `out` `[oc, 2h, 2w]`, with the weights of [`phase_weights`].
+fn run(s: &TransposedShape, x: &[f32], weights: &[f32], bias: &[f32], out: &mut [f32]) {
+    assert!(s.supported(), "unsupported shape {s:?}");
+    assert_eq!(x.len(), s.c_in * s.h * s.w);
+    assert_eq!(weights.len(), s.c_in * s.oc * K * K);
+    assert_eq!(bias.len(), s.oc);
+    assert_eq!(out.len(), s.oc * 4 * s.h * s.w);
+    let padded = padded(s, x);
+    #[cfg(target_arch = "x86_64")]
+    {
+        if host_supported() {
+            // SAFETY: the CPU has AVX2 and FMA; the sizes are checked above.
+            unsafe {
+                match s.oc {
+                    1 => accumulate_avx2_fma::<1>(s, &padded, weights, bias, out),
+                    2 => accumulate_avx2_fma::<2>(s, &padded, weights, bias, out),
+                    3 => accumulate_avx2_fma::<3>(s, &padded, weights, bias, out),
+                    _ => accumulate_avx2_fma::<4>(s, &padded, weights, bias, out),
+                }
+            }
+            return;
+        }
+    }
+    accumulate_portable(s, &padded, weights, bias, out);
+}
+
+/// The loop in plain Rust (for CPUs without AVX2 + FMA, and as the tests' second opinion).
+fn accumulate_portable(
+    s: &TransposedShape,
+    padded: &[f32],
+    weights: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) {
+    let (hp, wp) = (s.h + 2, s.w + 2);
+    let (ho, wo) = (2 * s.h, 2 * s.w);
+    for oy in 0..ho {
+        let (y, a) = (oy / 2, oy % 2);
+        for x in 0..s.w {
+            for o in 0..s.oc {
+                let (mut even, mut odd) = (bias[o], bias[o]);
+                for c in 0..s.c_in {
+                    for (j, (row, _)) in phase_rows(a, y).into_iter().enumerate() {
+                        let p = &padded[(c * hp + row) * wp + x..][..3];
+                        let w = &weights[((a * s.c_in + c) * 2 + j) * 4 * s.oc..][..4 * s.oc];
+                        even += p[1] * w[o] + p[0] * w[s.oc + o];
+                        odd += p[2] * w[2 * s.oc + o] + p[1] * w[3 * s.oc + o];
+                    }
+                }
+                out[(o * ho + oy) * wo + 2 * x] = even;
+                out[(o * ho + oy) * wo + 2 * x + 1] = odd;
+            }
+        }
+    }
+}
+
+/// The loop with AVX2 + FMA: per output row and eight input columns, two 8-lane accumulators per
+/// output channel (even and odd output columns), three loads per input row serving both.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA, `OC == s.oc`, and the slices the sizes [`run`] checks.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::needless_range_loop)] // constant-index accumulators stay in registers
+unsafe fn accumulate_avx2_fma<const OC: usize>(
+    s: &TransposedShape,
+    padded: &[f32],
+    weights: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let (hp, wp) = (s.h + 2, s.w + 2);
+    let (ho, wo) = (2 * s.h, 2 * s.w);
+    let padded = padded.as_ptr();
+    for oy in 0..ho {
+        let (y, a) = (oy / 2, oy % 2);
+        let rows = phase_rows(a, y);
+        let phase_weights = weights[a * s.c_in * 2 * 4 * OC..][..s.c_in * 2 * 4 * OC].as_ptr();
+        for x0 in (0..s.w).step_by(LANES) {
+            let mut even = [_mm256_setzero_ps(); OC];
+            let mut odd = [_mm256_setzero_ps(); OC];
+            for o in 0..OC {
+                even[o] = _mm256_set1_ps(bias[o]);
+                odd[o] = even[o];
+            }
+            let mut w = phase_weights;
+            for c in 0..s.c_in {
+                for (row, _) in rows {
+                    // SAFETY: row < h + 2 and x0 + 2 + 8 <= w + 2: inside the padded input.
+                    let p = padded.add((c * hp + row) * wp + x0);
+                    let (left, centre, right) = (
+                        _mm256_loadu_ps(p),
+                        _mm256_loadu_ps(p.add(1)),
+                        _mm256_loadu_ps(p.add(2)),
+                    );
+                    for o in 0..OC {
+                        let tap = |k: usize| _mm256_broadcast_ss(&*w.add(k * OC + o));
+                        even[o] = _mm256_fmadd_ps(centre, tap(0), even[o]);
+                        even[o] = _mm256_fmadd_ps(left, tap(1), even[o]);
+                        odd[o] = _mm256_fmadd_ps(right, tap(2), odd[o]);
+                        odd[o] = _mm256_fmadd_ps(centre, tap(3), odd[o]);
+                    }
+                    w = w.add(4 * OC);
+                }
+            }
+            for o in 0..OC {
+                // interleave: even[i], odd[i] are output columns 2(x0 + i) and 2(x0 + i) + 1
+                let low = _mm256_unpacklo_ps(even[o], odd[o]);
+                let high = _mm256_unpackhi_ps(even[o], odd[o]);
+                let dst = &mut out[(o * ho + oy) * wo + 2 * x0..][..2 * LANES];
+                _mm256_storeu_ps(dst.as_mut_ptr(), _mm256_permute2f128_ps(low, high, 0x20));
+                _mm256_storeu_ps(
+                    dst.as_mut_ptr().add(LANES),
+                    _mm256_permute2f128_ps(low, high, 0x31),
+                );
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// ConvTranspose by its definition (`oy = 2 iy - 1 + ky`, kernel `[oc][c_in][ky][kx]`), in f64.
+    fn reference(s: &TransposedShape, x: &[f32], kernel: &[f32], bias: &[f32]) -> Vec<f32> {
+        let (ho, wo) = (2 * s.h, 2 * s.w);
+        let mut out: Vec<f64> = (0..s.oc * ho * wo)
+            .map(|i| bias[i / (ho * wo)] as f64)
+            .collect();
+        for c in 0..s.c_in {
+            for iy in 0..s.h {
+                for ix in 0..s.w {
+                    for o in 0..s.oc {
+                        for ky in 0..K {
+                            for kx in 0..K {
+                                let (oy, ox) =
+                                    ((2 * iy + ky) as isize - 1, (2 * ix + kx) as isize - 1);
+                                if oy < 0 || ox < 0 || oy >= ho as isize || ox >= wo as isize {
+                                    continue;
+                                }
+                                out[(o * ho + oy as usize) * wo + ox as usize] +=
+                                    x[(c * s.h + iy) * s.w + ix] as f64
+                                        * kernel[((o * s.c_in + c) * K + ky) * K + kx] as f64;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        out.into_iter().map(|v| v as f32).collect()
+    }
+
+    fn values(n: usize, seed: u32) -> Vec<f32> {
+        let mut state = seed.wrapping_mul(2654435761).wrapping_add(1);
+        (0..n)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 17;
+                state ^= state << 5;
+                (state % 2001) as f32 / 1000.0 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn both_loops_match_the_definition_on_every_border() {
+        for s in [
+            TransposedShape {
+                c_in: 16,
+                h: 5,
+                w: 16,
+                oc: 3,
+            },
+            TransposedShape {
+                c_in: 2,
+                h: 1,
+                w: 8,
+                oc: 1,
+            },
+            TransposedShape {
+                c_in: 3,
+                h: 4,
+                w: 24,
+                oc: 4,
+            },
+            TransposedShape {
+                c_in: 4,
+                h: 3,
+                w: 8,
+                oc: 2,
+            },
+        ] {
+            let x = values(s.c_in * s.h * s.w, 1);
+            let kernel = values(s.c_in * s.oc * K * K, 2);
+            let bias = values(s.oc, 3);
+            let want = reference(&s, &x, &kernel, &bias);
+            let weights = phase_weights(&s, &kernel);
+            let mut fast = vec![f32::NAN; want.len()];
+            run(&s, &x, &weights, &bias, &mut fast);
+            let mut portable = vec![f32::NAN; want.len()];
+            accumulate_portable(&s, &padded(&s, &x), &weights, &bias, &mut portable);
+            for (name, got) in [("dispatched", &fast), ("portable", &portable)] {
+                let worst = got
+                    .iter()
+                    .zip(&want)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0f32, f32::max);
+                assert!(worst <= 1e-5, "{name} {s:?}: max abs difference {worst}");
+            }
+        }
+    }
+
+    #[test]
+    fn shapes_outside_the_loop_are_left_to_tract() {
+        let ok = TransposedShape {
+            c_in: 16,
+            h: 128,
+            w: 128,
+            oc: 3,
+        };
+        assert!(ok.supported());
+        assert!(!TransposedShape { oc: 5, ..ok }.supported());
+        assert!(!TransposedShape { w: 12, ..ok }.supported());
+        assert!(!TransposedShape { w: 4, ..ok }.supported());
+    }
+}
