@@ -13,6 +13,14 @@
 //! does it, see [`axis_placement`]). The multiply-adds are the same, the scatter is gone, and an
 //! inference-mode `BatchNormalization` after the node is folded into the new weights.
 //!
+//! **Direct strided convolutions.** On the decluttered graph, before tract's codegen, the 4×4
+//! stride-2 convolutions that fit (`strided_conv.rs`) and the few-channel output layer's 4×4
+//! stride-2 `ConvTranspose` (`strided_conv_transpose.rs`) become this crate's own ops: direct loops
+//! with register-blocked accumulators, where tract's wide, shallow matrix products over a gathered
+//! im2col (and, for the transposed one, a scatter-add) ran at a fifth of the 1×1 layers' rate. On the
+//! 2-core Zen 4 they take the shipped model from 16.8-17.2 to 13.1-13.2 ms a frame (the crate's
+//! README).
+//!
 //! **Lowering knobs.** tract picks a direct spatial convolution for the 3-channel input layer and
 //! eager im2col for 2×2 kernels; im2col with a lazily packed matrix product is faster for both
 //! here.
