@@ -583,14 +583,19 @@ def test_steering_refuses_wrong_models_with_the_file_named(tiny_recording, tiny_
     assert not (tmp_path / steering.RESULTS_FILE).exists()
 
 
+def _steering_command(recording, models) -> list[str]:
+    """`derain experiment steering` on the tiny recording and models, quiet, without the speed table."""
+    return [
+        "experiment", "steering", "--data", str(recording), "--derain", str(models["derain"]),
+        "--prenet", str(models["prenet"]), "--pilotnet", str(models["pilotnet"]),
+        "--backend", "onnxruntime", "--jobs", "2", "--no-progress", "--speed-seconds", "0",
+    ]  # fmt: skip
+
+
 def test_steering_takes_the_test_towns_of_more_recordings(tiny_recording, tiny_models, tmp_path, capsys):
     second = tmp_path / "second-draw"
     second.symlink_to(tiny_recording, target_is_directory=True)
-    base = [
-        "experiment", "steering", "--data", str(tiny_recording), "--derain", str(tiny_models["derain"]),
-        "--prenet", str(tiny_models["prenet"]), "--pilotnet", str(tiny_models["pilotnet"]),
-        "--backend", "onnxruntime", "--jobs", "2", "--no-progress", "--speed-seconds", "0",
-    ]  # fmt: skip
+    base = _steering_command(tiny_recording, tiny_models)
     assert main([*base, "--out", str(tmp_path / "one")]) == 0
     assert main([*base, "--out", str(tmp_path / "two"), "--more-test", str(second)]) == 0
     one = json.loads((tmp_path / "one" / steering.RESULTS_FILE).read_text())
@@ -613,11 +618,7 @@ def test_steering_takes_the_test_towns_of_more_recordings(tiny_recording, tiny_m
 
 
 def test_steering_skip_prenet_leaves_its_row_out_and_keeps_ours(tiny_recording, tiny_models, tmp_path):
-    base = [
-        "experiment", "steering", "--data", str(tiny_recording), "--derain", str(tiny_models["derain"]),
-        "--prenet", str(tiny_models["prenet"]), "--pilotnet", str(tiny_models["pilotnet"]),
-        "--backend", "onnxruntime", "--jobs", "2", "--no-progress", "--speed-seconds", "0",
-    ]  # fmt: skip
+    base = _steering_command(tiny_recording, tiny_models)
     assert main([*base, "--out", str(tmp_path / "full")]) == 0
     assert main([*base, "--out", str(tmp_path / "skip"), "--skip-prenet"]) == 0
     full = json.loads((tmp_path / "full" / steering.RESULTS_FILE).read_text())
@@ -638,7 +639,9 @@ def test_steering_skip_prenet_leaves_its_row_out_and_keeps_ours(tiny_recording, 
     from derain.experiments import steering_compare as sc
 
     result = sc.compare(sc.read_frames(tmp_path / "full"), sc.read_frames(tmp_path / "skip"), draws=200)
-    assert all(row["mean_diff"] == pytest.approx(0.0, abs=1e-3) for row in result["rows"])
+    # (R² is undefined, NaN, where the tiny models' predictions do not vary)
+    diffs = {row["name"]: row["mean_diff"] for row in result["rows"]}
+    assert all(math.isnan(d) or abs(d) <= 1e-3 for d in diffs.values()), diffs
 
 
 def test_speed_table_and_its_difference_line_on_fixed_rows():

@@ -21,6 +21,7 @@
 
 pub mod contract;
 mod derain;
+mod direct_conv;
 mod error;
 mod history;
 mod image_io;

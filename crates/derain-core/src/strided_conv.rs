@@ -26,6 +26,8 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat};
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
+use crate::direct_conv::{host_has_avx2_fma, ConstantWeights};
+
 /// Output pixels computed together: eight f32, one 256-bit vector.
 const LANES: usize = 8;
 /// Output channels whose accumulators stay in registers together.
@@ -72,38 +74,19 @@ impl StridedConvShape {
 #[derive(Debug, Clone, Hash, PartialEq, Eq)]
 pub struct DirectStridedConv {
     pub shape: StridedConvShape,
-    /// The kernel as [`blocked_weights`] lays it out.
-    weights: Arc<Tensor>,
-    /// One bias per output channel.
-    bias: Arc<Tensor>,
+    /// The kernel as [`blocked_weights`] lays it out, and the bias.
+    constants: ConstantWeights,
 }
 
 impl DirectStridedConv {
     /// The op for `shape` from an OIHW `kernel` and a `bias` of `oc` values, one value, or none.
     pub fn new(shape: StridedConvShape, kernel: &Tensor, bias: &Tensor) -> TractResult<Self> {
         ensure!(shape.supported(), "unsupported shape {shape:?}");
-        let kernel = kernel.cast_to::<f32>()?;
-        let bias = bias.cast_to::<f32>()?;
-        let kernel = kernel.try_as_plain_ram()?;
-        let bias = bias.try_as_plain_ram()?;
-        let (kernel, bias) = (kernel.as_slice::<f32>()?, bias.as_slice::<f32>()?);
-        ensure!(
-            kernel.len() == shape.oc * shape.c_in * K * K,
-            "kernel has {} values",
-            kernel.len()
-        );
-        let bias: Vec<f32> = match bias.len() {
-            0 => vec![0.0; shape.oc],
-            1 => vec![bias[0]; shape.oc],
-            n if n == shape.oc => bias.to_vec(),
-            n => bail!("bias has {n} values for {} output channels", shape.oc),
-        };
-        let weights = blocked_weights(&shape, kernel);
-        Ok(DirectStridedConv {
-            shape,
-            weights: Arc::new(Tensor::from_shape(&[weights.len()], &weights)?),
-            bias: Arc::new(Tensor::from_shape(&[shape.oc], &bias)?),
-        })
+        let kernel_len = shape.oc * shape.c_in * K * K;
+        let constants = ConstantWeights::new(kernel, bias, kernel_len, shape.oc, |kernel| {
+            blocked_weights(&shape, kernel)
+        })?;
+        Ok(DirectStridedConv { shape, constants })
     }
 }
 
@@ -133,30 +116,13 @@ impl EvalOp for DirectStridedConv {
 
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         let s = self.shape;
-        let x = args_1!(inputs);
-        let x = x.cast_to::<f32>()?;
-        let x = x.try_as_plain_ram()?;
-        let x = x.as_slice::<f32>()?;
-        ensure!(
-            x.len() == s.c_in * s.h * s.w,
-            "input has {} values",
-            x.len()
-        );
-        let weights = self.weights.try_as_plain_ram()?;
-        let bias = self.bias.try_as_plain_ram()?;
-        let mut output = Tensor::zero::<f32>(&[1, s.oc, s.h_out(), s.w_out()])?;
-        {
-            let mut view = output.try_as_plain_ram_mut()?;
-            let out = view.as_slice_mut::<f32>()?;
-            run_blocked(
-                &s,
-                x,
-                weights.as_slice::<f32>()?,
-                bias.as_slice::<f32>()?,
-                out,
-            );
-        }
-        Ok(tvec!(output.into_tvalue()))
+        let output_shape = [1, s.oc, s.h_out(), s.w_out()];
+        self.constants.eval(
+            inputs,
+            s.c_in * s.h * s.w,
+            &output_shape,
+            |x, weights, bias, out| run_blocked(&s, x, weights, bias, out),
+        )
     }
 }
 
@@ -248,8 +214,7 @@ fn run_blocked(s: &StridedConvShape, x: &[f32], weights: &[f32], bias: &[f32], o
     let planes = parity_planes(s, x);
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
+        if host_has_avx2_fma() {
             // SAFETY: the CPU has AVX2 and FMA, the only features the function is compiled for.
             unsafe { accumulate_avx2_fma(s, &planes, weights, bias, out) };
             return;
@@ -417,6 +382,7 @@ fn accumulate<const FUSED: bool>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::direct_conv::test_values as values;
 
     /// The convolution by its definition, in f64.
     fn reference(s: &StridedConvShape, x: &[f32], kernel: &[f32], bias: &[f32]) -> Vec<f32> {
@@ -444,19 +410,6 @@ mod tests {
             }
         }
         out
-    }
-
-    fn values(n: usize, seed: u32) -> Vec<f32> {
-        // a small deterministic generator: no test depends on a random crate's stream
-        let mut state = seed.wrapping_mul(2654435761).wrapping_add(1);
-        (0..n)
-            .map(|_| {
-                state ^= state << 13;
-                state ^= state >> 17;
-                state ^= state << 5;
-                (state % 2001) as f32 / 1000.0 - 1.0
-            })
-            .collect()
     }
 
     #[test]

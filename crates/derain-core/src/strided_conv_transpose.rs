@@ -26,6 +26,8 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::{Deconv, KernelFormat, PaddingSpec};
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
+use crate::direct_conv::{host_has_avx2_fma, ConstantWeights};
+
 /// Input columns computed together: eight f32, one 256-bit vector.
 const LANES: usize = 8;
 /// The kernel's side.
@@ -68,11 +70,10 @@ fn phase_rows(a: usize, y: usize) -> [(usize, usize); 2] {
 #[derive(Debug, Clone, Hash, PartialEq, Eq)]
 pub struct DirectStridedConvTranspose {
     pub shape: TransposedShape,
-    /// `[a][c_in][j][4][oc]`: for row phase `a`, input channel `c` and its `j`-th row pair, the
+    /// The kernel as `[a][c_in][j][4][oc]`, and the bias: for row phase `a`, input channel `c` and its `j`-th row pair, the
     /// weights of kernel columns 1 and 3 (even output columns, inputs `x` and `x - 1`), then 0 and
     /// 2 (odd output columns, inputs `x + 1` and `x`), each for every output channel.
-    weights: Arc<Tensor>,
-    bias: Arc<Tensor>,
+    constants: ConstantWeights,
 }
 
 impl DirectStridedConvTranspose {
@@ -80,28 +81,11 @@ impl DirectStridedConvTranspose {
     /// transposed when tract loads the graph) and a `bias` of `oc` values, one value, or none.
     pub fn new(shape: TransposedShape, kernel: &Tensor, bias: &Tensor) -> TractResult<Self> {
         ensure!(shape.supported(), "unsupported shape {shape:?}");
-        let kernel = kernel.cast_to::<f32>()?;
-        let bias = bias.cast_to::<f32>()?;
-        let kernel = kernel.try_as_plain_ram()?;
-        let bias = bias.try_as_plain_ram()?;
-        let (kernel, bias) = (kernel.as_slice::<f32>()?, bias.as_slice::<f32>()?);
-        ensure!(
-            kernel.len() == shape.c_in * shape.oc * K * K,
-            "kernel has {} values",
-            kernel.len()
-        );
-        let bias: Vec<f32> = match bias.len() {
-            0 => vec![0.0; shape.oc],
-            1 => vec![bias[0]; shape.oc],
-            n if n == shape.oc => bias.to_vec(),
-            n => bail!("bias has {n} values for {} output channels", shape.oc),
-        };
-        let weights = phase_weights(&shape, kernel);
-        Ok(DirectStridedConvTranspose {
-            shape,
-            weights: Arc::new(Tensor::from_shape(&[weights.len()], &weights)?),
-            bias: Arc::new(Tensor::from_shape(&[shape.oc], &bias)?),
-        })
+        let kernel_len = shape.c_in * shape.oc * K * K;
+        let constants = ConstantWeights::new(kernel, bias, kernel_len, shape.oc, |kernel| {
+            phase_weights(&shape, kernel)
+        })?;
+        Ok(DirectStridedConvTranspose { shape, constants })
     }
 }
 
@@ -131,30 +115,13 @@ impl EvalOp for DirectStridedConvTranspose {
 
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         let s = self.shape;
-        let x = args_1!(inputs);
-        let x = x.cast_to::<f32>()?;
-        let x = x.try_as_plain_ram()?;
-        let x = x.as_slice::<f32>()?;
-        ensure!(
-            x.len() == s.c_in * s.h * s.w,
-            "input has {} values",
-            x.len()
-        );
-        let weights = self.weights.try_as_plain_ram()?;
-        let bias = self.bias.try_as_plain_ram()?;
-        let mut output = Tensor::zero::<f32>(&[1, s.oc, 2 * s.h, 2 * s.w])?;
-        {
-            let mut view = output.try_as_plain_ram_mut()?;
-            let out = view.as_slice_mut::<f32>()?;
-            run(
-                &s,
-                x,
-                weights.as_slice::<f32>()?,
-                bias.as_slice::<f32>()?,
-                out,
-            );
-        }
-        Ok(tvec!(output.into_tvalue()))
+        let output_shape = [1, s.oc, 2 * s.h, 2 * s.w];
+        self.constants.eval(
+            inputs,
+            s.c_in * s.h * s.w,
+            &output_shape,
+            |x, weights, bias, out| run(&s, x, weights, bias, out),
+        )
     }
 }
 
@@ -165,19 +132,6 @@ impl TypedOp for DirectStridedConvTranspose {
     }
 
     tract_onnx::tract_core::as_op!();
-}
-
-/// Whether this CPU runs the loop (elsewhere tract's lowering is kept: the loop has no portable
-/// fast path).
-fn host_supported() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
 }
 
 /// The shape a tract `Deconv` node would hand this op, or None where it does not fit exactly.
@@ -219,7 +173,7 @@ pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<Transpose
         && ho == 2 * h
         && wo == 2 * w
         && shape.supported()
-        && host_supported())
+        && host_has_avx2_fma())
     .then_some(shape)
 }
 
@@ -284,7 +238,7 @@ fn run(s: &TransposedShape, x: &[f32], weights: &[f32], bias: &[f32], out: &mut 
     let padded = padded(s, x);
     #[cfg(target_arch = "x86_64")]
     {
-        if host_supported() {
+        if host_has_avx2_fma() {
             // SAFETY: the CPU has AVX2 and FMA; the sizes are checked above.
             unsafe {
                 match s.oc {
@@ -398,6 +352,7 @@ unsafe fn accumulate_avx2_fma<const OC: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::direct_conv::test_values as values;
 
     /// ConvTranspose by its definition (`oy = 2 iy - 1 + ky`, kernel `[oc][c_in][ky][kx]`), in f64.
     fn reference(s: &TransposedShape, x: &[f32], kernel: &[f32], bias: &[f32]) -> Vec<f32> {
@@ -426,18 +381,6 @@ mod tests {
             }
         }
         out.into_iter().map(|v| v as f32).collect()
-    }
-
-    fn values(n: usize, seed: u32) -> Vec<f32> {
-        let mut state = seed.wrapping_mul(2654435761).wrapping_add(1);
-        (0..n)
-            .map(|_| {
-                state ^= state << 13;
-                state ^= state >> 17;
-                state ^= state << 5;
-                (state % 2001) as f32 / 1000.0 - 1.0
-            })
-            .collect()
     }
 
     #[test]

@@ -1,0 +1,103 @@
+//! What the crate's direct convolution ops (`strided_conv.rs`, `strided_conv_transpose.rs`) share:
+//! their constant weights, laid out once when the plan is made, the evaluation wrapper around
+//! their loops, and the CPU check for their AVX2 + FMA paths.
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+
+/// A direct op's kernel in the layout its loop reads, and one bias per output channel.
+#[derive(Debug, Clone, Hash, PartialEq, Eq)]
+pub(crate) struct ConstantWeights {
+    weights: Arc<Tensor>,
+    bias: Arc<Tensor>,
+}
+
+impl ConstantWeights {
+    /// From a constant `kernel` of `kernel_len` values, laid out by `layout`, and a `bias` of
+    /// `oc` values, one value (every channel) or none (zero).
+    pub(crate) fn new(
+        kernel: &Tensor,
+        bias: &Tensor,
+        kernel_len: usize,
+        oc: usize,
+        layout: impl FnOnce(&[f32]) -> Vec<f32>,
+    ) -> TractResult<Self> {
+        let kernel = kernel.cast_to::<f32>()?;
+        let bias = bias.cast_to::<f32>()?;
+        let kernel = kernel.try_as_plain_ram()?;
+        let bias = bias.try_as_plain_ram()?;
+        let (kernel, bias) = (kernel.as_slice::<f32>()?, bias.as_slice::<f32>()?);
+        ensure!(
+            kernel.len() == kernel_len,
+            "kernel has {} values, not {kernel_len}",
+            kernel.len()
+        );
+        let bias: Vec<f32> = match bias.len() {
+            0 => vec![0.0; oc],
+            1 => vec![bias[0]; oc],
+            n if n == oc => bias.to_vec(),
+            n => bail!("bias has {n} values for {oc} output channels"),
+        };
+        let weights = layout(kernel);
+        Ok(ConstantWeights {
+            weights: Arc::new(Tensor::from_shape(&[weights.len()], &weights)?),
+            bias: Arc::new(Tensor::from_shape(&[oc], &bias)?),
+        })
+    }
+
+    /// Evaluates a direct op: its one input (checked to hold `input_len` values) and these
+    /// weights through `run(input, weights, bias, output)` into a zeroed `output_shape` tensor.
+    pub(crate) fn eval(
+        &self,
+        inputs: TVec<TValue>,
+        input_len: usize,
+        output_shape: &[usize],
+        run: impl FnOnce(&[f32], &[f32], &[f32], &mut [f32]),
+    ) -> TractResult<TVec<TValue>> {
+        let x = args_1!(inputs);
+        let x = x.cast_to::<f32>()?;
+        let x = x.try_as_plain_ram()?;
+        let x = x.as_slice::<f32>()?;
+        ensure!(
+            x.len() == input_len,
+            "input has {} values, not {input_len}",
+            x.len()
+        );
+        let weights = self.weights.try_as_plain_ram()?;
+        let bias = self.bias.try_as_plain_ram()?;
+        let mut output = Tensor::zero::<f32>(output_shape)?;
+        {
+            let mut view = output.try_as_plain_ram_mut()?;
+            let out = view.as_slice_mut::<f32>()?;
+            run(x, weights.as_slice::<f32>()?, bias.as_slice::<f32>()?, out);
+        }
+        Ok(tvec!(output.into_tvalue()))
+    }
+}
+
+/// Whether this CPU has AVX2 and FMA, the features the ops' fast loops are compiled for.
+pub(crate) fn host_has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// `n` values in [-1, 1] from a small xorshift generator seeded by `seed`: the ops' tests need
+/// varied numbers, not a random crate's stream.
+#[cfg(test)]
+pub(crate) fn test_values(n: usize, seed: u32) -> Vec<f32> {
+    let mut state = seed.wrapping_mul(2654435761).wrapping_add(1);
+    (0..n)
+        .map(|_| {
+            state ^= state << 13;
+            state ^= state >> 17;
+            state ^= state << 5;
+            (state % 2001) as f32 / 1000.0 - 1.0
+        })
+        .collect()
+}
