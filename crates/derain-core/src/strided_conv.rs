@@ -2,9 +2,10 @@
 //!
 //! tract 0.23 runs these convolutions as a matrix product over a lazily gathered im2col matrix.
 //! For the first encoder layers of derain_net the product is wide and shallow (3 → 16 channels:
-//! 16 × 48 × 16384; 16 → 32: 32 × 256 × 4096), and the per-node profile puts them at 8-16 GFLOP/s,
-//! a fifth of what the same kernels reach on the 1×1 convolutions: the gathering and the tile
-//! overhead dominate when `k` is small. onnxruntime runs them as direct convolutions.
+//! 16 × 48 × 16384; 16 → 32: 32 × 256 × 4096), and the per-node profile puts them at 8-22 GFLOP/s
+//! (Intel and Zen 4), a third to a fifth of what the same kernels reach on the 1×1 convolutions: the
+//! gathering and the tile overhead dominate when `k` is small. onnxruntime runs them as direct
+//! convolutions.
 //!
 //! This op computes them directly. The padded input is first split by column parity into two
 //! planes per channel (the even and the odd padded columns), so that for every kernel column the
