@@ -75,6 +75,32 @@ impl ConstantWeights {
     }
 }
 
+/// Replaces every node of a decluttered `model` for which `eligible` gives a shape and whose
+/// inputs 1 and 2 (kernel, bias) are constants by the op `make(shape, kernel, bias)` reading input
+/// 0 alone; returns how many nodes were replaced.
+pub(crate) fn replace_with_direct_ops<S, O: TypedOp>(
+    model: &mut TypedModel,
+    eligible: impl Fn(&TypedModel, &TypedNode) -> Option<S>,
+    make: impl Fn(S, &Tensor, &Tensor) -> TractResult<O>,
+) -> TractResult<usize> {
+    let mut replaced = 0;
+    for id in model.eval_order()? {
+        let node = model.node(id);
+        let Some(shape) = eligible(model, node) else {
+            continue;
+        };
+        let konst = |i: usize| model.outlet_fact(node.inputs[i]).map(|f| f.konst.clone());
+        let (Some(kernel), Some(bias)) = (konst(1)?, konst(2)?) else {
+            continue;
+        };
+        let op = make(shape, &kernel, &bias)?;
+        let patch = TypedModelPatch::replace_single_op(model, node, &node.inputs[..1], op)?;
+        patch.apply(model)?;
+        replaced += 1;
+    }
+    Ok(replaced)
+}
+
 /// Whether this CPU has AVX2 and FMA, the features the ops' fast loops are compiled for.
 pub(crate) fn host_has_avx2_fma() -> bool {
     #[cfg(target_arch = "x86_64")]

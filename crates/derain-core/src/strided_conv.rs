@@ -27,7 +27,7 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat};
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
-use crate::direct_conv::{host_has_avx2_fma, ConstantWeights};
+use crate::direct_conv::{host_has_avx2_fma, replace_with_direct_ops, ConstantWeights};
 
 /// Output pixels computed together: eight f32, one 256-bit vector.
 const LANES: usize = 8;
@@ -179,26 +179,12 @@ pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<StridedCo
 /// Replaces every eligible `Conv` of a decluttered `model` whose kernel and bias are constants by
 /// [`DirectStridedConv`]; returns how many were replaced.
 pub(crate) fn use_direct_strided_convs(model: &mut TypedModel) -> TractResult<usize> {
-    let mut replaced = 0;
-    for id in model.eval_order()? {
-        let node = model.node(id);
-        let Some(shape) = eligible(model, node) else {
-            continue;
-        };
-        let konst = |i: usize| model.outlet_fact(node.inputs[i]).map(|f| f.konst.clone());
-        let (Some(kernel), Some(bias)) = (konst(1)?, konst(2)?) else {
-            continue;
-        };
-        let op = DirectStridedConv::new(shape, &kernel, &bias)?;
-        let patch = TypedModelPatch::replace_single_op(model, node, &node.inputs[..1], op)?;
-        patch.apply(model)?;
-        replaced += 1;
-    }
-    Ok(replaced)
+    replace_with_direct_ops(model, eligible, DirectStridedConv::new)
 }
 
-/// The convolution itself (the op's loop, for tests): `x` `[c_in, h, w]`, `kernel` `[oc, c_in, 4, 4]`, `bias` `[oc]`, into
-/// `out` `[oc, h / 2, w / 2]`. The shape must be [`StridedConvShape::supported`].
+/// The convolution itself (the op's loop, for tests): `x` `[c_in, h, w]`, `kernel`
+/// `[oc, c_in, 4, 4]`, `bias` `[oc]`, into `out` `[oc, h / 2, w / 2]`. The shape must be
+/// [`StridedConvShape::supported`].
 #[cfg(test)]
 fn conv4x4_stride2(s: &StridedConvShape, x: &[f32], kernel: &[f32], bias: &[f32], out: &mut [f32]) {
     assert_eq!(kernel.len(), s.oc * s.c_in * K * K);

@@ -10,23 +10,24 @@
 //!
 //! Each output pixel of phase `(a, b)` (row parity, column parity) sees 2×2 of the 16 taps: two
 //! input rows ([`phase_rows`]) and the input columns `x - 1, x` (b = 0) or `x, x + 1` (b = 1),
-//! for output column `2x + b`. So for eight consecutive input columns three loads of a zero-padded input row (at
-//! `x - 1`, `x`, `x + 1`) serve both column phases of eight output pixel pairs, which are then
-//! interleaved into sixteen consecutive output floats. Every output channel keeps its two 8-lane
-//! accumulators in registers over the `C_in × 2` input rows of its row phase; nothing is scattered.
-//! Exact fp32 apart from the order of the sums.
+//! for output column `2x + b`. So for eight consecutive input columns three loads of a
+//! zero-padded input row (at `x - 1`, `x`, `x + 1`) serve both column phases of eight output pixel
+//! pairs, which are then interleaved into sixteen consecutive output floats. Every output channel
+//! keeps its two 8-lane accumulators in registers over the `C_in × 2` input rows of its row phase;
+//! nothing is scattered. Exact fp32 apart from the order of the sums.
 //!
 //! It replaces a `ConvTranspose` only where it fits ([`eligible`]): f32, NCHW, one group, an ONNX
-//! kernel (`[C_in, C_out, 4, 4]`, which tract holds as OIHW `[C_out, C_in, 4, 4]`), stride 2, no dilation, one pixel of padding on every side and no
-//! output padding, one to four output channels, an input width that is a multiple of eight, and a
-//! CPU with AVX2 and FMA (elsewhere tract's lowering stays).
+//! kernel `[C_in, C_out, 4, 4]` (which tract holds as OIHW `[C_out, C_in, 4, 4]`), stride 2, no
+//! dilation, one pixel of padding on every side and no output padding, one to four output
+//! channels, an input width that is a multiple of eight, and a CPU with AVX2 and FMA (elsewhere
+//! tract's lowering stays).
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::{Deconv, KernelFormat, PaddingSpec};
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
-use crate::direct_conv::{host_has_avx2_fma, ConstantWeights};
+use crate::direct_conv::{host_has_avx2_fma, replace_with_direct_ops, ConstantWeights};
 
 /// Input columns computed together: eight f32, one 256-bit vector.
 const LANES: usize = 8;
@@ -70,9 +71,10 @@ fn phase_rows(a: usize, y: usize) -> [(usize, usize); 2] {
 #[derive(Debug, Clone, Hash, PartialEq, Eq)]
 pub struct DirectStridedConvTranspose {
     pub shape: TransposedShape,
-    /// The kernel as `[a][c_in][j][4][oc]`, and the bias: for row phase `a`, input channel `c` and its `j`-th row pair, the
-    /// weights of kernel columns 1 and 3 (even output columns, inputs `x` and `x - 1`), then 0 and
-    /// 2 (odd output columns, inputs `x + 1` and `x`), each for every output channel.
+    /// The kernel as `[a][c_in][j][4][oc]`, and the bias: for row phase `a`, input channel `c`
+    /// and its `j`-th row pair, the weights of kernel columns 1 and 3 (even output columns, inputs
+    /// `x` and `x - 1`), then 0 and 2 (odd output columns, inputs `x + 1` and `x`), each for every
+    /// output channel.
     constants: ConstantWeights,
 }
 
@@ -180,22 +182,7 @@ pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<Transpose
 /// Replaces every eligible `ConvTranspose` (tract's `Deconv`) of a decluttered `model` whose
 /// kernel and bias are constants by [`DirectStridedConvTranspose`]; returns how many.
 pub(crate) fn use_direct_conv_transposes(model: &mut TypedModel) -> TractResult<usize> {
-    let mut replaced = 0;
-    for id in model.eval_order()? {
-        let node = model.node(id);
-        let Some(shape) = eligible(model, node) else {
-            continue;
-        };
-        let konst = |i: usize| model.outlet_fact(node.inputs[i]).map(|f| f.konst.clone());
-        let (Some(kernel), Some(bias)) = (konst(1)?, konst(2)?) else {
-            continue;
-        };
-        let op = DirectStridedConvTranspose::new(shape, &kernel, &bias)?;
-        let patch = TypedModelPatch::replace_single_op(model, node, &node.inputs[..1], op)?;
-        patch.apply(model)?;
-        replaced += 1;
-    }
-    Ok(replaced)
+    replace_with_direct_ops(model, eligible, DirectStridedConvTranspose::new)
 }
 
 /// The OIHW kernel `[oc][c_in][ky][kx]` as [`DirectStridedConvTranspose::weights`] lays it out.
