@@ -134,15 +134,25 @@ class LinearFit:
     r2: float
 
 
+def r_squared(x: Sequence[float] | np.ndarray, y: Sequence[float] | np.ndarray) -> np.ndarray:
+    """R² of the least-squares line of ``y`` on ``x`` (the squared Pearson correlation) along the
+    last axis: of one sample, or of a stack of bootstrap resamples at once; NaN where ``y`` (or
+    ``x``) does not vary."""
+    xv, yv = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    dx, dy = xv - xv.mean(axis=-1, keepdims=True), yv - yv.mean(axis=-1, keepdims=True)
+    sxx, syy, sxy = np.sum(dx * dx, axis=-1), np.sum(dy * dy, axis=-1), np.sum(dx * dy, axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return sxy * sxy / (sxx * syy)
+
+
 def linear_regression(x: Sequence[float] | np.ndarray, y: Sequence[float] | np.ndarray) -> LinearFit:
     """Ordinary least squares of ``y`` on ``x``; the paper's regression plots put the clear-frame
     prediction on ``y`` and the rainy or derained prediction on ``x``."""
     xv, yv = _vectors(x, y)
     dx, dy = xv - xv.mean(), yv - yv.mean()
-    sxx, syy, sxy = float(np.sum(dx * dx)), float(np.sum(dy * dy)), float(np.sum(dx * dy))
+    sxx, sxy = float(np.sum(dx * dx)), float(np.sum(dx * dy))
     if sxx == 0.0:
         raise ValueError("linear regression needs at least two distinct x values")
     slope = sxy / sxx
     intercept = float(yv.mean()) - slope * float(xv.mean())
-    r2 = math.nan if syy == 0.0 else sxy * sxy / (sxx * syy)
-    return LinearFit(slope=slope, intercept=intercept, r2=r2)
+    return LinearFit(slope=slope, intercept=intercept, r2=float(r_squared(xv, yv)))

@@ -743,9 +743,10 @@ def test_steering_compare_pairs_frames(tmp_path):
 
 def test_steering_compare_r2_rows_and_town_by_town(tmp_path):
     from derain.experiments import steering_compare as sc
+    from derain.metrics import r_squared
 
-    assert sc.r_squared([0.0, 1.0, 2.0], [1.0, 3.0, 5.0]) == pytest.approx(1.0)
-    assert sc.r_squared([0.0, 1.0, 0.0, 1.0], [0.0, 0.0, 1.0, 1.0]) == pytest.approx(0.0)
+    assert r_squared([0.0, 1.0, 2.0], [1.0, 3.0, 5.0]) == pytest.approx(1.0)
+    assert r_squared([0.0, 1.0, 0.0, 1.0], [0.0, 0.0, 1.0, 1.0]) == pytest.approx(0.0)
     # base: derained heavy on a line with clear (R² 1); the candidate breaks the line on the last frame
     base = sc.read_frames(_frames_file(tmp_path / "base", [0.0] * 5))
     candidate = sc.read_frames(_frames_file(tmp_path / "cand", [0.0, 0.0, 0.0, 0.0, -3.0]))

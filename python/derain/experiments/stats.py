@@ -87,6 +87,30 @@ def curve_spread(curves: Sequence[Sequence[float]]) -> dict[str, float | None]:
     return {"seed_spread": spread, "roughness": statistics.fmean(jumps) if jumps else None}
 
 
+def bootstrap_statistic_interval(
+    statistic, n: int, draws: int = 10_000, seed: int = 0, level: float = 0.95
+) -> tuple[float, float] | None:
+    """The percentile bootstrap interval of ``statistic(picks)``, where ``picks`` is a
+    ``(draws, n)`` array of indices drawn with replacement from ``range(n)`` by a seeded generator
+    (so a report repeats) and ``statistic`` returns one value per row; resamples it gives no finite
+    value for are left out. None for fewer than two items, or no finite value at all."""
+    import numpy as np
+
+    if n < 2:
+        return None
+    if draws < 1:
+        raise ValueError(f"draws must be at least 1, got {draws}")
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    rng = np.random.default_rng(seed)
+    values = np.asarray(statistic(rng.integers(0, n, size=(draws, n))), dtype=np.float64)
+    values = values[np.isfinite(values)]
+    if values.size == 0:
+        return None
+    tail = (1.0 - level) / 2.0
+    return float(np.quantile(values, tail)), float(np.quantile(values, 1.0 - tail))
+
+
 def bootstrap_interval(
     values: Sequence[float], draws: int = 10_000, seed: int = 0, level: float = 0.95
 ) -> tuple[float, float] | None:
@@ -98,13 +122,6 @@ def bootstrap_interval(
     import numpy as np
 
     clean = np.asarray([float(v) for v in values], dtype=np.float64)
-    if clean.size < 2:
-        return None
-    if draws < 1:
-        raise ValueError(f"draws must be at least 1, got {draws}")
-    if not 0.0 < level < 1.0:
-        raise ValueError(f"level must be in (0, 1), got {level}")
-    rng = np.random.default_rng(seed)
-    means = clean[rng.integers(0, clean.size, size=(draws, clean.size))].mean(axis=1)
-    tail = (1.0 - level) / 2.0
-    return float(np.quantile(means, tail)), float(np.quantile(means, 1.0 - tail))
+    return bootstrap_statistic_interval(
+        lambda picks: clean[picks].mean(axis=1), clean.size, draws=draws, seed=seed, level=level
+    )

@@ -373,10 +373,10 @@ def figure_scenes(frames: Sequence[FrameResult], path: Path) -> list[dict[str, A
     from derain.experiments.figures import image_grid
 
     shown = [f for f in frames if f.images is not None]
-    columns = {"heavy_rain": "heavy rain", "clear": "clear (ground truth)", "prenet_heavy": "PReNet"}
+    columns = {"heavy_rain": "heavy rain", "clear": "clear (ground truth)"}
+    if shown and PRENET_CONDITION in shown[0].images:
+        columns[PRENET_CONDITION] = "PReNet"
     columns["derained_heavy"] = "ours"
-    if shown and PRENET_CONDITION not in shown[0].images:
-        del columns[PRENET_CONDITION]
     rows, cells, row_titles, scenes = [], [], [], []
     for n, f in enumerate(shown, 1):
         rows.append([f.images[k] for k in columns])

@@ -31,17 +31,6 @@ STEERING_ONLY = ("clear", "light_rain", "heavy_rain")
 R2_CONDITIONS = ("derained_heavy", "derained_light")
 
 
-def r_squared(x, y):
-    """R² of the least-squares line of ``y`` on ``x`` along the last axis (the squared correlation),
-    for one sample or a stack of resamples at once; NaN where either side does not vary."""
-    import numpy as np
-
-    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
-    dx, dy = x - x.mean(axis=-1, keepdims=True), y - y.mean(axis=-1, keepdims=True)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return (dx * dy).mean(axis=-1) ** 2 / ((dx * dx).mean(axis=-1) * (dy * dy).mean(axis=-1))
-
-
 def r_squared_difference(
     clear, base, candidate, draws: int, seed: int
 ) -> tuple[float, tuple[float, float] | None]:
@@ -49,17 +38,18 @@ def r_squared_difference(
     of that difference over frame resamples (the same frames drawn for both: the pairs stay pairs)."""
     import numpy as np
 
+    from derain.experiments.stats import bootstrap_statistic_interval
+    from derain.metrics import r_squared
+
     clear, base, candidate = (np.asarray(v, dtype=np.float64) for v in (clear, base, candidate))
     diff = float(r_squared(candidate, clear) - r_squared(base, clear))
-    if clear.size < 2:
-        return diff, None
-    rng = np.random.default_rng(seed)
-    picks = rng.integers(0, clear.size, size=(draws, clear.size))
-    diffs = r_squared(candidate[picks], clear[picks]) - r_squared(base[picks], clear[picks])
-    diffs = diffs[np.isfinite(diffs)]
-    if diffs.size == 0:
-        return diff, None
-    return diff, (float(np.quantile(diffs, 0.025)), float(np.quantile(diffs, 0.975)))
+    interval = bootstrap_statistic_interval(
+        lambda picks: r_squared(candidate[picks], clear[picks]) - r_squared(base[picks], clear[picks]),
+        clear.size,
+        draws=draws,
+        seed=seed,
+    )
+    return diff, interval
 
 
 def read_frames(path: str | Path) -> list[dict[str, str]]:
@@ -93,6 +83,7 @@ def compare(
     """Per model-dependent condition and image: both means and the paired difference (candidate -
     base) with its 95% bootstrap interval. Refuses files whose frames or recorded angles differ."""
     from derain.experiments.stats import bootstrap_interval
+    from derain.metrics import r_squared
 
     def key(row):
         return row["town"], int(row["frame"])
@@ -185,6 +176,11 @@ def compare(
     return {"frames": len(keys), "draws": draws, "seed": seed, "rows": rows, "by_town": by_town}
 
 
+def _interval_text(interval: tuple[float, float] | None, digits: int = 3) -> str:
+    """' [-0.012, +0.034]', or '' without an interval."""
+    return "" if interval is None else f" [{interval[0]:+.{digits}f}, {interval[1]:+.{digits}f}]"
+
+
 def _verdict(row: dict[str, Any]) -> str:
     """' better' / ' worse' where the interval excludes 0, else ''."""
     interval = row["interval95"]
@@ -206,9 +202,8 @@ def compare_markdown(result: dict[str, Any], base_name: str, candidate_name: str
         "|---|---:|---:|---:|---:|",
     ]
     for row in result["rows"]:
-        interval = row["interval95"]
         digits = 4 if row["candidate_better_in"] is None else 3  # R² differences are small numbers
-        span = "" if interval is None else f" [{interval[0]:+.{digits}f}, {interval[1]:+.{digits}f}]"
+        span = _interval_text(row["interval95"], digits)
         count = (
             "—"
             if row["candidate_better_in"] is None
@@ -234,9 +229,7 @@ def compare_markdown(result: dict[str, Any], base_name: str, candidate_name: str
             cells = []
             for c in R2_CONDITIONS:
                 row, r2 = town[c], town[f"{c}_r2"]
-                interval = row["interval95"]
-                span = "" if interval is None else f" [{interval[0]:+.3f}, {interval[1]:+.3f}]"
-                cells.append(f"{row['mean_diff']:+.3f}{span}{_verdict(row)}")
+                cells.append(f"{row['mean_diff']:+.3f}{_interval_text(row['interval95'])}{_verdict(row)}")
                 cells.append(f"{r2['base']:.3f} / {r2['candidate']:.3f}")
             lines.append(f"| {town['town']} | {town['frames']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
