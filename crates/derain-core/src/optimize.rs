@@ -43,15 +43,19 @@ pub(crate) fn optimize(
     model: TypedModel,
     options: &LoadOptions,
 ) -> TractResult<Arc<TypedRunnableModel>> {
+    // tract's `into_optimized` is `declutter` then `optimize` (its codegen); the direct ops go in
+    // between, where its `Conv` and `Deconv` nodes have their final form and are not lowered yet.
+    // Decluttering reads none of the knobs scoped below, only the codegen does.
     let mut model = model;
+    model.declutter()?;
     if options.direct_strided_conv {
-        // On the decluttered graph, where tract's `Conv` nodes have their final form, and before
-        // its codegen lowers them to matrix products.
-        model = model.into_decluttered()?;
         crate::strided_conv::use_direct_strided_convs(&mut model)?;
         crate::strided_conv_transpose::use_direct_conv_transposes(&mut model)?;
     }
-    let plan = || model.into_optimized()?.into_runnable();
+    let plan = move || {
+        model.optimize()?;
+        model.into_runnable()
+    };
     if !options.prefer_im2col {
         return plan();
     }
