@@ -129,9 +129,12 @@ impl LoadedModel {
         };
 
         if options.subpixel_conv_transpose {
+            let direct_wide =
+                options.direct_strided_conv && crate::direct_conv::host_has_avx2_fma();
             crate::optimize::rewrite_conv_transposes(
                 &mut proto,
                 options.subpixel_min_phase_channels,
+                direct_wide,
             );
         }
         // tract has a few `unimplemented!`s for exotic tensor types; a hostile file must not take

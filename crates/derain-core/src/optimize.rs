@@ -14,12 +14,14 @@
 //! inference-mode `BatchNormalization` after the node is folded into the new weights.
 //!
 //! **Direct strided convolutions.** On the decluttered graph, before tract's codegen, the 4×4
-//! stride-2 convolutions that fit (`strided_conv.rs`) and the few-channel output layer's 4×4
-//! stride-2 `ConvTranspose` (`strided_conv_transpose.rs`) become this crate's own ops: direct loops
-//! with register-blocked accumulators, where tract's wide, shallow matrix products over a gathered
-//! im2col (and, for the transposed one, a scatter-add) ran at a fifth of the 1×1 layers' rate. On the
-//! 2-core Zen 4 they take the shipped model from 16.8-17.2 to 13.1-13.2 ms a frame (the crate's
-//! README).
+//! stride-2 convolutions that fit (`strided_conv.rs`) and the 4×4 stride-2 `ConvTranspose`s
+//! (`strided_conv_transpose.rs`: the few-channel output layer, and the decoder's layers with output
+//! channels in eights, which the rewrite above then leaves alone, folding only their BatchNorm)
+//! become this crate's own ops: direct loops with register-blocked accumulators, where tract's
+//! wide, shallow matrix products over a gathered im2col (and, for the transposed one, a
+//! scatter-add or the rewrite's `DepthToSpace` copies) ran at a fifth to two thirds of their rate.
+//! On the 2-core Zen 4 they take the shipped model from 14.7-14.8 to 8.8-9.0 ms a frame (the
+//! crate's README).
 //!
 //! **Lowering knobs.** tract picks a direct spatial convolution for the 3-channel input layer and
 //! eager im2col for 2×2 kernels; im2col with a lazily packed matrix product is faster for both
@@ -81,9 +83,13 @@ const INT64: i32 = 7;
 /// `DepthToSpace` and a `Slice`; returns how many were rewritten. Nodes that do not fit the
 /// pattern exactly (groups, dilation, output padding, non-constant weights, uneven strides, fewer
 /// than `min_phase_channels` phase channels, [`MIN_PHASE_CHANNELS`] by default...) are left alone.
+/// With `direct_wide` (the direct ops are on and the CPU runs them), the layers the direct
+/// transposed convolution takes (`strided_conv_transpose::wide_loop_takes`) stay `ConvTranspose`s,
+/// faster there than rewritten; only the `BatchNormalization` after them is folded in.
 pub(crate) fn rewrite_conv_transposes(
     proto: &mut pb::ModelProto,
     min_phase_channels: usize,
+    direct_wide: bool,
 ) -> usize {
     let Some(graph) = proto.graph.as_mut() else {
         return 0;
@@ -91,7 +97,7 @@ pub(crate) fn rewrite_conv_transposes(
     let mut rewritten = 0;
     let mut index = 0;
     while index < graph.node.len() {
-        match subpixel_nodes(graph, index, min_phase_channels) {
+        match subpixel_nodes(graph, index, min_phase_channels, direct_wide) {
             Some(Replacement {
                 nodes,
                 initializers,
@@ -220,6 +226,7 @@ fn subpixel_nodes(
     graph: &pb::GraphProto,
     index: usize,
     min_phase_channels: usize,
+    direct_wide: bool,
 ) -> Option<Replacement> {
     let node = graph.node.get(index)?;
     if node.op_type != "ConvTranspose" || !(node.domain.is_empty() || node.domain == "ai.onnx") {
@@ -288,6 +295,30 @@ fn subpixel_nodes(
     }
     // Nodes are topologically sorted, so a reader comes after what it reads.
     let fold = foldable_batch_norm(graph, node, cout).filter(|bn| bn.index > index);
+    let bias_values = match bias {
+        None => None,
+        Some(name) => Some(float_values(
+            graph.initializer.iter().find(|t| &t.name == name)?,
+        )?)
+        .filter(|b| b.len() == cout),
+    };
+    if bias.is_some() && bias_values.is_none() {
+        return None;
+    }
+    let (pad, kernel) = (pt as usize, [kh, kw]);
+    if direct_wide
+        && pl == pt
+        && crate::strided_conv_transpose::wide_loop_takes(kernel, s, pad, cout)
+    {
+        let bn = fold?;
+        return Some(folded_conv_transpose(
+            node,
+            &values,
+            bias_values,
+            bn,
+            [cin, cout, kh, kw],
+        ));
+    }
     let fold = fold.as_ref();
 
     // One convolution computes every phase: its window is the union of the phases' windows
@@ -333,16 +364,6 @@ fn subpixel_nodes(
             }
         }
     }
-    let bias_values = match bias {
-        None => None,
-        Some(name) => Some(float_values(
-            graph.initializer.iter().find(|t| &t.name == name)?,
-        )?)
-        .filter(|b| b.len() == cout),
-    };
-    if bias.is_some() && bias_values.is_none() {
-        return None;
-    }
     let phase_bias: Option<Vec<f32>> = match (fold, &bias_values) {
         (None, None) => None,
         (fold, bias) => Some(
@@ -362,13 +383,7 @@ fn subpixel_nodes(
     } else {
         node.name.clone()
     };
-    let tensor = |name: String, dims: Vec<i64>, values: &[f32]| pb::TensorProto {
-        name,
-        dims,
-        data_type: FLOAT,
-        raw_data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
-        ..Default::default()
-    };
+    let tensor = float_tensor;
     let weight_name = format!("{prefix}.subpixel.weight");
     let mut initializers = vec![tensor(
         weight_name.clone(),
@@ -459,6 +474,59 @@ fn subpixel_nodes(
         initializers,
         folded: fold.map(|bn| bn.index),
     })
+}
+
+/// `node` (a `ConvTranspose` with weights `values`, `[C_in, C_out, kh, kw]`, and optional `bias`)
+/// with the `BatchNormalization` `bn` after it folded into its weights and bias.
+fn folded_conv_transpose(
+    node: &pb::NodeProto,
+    values: &[f32],
+    bias: Option<Vec<f32>>,
+    bn: FoldedBatchNorm,
+    dims: [usize; 4],
+) -> Replacement {
+    let [_, cout, kh, kw] = dims;
+    let weight: Vec<f32> = values
+        .iter()
+        .enumerate()
+        .map(|(i, v)| v * bn.scale[(i / (kh * kw)) % cout])
+        .collect();
+    let bias: Vec<f32> = (0..cout)
+        .map(|co| bias.as_ref().map_or(0.0, |b| b[co]) * bn.scale[co] + bn.shift[co])
+        .collect();
+    let prefix = if node.name.is_empty() {
+        bn.output.clone()
+    } else {
+        node.name.clone()
+    };
+    let weight_name = format!("{prefix}.folded.weight");
+    let bias_name = format!("{prefix}.folded.bias");
+    let initializers = vec![
+        float_tensor(
+            weight_name.clone(),
+            dims.iter().map(|&d| d as i64).collect(),
+            &weight,
+        ),
+        float_tensor(bias_name.clone(), vec![cout as i64], &bias),
+    ];
+    let mut folded = node.clone();
+    folded.input = vec![node.input[0].clone(), weight_name, bias_name];
+    folded.output = vec![bn.output];
+    Replacement {
+        nodes: vec![folded],
+        initializers,
+        folded: Some(bn.index),
+    }
+}
+
+fn float_tensor(name: String, dims: Vec<i64>, values: &[f32]) -> pb::TensorProto {
+    pb::TensorProto {
+        name,
+        dims,
+        data_type: FLOAT,
+        raw_data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        ..Default::default()
+    }
 }
 
 /// An inference-mode `BatchNormalization` right after a `ConvTranspose`, as the per-channel
@@ -632,9 +700,44 @@ mod tests {
         };
         let batch_norms = count(&proto, "BatchNormalization");
         assert_eq!(count(&proto, "ConvTranspose"), 7);
-        assert_eq!(rewrite_conv_transposes(&mut proto, MIN_PHASE_CHANNELS), 5);
+        let original = proto.clone();
+        assert_eq!(
+            rewrite_conv_transposes(&mut proto, MIN_PHASE_CHANNELS, false),
+            5
+        );
         assert_eq!(count(&proto, "ConvTranspose"), 2);
         assert_eq!(count(&proto, "DepthToSpace"), 5);
+        assert_eq!(count(&proto, "BatchNormalization"), batch_norms - 5);
+
+        // With the direct transposed convolution, the layers with output channels in eights
+        // keep their node, their BatchNorm folded in; the others are rewritten as before.
+        let mut proto = original;
+        let wide = {
+            let graph = proto.graph.as_ref().unwrap();
+            let dims = |n: &pb::NodeProto| {
+                let w = graph.initializer.iter().find(|t| t.name == n.input[1]);
+                w.map(|w| w.dims.clone()).unwrap_or_default()
+            };
+            graph
+                .node
+                .iter()
+                .filter(|n| n.op_type == "ConvTranspose")
+                .filter(|n| {
+                    let d = dims(n);
+                    d.len() == 4
+                        && d[1] % 8 == 0
+                        && d[2] == 4
+                        && ints_or(n, "strides", vec![1, 1]) == [2, 2]
+                })
+                .count()
+        };
+        assert!(wide > 0, "the fixture has layers for the wide loop");
+        assert_eq!(
+            rewrite_conv_transposes(&mut proto, MIN_PHASE_CHANNELS, true),
+            5
+        );
+        assert_eq!(count(&proto, "ConvTranspose"), 2 + wide);
+        assert_eq!(count(&proto, "DepthToSpace"), 5 - wide);
         assert_eq!(count(&proto, "BatchNormalization"), batch_norms - 5);
     }
 

@@ -1,14 +1,14 @@
-//! A direct 4×4, stride-2, pad-1 transposed convolution with few output channels, as a tract op:
-//! derain_net's output layer (16 → 3 channels, 128×128 → 256×256).
+//! A direct 4×4, stride-2, pad-1 transposed convolution, as a tract op: derain_net's output layer
+//! (16 → 3 channels, 128×128 → 256×256) and, in `wide.rs`, its decoder's upsampling layers (a
+//! multiple of eight output channels).
 //!
 //! tract 0.23 lowers `ConvTranspose` to a matrix product giving every (output channel, kernel tap,
-//! input pixel) triple and `DeconvSum`, a scatter-add of them into the output. `optimize.rs`
-//! rewrites the decoder's wide layers as one all-phase convolution, but the 3-channel output layer
-//! stays with tract (12 phase channels are too few rows for its matrix kernels), and on the 2-core
-//! Zen 4 it was the costliest node of the shipped model: 1.6 ms product + 0.7 ms packing + 1.2 ms
-//! scatter for 25 MFLOP.
+//! input pixel) triple and `DeconvSum`, a scatter-add of them into the output. On the 2-core Zen 4
+//! the 3-channel output layer was the costliest node of the shipped model: 1.6 ms product + 0.7 ms
+//! packing + 1.2 ms scatter for 25 MFLOP. `optimize.rs` otherwise rewrites the wide layers as one
+//! all-phase convolution + `DepthToSpace` + crop (41-61 GFLOP/s there, and the copies).
 //!
-//! Each output pixel of phase `(a, b)` (row parity, column parity) sees 2×2 of the 16 taps: two
+//! With one to four output channels (this file's loop) each output pixel of phase `(a, b)` (row parity, column parity) sees 2×2 of the 16 taps: two
 //! input rows ([`phase_rows`]) and the input columns `x - 1, x` (b = 0) or `x, x + 1` (b = 1),
 //! for output column `2x + b`. So for eight consecutive input columns three loads of a
 //! zero-padded input row (at `x - 1`, `x`, `x + 1`) serve both column phases of eight output pixel
@@ -19,8 +19,10 @@
 //! It replaces a `ConvTranspose` only where it fits ([`eligible`]): f32, NCHW, one group, an ONNX
 //! kernel `[C_in, C_out, 4, 4]` (which tract holds as OIHW `[C_out, C_in, 4, 4]`), stride 2, no
 //! dilation, one pixel of padding on every side and no output padding, one to four output
-//! channels, an input width that is a multiple of eight, and a CPU with AVX2 and FMA (elsewhere
-//! tract's lowering stays).
+//! channels and an input width that is a multiple of eight, or any multiple of eight output channels
+//! and any width, and a CPU with AVX2 and FMA (elsewhere tract's lowering stays).
+
+mod wide;
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
@@ -47,11 +49,13 @@ pub struct TransposedShape {
 
 impl TransposedShape {
     fn supported(&self) -> bool {
-        self.c_in > 0
-            && self.h > 0
-            && self.w >= LANES
-            && self.w % LANES == 0
-            && (1..=MAX_OC).contains(&self.oc)
+        let few = (1..=MAX_OC).contains(&self.oc) && self.w % LANES == 0;
+        self.c_in > 0 && self.h > 0 && self.w > 0 && (few || self.is_wide())
+    }
+
+    /// Eight or more output channels, in blocks of eight: `wide.rs`'s loop.
+    fn is_wide(&self) -> bool {
+        self.oc > 0 && self.oc % wide::OC_BLOCK == 0
     }
 }
 
@@ -71,10 +75,10 @@ fn phase_rows(a: usize, y: usize) -> [(usize, usize); 2] {
 #[derive(Debug, Clone, Hash, PartialEq, Eq)]
 pub struct DirectStridedConvTranspose {
     pub shape: TransposedShape,
-    /// The kernel as `[a][c_in][j][4][oc]`, and the bias: for row phase `a`, input channel `c`
-    /// and its `j`-th row pair, the weights of kernel columns 1 and 3 (even output columns, inputs
-    /// `x` and `x - 1`), then 0 and 2 (odd output columns, inputs `x + 1` and `x`), each for every
-    /// output channel.
+    /// The kernel as the loop reads it, and the bias. Few channels: `[a][c_in][j][4][oc]`, for row
+    /// phase `a`, input channel `c` and its `j`-th row pair, the weights of kernel columns 1 and 3
+    /// (even output columns, inputs `x` and `x - 1`), then 0 and 2 (odd output columns, inputs
+    /// `x + 1` and `x`), each for every output channel. Wide: `wide::layout`.
     constants: ConstantWeights,
 }
 
@@ -85,7 +89,7 @@ impl DirectStridedConvTranspose {
         ensure!(shape.supported(), "unsupported shape {shape:?}");
         let kernel_len = shape.c_in * shape.oc * K * K;
         let constants = ConstantWeights::new(kernel, bias, kernel_len, shape.oc, |kernel| {
-            phase_weights(&shape, kernel)
+            layout(&shape, kernel)
         })?;
         Ok(DirectStridedConvTranspose { shape, constants })
     }
@@ -179,13 +183,31 @@ pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<Transpose
     .then_some(shape)
 }
 
+/// Whether the wide loop takes an ONNX `ConvTranspose` with this kernel, stride, symmetric padding
+/// and output channel count (one group, no dilation or output padding, constant weights: the
+/// caller's checks), whatever its input size: what `optimize.rs` leaves to it rather than
+/// rewriting, on a CPU with AVX2 and FMA.
+pub(crate) fn wide_loop_takes(kernel: [usize; 2], stride: usize, pad: usize, oc: usize) -> bool {
+    kernel == [K, K] && stride == 2 && pad == 1 && oc > 0 && oc % wide::OC_BLOCK == 0
+}
+
 /// Replaces every eligible `ConvTranspose` (tract's `Deconv`) of a decluttered `model` whose
 /// kernel and bias are constants by [`DirectStridedConvTranspose`]; returns how many.
 pub(crate) fn use_direct_conv_transposes(model: &mut TypedModel) -> TractResult<usize> {
     replace_with_direct_ops(model, eligible, DirectStridedConvTranspose::new)
 }
 
-/// The OIHW kernel `[oc][c_in][ky][kx]` as [`DirectStridedConvTranspose::weights`] lays it out.
+/// The OIHW kernel `[oc][c_in][ky][kx]` as the loop for `s` reads it.
+fn layout(s: &TransposedShape, kernel: &[f32]) -> Vec<f32> {
+    if s.is_wide() {
+        wide::layout(s, kernel)
+    } else {
+        phase_weights(s, kernel)
+    }
+}
+
+/// The few-channel loop's layout of the OIHW kernel `[oc][c_in][ky][kx]` (see
+/// [`DirectStridedConvTranspose::constants`]).
 fn phase_weights(s: &TransposedShape, kernel: &[f32]) -> Vec<f32> {
     let mut out = Vec::with_capacity(kernel.len());
     for a in 0..2 {
@@ -229,6 +251,7 @@ fn run(s: &TransposedShape, x: &[f32], weights: &[f32], bias: &[f32], out: &mut 
             // SAFETY: the CPU has AVX2 and FMA; the sizes are checked above.
             unsafe {
                 match s.oc {
+                    _ if s.is_wide() => wide::accumulate_avx2_fma(s, &padded, weights, bias, out),
                     1 => accumulate_avx2_fma::<1>(s, &padded, weights, bias, out),
                     2 => accumulate_avx2_fma::<2>(s, &padded, weights, bias, out),
                     3 => accumulate_avx2_fma::<3>(s, &padded, weights, bias, out),
@@ -238,7 +261,11 @@ fn run(s: &TransposedShape, x: &[f32], weights: &[f32], bias: &[f32], out: &mut 
             return;
         }
     }
-    accumulate_portable(s, &padded, weights, bias, out);
+    if s.is_wide() {
+        wide::accumulate_portable(s, &padded, weights, bias, out);
+    } else {
+        accumulate_portable(s, &padded, weights, bias, out);
+    }
 }
 
 /// The loop in plain Rust (for CPUs without AVX2 + FMA, and as the tests' second opinion).
@@ -397,16 +424,46 @@ mod tests {
                 w: 8,
                 oc: 2,
             },
+            // The wide loop: full register blocks of five columns, every narrower remainder.
+            TransposedShape {
+                c_in: 5,
+                h: 3,
+                w: 13,
+                oc: 16,
+            },
+            TransposedShape {
+                c_in: 3,
+                h: 2,
+                w: 4,
+                oc: 8,
+            },
+            TransposedShape {
+                c_in: 2,
+                h: 1,
+                w: 1,
+                oc: 8,
+            },
+            TransposedShape {
+                c_in: 4,
+                h: 4,
+                w: 12,
+                oc: 24,
+            },
         ] {
             let x = values(s.c_in * s.h * s.w, 1);
             let kernel = values(s.c_in * s.oc * K * K, 2);
             let bias = values(s.oc, 3);
             let want = reference(&s, &x, &kernel, &bias);
-            let weights = phase_weights(&s, &kernel);
+            let weights = layout(&s, &kernel);
             let mut fast = vec![f32::NAN; want.len()];
             run(&s, &x, &weights, &bias, &mut fast);
             let mut portable = vec![f32::NAN; want.len()];
-            accumulate_portable(&s, &padded(&s, &x), &weights, &bias, &mut portable);
+            let portable_loop = if s.is_wide() {
+                wide::accumulate_portable
+            } else {
+                accumulate_portable
+            };
+            portable_loop(&s, &padded(&s, &x), &weights, &bias, &mut portable);
             for (name, got) in [("dispatched", &fast), ("portable", &portable)] {
                 let worst = got
                     .iter()
@@ -428,7 +485,11 @@ mod tests {
         };
         assert!(ok.supported());
         assert!(!TransposedShape { oc: 5, ..ok }.supported());
+        assert!(!TransposedShape { oc: 12, ..ok }.supported());
         assert!(!TransposedShape { w: 12, ..ok }.supported());
         assert!(!TransposedShape { w: 4, ..ok }.supported());
+        // Wide: any width, output channels in eights.
+        assert!(TransposedShape { oc: 16, w: 4, ..ok }.supported());
+        assert!(TransposedShape { oc: 8, w: 13, ..ok }.supported());
     }
 }

@@ -251,7 +251,8 @@ fn the_conv_transpose_rewrite_changes_nothing_but_speed() {
 }
 
 /// The encoder's 4×4 stride-2 layers (eight or more output channels in eights, an output eight or
-/// more pixels wide in eights) and the 3-channel output layer run in the crate's direct loops,
+/// more pixels wide in eights), the decoder's upsamplers (output channels in eights) and the
+/// 3-channel output layer run in the crate's direct loops,
 /// tract's lowering everywhere else; `every_lowering_matches_torch_and_onnxruntime` checks both
 /// compute the same.
 #[test]
@@ -276,8 +277,9 @@ fn the_direct_strided_convolutions_are_in_the_plan_where_they_fit() {
     assert_eq!(direct_nodes(&off, "DirectStridedConv4x4"), 0);
     // the transposed loop needs AVX2 + FMA; elsewhere tract's lowering stays
     if cfg!(target_arch = "x86_64") && avx2_fma() {
+        // the output layer and the decoder's upsamplers with output channels in eights
         let op = "DirectStridedConvTranspose4x4";
-        assert_eq!(direct_nodes(&LoadOptions::default(), op), 1);
+        assert!(direct_nodes(&LoadOptions::default(), op) >= 2);
         assert_eq!(direct_nodes(&off, op), 0);
     }
 }
