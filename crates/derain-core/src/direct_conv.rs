@@ -1,4 +1,5 @@
-//! What the crate's direct convolution ops (`strided_conv.rs`, `strided_conv_transpose.rs`) share:
+//! What the crate's direct convolution ops (`strided_conv.rs`, `strided_conv_transpose.rs`,
+//! `lane_conv.rs`) share:
 //! their constant weights, laid out once when the plan is made, the evaluation wrapper around
 //! their loops, and the CPU check for their AVX2 + FMA paths.
 

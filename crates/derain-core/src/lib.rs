@@ -28,6 +28,7 @@ mod image_io;
 #[cfg(feature = "libjpeg-turbo")]
 mod jpeg;
 mod kernels;
+mod lane_conv;
 mod model;
 mod optimize;
 mod pipeline;

@@ -47,7 +47,9 @@ pub struct LoadOptions {
     /// Run the 4×4 stride-2 convolutions that fit them with this crate's direct, register-blocked
     /// loops instead of tract's lowering: the encoder's (`strided_conv.rs`, not im2col and a
     /// matrix product) and the few-channel output layer's transposed one
-    /// (`strided_conv_transpose.rs`, not a product and a scatter-add). On by default; a
+    /// (`strided_conv_transpose.rs`, not a product and a scatter-add), and every other
+    /// convolution with a kernel larger than one pixel with its output channels in the vector
+    /// lanes (`lane_conv.rs`: PilotNet's, not im2col and a product). On by default; a
     /// deployer (or a benchmark measuring it) turns it off with `DERAIN_NO_DIRECT_CONV=1`.
     pub direct_strided_conv: bool,
 }

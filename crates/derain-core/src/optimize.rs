@@ -20,6 +20,8 @@
 //! become this crate's own ops: direct loops with register-blocked accumulators, where tract's
 //! wide, shallow matrix products over a gathered im2col (and, for the transposed one, a
 //! scatter-add or the rewrite's `DepthToSpace` copies) ran at a fifth to two thirds of their rate.
+//! Every other convolution with a kernel larger than one pixel (PilotNet's, derain_net's narrow last
+//! layers) becomes `LaneConv` (`lane_conv.rs`, output channels in the vector lanes).
 //! On the 2-core Zen 4 they take the shipped model from 14.7-14.8 to 8.8-9.0 ms a frame (the
 //! crate's README).
 //!
@@ -53,6 +55,7 @@ pub(crate) fn optimize(
     if options.direct_strided_conv {
         crate::strided_conv::use_direct_strided_convs(&mut model)?;
         crate::strided_conv_transpose::use_direct_conv_transposes(&mut model)?;
+        crate::lane_conv::use_lane_convs(&mut model)?;
     }
     let plan = move || {
         model.optimize()?;

@@ -252,22 +252,26 @@ fn the_conv_transpose_rewrite_changes_nothing_but_speed() {
 
 /// The encoder's 4×4 stride-2 layers (eight or more output channels in eights, an output eight or
 /// more pixels wide in eights), the decoder's upsamplers (output channels in eights) and the
-/// 3-channel output layer run in the crate's direct loops,
-/// tract's lowering everywhere else; `every_lowering_matches_torch_and_onnxruntime` checks both
-/// compute the same.
+/// 3-channel output layer run in the crate's direct loops, PilotNet's convolutions in the
+/// lane loop, tract's lowering everywhere else; `every_lowering_matches_torch_and_onnxruntime`
+/// checks both compute the same.
 #[test]
 fn the_direct_strided_convolutions_are_in_the_plan_where_they_fit() {
+    let nodes_in =
+        |model: &str, kind: derain_core::ContractKind, options: &LoadOptions, op: &str| {
+            derain_core::profile::node_profile(fixture(model), kind, options, 1)
+                .unwrap()
+                .into_iter()
+                .filter(|node| node.op == op)
+                .count()
+        };
     let direct_nodes = |options: &LoadOptions, op: &str| {
-        derain_core::profile::node_profile(
-            fixture("derain_net.onnx"),
+        nodes_in(
+            "derain_net.onnx",
             derain_core::ContractKind::Derain,
             options,
-            1,
+            op,
         )
-        .unwrap()
-        .into_iter()
-        .filter(|node| node.op == op)
-        .count()
     };
     let off = LoadOptions {
         direct_strided_conv: false,
@@ -281,6 +285,13 @@ fn the_direct_strided_convolutions_are_in_the_plan_where_they_fit() {
         let op = "DirectStridedConvTranspose4x4";
         assert!(direct_nodes(&LoadOptions::default(), op) >= 2);
         assert_eq!(direct_nodes(&off, op), 0);
+        // PilotNet's five convolutions (5×5 stride 2 and 3×3)
+        let lane_nodes = |options: &LoadOptions| {
+            let steering = derain_core::ContractKind::Steering;
+            nodes_in("pilotnet.onnx", steering, options, "LaneConv")
+        };
+        assert_eq!(lane_nodes(&LoadOptions::default()), 5);
+        assert_eq!(lane_nodes(&off), 0);
     }
 }
 

@@ -1,0 +1,558 @@
+//! A direct convolution of any kernel size, stride and padding with the output channels in the
+//! vector lanes, as a tract op: PilotNet's 5×5 stride-2 and 3×3 layers, derain_net's narrow
+//! encoder and code layers.
+//!
+//! tract 0.23 computes these as an im2col matrix product whose rows are the output channels
+//! (24-64 here: one or two of its tiles, 36 fits none) and whose depth is `C_in · k²`: on the 2-core
+//! Zen 4 PilotNet's layers ran at 29-53 GFLOP/s and PilotNet took 3.3× onnxruntime's time. Here one
+//! output row is computed in blocks of up to [`COLUMNS`] pixels × sixteen output channels (two
+//! 8-lane vectors per pixel, twelve accumulators in registers): for every input channel, kernel row
+//! and kernel column, two weight vectors and one broadcast per pixel feed two multiply-adds per
+//! pixel (three vectors × four pixels where the blocks of eight channels are three, as PilotNet's
+//! first layer has). Output channels are padded to a multiple of eight with zero weights (never
+//! written out).
+//! Exact fp32 apart from the order of the sums.
+//!
+//! It replaces a `Conv` where it fits ([`eligible`]): f32, NCHW, one group, OIHW kernel, no
+//! dilation, batch 1, a kernel larger than one pixel (1×1 convolutions are matrix products, tract's
+//! own strength), and a CPU with AVX2 and FMA.
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat};
+use tract_onnx::tract_core::ops::nn::DataFormat;
+
+use crate::direct_conv::{host_has_avx2_fma, replace_with_direct_ops, ConstantWeights};
+
+/// Output channels per vector: eight f32 lanes.
+const LANES: usize = 8;
+/// Output pixels per register block: `6 × 2` accumulators, two weight vectors, one broadcast.
+const COLUMNS: usize = 6;
+
+/// Input `[1, c_in, h, w]`, kernel `[oc, c_in, kh, kw]`, stride `stride` both ways, padding
+/// `[top, left, bottom, right]`; output `[1, oc, h_out, w_out]`.
+#[derive(Debug, Clone, Copy, Hash, PartialEq, Eq)]
+pub struct LaneConvShape {
+    pub c_in: usize,
+    pub h: usize,
+    pub w: usize,
+    pub oc: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: usize,
+    pub pad: [usize; 4],
+}
+
+impl LaneConvShape {
+    fn padded_h(&self) -> usize {
+        self.h + self.pad[0] + self.pad[2]
+    }
+
+    fn padded_w(&self) -> usize {
+        self.w + self.pad[1] + self.pad[3]
+    }
+
+    pub fn h_out(&self) -> usize {
+        (self.padded_h() - self.kh) / self.stride + 1
+    }
+
+    pub fn w_out(&self) -> usize {
+        (self.padded_w() - self.kw) / self.stride + 1
+    }
+
+    /// Output channel blocks of eight (the last one padded with zero weights).
+    fn blocks(&self) -> usize {
+        self.oc.div_ceil(LANES)
+    }
+
+    fn supported(&self) -> bool {
+        self.c_in > 0
+            && self.oc > 0
+            && self.stride > 0
+            && self.kh > 0
+            && self.kw > 0
+            && self.kh * self.kw > 1
+            && self.padded_h() >= self.kh
+            && self.padded_w() >= self.kw
+            && self.pad.iter().all(|&p| p < self.kh.max(self.kw))
+    }
+}
+
+/// The direct convolution, its constant weights laid out once, at plan time.
+#[derive(Debug, Clone, Hash, PartialEq, Eq)]
+pub struct LaneConv {
+    pub shape: LaneConvShape,
+    /// The kernel as `[oc / 8][c_in][kh][kw][8]` (zeros past the last output channel), and the
+    /// bias padded the same way.
+    constants: ConstantWeights,
+}
+
+impl LaneConv {
+    /// The op for `shape` from an OIHW `kernel` and a `bias` of `oc` values, one value, or none.
+    pub fn new(shape: LaneConvShape, kernel: &Tensor, bias: &Tensor) -> TractResult<Self> {
+        ensure!(shape.supported(), "unsupported shape {shape:?}");
+        let kernel_len = shape.oc * shape.c_in * shape.kh * shape.kw;
+        let constants = ConstantWeights::new(kernel, bias, kernel_len, shape.oc, |kernel| {
+            layout(&shape, kernel)
+        })?;
+        Ok(LaneConv { shape, constants })
+    }
+}
+
+impl Op for LaneConv {
+    fn name(&self) -> StaticName {
+        "LaneConv".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        let s = self.shape;
+        Ok(vec![format!(
+            "{}×{}×{} → {}×{}×{} ({}×{}, stride {}, pad {:?})",
+            s.c_in,
+            s.h,
+            s.w,
+            s.oc,
+            s.h_out(),
+            s.w_out(),
+            s.kh,
+            s.kw,
+            s.stride,
+            s.pad
+        )])
+    }
+
+    tract_onnx::tract_core::op_as_typed_op!();
+}
+
+impl EvalOp for LaneConv {
+    tract_onnx::tract_core::op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let s = self.shape;
+        let output_shape = [1, s.oc, s.h_out(), s.w_out()];
+        self.constants.eval(
+            inputs,
+            s.c_in * s.h * s.w,
+            &output_shape,
+            |x, weights, bias, out| run(&s, x, weights, bias, out),
+        )
+    }
+}
+
+impl TypedOp for LaneConv {
+    fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let s = self.shape;
+        Ok(tvec!(f32::fact([1, s.oc, s.h_out(), s.w_out()])))
+    }
+
+    tract_onnx::tract_core::as_op!();
+}
+
+/// The shape a tract `Conv` node would hand this op, or None where it does not fit exactly.
+pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<LaneConvShape> {
+    let conv = node.op_as::<Conv>()?;
+    let spec = &conv.pool_spec;
+    let &[kh, kw] = spec.kernel_shape.as_slice() else {
+        return None;
+    };
+    let strides = spec.strides();
+    let &[stride, stride_w] = strides.as_ref() else {
+        return None;
+    };
+    if conv.q_params.is_some()
+        || conv.group != 1
+        || conv.kernel_fmt != KernelFormat::OIHW
+        || spec.data_format != DataFormat::NCHW
+        || node.inputs.len() != 3
+        || stride != stride_w
+        || spec.dilations().as_ref() != [1, 1]
+    {
+        return None;
+    }
+    let input = model.outlet_fact(node.inputs[0]).ok()?;
+    if input.datum_type != f32::datum_type() {
+        return None;
+    }
+    let &[1, c_in, h, w] = input.shape.as_concrete()? else {
+        return None;
+    };
+    let padding = spec.computed_padding(&[h, w]);
+    let [rows, cols] = padding.as_slice() else {
+        return None;
+    };
+    let shape = LaneConvShape {
+        c_in,
+        h,
+        w,
+        oc: conv.output_channels(),
+        kh,
+        kw,
+        stride,
+        pad: [
+            rows.pad_before,
+            cols.pad_before,
+            rows.pad_after,
+            cols.pad_after,
+        ],
+    };
+    if !shape.supported() {
+        return None;
+    }
+    let output = model.outlet_fact(OutletId::new(node.id, 0)).ok()?;
+    let kernel = model.outlet_fact(node.inputs[1]).ok()?;
+    let fits = output.shape.as_concrete() == Some(&[1, shape.oc, shape.h_out(), shape.w_out()][..])
+        && rows.convoluted == shape.h_out()
+        && cols.convoluted == shape.w_out()
+        && kernel.shape.as_concrete() == Some(&[shape.oc, c_in, kh, kw][..])
+        && c_in == spec.input_channels
+        && host_has_avx2_fma();
+    fits.then_some(shape)
+}
+
+/// Replaces every eligible `Conv` of a decluttered `model` whose kernel and bias are constants by
+/// [`LaneConv`]; returns how many were replaced.
+pub(crate) fn use_lane_convs(model: &mut TypedModel) -> TractResult<usize> {
+    replace_with_direct_ops(model, eligible, LaneConv::new)
+}
+
+/// The OIHW kernel `[oc][c_in][ky][kx]` as `[oc / 8][c_in][ky][kx][8]`, zeros past `oc`.
+fn layout(s: &LaneConvShape, kernel: &[f32]) -> Vec<f32> {
+    let mut out = Vec::with_capacity(s.blocks() * LANES * s.c_in * s.kh * s.kw);
+    for ob in 0..s.blocks() {
+        for c in 0..s.c_in {
+            for ky in 0..s.kh {
+                for kx in 0..s.kw {
+                    for o in ob * LANES..(ob + 1) * LANES {
+                        out.push(if o < s.oc {
+                            kernel[((o * s.c_in + c) * s.kh + ky) * s.kw + kx]
+                        } else {
+                            0.0
+                        });
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The input with its padding made zeros: `[c_in][padded_h][padded_w]`.
+fn padded(s: &LaneConvShape, x: &[f32]) -> Vec<f32> {
+    let (hp, wp) = (s.padded_h(), s.padded_w());
+    let mut out = vec![0.0f32; s.c_in * hp * wp];
+    for c in 0..s.c_in {
+        for y in 0..s.h {
+            let dst = &mut out[(c * hp + y + s.pad[0]) * wp + s.pad[1]..][..s.w];
+            dst.copy_from_slice(&x[(c * s.h + y) * s.w..][..s.w]);
+        }
+    }
+    out
+}
+
+/// `x` `[c_in, h, w]` into `out` `[oc, h_out, w_out]`, with the weights of [`layout`] and `bias`
+/// `[oc]`.
+fn run(s: &LaneConvShape, x: &[f32], weights: &[f32], bias: &[f32], out: &mut [f32]) {
+    assert!(s.supported(), "unsupported shape {s:?}");
+    assert_eq!(x.len(), s.c_in * s.h * s.w);
+    assert_eq!(weights.len(), s.blocks() * LANES * s.c_in * s.kh * s.kw);
+    assert_eq!(bias.len(), s.oc);
+    assert_eq!(out.len(), s.oc * s.h_out() * s.w_out());
+    let padded = padded(s, x);
+    let mut lane_bias = bias.to_vec();
+    lane_bias.resize(s.blocks() * LANES, 0.0);
+    #[cfg(target_arch = "x86_64")]
+    {
+        if host_has_avx2_fma() {
+            // SAFETY: the CPU has AVX2 and FMA; the sizes are checked above.
+            unsafe { accumulate_avx2_fma(s, &padded, weights, &lane_bias, out) };
+            return;
+        }
+    }
+    accumulate_portable(s, &padded, weights, &lane_bias, out);
+}
+
+/// The loop in plain Rust (the tests' second opinion; the op runs the AVX2 + FMA loop).
+fn accumulate_portable(
+    s: &LaneConvShape,
+    padded: &[f32],
+    weights: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) {
+    let (hp, wp) = (s.padded_h(), s.padded_w());
+    let (ho, wo) = (s.h_out(), s.w_out());
+    let taps = s.c_in * s.kh * s.kw;
+    for o in 0..s.oc {
+        let (ob, l) = (o / LANES, o % LANES);
+        let w = &weights[ob * taps * LANES..][..taps * LANES];
+        for oy in 0..ho {
+            for ox in 0..wo {
+                let mut sum = bias[o];
+                for c in 0..s.c_in {
+                    for ky in 0..s.kh {
+                        let row = &padded[(c * hp + oy * s.stride + ky) * wp + ox * s.stride..];
+                        for kx in 0..s.kw {
+                            sum += row[kx] * w[((c * s.kh + ky) * s.kw + kx) * LANES + l];
+                        }
+                    }
+                }
+                out[(o * ho + oy) * wo + ox] = sum;
+            }
+        }
+    }
+}
+
+/// The loop with AVX2 + FMA: output channel blocks in pairs (the last three together where their
+/// count is odd: 24 and 40 lanes use every register), each output row in register blocks of
+/// [`COLUMNS`] pixels (four for three channel blocks), the remainder in one narrower block.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA, and the slices the sizes [`run`] checks (`bias` padded to
+/// the blocks).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn accumulate_avx2_fma(
+    s: &LaneConvShape,
+    padded: &[f32],
+    weights: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) {
+    let mut ob = 0;
+    while ob < s.blocks() {
+        let group = match s.blocks() - ob {
+            1 => 1,
+            3 => 3,
+            _ => 2,
+        };
+        for oy in 0..s.h_out() {
+            let at = Row {
+                s,
+                padded: padded.as_ptr(),
+                weights: weights.as_ptr(),
+                bias,
+                ob,
+                oy,
+            };
+            match group {
+                1 => row::<1, COLUMNS>(&at, out),
+                2 => row::<2, COLUMNS>(&at, out),
+                _ => row::<3, 4>(&at, out),
+            }
+        }
+        ob += group;
+    }
+}
+
+/// One output row of `B` channel blocks: register blocks of `P` pixels, then the remainder.
+///
+/// # Safety
+/// As [`block`] for every block; `P <= COLUMNS`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn row<const B: usize, const P: usize>(at: &Row, out: &mut [f32]) {
+    let wo = at.s.w_out();
+    let (full, rest) = (wo / P, wo % P);
+    for x0 in (0..full).map(|b| b * P) {
+        block::<P, B>(at, x0, out);
+    }
+    let x0 = full * P;
+    match rest {
+        1 => block::<1, B>(at, x0, out),
+        2 => block::<2, B>(at, x0, out),
+        3 => block::<3, B>(at, x0, out),
+        4 => block::<4, B>(at, x0, out),
+        5 => block::<5, B>(at, x0, out),
+        _ => {}
+    }
+}
+
+/// What every register block of one (output channel block, output row) shares.
+#[cfg(target_arch = "x86_64")]
+struct Row<'a> {
+    s: &'a LaneConvShape,
+    padded: *const f32,
+    weights: *const f32,
+    /// Padded to the blocks.
+    bias: &'a [f32],
+    /// The first of this row's `B` output channel blocks.
+    ob: usize,
+    oy: usize,
+}
+
+/// Output pixels `x0 .. x0 + P` of row `at.oy`, output channel blocks `at.ob .. at.ob + B`:
+/// `P · B` accumulators over every input channel and kernel tap, then written out channel by
+/// channel (the channels past `oc` dropped).
+///
+/// # Safety
+/// As [`accumulate_avx2_fma`], `x0 + P <= w_out` and `at.ob + B <= blocks`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+#[allow(clippy::needless_range_loop)] // constant-index accumulators stay in registers
+unsafe fn block<const P: usize, const B: usize>(at: &Row, x0: usize, out: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let s = at.s;
+    let (hp, wp) = (s.padded_h(), s.padded_w());
+    let (ho, wo) = (s.h_out(), s.w_out());
+    let taps = s.c_in * s.kh * s.kw;
+    let mut acc = [[_mm256_setzero_ps(); B]; P];
+    for b in 0..B {
+        let bias = _mm256_loadu_ps(at.bias.as_ptr().add((at.ob + b) * LANES));
+        for k in 0..P {
+            acc[k][b] = bias;
+        }
+    }
+    let weights: [*const f32; B] =
+        std::array::from_fn(|b| at.weights.add((at.ob + b) * taps * LANES));
+    let mut tap = 0;
+    for c in 0..s.c_in {
+        for ky in 0..s.kh {
+            // SAFETY: oy · stride + ky < padded_h, and the last pixel's window ends inside the
+            // padded row: (x0 + P - 1) · stride + kw <= padded_w.
+            let row = at
+                .padded
+                .add((c * hp + at.oy * s.stride + ky) * wp + x0 * s.stride);
+            for kx in 0..s.kw {
+                let w: [__m256; B] =
+                    std::array::from_fn(|b| _mm256_loadu_ps(weights[b].add(tap * LANES)));
+                for k in 0..P {
+                    let v = _mm256_broadcast_ss(&*row.add(k * s.stride + kx));
+                    for b in 0..B {
+                        acc[k][b] = _mm256_fmadd_ps(v, w[b], acc[k][b]);
+                    }
+                }
+                tap += 1;
+            }
+        }
+    }
+    // Lanes are output channels: through a small buffer into the channels' rows (NCHW).
+    let mut pixels = [[0.0f32; LANES]; COLUMNS];
+    for b in 0..B {
+        for k in 0..P {
+            _mm256_storeu_ps(pixels[k].as_mut_ptr(), acc[k][b]);
+        }
+        for l in 0..LANES {
+            let o = (at.ob + b) * LANES + l;
+            if o >= s.oc {
+                break;
+            }
+            let dst = &mut out[(o * ho + at.oy) * wo + x0..][..P];
+            for (k, value) in dst.iter_mut().enumerate() {
+                *value = pixels[k][l];
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::direct_conv::test_values as values;
+
+    /// The convolution by its definition, in f64, padding read as zeros.
+    fn reference(s: &LaneConvShape, x: &[f32], kernel: &[f32], bias: &[f32]) -> Vec<f32> {
+        let (ho, wo) = (s.h_out(), s.w_out());
+        let mut out = vec![0.0f32; s.oc * ho * wo];
+        for o in 0..s.oc {
+            for oy in 0..ho {
+                for ox in 0..wo {
+                    let mut sum = bias[o] as f64;
+                    for c in 0..s.c_in {
+                        for ky in 0..s.kh {
+                            for kx in 0..s.kw {
+                                let iy = (oy * s.stride + ky) as isize - s.pad[0] as isize;
+                                let ix = (ox * s.stride + kx) as isize - s.pad[1] as isize;
+                                if iy < 0 || ix < 0 || iy >= s.h as isize || ix >= s.w as isize {
+                                    continue;
+                                }
+                                sum += x[(c * s.h + iy as usize) * s.w + ix as usize] as f64
+                                    * kernel[((o * s.c_in + c) * s.kh + ky) * s.kw + kx] as f64;
+                            }
+                        }
+                    }
+                    out[(o * ho + oy) * wo + ox] = sum as f32;
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn both_loops_match_the_definition() {
+        let shape = |c_in, h, w, oc, k, stride, pad| LaneConvShape {
+            c_in,
+            h,
+            w,
+            oc,
+            kh: k,
+            kw: k,
+            stride,
+            pad,
+        };
+        for s in [
+            // PilotNet's first two layers, shrunk: 5×5 stride 2, no padding, 36 channels
+            shape(3, 13, 29, 24, 5, 2, [0; 4]),
+            shape(4, 11, 17, 36, 5, 2, [0; 4]),
+            // 3×3 stride 1, an odd block count, every remainder width
+            shape(5, 6, 9, 8, 3, 1, [0; 4]),
+            shape(2, 5, 7, 20, 3, 1, [1; 4]),
+            shape(2, 4, 8, 24, 3, 1, [0; 4]),
+            // derain_net's last encoder layer and its code layer
+            shape(6, 8, 8, 16, 4, 2, [1; 4]),
+            shape(7, 4, 4, 10, 4, 1, [0; 4]),
+            // uneven padding (SAME-style), a non-square kernel
+            LaneConvShape {
+                kh: 2,
+                kw: 3,
+                pad: [0, 1, 1, 1],
+                ..shape(3, 5, 6, 9, 2, 1, [0; 4])
+            },
+        ] {
+            assert!(s.supported(), "{s:?}");
+            let x = values(s.c_in * s.h * s.w, 1);
+            let kernel = values(s.oc * s.c_in * s.kh * s.kw, 2);
+            let bias = values(s.oc, 3);
+            let want = reference(&s, &x, &kernel, &bias);
+            let weights = layout(&s, &kernel);
+            let mut fast = vec![f32::NAN; want.len()];
+            run(&s, &x, &weights, &bias, &mut fast);
+            let mut portable = vec![f32::NAN; want.len()];
+            let mut lane_bias = bias.clone();
+            lane_bias.resize(s.blocks() * LANES, 0.0);
+            accumulate_portable(&s, &padded(&s, &x), &weights, &lane_bias, &mut portable);
+            for (name, got) in [("dispatched", &fast), ("portable", &portable)] {
+                let worst = got
+                    .iter()
+                    .zip(&want)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0f32, f32::max);
+                assert!(worst <= 1e-5, "{name} {s:?}: max abs difference {worst}");
+            }
+        }
+    }
+
+    #[test]
+    fn one_by_one_kernels_are_left_to_tract() {
+        let s = LaneConvShape {
+            c_in: 16,
+            h: 8,
+            w: 8,
+            oc: 16,
+            kh: 1,
+            kw: 1,
+            stride: 1,
+            pad: [0; 4],
+        };
+        assert!(!s.supported());
+        assert!(LaneConvShape { kh: 3, kw: 3, ..s }.supported());
+        assert!(!LaneConvShape {
+            stride: 0,
+            kh: 3,
+            kw: 3,
+            ..s
+        }
+        .supported());
+    }
+}
