@@ -55,24 +55,60 @@ impl ConstantWeights {
         output_shape: &[usize],
         run: impl FnOnce(&[f32], &[f32], &[f32], &mut [f32]),
     ) -> TractResult<TVec<TValue>> {
-        let x = args_1!(inputs);
-        let x = x.cast_to::<f32>()?;
-        let x = x.try_as_plain_ram()?;
-        let x = x.as_slice::<f32>()?;
+        self.eval_many(inputs, &[input_len], output_shape, |xs, w, b, out| {
+            run(xs[0], w, b, out)
+        })
+    }
+
+    /// [`Self::eval`] for an op with several inputs, `input_lens[i]` values in input `i`.
+    pub(crate) fn eval_many(
+        &self,
+        inputs: TVec<TValue>,
+        input_lens: &[usize],
+        output_shape: &[usize],
+        run: impl FnOnce(&[&[f32]], &[f32], &[f32], &mut [f32]),
+    ) -> TractResult<TVec<TValue>> {
         ensure!(
-            x.len() == input_len,
-            "input has {} values, not {input_len}",
-            x.len()
+            inputs.len() == input_lens.len(),
+            "{} inputs, not {}",
+            inputs.len(),
+            input_lens.len()
         );
+        let cast: Vec<_> = inputs
+            .iter()
+            .map(|x| x.cast_to::<f32>())
+            .collect::<TractResult<_>>()?;
+        let views: Vec<_> = cast
+            .iter()
+            .map(|x| x.try_as_plain_ram())
+            .collect::<TractResult<_>>()?;
+        let mut xs: Vec<&[f32]> = Vec::with_capacity(views.len());
+        for (view, &len) in views.iter().zip(input_lens) {
+            let x = view.as_slice::<f32>()?;
+            ensure!(x.len() == len, "input has {} values, not {len}", x.len());
+            xs.push(x);
+        }
         let weights = self.weights.try_as_plain_ram()?;
         let bias = self.bias.try_as_plain_ram()?;
         let mut output = Tensor::zero::<f32>(output_shape)?;
         {
             let mut view = output.try_as_plain_ram_mut()?;
             let out = view.as_slice_mut::<f32>()?;
-            run(x, weights.as_slice::<f32>()?, bias.as_slice::<f32>()?, out);
+            run(
+                &xs,
+                weights.as_slice::<f32>()?,
+                bias.as_slice::<f32>()?,
+                out,
+            );
         }
         Ok(tvec!(output.into_tvalue()))
+    }
+
+    /// The laid-out kernel (for tests).
+    #[cfg(test)]
+    pub(crate) fn weights(&self) -> Vec<f32> {
+        let view = self.weights.try_as_plain_ram().expect("plain weights");
+        view.as_slice::<f32>().expect("f32 weights").to_vec()
     }
 }
 

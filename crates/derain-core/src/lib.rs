@@ -32,6 +32,7 @@ mod lane_conv;
 mod model;
 mod optimize;
 mod pipeline;
+mod pointwise_conv;
 pub mod profile;
 pub mod resize;
 mod steer;

@@ -21,7 +21,9 @@
 //! wide, shallow matrix products over a gathered im2col (and, for the transposed one, a
 //! scatter-add or the rewrite's `DepthToSpace` copies) ran at a fifth to two thirds of their rate.
 //! Every other convolution with a kernel larger than one pixel (PilotNet's, derain_net's narrow last
-//! layers) becomes `LaneConv` (`lane_conv.rs`, output channels in the vector lanes).
+//! layers) becomes `LaneConv` (`lane_conv.rs`, output channels in the vector lanes), and, before
+//! the declutter, the 1×1 skip mixes over wide maps `PointwiseConv` (`pointwise_conv.rs`: pixels in
+//! the lanes, the `Concat` before them absorbed, no packing of the activations).
 //! On the 2-core Zen 4 they take the shipped model from 14.7-14.8 to 8.8-9.0 ms a frame (the
 //! crate's README).
 //!
@@ -51,6 +53,10 @@ pub(crate) fn optimize(
     // between, where its `Conv` and `Deconv` nodes have their final form and are not lowered yet.
     // Decluttering reads none of the knobs scoped below, only the codegen does.
     let mut model = model;
+    if options.direct_strided_conv {
+        // before the declutter, which turns 1×1 convolutions into `EinSum`s split over a `Concat`
+        crate::pointwise_conv::use_pointwise_convs(&mut model)?;
+    }
     model.declutter()?;
     if options.direct_strided_conv {
         crate::strided_conv::use_direct_strided_convs(&mut model)?;

@@ -292,6 +292,9 @@ fn the_direct_strided_convolutions_are_in_the_plan_where_they_fit() {
         };
         assert_eq!(lane_nodes(&LoadOptions::default()), 5);
         assert_eq!(lane_nodes(&off), 0);
+        // the skip mix over the 128² map, its Concat absorbed
+        assert!(direct_nodes(&LoadOptions::default(), "PointwiseConv") >= 1);
+        assert_eq!(direct_nodes(&off, "PointwiseConv"), 0);
     }
 }
 

@@ -1,0 +1,465 @@
+//! A 1×1 convolution over the concatenation of its inputs, as a tract op: derain_net's skip mixes
+//! (`Concat` of the decoder's and the encoder's maps, then a 1×1 `Conv`), with the pixels in the
+//! vector lanes and no concatenated copy.
+//!
+//! tract 0.23 declutters a 1×1 convolution into an `EinSum`, splits it over the `Concat`, and runs
+//! each half as a matrix product whose rows are the pixels: it first packs (transposes) the NCHW
+//! activations, and on the 2-core Zen 4 that packing cost as much as the product itself (fuse.5 of
+//! the shipped model: 0.46 ms packing + 0.46 ms product for 17 MFLOP). In NCHW a channel's pixels
+//! are already contiguous: here blocks of three 8-pixel vectors × four output channels (twelve
+//! accumulators in registers) take, per input channel, three loads and four broadcast weights.
+//! Exact fp32 apart from the order of the sums.
+//!
+//! It replaces, before tract's declutter turns it into an `EinSum`, a `Conv` where it fits
+//! ([`eligible`]): f32, NCHW, one group, a 1×1 kernel, stride 1, no padding, batch 1, a map of at
+//! least [`MIN_PIXELS`], constant weights and bias, a CPU with AVX2 and FMA; a `Concat` along the channels feeding only it is
+//! absorbed (its inputs become this op's).
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::array::TypedConcat;
+use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat};
+use tract_onnx::tract_core::ops::nn::DataFormat;
+
+use crate::direct_conv::{host_has_avx2_fma, ConstantWeights};
+
+/// Pixels per vector: eight f32 lanes.
+const LANES: usize = 8;
+/// Output channels per register block.
+const CHANNELS: usize = 4;
+/// Pixel vectors per register block: `4 × 3` accumulators, three loads, one broadcast.
+const VECTORS: usize = 3;
+
+/// The smallest map worth this op. tract's product packs (transposes) the activations first, which
+/// costs most on wide maps: on the 2-core Zen 4 (node profile, tract's time → this op's) the shipped
+/// model's 128² mix 1.85-1.95 → 0.70-0.90 ms, the 64² one 0.46 → 0.55, 32² 0.41-0.50 → 0.47,
+/// 16² (256 input channels) 0.28 → 0.43: below 90² pixels tract's product stays.
+const MIN_PIXELS: usize = 8192;
+
+/// Inputs `[1, c_i, h, w]` (their channels concatenated in order), output `[1, oc, h, w]`.
+#[derive(Debug, Clone, Hash, PartialEq, Eq)]
+pub struct PointwiseShape {
+    pub channels: TVec<usize>,
+    pub pixels: usize,
+    pub h: usize,
+    pub w: usize,
+    pub oc: usize,
+}
+
+impl PointwiseShape {
+    fn c_in(&self) -> usize {
+        self.channels.iter().sum()
+    }
+}
+
+/// The 1×1 convolution, its constant weights laid out once, at plan time.
+#[derive(Debug, Clone, Hash, PartialEq, Eq)]
+pub struct PointwiseConv {
+    pub shape: PointwiseShape,
+    /// The kernel as [`layout`] writes it, the bias `[oc]`.
+    constants: ConstantWeights,
+}
+
+impl PointwiseConv {
+    /// The op for `shape` from an OIHW `kernel` `[oc, c_in, 1, 1]` and a `bias` of `oc` values,
+    /// one value, or none.
+    pub fn new(shape: PointwiseShape, kernel: &Tensor, bias: &Tensor) -> TractResult<Self> {
+        ensure!(
+            shape.oc > 0 && shape.c_in() > 0 && shape.pixels == shape.h * shape.w,
+            "unsupported shape {shape:?}"
+        );
+        let (oc, c_in) = (shape.oc, shape.c_in());
+        let constants =
+            ConstantWeights::new(kernel, bias, oc * c_in, oc, |kernel| layout(&shape, kernel))?;
+        Ok(PointwiseConv { shape, constants })
+    }
+}
+
+impl Op for PointwiseConv {
+    fn name(&self) -> StaticName {
+        "PointwiseConv".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        let s = &self.shape;
+        Ok(vec![format!(
+            "{:?} × {}×{} → {}",
+            s.channels.as_slice(),
+            s.h,
+            s.w,
+            s.oc
+        )])
+    }
+
+    tract_onnx::tract_core::op_as_typed_op!();
+}
+
+impl EvalOp for PointwiseConv {
+    tract_onnx::tract_core::op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let s = &self.shape;
+        let lens: TVec<usize> = s.channels.iter().map(|c| c * s.pixels).collect();
+        self.constants.eval_many(
+            inputs,
+            &lens,
+            &[1, s.oc, s.h, s.w],
+            |xs, weights, bias, out| run(s, xs, weights, bias, out),
+        )
+    }
+}
+
+impl TypedOp for PointwiseConv {
+    fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let s = &self.shape;
+        Ok(tvec!(f32::fact([1, s.oc, s.h, s.w])))
+    }
+
+    tract_onnx::tract_core::as_op!();
+}
+
+/// What a fitting `Conv` node becomes: the outlets its inputs come from (the `Concat`'s where one
+/// along the channels feeds only it) and the shape.
+pub(crate) struct Eligible {
+    inputs: TVec<OutletId>,
+    shape: PointwiseShape,
+}
+
+/// The inputs and shape a tract `Conv` node would hand this op, or None where it does not fit.
+pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<Eligible> {
+    let conv = node.op_as::<Conv>()?;
+    let spec = &conv.pool_spec;
+    if conv.q_params.is_some()
+        || conv.group != 1
+        || conv.kernel_fmt != KernelFormat::OIHW
+        || spec.data_format != DataFormat::NCHW
+        || node.inputs.len() != 3
+        || spec.kernel_shape.as_slice() != [1, 1]
+        || spec.strides().as_ref() != [1, 1]
+        || spec.dilations().as_ref() != [1, 1]
+        || !host_has_avx2_fma()
+    {
+        return None;
+    }
+    let input = model.outlet_fact(node.inputs[0]).ok()?;
+    if input.datum_type != f32::datum_type() {
+        return None;
+    }
+    let &[1, c_in, h, w] = input.shape.as_concrete()? else {
+        return None;
+    };
+    let unpadded = spec
+        .computed_padding(&[h, w])
+        .iter()
+        .zip([h, w])
+        .all(|(p, n)| p.pad_before == 0 && p.pad_after == 0 && p.convoluted == n);
+    let oc = conv.output_channels();
+    let output = model.outlet_fact(OutletId::new(node.id, 0)).ok()?;
+    let kernel = model.outlet_fact(node.inputs[1]).ok()?;
+    if !unpadded
+        || h * w < MIN_PIXELS
+        || c_in != spec.input_channels
+        || output.shape.as_concrete() != Some(&[1, oc, h, w][..])
+        || kernel.shape.as_concrete() != Some(&[oc, c_in, 1, 1][..])
+    {
+        return None;
+    }
+    let (inputs, channels) =
+        concat_parts(model, node.inputs[0]).unwrap_or_else(|| (tvec![node.inputs[0]], tvec![c_in]));
+    let shape = PointwiseShape {
+        channels,
+        pixels: h * w,
+        h,
+        w,
+        oc,
+    };
+    Some(Eligible { inputs, shape })
+}
+
+/// The inputs of a `Concat` along the channels of f32 `[1, c, h, w]` maps that produces `outlet`
+/// and feeds nothing else, with their channel counts.
+fn concat_parts(model: &TypedModel, outlet: OutletId) -> Option<(TVec<OutletId>, TVec<usize>)> {
+    let node = model.node(outlet.node);
+    let concat = node.op_as::<TypedConcat>()?;
+    if concat.axis != 1 || model.outlet_successors(outlet).len() != 1 {
+        return None;
+    }
+    let mut channels = tvec![];
+    for input in &node.inputs {
+        let fact = model.outlet_fact(*input).ok()?;
+        let &[1, c, _, _] = fact.shape.as_concrete()? else {
+            return None;
+        };
+        if fact.datum_type != f32::datum_type() {
+            return None;
+        }
+        channels.push(c);
+    }
+    Some((node.inputs.iter().copied().collect(), channels))
+}
+
+/// Replaces every eligible `Conv` of a typed (not yet decluttered) `model` whose kernel and bias
+/// are constants by [`PointwiseConv`]; returns how many were replaced.
+pub(crate) fn use_pointwise_convs(model: &mut TypedModel) -> TractResult<usize> {
+    let mut replaced = 0;
+    for id in model.eval_order()? {
+        let node = model.node(id);
+        let Some(Eligible { inputs, shape }) = eligible(model, node) else {
+            continue;
+        };
+        let konst = |i: usize| constant(model, node.inputs[i]);
+        let (Some(kernel), Some(bias)) = (konst(1)?, konst(2)?) else {
+            continue;
+        };
+        let op = PointwiseConv::new(shape, &kernel, &bias)?;
+        let patch = TypedModelPatch::replace_single_op(model, node, &inputs, op)?;
+        patch.apply(model)?;
+        replaced += 1;
+    }
+    Ok(replaced)
+}
+
+/// The constant value at `outlet`, looking through a `Cast` (before the declutter folds it, the
+/// ONNX importer's bias arrives through one; [`ConstantWeights`] casts to f32 itself).
+fn constant(model: &TypedModel, outlet: OutletId) -> TractResult<Option<Arc<Tensor>>> {
+    let fact = model.outlet_fact(outlet)?;
+    if let Some(konst) = &fact.konst {
+        return Ok(Some(konst.clone()));
+    }
+    let node = model.node(outlet.node);
+    if node.op_is::<tract_onnx::tract_core::ops::cast::Cast>() && node.inputs.len() == 1 {
+        return Ok(model.outlet_fact(node.inputs[0])?.konst.clone());
+    }
+    Ok(None)
+}
+
+/// The OIHW kernel `[oc][c_in]` as `[oc / 4][c_in][4]` for the blocks of [`CHANNELS`] output
+/// channels (a block's four broadcasts side by side, its weights contiguous), then `[c_in][rest]`
+/// for the `oc % 4` channels left; [`weight`] says where each value went.
+fn layout(s: &PointwiseShape, kernel: &[f32]) -> Vec<f32> {
+    let c_in = s.c_in();
+    let mut out = vec![0.0f32; s.oc * c_in];
+    for o in 0..s.oc {
+        for c in 0..c_in {
+            out[weight(s, o, c)] = kernel[o * c_in + c];
+        }
+    }
+    out
+}
+
+/// Where [`layout`] puts output channel `o`'s weight for input channel `c`.
+fn weight(s: &PointwiseShape, o: usize, c: usize) -> usize {
+    let (c_in, full) = (s.c_in(), s.oc - s.oc % CHANNELS);
+    if o < full {
+        ((o / CHANNELS) * c_in + c) * CHANNELS + o % CHANNELS
+    } else {
+        full * c_in + c * (s.oc - full) + (o - full)
+    }
+}
+
+/// The inputs' channel planes into `out` `[oc, pixels]`, with the weights of [`layout`].
+fn run(s: &PointwiseShape, xs: &[&[f32]], weights: &[f32], bias: &[f32], out: &mut [f32]) {
+    assert_eq!(xs.len(), s.channels.len());
+    for (x, c) in xs.iter().zip(&s.channels) {
+        assert_eq!(x.len(), c * s.pixels);
+    }
+    assert_eq!(weights.len(), s.c_in() * s.oc);
+    assert_eq!(bias.len(), s.oc);
+    assert_eq!(out.len(), s.oc * s.pixels);
+    let planes: Vec<&[f32]> = xs.iter().flat_map(|x| x.chunks_exact(s.pixels)).collect();
+    #[cfg(target_arch = "x86_64")]
+    {
+        if host_has_avx2_fma() {
+            // SAFETY: the CPU has AVX2 and FMA; the sizes are checked above.
+            unsafe { accumulate_avx2_fma(s, &planes, weights, bias, out) };
+            return;
+        }
+    }
+    accumulate_portable(s, &planes, weights, bias, out, 0..s.pixels, 0..s.oc);
+}
+
+/// Pixels `pixels` × output channels `channels` in plain Rust (the AVX2 loop's remainders and the
+/// tests' second opinion).
+fn accumulate_portable(
+    s: &PointwiseShape,
+    planes: &[&[f32]],
+    weights: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+    pixels: std::ops::Range<usize>,
+    channels: std::ops::Range<usize>,
+) {
+    for o in channels {
+        for p in pixels.clone() {
+            let mut sum = bias[o];
+            for (c, plane) in planes.iter().enumerate() {
+                sum += plane[p] * weights[weight(s, o, c)];
+            }
+            out[o * s.pixels + p] = sum;
+        }
+    }
+}
+
+/// The loop with AVX2 + FMA: pixel blocks of [`VECTORS`] · 8 (then of 8), each against every
+/// block of [`CHANNELS`] output channels while its inputs are in L1; remainders portable.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA, and the slices the sizes [`run`] checks.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn accumulate_avx2_fma(
+    s: &PointwiseShape,
+    planes: &[&[f32]],
+    weights: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) {
+    let full_channels = s.oc - s.oc % CHANNELS;
+    let wide = VECTORS * LANES;
+    let wide_end = s.pixels - s.pixels % wide;
+    let vector_end = s.pixels - s.pixels % LANES;
+    let at = Block {
+        s,
+        planes: &planes.iter().map(|p| p.as_ptr()).collect::<Vec<_>>(),
+        weights: weights.as_ptr(),
+        bias,
+    };
+    let mut p0 = 0;
+    while p0 < vector_end {
+        let vectors = if p0 < wide_end { VECTORS } else { 1 };
+        for o0 in (0..full_channels).step_by(CHANNELS) {
+            if vectors == VECTORS {
+                block::<VECTORS>(&at, p0, o0, out);
+            } else {
+                block::<1>(&at, p0, o0, out);
+            }
+        }
+        p0 += vectors * LANES;
+    }
+    let rest = full_channels..s.oc;
+    accumulate_portable(s, planes, weights, bias, out, 0..vector_end, rest);
+    accumulate_portable(s, planes, weights, bias, out, vector_end..s.pixels, 0..s.oc);
+}
+
+/// What every register block shares.
+#[cfg(target_arch = "x86_64")]
+struct Block<'a> {
+    s: &'a PointwiseShape,
+    /// The input channel planes, `[pixels]` each.
+    planes: &'a [*const f32],
+    weights: *const f32,
+    bias: &'a [f32],
+}
+
+/// Pixels `p0 .. p0 + 8·V`, output channels `o0 .. o0 + CHANNELS`.
+///
+/// # Safety
+/// As [`accumulate_avx2_fma`], `p0 + 8·V <= pixels` and `o0 + CHANNELS <= oc`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+#[allow(clippy::needless_range_loop)] // constant-index accumulators stay in registers
+unsafe fn block<const V: usize>(at: &Block, p0: usize, o0: usize, out: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let s = at.s;
+    let mut acc = [[_mm256_setzero_ps(); V]; CHANNELS];
+    for o in 0..CHANNELS {
+        let bias = _mm256_set1_ps(at.bias[o0 + o]);
+        for v in 0..V {
+            acc[o][v] = bias;
+        }
+    }
+    let weights = at.weights.add(o0 * s.c_in());
+    for (c, &plane) in at.planes.iter().enumerate() {
+        let x: [__m256; V] = std::array::from_fn(|v| _mm256_loadu_ps(plane.add(p0 + v * LANES)));
+        let w = weights.add(c * CHANNELS);
+        for o in 0..CHANNELS {
+            let wv = _mm256_broadcast_ss(&*w.add(o));
+            for v in 0..V {
+                acc[o][v] = _mm256_fmadd_ps(wv, x[v], acc[o][v]);
+            }
+        }
+    }
+    for o in 0..CHANNELS {
+        let dst = out.as_mut_ptr().add((o0 + o) * s.pixels + p0);
+        for v in 0..V {
+            _mm256_storeu_ps(dst.add(v * LANES), acc[o][v]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::direct_conv::test_values as values;
+
+    #[test]
+    fn both_loops_match_the_definition() {
+        // the skip mix at two sizes, one input, and remainders in pixels (5×7) and channels (6)
+        for (channels, h, w, oc) in [
+            (tvec![16, 16], 8, 8, 16),
+            (tvec![64, 64], 4, 4, 128),
+            (tvec![5], 5, 7, 6),
+            (tvec![3, 2, 4], 6, 9, 9),
+        ] {
+            let s = PointwiseShape {
+                channels,
+                pixels: h * w,
+                h,
+                w,
+                oc,
+            };
+            let xs: Vec<Vec<f32>> = s
+                .channels
+                .iter()
+                .enumerate()
+                .map(|(i, c)| values(c * s.pixels, 1 + i as u32))
+                .collect();
+            let kernel = values(oc * s.c_in(), 7);
+            let bias = values(oc, 8);
+            let concat: Vec<f32> = xs.concat();
+            let mut want = vec![0.0f32; oc * s.pixels];
+            for o in 0..oc {
+                for p in 0..s.pixels {
+                    let mut sum = bias[o] as f64;
+                    for c in 0..s.c_in() {
+                        sum += concat[c * s.pixels + p] as f64 * kernel[o * s.c_in() + c] as f64;
+                    }
+                    want[o * s.pixels + p] = sum as f32;
+                }
+            }
+            // the op's own layout, from the constructor
+            let op = PointwiseConv::new(
+                s.clone(),
+                &Tensor::from_shape(&[oc, s.c_in(), 1, 1], &kernel).unwrap(),
+                &Tensor::from_shape(&[oc], &bias).unwrap(),
+            )
+            .unwrap();
+            let laid_out = op.constants.weights();
+            let refs: Vec<&[f32]> = xs.iter().map(|x| x.as_slice()).collect();
+            let mut dispatched = vec![f32::NAN; want.len()];
+            run(&s, &refs, &laid_out, &bias, &mut dispatched);
+            let weights = layout(&s, &kernel);
+            assert_eq!(weights, laid_out);
+            let planes: Vec<&[f32]> = concat.chunks_exact(s.pixels).collect();
+            let mut portable = vec![f32::NAN; want.len()];
+            accumulate_portable(
+                &s,
+                &planes,
+                &weights,
+                &bias,
+                &mut portable,
+                0..s.pixels,
+                0..oc,
+            );
+            for (name, got) in [("dispatched", &dispatched), ("portable", &portable)] {
+                let worst = got
+                    .iter()
+                    .zip(&want)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0f32, f32::max);
+                assert!(worst <= 1e-5, "{name} {s:?}: max abs difference {worst}");
+            }
+        }
+    }
+}
