@@ -5,6 +5,8 @@
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat};
+use tract_onnx::tract_core::ops::nn::DataFormat;
 
 /// A direct op's kernel in the layout its loop reads, and one bias per output channel.
 #[derive(Debug, Clone, Hash, PartialEq, Eq)]
@@ -136,6 +138,39 @@ pub(crate) fn replace_with_direct_ops<S, O: TypedOp>(
         replaced += 1;
     }
     Ok(replaced)
+}
+
+/// What every direct op asks of a tract `Conv` node: f32 input `[1, c_in, h, w]` (batch 1, NCHW,
+/// concrete), one group, an OIHW kernel of `[oc, c_in, kernel...]` as input 1 and a bias as input
+/// 2, no dilation, no quantisation. Returns the op and `[c_in, h, w]`; each op checks its kernel,
+/// strides and padding itself.
+pub(crate) fn plain_conv<'a>(
+    model: &TypedModel,
+    node: &'a TypedNode,
+) -> Option<(&'a Conv, [usize; 3])> {
+    let conv = node.op_as::<Conv>()?;
+    let spec = &conv.pool_spec;
+    if conv.q_params.is_some()
+        || conv.group != 1
+        || conv.kernel_fmt != KernelFormat::OIHW
+        || spec.data_format != DataFormat::NCHW
+        || node.inputs.len() != 3
+        || spec.dilations().iter().any(|&d| d != 1)
+    {
+        return None;
+    }
+    let input = model.outlet_fact(node.inputs[0]).ok()?;
+    if input.datum_type != f32::datum_type() {
+        return None;
+    }
+    let &[1, c_in, h, w] = input.shape.as_concrete()? else {
+        return None;
+    };
+    let kernel = model.outlet_fact(node.inputs[1]).ok()?;
+    let mut kernel_shape = vec![conv.output_channels(), c_in];
+    kernel_shape.extend(spec.kernel_shape.iter().copied());
+    let fits = c_in == spec.input_channels && kernel.shape.as_concrete() == Some(&kernel_shape[..]);
+    fits.then_some((conv, [c_in, h, w]))
 }
 
 /// Whether this CPU has AVX2 and FMA, the features the ops' fast loops are compiled for.

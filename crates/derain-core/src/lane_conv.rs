@@ -19,10 +19,8 @@
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
-use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat};
-use tract_onnx::tract_core::ops::nn::DataFormat;
 
-use crate::direct_conv::{host_has_avx2_fma, replace_with_direct_ops, ConstantWeights};
+use crate::direct_conv::{host_has_avx2_fma, plain_conv, replace_with_direct_ops, ConstantWeights};
 
 /// Output channels per vector: eight f32 lanes.
 const LANES: usize = 8;
@@ -150,7 +148,7 @@ impl TypedOp for LaneConv {
 
 /// The shape a tract `Conv` node would hand this op, or None where it does not fit exactly.
 pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<LaneConvShape> {
-    let conv = node.op_as::<Conv>()?;
+    let (conv, [c_in, h, w]) = plain_conv(model, node)?;
     let spec = &conv.pool_spec;
     let &[kh, kw] = spec.kernel_shape.as_slice() else {
         return None;
@@ -159,23 +157,9 @@ pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<LaneConvS
     let &[stride, stride_w] = strides.as_ref() else {
         return None;
     };
-    if conv.q_params.is_some()
-        || conv.group != 1
-        || conv.kernel_fmt != KernelFormat::OIHW
-        || spec.data_format != DataFormat::NCHW
-        || node.inputs.len() != 3
-        || stride != stride_w
-        || spec.dilations().as_ref() != [1, 1]
-    {
+    if stride != stride_w {
         return None;
     }
-    let input = model.outlet_fact(node.inputs[0]).ok()?;
-    if input.datum_type != f32::datum_type() {
-        return None;
-    }
-    let &[1, c_in, h, w] = input.shape.as_concrete()? else {
-        return None;
-    };
     let padding = spec.computed_padding(&[h, w]);
     let [rows, cols] = padding.as_slice() else {
         return None;
@@ -199,12 +183,9 @@ pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<LaneConvS
         return None;
     }
     let output = model.outlet_fact(OutletId::new(node.id, 0)).ok()?;
-    let kernel = model.outlet_fact(node.inputs[1]).ok()?;
     let fits = output.shape.as_concrete() == Some(&[1, shape.oc, shape.h_out(), shape.w_out()][..])
         && rows.convoluted == shape.h_out()
         && cols.convoluted == shape.w_out()
-        && kernel.shape.as_concrete() == Some(&[shape.oc, c_in, kh, kw][..])
-        && c_in == spec.input_channels
         && host_has_avx2_fma();
     fits.then_some(shape)
 }

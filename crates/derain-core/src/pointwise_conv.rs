@@ -18,10 +18,8 @@
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::array::TypedConcat;
-use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat};
-use tract_onnx::tract_core::ops::nn::DataFormat;
 
-use crate::direct_conv::{host_has_avx2_fma, ConstantWeights};
+use crate::direct_conv::{host_has_avx2_fma, plain_conv, ConstantWeights};
 
 /// Pixels per vector: eight f32 lanes.
 const LANES: usize = 8;
@@ -127,27 +125,14 @@ pub(crate) struct Eligible {
 
 /// The inputs and shape a tract `Conv` node would hand this op, or None where it does not fit.
 pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<Eligible> {
-    let conv = node.op_as::<Conv>()?;
+    let (conv, [c_in, h, w]) = plain_conv(model, node)?;
     let spec = &conv.pool_spec;
-    if conv.q_params.is_some()
-        || conv.group != 1
-        || conv.kernel_fmt != KernelFormat::OIHW
-        || spec.data_format != DataFormat::NCHW
-        || node.inputs.len() != 3
-        || spec.kernel_shape.as_slice() != [1, 1]
-        || spec.strides().as_ref() != [1, 1]
-        || spec.dilations().as_ref() != [1, 1]
+    if spec.kernel_shape.as_slice() != [1, 1]
+        || spec.strides().iter().any(|&s| s != 1)
         || !host_has_avx2_fma()
     {
         return None;
     }
-    let input = model.outlet_fact(node.inputs[0]).ok()?;
-    if input.datum_type != f32::datum_type() {
-        return None;
-    }
-    let &[1, c_in, h, w] = input.shape.as_concrete()? else {
-        return None;
-    };
     let unpadded = spec
         .computed_padding(&[h, w])
         .iter()
@@ -155,13 +140,7 @@ pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<Eligible>
         .all(|(p, n)| p.pad_before == 0 && p.pad_after == 0 && p.convoluted == n);
     let oc = conv.output_channels();
     let output = model.outlet_fact(OutletId::new(node.id, 0)).ok()?;
-    let kernel = model.outlet_fact(node.inputs[1]).ok()?;
-    if !unpadded
-        || h * w < MIN_PIXELS
-        || c_in != spec.input_channels
-        || output.shape.as_concrete() != Some(&[1, oc, h, w][..])
-        || kernel.shape.as_concrete() != Some(&[oc, c_in, 1, 1][..])
-    {
+    if !unpadded || h * w < MIN_PIXELS || output.shape.as_concrete() != Some(&[1, oc, h, w][..]) {
         return None;
     }
     let (inputs, channels) =

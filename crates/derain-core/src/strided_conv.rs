@@ -24,10 +24,8 @@
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
-use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat};
-use tract_onnx::tract_core::ops::nn::DataFormat;
 
-use crate::direct_conv::{host_has_avx2_fma, replace_with_direct_ops, ConstantWeights};
+use crate::direct_conv::{host_has_avx2_fma, plain_conv, replace_with_direct_ops, ConstantWeights};
 
 /// Output pixels computed together: eight f32, one 256-bit vector.
 const LANES: usize = 8;
@@ -138,25 +136,11 @@ impl TypedOp for DirectStridedConv {
 
 /// The shape a tract `Conv` node would hand this op, or None where it does not fit exactly.
 pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<StridedConvShape> {
-    let conv = node.op_as::<Conv>()?;
+    let (conv, [c_in, h, w]) = plain_conv(model, node)?;
     let spec = &conv.pool_spec;
-    if conv.q_params.is_some()
-        || conv.group != 1
-        || conv.kernel_fmt != KernelFormat::OIHW
-        || spec.data_format != DataFormat::NCHW
-        || node.inputs.len() != 3
-        || spec.kernel_shape.as_slice() != [K, K]
-        || spec.strides().as_ref() != [2, 2]
-        || spec.dilations().as_ref() != [1, 1]
-    {
+    if spec.kernel_shape.as_slice() != [K, K] || spec.strides().as_ref() != [2, 2] {
         return None;
     }
-    let input = model.outlet_fact(node.inputs[0]).ok()?;
-    if input.datum_type != f32::datum_type() {
-        return None;
-    }
-    let dims = input.shape.as_concrete()?;
-    let &[1, c_in, h, w] = dims else { return None };
     let padding = spec.computed_padding(&[h, w]);
     let symmetric_one = padding
         .iter()
@@ -170,10 +154,7 @@ pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<StridedCo
     let halves = padding.len() == 2
         && padding[0].convoluted == shape.h_out()
         && padding[1].convoluted == shape.w_out();
-    let kernel = model.outlet_fact(node.inputs[1]).ok()?;
-    let kernel_fits = kernel.shape.as_concrete() == Some(&[shape.oc, c_in, K, K][..]);
-    (symmetric_one && halves && kernel_fits && c_in == spec.input_channels && shape.supported())
-        .then_some(shape)
+    (symmetric_one && halves && shape.supported()).then_some(shape)
 }
 
 /// Replaces every eligible `Conv` of a decluttered `model` whose kernel and bias are constants by
