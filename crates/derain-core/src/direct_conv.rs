@@ -122,22 +122,49 @@ pub(crate) fn replace_with_direct_ops<S, O: TypedOp>(
     eligible: impl Fn(&TypedModel, &TypedNode) -> Option<S>,
     make: impl Fn(S, &Tensor, &Tensor) -> TractResult<O>,
 ) -> TractResult<usize> {
+    let reading_input_0 = |model: &TypedModel, node: &TypedNode| {
+        eligible(model, node).map(|shape| (shape, tvec![node.inputs[0]]))
+    };
+    replace_with_ops_reading(model, reading_input_0, make)
+}
+
+/// [`replace_with_direct_ops`] where `eligible` also says which outlets the new op reads (a
+/// `Concat`'s inputs instead of its output, say).
+pub(crate) fn replace_with_ops_reading<S, O: TypedOp>(
+    model: &mut TypedModel,
+    eligible: impl Fn(&TypedModel, &TypedNode) -> Option<(S, TVec<OutletId>)>,
+    make: impl Fn(S, &Tensor, &Tensor) -> TractResult<O>,
+) -> TractResult<usize> {
     let mut replaced = 0;
     for id in model.eval_order()? {
         let node = model.node(id);
-        let Some(shape) = eligible(model, node) else {
+        let Some((shape, inputs)) = eligible(model, node) else {
             continue;
         };
-        let konst = |i: usize| model.outlet_fact(node.inputs[i]).map(|f| f.konst.clone());
+        let konst = |i: usize| constant(model, node.inputs[i]);
         let (Some(kernel), Some(bias)) = (konst(1)?, konst(2)?) else {
             continue;
         };
         let op = make(shape, &kernel, &bias)?;
-        let patch = TypedModelPatch::replace_single_op(model, node, &node.inputs[..1], op)?;
+        let patch = TypedModelPatch::replace_single_op(model, node, &inputs, op)?;
         patch.apply(model)?;
         replaced += 1;
     }
     Ok(replaced)
+}
+
+/// The constant value at `outlet`, looking through a `Cast` (before the declutter folds it, the
+/// ONNX importer's bias arrives through one; [`ConstantWeights`] casts to f32 itself).
+fn constant(model: &TypedModel, outlet: OutletId) -> TractResult<Option<Arc<Tensor>>> {
+    let fact = model.outlet_fact(outlet)?;
+    if let Some(konst) = &fact.konst {
+        return Ok(Some(konst.clone()));
+    }
+    let node = model.node(outlet.node);
+    if node.op_is::<tract_onnx::tract_core::ops::cast::Cast>() && node.inputs.len() == 1 {
+        return Ok(model.outlet_fact(node.inputs[0])?.konst.clone());
+    }
+    Ok(None)
 }
 
 /// What every direct op asks of a tract `Conv` node: f32 input `[1, c_in, h, w]` (batch 1, NCHW,
@@ -159,18 +186,25 @@ pub(crate) fn plain_conv<'a>(
     {
         return None;
     }
-    let input = model.outlet_fact(node.inputs[0]).ok()?;
-    if input.datum_type != f32::datum_type() {
-        return None;
-    }
-    let &[1, c_in, h, w] = input.shape.as_concrete()? else {
-        return None;
-    };
+    let [c_in, h, w] = batch_one_f32_map(model, node.inputs[0])?;
     let kernel = model.outlet_fact(node.inputs[1]).ok()?;
     let mut kernel_shape = vec![conv.output_channels(), c_in];
     kernel_shape.extend(spec.kernel_shape.iter().copied());
     let fits = c_in == spec.input_channels && kernel.shape.as_concrete() == Some(&kernel_shape[..]);
     fits.then_some((conv, [c_in, h, w]))
+}
+
+/// `[c, h, w]` of the map at `outlet` where it is an f32 `[1, c, h, w]` of concrete shape, the only
+/// input the direct ops read.
+pub(crate) fn batch_one_f32_map(model: &TypedModel, outlet: OutletId) -> Option<[usize; 3]> {
+    let fact = model.outlet_fact(outlet).ok()?;
+    if fact.datum_type != f32::datum_type() {
+        return None;
+    }
+    let &[1, c, h, w] = fact.shape.as_concrete()? else {
+        return None;
+    };
+    Some([c, h, w])
 }
 
 /// Whether this CPU has AVX2 and FMA, the features the ops' fast loops are compiled for.
@@ -183,6 +217,17 @@ pub(crate) fn host_has_avx2_fma() -> bool {
     {
         false
     }
+}
+
+/// The largest absolute difference between two outputs of the same length: the ops' tests
+/// compare every loop with its definition by it.
+#[cfg(test)]
+pub(crate) fn max_abs_difference(got: &[f32], want: &[f32]) -> f32 {
+    assert_eq!(got.len(), want.len(), "outputs of different lengths");
+    got.iter()
+        .zip(want)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max)
 }
 
 /// `n` values in [-1, 1] from a small xorshift generator seeded by `seed`: the ops' tests need

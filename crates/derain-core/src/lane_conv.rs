@@ -238,7 +238,12 @@ fn run(s: &LaneConvShape, x: &[f32], weights: &[f32], bias: &[f32], out: &mut [f
     assert_eq!(weights.len(), s.blocks() * LANES * s.c_in * s.kh * s.kw);
     assert_eq!(bias.len(), s.oc);
     assert_eq!(out.len(), s.oc * s.h_out() * s.w_out());
-    let padded = padded(s, x);
+    // PilotNet's layers have no padding: they read the input in place.
+    let padded = if s.pad == [0; 4] {
+        std::borrow::Cow::Borrowed(x)
+    } else {
+        std::borrow::Cow::Owned(padded(s, x))
+    };
     let mut lane_bias = bias.to_vec();
     lane_bias.resize(s.blocks() * LANES, 0.0);
     #[cfg(target_arch = "x86_64")]
@@ -430,7 +435,7 @@ unsafe fn block<const P: usize, const B: usize>(at: &Row, x0: usize, out: &mut [
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::direct_conv::test_values as values;
+    use crate::direct_conv::{max_abs_difference, test_values as values};
 
     /// The convolution by its definition, in f64, padding read as zeros.
     fn reference(s: &LaneConvShape, x: &[f32], kernel: &[f32], bias: &[f32]) -> Vec<f32> {
@@ -504,11 +509,7 @@ mod tests {
             lane_bias.resize(s.blocks() * LANES, 0.0);
             accumulate_portable(&s, &padded(&s, &x), &weights, &lane_bias, &mut portable);
             for (name, got) in [("dispatched", &fast), ("portable", &portable)] {
-                let worst = got
-                    .iter()
-                    .zip(&want)
-                    .map(|(a, b)| (a - b).abs())
-                    .fold(0.0f32, f32::max);
+                let worst = max_abs_difference(got, &want);
                 assert!(worst <= 1e-5, "{name} {s:?}: max abs difference {worst}");
             }
         }

@@ -19,7 +19,9 @@ use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::array::TypedConcat;
 
-use crate::direct_conv::{host_has_avx2_fma, plain_conv, ConstantWeights};
+use crate::direct_conv::{
+    batch_one_f32_map, host_has_avx2_fma, plain_conv, replace_with_ops_reading, ConstantWeights,
+};
 
 /// Pixels per vector: eight f32 lanes.
 const LANES: usize = 8;
@@ -38,7 +40,6 @@ const MIN_PIXELS: usize = 8192;
 #[derive(Debug, Clone, Hash, PartialEq, Eq)]
 pub struct PointwiseShape {
     pub channels: TVec<usize>,
-    pub pixels: usize,
     pub h: usize,
     pub w: usize,
     pub oc: usize,
@@ -47,6 +48,10 @@ pub struct PointwiseShape {
 impl PointwiseShape {
     fn c_in(&self) -> usize {
         self.channels.iter().sum()
+    }
+
+    fn pixels(&self) -> usize {
+        self.h * self.w
     }
 }
 
@@ -63,7 +68,7 @@ impl PointwiseConv {
     /// one value, or none.
     pub fn new(shape: PointwiseShape, kernel: &Tensor, bias: &Tensor) -> TractResult<Self> {
         ensure!(
-            shape.oc > 0 && shape.c_in() > 0 && shape.pixels == shape.h * shape.w,
+            shape.oc > 0 && shape.c_in() > 0 && shape.pixels() > 0,
             "unsupported shape {shape:?}"
         );
         let (oc, c_in) = (shape.oc, shape.c_in());
@@ -97,7 +102,7 @@ impl EvalOp for PointwiseConv {
 
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         let s = &self.shape;
-        let lens: TVec<usize> = s.channels.iter().map(|c| c * s.pixels).collect();
+        let lens: TVec<usize> = s.channels.iter().map(|c| c * s.pixels()).collect();
         self.constants.eval_many(
             inputs,
             &lens,
@@ -116,15 +121,12 @@ impl TypedOp for PointwiseConv {
     tract_onnx::tract_core::as_op!();
 }
 
-/// What a fitting `Conv` node becomes: the outlets its inputs come from (the `Concat`'s where one
-/// along the channels feeds only it) and the shape.
-pub(crate) struct Eligible {
-    inputs: TVec<OutletId>,
-    shape: PointwiseShape,
-}
-
-/// The inputs and shape a tract `Conv` node would hand this op, or None where it does not fit.
-pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<Eligible> {
+/// The shape a tract `Conv` node would hand this op and the outlets it reads (the `Concat`'s
+/// inputs where one along the channels feeds only it), or None where it does not fit.
+pub(crate) fn eligible(
+    model: &TypedModel,
+    node: &TypedNode,
+) -> Option<(PointwiseShape, TVec<OutletId>)> {
     let (conv, [c_in, h, w]) = plain_conv(model, node)?;
     let spec = &conv.pool_spec;
     if spec.kernel_shape.as_slice() != [1, 1]
@@ -145,14 +147,8 @@ pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<Eligible>
     }
     let (inputs, channels) =
         concat_parts(model, node.inputs[0]).unwrap_or_else(|| (tvec![node.inputs[0]], tvec![c_in]));
-    let shape = PointwiseShape {
-        channels,
-        pixels: h * w,
-        h,
-        w,
-        oc,
-    };
-    Some(Eligible { inputs, shape })
+    let shape = PointwiseShape { channels, h, w, oc };
+    Some((shape, inputs))
 }
 
 /// The inputs of a `Concat` along the channels of f32 `[1, c, h, w]` maps that produces `outlet`
@@ -163,53 +159,18 @@ fn concat_parts(model: &TypedModel, outlet: OutletId) -> Option<(TVec<OutletId>,
     if concat.axis != 1 || model.outlet_successors(outlet).len() != 1 {
         return None;
     }
-    let mut channels = tvec![];
-    for input in &node.inputs {
-        let fact = model.outlet_fact(*input).ok()?;
-        let &[1, c, _, _] = fact.shape.as_concrete()? else {
-            return None;
-        };
-        if fact.datum_type != f32::datum_type() {
-            return None;
-        }
-        channels.push(c);
-    }
+    let channels = node
+        .inputs
+        .iter()
+        .map(|&input| batch_one_f32_map(model, input).map(|[c, _, _]| c))
+        .collect::<Option<TVec<usize>>>()?;
     Some((node.inputs.iter().copied().collect(), channels))
 }
 
 /// Replaces every eligible `Conv` of a typed (not yet decluttered) `model` whose kernel and bias
 /// are constants by [`PointwiseConv`]; returns how many were replaced.
 pub(crate) fn use_pointwise_convs(model: &mut TypedModel) -> TractResult<usize> {
-    let mut replaced = 0;
-    for id in model.eval_order()? {
-        let node = model.node(id);
-        let Some(Eligible { inputs, shape }) = eligible(model, node) else {
-            continue;
-        };
-        let konst = |i: usize| constant(model, node.inputs[i]);
-        let (Some(kernel), Some(bias)) = (konst(1)?, konst(2)?) else {
-            continue;
-        };
-        let op = PointwiseConv::new(shape, &kernel, &bias)?;
-        let patch = TypedModelPatch::replace_single_op(model, node, &inputs, op)?;
-        patch.apply(model)?;
-        replaced += 1;
-    }
-    Ok(replaced)
-}
-
-/// The constant value at `outlet`, looking through a `Cast` (before the declutter folds it, the
-/// ONNX importer's bias arrives through one; [`ConstantWeights`] casts to f32 itself).
-fn constant(model: &TypedModel, outlet: OutletId) -> TractResult<Option<Arc<Tensor>>> {
-    let fact = model.outlet_fact(outlet)?;
-    if let Some(konst) = &fact.konst {
-        return Ok(Some(konst.clone()));
-    }
-    let node = model.node(outlet.node);
-    if node.op_is::<tract_onnx::tract_core::ops::cast::Cast>() && node.inputs.len() == 1 {
-        return Ok(model.outlet_fact(node.inputs[0])?.konst.clone());
-    }
-    Ok(None)
+    replace_with_ops_reading(model, eligible, PointwiseConv::new)
 }
 
 /// The OIHW kernel `[oc][c_in]` as `[oc / 4][c_in][4]` for the blocks of [`CHANNELS`] output
@@ -240,12 +201,12 @@ fn weight(s: &PointwiseShape, o: usize, c: usize) -> usize {
 fn run(s: &PointwiseShape, xs: &[&[f32]], weights: &[f32], bias: &[f32], out: &mut [f32]) {
     assert_eq!(xs.len(), s.channels.len());
     for (x, c) in xs.iter().zip(&s.channels) {
-        assert_eq!(x.len(), c * s.pixels);
+        assert_eq!(x.len(), c * s.pixels());
     }
     assert_eq!(weights.len(), s.c_in() * s.oc);
     assert_eq!(bias.len(), s.oc);
-    assert_eq!(out.len(), s.oc * s.pixels);
-    let planes: Vec<&[f32]> = xs.iter().flat_map(|x| x.chunks_exact(s.pixels)).collect();
+    assert_eq!(out.len(), s.oc * s.pixels());
+    let planes: Vec<&[f32]> = xs.iter().flat_map(|x| x.chunks_exact(s.pixels())).collect();
     #[cfg(target_arch = "x86_64")]
     {
         if host_has_avx2_fma() {
@@ -254,7 +215,7 @@ fn run(s: &PointwiseShape, xs: &[&[f32]], weights: &[f32], bias: &[f32], out: &m
             return;
         }
     }
-    accumulate_portable(s, &planes, weights, bias, out, 0..s.pixels, 0..s.oc);
+    accumulate_portable(s, &planes, weights, bias, out, 0..s.pixels(), 0..s.oc);
 }
 
 /// Pixels `pixels` × output channels `channels` in plain Rust (the AVX2 loop's remainders and the
@@ -274,7 +235,7 @@ fn accumulate_portable(
             for (c, plane) in planes.iter().enumerate() {
                 sum += plane[p] * weights[weight(s, o, c)];
             }
-            out[o * s.pixels + p] = sum;
+            out[o * s.pixels() + p] = sum;
         }
     }
 }
@@ -295,8 +256,8 @@ unsafe fn accumulate_avx2_fma(
 ) {
     let full_channels = s.oc - s.oc % CHANNELS;
     let wide = VECTORS * LANES;
-    let wide_end = s.pixels - s.pixels % wide;
-    let vector_end = s.pixels - s.pixels % LANES;
+    let wide_end = s.pixels() - s.pixels() % wide;
+    let vector_end = s.pixels() - s.pixels() % LANES;
     let at = Block {
         s,
         planes: &planes.iter().map(|p| p.as_ptr()).collect::<Vec<_>>(),
@@ -317,7 +278,15 @@ unsafe fn accumulate_avx2_fma(
     }
     let rest = full_channels..s.oc;
     accumulate_portable(s, planes, weights, bias, out, 0..vector_end, rest);
-    accumulate_portable(s, planes, weights, bias, out, vector_end..s.pixels, 0..s.oc);
+    accumulate_portable(
+        s,
+        planes,
+        weights,
+        bias,
+        out,
+        vector_end..s.pixels(),
+        0..s.oc,
+    );
 }
 
 /// What every register block shares.
@@ -360,7 +329,7 @@ unsafe fn block<const V: usize>(at: &Block, p0: usize, o0: usize, out: &mut [f32
         }
     }
     for o in 0..CHANNELS {
-        let dst = out.as_mut_ptr().add((o0 + o) * s.pixels + p0);
+        let dst = out.as_mut_ptr().add((o0 + o) * s.pixels() + p0);
         for v in 0..V {
             _mm256_storeu_ps(dst.add(v * LANES), acc[o][v]);
         }
@@ -370,7 +339,7 @@ unsafe fn block<const V: usize>(at: &Block, p0: usize, o0: usize, out: &mut [f32
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::direct_conv::test_values as values;
+    use crate::direct_conv::{max_abs_difference, test_values as values};
 
     #[test]
     fn both_loops_match_the_definition() {
@@ -381,30 +350,24 @@ mod tests {
             (tvec![5], 5, 7, 6),
             (tvec![3, 2, 4], 6, 9, 9),
         ] {
-            let s = PointwiseShape {
-                channels,
-                pixels: h * w,
-                h,
-                w,
-                oc,
-            };
+            let s = PointwiseShape { channels, h, w, oc };
             let xs: Vec<Vec<f32>> = s
                 .channels
                 .iter()
                 .enumerate()
-                .map(|(i, c)| values(c * s.pixels, 1 + i as u32))
+                .map(|(i, c)| values(c * s.pixels(), 1 + i as u32))
                 .collect();
             let kernel = values(oc * s.c_in(), 7);
             let bias = values(oc, 8);
             let concat: Vec<f32> = xs.concat();
-            let mut want = vec![0.0f32; oc * s.pixels];
+            let mut want = vec![0.0f32; oc * s.pixels()];
             for o in 0..oc {
-                for p in 0..s.pixels {
+                for p in 0..s.pixels() {
                     let mut sum = bias[o] as f64;
                     for c in 0..s.c_in() {
-                        sum += concat[c * s.pixels + p] as f64 * kernel[o * s.c_in() + c] as f64;
+                        sum += concat[c * s.pixels() + p] as f64 * kernel[o * s.c_in() + c] as f64;
                     }
-                    want[o * s.pixels + p] = sum as f32;
+                    want[o * s.pixels() + p] = sum as f32;
                 }
             }
             // the op's own layout, from the constructor
@@ -420,7 +383,7 @@ mod tests {
             run(&s, &refs, &laid_out, &bias, &mut dispatched);
             let weights = layout(&s, &kernel);
             assert_eq!(weights, laid_out);
-            let planes: Vec<&[f32]> = concat.chunks_exact(s.pixels).collect();
+            let planes: Vec<&[f32]> = concat.chunks_exact(s.pixels()).collect();
             let mut portable = vec![f32::NAN; want.len()];
             accumulate_portable(
                 &s,
@@ -428,15 +391,11 @@ mod tests {
                 &weights,
                 &bias,
                 &mut portable,
-                0..s.pixels,
+                0..s.pixels(),
                 0..oc,
             );
             for (name, got) in [("dispatched", &dispatched), ("portable", &portable)] {
-                let worst = got
-                    .iter()
-                    .zip(&want)
-                    .map(|(a, b)| (a - b).abs())
-                    .fold(0.0f32, f32::max);
+                let worst = max_abs_difference(got, &want);
                 assert!(worst <= 1e-5, "{name} {s:?}: max abs difference {worst}");
             }
         }

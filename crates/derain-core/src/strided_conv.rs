@@ -350,7 +350,7 @@ fn accumulate<const FUSED: bool>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::direct_conv::test_values as values;
+    use crate::direct_conv::{max_abs_difference, test_values as values};
 
     /// The convolution by its definition, in f64.
     fn reference(s: &StridedConvShape, x: &[f32], kernel: &[f32], bias: &[f32]) -> Vec<f32> {
@@ -408,11 +408,7 @@ mod tests {
             let mut out = vec![f32::NAN; s.oc * s.h_out() * s.w_out()];
             conv4x4_stride2(&s, &x, &kernel, &bias, &mut out);
             let want = reference(&s, &x, &kernel, &bias);
-            let worst = out
-                .iter()
-                .zip(&want)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0f32, f32::max);
+            let worst = max_abs_difference(&out, &want);
             assert!(worst <= 1e-5, "{s:?}: max abs difference {worst}");
         }
     }

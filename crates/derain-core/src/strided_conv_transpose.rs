@@ -29,7 +29,9 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::{Deconv, KernelFormat, PaddingSpec};
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
-use crate::direct_conv::{host_has_avx2_fma, replace_with_direct_ops, ConstantWeights};
+use crate::direct_conv::{
+    batch_one_f32_map, host_has_avx2_fma, replace_with_direct_ops, ConstantWeights,
+};
 
 /// Input columns computed together: eight f32, one 256-bit vector.
 const LANES: usize = 8;
@@ -162,13 +164,7 @@ pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<Transpose
     {
         return None;
     }
-    let input = model.outlet_fact(node.inputs[0]).ok()?;
-    if input.datum_type != f32::datum_type() {
-        return None;
-    }
-    let &[1, c_in, h, w] = input.shape.as_concrete()? else {
-        return None;
-    };
+    let [c_in, h, w] = batch_one_f32_map(model, node.inputs[0])?;
     let output = model.outlet_fact(OutletId::new(node.id, 0)).ok()?;
     let &[1, oc, ho, wo] = output.shape.as_concrete()? else {
         return None;
@@ -366,7 +362,7 @@ unsafe fn accumulate_avx2_fma<const OC: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::direct_conv::test_values as values;
+    use crate::direct_conv::{max_abs_difference, test_values as values};
 
     /// ConvTranspose by its definition (`oy = 2 iy - 1 + ky`, kernel `[oc][c_in][ky][kx]`), in f64.
     fn reference(s: &TransposedShape, x: &[f32], kernel: &[f32], bias: &[f32]) -> Vec<f32> {
@@ -465,11 +461,7 @@ mod tests {
             };
             portable_loop(&s, &padded(&s, &x), &weights, &bias, &mut portable);
             for (name, got) in [("dispatched", &fast), ("portable", &portable)] {
-                let worst = got
-                    .iter()
-                    .zip(&want)
-                    .map(|(a, b)| (a - b).abs())
-                    .fold(0.0f32, f32::max);
+                let worst = max_abs_difference(got, &want);
                 assert!(worst <= 1e-5, "{name} {s:?}: max abs difference {worst}");
             }
         }
