@@ -24,8 +24,9 @@
 //! layers) becomes `LaneConv` (`lane_conv.rs`, output channels in the vector lanes), and, before
 //! the declutter, the 1×1 skip mixes over wide maps `PointwiseConv` (`pointwise_conv.rs`: pixels in
 //! the lanes, the `Concat` before them absorbed, no packing of the activations).
-//! On the 2-core Zen 4 they take the shipped model from 14.7-14.8 to 8.8-9.0 ms a frame (the
-//! crate's README).
+//! On the 2-core Zen 4 they take the shipped model from 17.6-18.0 to 9.45-9.49 ms a frame,
+//! onnxruntime's 9.23-9.30 ms in the same run, and PilotNet from 1.55 to 1.04-1.06 ms (the crate's
+//! README).
 //!
 //! **Lowering knobs.** tract picks a direct spatial convolution for the 3-channel input layer and
 //! eager im2col for 2×2 kernels; im2col with a lazily packed matrix product is faster for both
