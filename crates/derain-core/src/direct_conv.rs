@@ -1,18 +1,54 @@
 //! What the crate's direct convolution ops (`strided_conv.rs`, `strided_conv_transpose.rs`,
-//! `lane_conv.rs`) share:
-//! their constant weights, laid out once when the plan is made, the evaluation wrapper around
+//! `lane_conv.rs`, `pointwise_conv.rs`) share:
+//! their constant weights, laid out once when the plan is made, the activation their loops apply
+//! as they write (the `Relu` after them, fused by [`fuse_relus`]), the evaluation wrapper around
 //! their loops, and the CPU check for their AVX2 + FMA paths.
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat};
+use tract_onnx::tract_core::ops::math::Max;
 use tract_onnx::tract_core::ops::nn::DataFormat;
+
+/// What a direct op does to each value as it writes it out: nothing, or the `Relu` that followed
+/// it in the graph. Fused, the map is not read and written a second time by a node of its own
+/// (PilotNet's five ReLUs were 4% of its time on the 2-core Zen 4).
+#[derive(Debug, Clone, Copy, Default, Hash, PartialEq, Eq)]
+pub enum Activation {
+    #[default]
+    Identity,
+    Relu,
+}
+
+impl Activation {
+    /// The lowest value written: 0 for the ReLU, −∞ otherwise (every value passes, NaN too).
+    pub(crate) fn floor(self) -> f32 {
+        match self {
+            Activation::Identity => f32::NEG_INFINITY,
+            Activation::Relu => 0.0,
+        }
+    }
+
+    /// `x` raised to [`Self::floor`], NaN kept, as `max(floor, x)` does in the vector loops
+    /// (`_mm256_max_ps` returns its second operand where either is NaN).
+    #[inline(always)]
+    pub(crate) fn apply(self, x: f32) -> f32 {
+        let floor = self.floor();
+        if x < floor {
+            floor
+        } else {
+            x
+        }
+    }
+}
 
 /// A direct op's kernel in the layout its loop reads, and one bias per output channel.
 #[derive(Debug, Clone, Hash, PartialEq, Eq)]
 pub(crate) struct ConstantWeights {
     weights: Arc<Tensor>,
     bias: Arc<Tensor>,
+    activation: Activation,
 }
 
 impl ConstantWeights {
@@ -45,7 +81,21 @@ impl ConstantWeights {
         Ok(ConstantWeights {
             weights: Arc::new(Tensor::from_shape(&[weights.len()], &weights)?),
             bias: Arc::new(Tensor::from_shape(&[oc], &bias)?),
+            activation: Activation::Identity,
         })
+    }
+
+    /// What the op's loop applies as it writes each value.
+    pub(crate) fn activation(&self) -> Activation {
+        self.activation
+    }
+
+    /// The same weights, written out through `activation`.
+    pub(crate) fn with_activation(&self, activation: Activation) -> Self {
+        ConstantWeights {
+            activation,
+            ..self.clone()
+        }
     }
 
     /// Evaluates a direct op: its one input (checked to hold `input_len` values) and these
@@ -151,6 +201,71 @@ pub(crate) fn replace_with_ops_reading<S, O: TypedOp>(
         replaced += 1;
     }
     Ok(replaced)
+}
+
+/// A direct op whose loop can apply an [`Activation`] as it writes.
+pub(crate) trait FusesActivation: TypedOp + Clone {
+    /// The activation it applies now.
+    fn activation(&self) -> Activation;
+    /// This op writing through `activation`, or None where its loop cannot.
+    fn with_activation(&self, activation: Activation) -> Option<Self>;
+}
+
+/// Fuses every ReLU that alone reads the output of a `T` node of a decluttered `model` into that
+/// node; returns how many. A ReLU is what tract's ONNX importer makes of `Relu`: `Max` with a
+/// constant zero of the input's rank (its declutter keeps it as a `TypedBinOp`).
+pub(crate) fn fuse_relus<T: FusesActivation>(model: &mut TypedModel) -> TractResult<usize> {
+    let mut fused = 0;
+    for id in model.eval_order()? {
+        let node = model.node(id);
+        let Some(op) = node.op_as::<T>() else {
+            continue;
+        };
+        let outlet = OutletId::new(id, 0);
+        let successors = &node.outputs[0].successors;
+        if op.activation() != Activation::Identity
+            || model.output_outlets()?.contains(&outlet)
+            || successors.len() != 1
+            || !is_relu_of(model, model.node(successors[0].node), outlet)?
+        {
+            continue;
+        }
+        let Some(fused_op) = op.with_activation(Activation::Relu) else {
+            continue;
+        };
+        let relu = OutletId::new(successors[0].node, 0);
+        let mut patch = TypedModelPatch::default();
+        let inputs = patch.taps(model, &node.inputs)?;
+        let wire = patch.wire_node(format!("{}.relu", node.name), fused_op, &inputs)?;
+        patch.shunt_outside(model, relu, wire[0])?;
+        patch.apply(model)?;
+        fused += 1;
+    }
+    Ok(fused)
+}
+
+/// Whether `node` is `max(x, 0)` of the map at `x`, with an output of the same shape.
+fn is_relu_of(model: &TypedModel, node: &TypedNode, x: OutletId) -> TractResult<bool> {
+    let Some(bin) = node.op_as::<TypedBinOp>() else {
+        return Ok(false);
+    };
+    if !bin.0.is::<Max>() || node.inputs.len() != 2 {
+        return Ok(false);
+    }
+    let other = match node.inputs.iter().position(|&i| i == x) {
+        Some(0) => node.inputs[1],
+        Some(1) => node.inputs[0],
+        _ => return Ok(false),
+    };
+    let Some(zero) = constant(model, other)? else {
+        return Ok(false);
+    };
+    let zero = zero.cast_to::<f32>()?;
+    let zero = zero.try_as_plain_ram()?;
+    let all_zero = zero.as_slice::<f32>()? == [0.0];
+    let same_shape =
+        model.outlet_fact(OutletId::new(node.id, 0))?.shape == model.outlet_fact(x)?.shape;
+    Ok(all_zero && same_shape)
 }
 
 /// The constant value at `outlet`, looking through a `Cast` (before the declutter folds it, the

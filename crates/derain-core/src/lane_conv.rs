@@ -20,7 +20,10 @@
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 
-use crate::direct_conv::{host_has_avx2_fma, plain_conv, replace_with_direct_ops, ConstantWeights};
+use crate::direct_conv::{
+    host_has_avx2_fma, plain_conv, replace_with_direct_ops, Activation, ConstantWeights,
+    FusesActivation,
+};
 
 /// Output channels per vector: eight f32 lanes.
 const LANES: usize = 8;
@@ -132,7 +135,7 @@ impl EvalOp for LaneConv {
             inputs,
             s.c_in * s.h * s.w,
             &output_shape,
-            |x, weights, bias, out| run(&s, x, weights, bias, out),
+            |x, weights, bias, out| run(&s, x, weights, bias, self.activation(), out),
         )
     }
 }
@@ -144,6 +147,17 @@ impl TypedOp for LaneConv {
     }
 
     tract_onnx::tract_core::as_op!();
+}
+
+impl FusesActivation for LaneConv {
+    fn activation(&self) -> Activation {
+        self.constants.activation()
+    }
+
+    fn with_activation(&self, activation: Activation) -> Option<Self> {
+        let constants = self.constants.with_activation(activation);
+        Some(LaneConv { constants, ..*self })
+    }
 }
 
 /// The shape a tract `Conv` node would hand this op, or None where it does not fit exactly.
@@ -231,8 +245,15 @@ fn padded(s: &LaneConvShape, x: &[f32]) -> Vec<f32> {
 }
 
 /// `x` `[c_in, h, w]` into `out` `[oc, h_out, w_out]`, with the weights of [`layout`] and `bias`
-/// `[oc]`.
-fn run(s: &LaneConvShape, x: &[f32], weights: &[f32], bias: &[f32], out: &mut [f32]) {
+/// `[oc]`, each value written through `act`.
+fn run(
+    s: &LaneConvShape,
+    x: &[f32],
+    weights: &[f32],
+    bias: &[f32],
+    act: Activation,
+    out: &mut [f32],
+) {
     assert!(s.supported(), "unsupported shape {s:?}");
     assert_eq!(x.len(), s.c_in * s.h * s.w);
     assert_eq!(weights.len(), s.blocks() * LANES * s.c_in * s.kh * s.kw);
@@ -250,11 +271,11 @@ fn run(s: &LaneConvShape, x: &[f32], weights: &[f32], bias: &[f32], out: &mut [f
     {
         if host_has_avx2_fma() {
             // SAFETY: the CPU has AVX2 and FMA; the sizes are checked above.
-            unsafe { accumulate_avx2_fma(s, &padded, weights, &lane_bias, out) };
+            unsafe { accumulate_avx2_fma(s, &padded, weights, &lane_bias, act, out) };
             return;
         }
     }
-    accumulate_portable(s, &padded, weights, &lane_bias, out);
+    accumulate_portable(s, &padded, weights, &lane_bias, act, out);
 }
 
 /// The loop in plain Rust (the tests' second opinion; the op runs the AVX2 + FMA loop).
@@ -263,6 +284,7 @@ fn accumulate_portable(
     padded: &[f32],
     weights: &[f32],
     bias: &[f32],
+    act: Activation,
     out: &mut [f32],
 ) {
     let (hp, wp) = (s.padded_h(), s.padded_w());
@@ -282,7 +304,7 @@ fn accumulate_portable(
                         }
                     }
                 }
-                out[(o * ho + oy) * wo + ox] = sum;
+                out[(o * ho + oy) * wo + ox] = act.apply(sum);
             }
         }
     }
@@ -302,6 +324,7 @@ unsafe fn accumulate_avx2_fma(
     padded: &[f32],
     weights: &[f32],
     bias: &[f32],
+    act: Activation,
     out: &mut [f32],
 ) {
     let mut ob = 0;
@@ -317,6 +340,7 @@ unsafe fn accumulate_avx2_fma(
                 padded: padded.as_ptr(),
                 weights: weights.as_ptr(),
                 bias,
+                floor: act.floor(),
                 ob,
                 oy,
             };
@@ -362,6 +386,8 @@ struct Row<'a> {
     weights: *const f32,
     /// Padded to the blocks.
     bias: &'a [f32],
+    /// What every value is raised to as it is written ([`Activation::floor`]).
+    floor: f32,
     /// The first of this row's `B` output channel blocks.
     ob: usize,
     oy: usize,
@@ -414,10 +440,11 @@ unsafe fn block<const P: usize, const B: usize>(at: &Row, x0: usize, out: &mut [
         }
     }
     // Lanes are output channels: through a small buffer into the channels' rows (NCHW).
+    let floor = _mm256_set1_ps(at.floor);
     let mut pixels = [[0.0f32; LANES]; COLUMNS];
     for b in 0..B {
         for k in 0..P {
-            _mm256_storeu_ps(pixels[k].as_mut_ptr(), acc[k][b]);
+            _mm256_storeu_ps(pixels[k].as_mut_ptr(), _mm256_max_ps(floor, acc[k][b]));
         }
         for l in 0..LANES {
             let o = (at.ob + b) * LANES + l;
@@ -500,17 +527,30 @@ mod tests {
             let x = values(s.c_in * s.h * s.w, 1);
             let kernel = values(s.oc * s.c_in * s.kh * s.kw, 2);
             let bias = values(s.oc, 3);
-            let want = reference(&s, &x, &kernel, &bias);
             let weights = layout(&s, &kernel);
-            let mut fast = vec![f32::NAN; want.len()];
-            run(&s, &x, &weights, &bias, &mut fast);
-            let mut portable = vec![f32::NAN; want.len()];
             let mut lane_bias = bias.clone();
             lane_bias.resize(s.blocks() * LANES, 0.0);
-            accumulate_portable(&s, &padded(&s, &x), &weights, &lane_bias, &mut portable);
-            for (name, got) in [("dispatched", &fast), ("portable", &portable)] {
-                let worst = max_abs_difference(got, &want);
-                assert!(worst <= 1e-5, "{name} {s:?}: max abs difference {worst}");
+            for act in [Activation::Identity, Activation::Relu] {
+                let mut want = reference(&s, &x, &kernel, &bias);
+                want.iter_mut().for_each(|v| *v = act.apply(*v));
+                let mut fast = vec![f32::NAN; want.len()];
+                run(&s, &x, &weights, &bias, act, &mut fast);
+                let mut portable = vec![f32::NAN; want.len()];
+                accumulate_portable(
+                    &s,
+                    &padded(&s, &x),
+                    &weights,
+                    &lane_bias,
+                    act,
+                    &mut portable,
+                );
+                for (name, got) in [("dispatched", &fast), ("portable", &portable)] {
+                    let worst = max_abs_difference(got, &want);
+                    assert!(
+                        worst <= 1e-5,
+                        "{name} {act:?} {s:?}: max abs difference {worst}"
+                    );
+                }
             }
         }
     }

@@ -63,6 +63,12 @@ pub(crate) fn optimize(
         crate::strided_conv::use_direct_strided_convs(&mut model)?;
         crate::strided_conv_transpose::use_direct_conv_transposes(&mut model)?;
         crate::lane_conv::use_lane_convs(&mut model)?;
+        // after the replacements: the ReLUs read their ops' outputs now
+        use crate::direct_conv::fuse_relus;
+        fuse_relus::<crate::strided_conv::DirectStridedConv>(&mut model)?;
+        fuse_relus::<crate::strided_conv_transpose::DirectStridedConvTranspose>(&mut model)?;
+        fuse_relus::<crate::lane_conv::LaneConv>(&mut model)?;
+        fuse_relus::<crate::pointwise_conv::PointwiseConv>(&mut model)?;
     }
     let plan = move || {
         model.optimize()?;

@@ -20,7 +20,8 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::array::TypedConcat;
 
 use crate::direct_conv::{
-    batch_one_f32_map, host_has_avx2_fma, plain_conv, replace_with_ops_reading, ConstantWeights,
+    batch_one_f32_map, host_has_avx2_fma, plain_conv, replace_with_ops_reading, Activation,
+    ConstantWeights, FusesActivation,
 };
 
 /// Pixels per vector: eight f32 lanes.
@@ -107,7 +108,7 @@ impl EvalOp for PointwiseConv {
             inputs,
             &lens,
             &[1, s.oc, s.h, s.w],
-            |xs, weights, bias, out| run(s, xs, weights, bias, out),
+            |xs, weights, bias, out| run(s, xs, weights, bias, self.activation(), out),
         )
     }
 }
@@ -119,6 +120,19 @@ impl TypedOp for PointwiseConv {
     }
 
     tract_onnx::tract_core::as_op!();
+}
+
+impl FusesActivation for PointwiseConv {
+    fn activation(&self) -> Activation {
+        self.constants.activation()
+    }
+
+    fn with_activation(&self, activation: Activation) -> Option<Self> {
+        Some(PointwiseConv {
+            shape: self.shape.clone(),
+            constants: self.constants.with_activation(activation),
+        })
+    }
 }
 
 /// The shape a tract `Conv` node would hand this op and the outlets it reads (the `Concat`'s
@@ -197,8 +211,16 @@ fn weight(s: &PointwiseShape, o: usize, c: usize) -> usize {
     }
 }
 
-/// The inputs' channel planes into `out` `[oc, pixels]`, with the weights of [`layout`].
-fn run(s: &PointwiseShape, xs: &[&[f32]], weights: &[f32], bias: &[f32], out: &mut [f32]) {
+/// The inputs' channel planes into `out` `[oc, pixels]`, with the weights of [`layout`], each
+/// value written through `act`.
+fn run(
+    s: &PointwiseShape,
+    xs: &[&[f32]],
+    weights: &[f32],
+    bias: &[f32],
+    act: Activation,
+    out: &mut [f32],
+) {
     assert_eq!(xs.len(), s.channels.len());
     for (x, c) in xs.iter().zip(&s.channels) {
         assert_eq!(x.len(), c * s.pixels());
@@ -207,35 +229,50 @@ fn run(s: &PointwiseShape, xs: &[&[f32]], weights: &[f32], bias: &[f32], out: &m
     assert_eq!(bias.len(), s.oc);
     assert_eq!(out.len(), s.oc * s.pixels());
     let planes: Vec<&[f32]> = xs.iter().flat_map(|x| x.chunks_exact(s.pixels())).collect();
+    let operands = Operands {
+        s,
+        planes: &planes,
+        weights,
+        bias,
+        act,
+    };
     #[cfg(target_arch = "x86_64")]
     {
         if host_has_avx2_fma() {
             // SAFETY: the CPU has AVX2 and FMA; the sizes are checked above.
-            unsafe { accumulate_avx2_fma(s, &planes, weights, bias, out) };
+            unsafe { accumulate_avx2_fma(&operands, out) };
             return;
         }
     }
-    accumulate_portable(s, &planes, weights, bias, out, 0..s.pixels(), 0..s.oc);
+    accumulate_portable(&operands, out, 0..s.pixels(), 0..s.oc);
+}
+
+/// What both loops read: the input channel planes (`[pixels]` each), the weights of [`layout`],
+/// the bias `[oc]`, and the activation each value is written through.
+struct Operands<'a> {
+    s: &'a PointwiseShape,
+    planes: &'a [&'a [f32]],
+    weights: &'a [f32],
+    bias: &'a [f32],
+    act: Activation,
 }
 
 /// Pixels `pixels` × output channels `channels` in plain Rust (the AVX2 loop's remainders and the
 /// tests' second opinion).
 fn accumulate_portable(
-    s: &PointwiseShape,
-    planes: &[&[f32]],
-    weights: &[f32],
-    bias: &[f32],
+    at: &Operands,
     out: &mut [f32],
     pixels: std::ops::Range<usize>,
     channels: std::ops::Range<usize>,
 ) {
+    let s = at.s;
     for o in channels {
         for p in pixels.clone() {
-            let mut sum = bias[o];
-            for (c, plane) in planes.iter().enumerate() {
-                sum += plane[p] * weights[weight(s, o, c)];
+            let mut sum = at.bias[o];
+            for (c, plane) in at.planes.iter().enumerate() {
+                sum += plane[p] * at.weights[weight(s, o, c)];
             }
-            out[o * s.pixels() + p] = sum;
+            out[o * s.pixels() + p] = at.act.apply(sum);
         }
     }
 }
@@ -247,22 +284,22 @@ fn accumulate_portable(
 /// The CPU must have AVX2 and FMA, and the slices the sizes [`run`] checks.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn accumulate_avx2_fma(
-    s: &PointwiseShape,
-    planes: &[&[f32]],
-    weights: &[f32],
-    bias: &[f32],
-    out: &mut [f32],
-) {
+unsafe fn accumulate_avx2_fma(operands: &Operands, out: &mut [f32]) {
+    let s = operands.s;
     let full_channels = s.oc - s.oc % CHANNELS;
     let wide = VECTORS * LANES;
     let wide_end = s.pixels() - s.pixels() % wide;
     let vector_end = s.pixels() - s.pixels() % LANES;
     let at = Block {
         s,
-        planes: &planes.iter().map(|p| p.as_ptr()).collect::<Vec<_>>(),
-        weights: weights.as_ptr(),
-        bias,
+        planes: &operands
+            .planes
+            .iter()
+            .map(|p| p.as_ptr())
+            .collect::<Vec<_>>(),
+        weights: operands.weights.as_ptr(),
+        bias: operands.bias,
+        floor: operands.act.floor(),
     };
     let mut p0 = 0;
     while p0 < vector_end {
@@ -276,17 +313,8 @@ unsafe fn accumulate_avx2_fma(
         }
         p0 += vectors * LANES;
     }
-    let rest = full_channels..s.oc;
-    accumulate_portable(s, planes, weights, bias, out, 0..vector_end, rest);
-    accumulate_portable(
-        s,
-        planes,
-        weights,
-        bias,
-        out,
-        vector_end..s.pixels(),
-        0..s.oc,
-    );
+    accumulate_portable(operands, out, 0..vector_end, full_channels..s.oc);
+    accumulate_portable(operands, out, vector_end..s.pixels(), 0..s.oc);
 }
 
 /// What every register block shares.
@@ -297,6 +325,8 @@ struct Block<'a> {
     planes: &'a [*const f32],
     weights: *const f32,
     bias: &'a [f32],
+    /// What every value is raised to as it is written ([`Activation::floor`]).
+    floor: f32,
 }
 
 /// Pixels `p0 .. p0 + 8·V`, output channels `o0 .. o0 + CHANNELS`.
@@ -328,10 +358,11 @@ unsafe fn block<const V: usize>(at: &Block, p0: usize, o0: usize, out: &mut [f32
             }
         }
     }
+    let floor = _mm256_set1_ps(at.floor);
     for o in 0..CHANNELS {
         let dst = out.as_mut_ptr().add((o0 + o) * s.pixels() + p0);
         for v in 0..V {
-            _mm256_storeu_ps(dst.add(v * LANES), acc[o][v]);
+            _mm256_storeu_ps(dst.add(v * LANES), _mm256_max_ps(floor, acc[o][v]));
         }
     }
 }
@@ -378,25 +409,30 @@ mod tests {
             )
             .unwrap();
             let laid_out = op.constants.weights();
-            let refs: Vec<&[f32]> = xs.iter().map(|x| x.as_slice()).collect();
-            let mut dispatched = vec![f32::NAN; want.len()];
-            run(&s, &refs, &laid_out, &bias, &mut dispatched);
             let weights = layout(&s, &kernel);
             assert_eq!(weights, laid_out);
+            let refs: Vec<&[f32]> = xs.iter().map(|x| x.as_slice()).collect();
             let planes: Vec<&[f32]> = concat.chunks_exact(s.pixels()).collect();
-            let mut portable = vec![f32::NAN; want.len()];
-            accumulate_portable(
-                &s,
-                &planes,
-                &weights,
-                &bias,
-                &mut portable,
-                0..s.pixels(),
-                0..oc,
-            );
-            for (name, got) in [("dispatched", &dispatched), ("portable", &portable)] {
-                let worst = max_abs_difference(got, &want);
-                assert!(worst <= 1e-5, "{name} {s:?}: max abs difference {worst}");
+            for act in [Activation::Identity, Activation::Relu] {
+                let want: Vec<f32> = want.iter().map(|&v| act.apply(v)).collect();
+                let mut dispatched = vec![f32::NAN; want.len()];
+                run(&s, &refs, &laid_out, &bias, act, &mut dispatched);
+                let mut portable = vec![f32::NAN; want.len()];
+                let operands = Operands {
+                    s: &s,
+                    planes: &planes,
+                    weights: &weights,
+                    bias: &bias,
+                    act,
+                };
+                accumulate_portable(&operands, &mut portable, 0..s.pixels(), 0..oc);
+                for (name, got) in [("dispatched", &dispatched), ("portable", &portable)] {
+                    let worst = max_abs_difference(got, &want);
+                    assert!(
+                        worst <= 1e-5,
+                        "{name} {act:?} {s:?}: max abs difference {worst}"
+                    );
+                }
             }
         }
     }

@@ -25,7 +25,10 @@
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 
-use crate::direct_conv::{host_has_avx2_fma, plain_conv, replace_with_direct_ops, ConstantWeights};
+use crate::direct_conv::{
+    host_has_avx2_fma, plain_conv, replace_with_direct_ops, Activation, ConstantWeights,
+    FusesActivation,
+};
 
 /// Output pixels computed together: eight f32, one 256-bit vector.
 const LANES: usize = 8;
@@ -120,7 +123,7 @@ impl EvalOp for DirectStridedConv {
             inputs,
             s.c_in * s.h * s.w,
             &output_shape,
-            |x, weights, bias, out| run_blocked(&s, x, weights, bias, out),
+            |x, weights, bias, out| run_blocked(&s, x, weights, bias, self.activation(), out),
         )
     }
 }
@@ -132,6 +135,17 @@ impl TypedOp for DirectStridedConv {
     }
 
     tract_onnx::tract_core::as_op!();
+}
+
+impl FusesActivation for DirectStridedConv {
+    fn activation(&self) -> Activation {
+        self.constants.activation()
+    }
+
+    fn with_activation(&self, activation: Activation) -> Option<Self> {
+        let constants = self.constants.with_activation(activation);
+        Some(DirectStridedConv { constants, ..*self })
+    }
 }
 
 /// The shape a tract `Conv` node would hand this op, or None where it does not fit exactly.
@@ -169,11 +183,20 @@ pub(crate) fn use_direct_strided_convs(model: &mut TypedModel) -> TractResult<us
 #[cfg(test)]
 fn conv4x4_stride2(s: &StridedConvShape, x: &[f32], kernel: &[f32], bias: &[f32], out: &mut [f32]) {
     assert_eq!(kernel.len(), s.oc * s.c_in * K * K);
-    run_blocked(s, x, &blocked_weights(s, kernel), bias, out);
+    let weights = blocked_weights(s, kernel);
+    run_blocked(s, x, &weights, bias, Activation::Identity, out);
 }
 
-/// [`conv4x4_stride2`] with the kernel already laid out by [`blocked_weights`].
-fn run_blocked(s: &StridedConvShape, x: &[f32], weights: &[f32], bias: &[f32], out: &mut [f32]) {
+/// [`conv4x4_stride2`] with the kernel already laid out by [`blocked_weights`], each value
+/// written through `act`.
+fn run_blocked(
+    s: &StridedConvShape,
+    x: &[f32],
+    weights: &[f32],
+    bias: &[f32],
+    act: Activation,
+    out: &mut [f32],
+) {
     assert!(s.supported(), "unsupported shape {s:?}");
     assert_eq!(x.len(), s.c_in * s.h * s.w);
     assert_eq!(weights.len(), s.oc * s.c_in * K * K);
@@ -184,11 +207,11 @@ fn run_blocked(s: &StridedConvShape, x: &[f32], weights: &[f32], bias: &[f32], o
     {
         if host_has_avx2_fma() {
             // SAFETY: the CPU has AVX2 and FMA, the only features the function is compiled for.
-            unsafe { accumulate_avx2_fma(s, &planes, weights, bias, out) };
+            unsafe { accumulate_avx2_fma(s, &planes, weights, bias, act, out) };
             return;
         }
     }
-    accumulate::<false>(s, &planes, weights, bias, out);
+    accumulate::<false>(s, &planes, weights, bias, act, out);
 }
 
 /// The zero-padded input split by padded column parity: `[c_in][parity][h + 2][w / 2 + 1]`.
@@ -243,10 +266,12 @@ unsafe fn accumulate_avx2_fma(
     planes: &[f32],
     weights: &[f32],
     bias: &[f32],
+    act: Activation,
     out: &mut [f32],
 ) {
     use std::arch::x86_64::*;
     const { assert!(LANES == 8 && OC_BLOCK == 8) };
+    let floor = _mm256_set1_ps(act.floor());
     let (rows, half) = s.plane_dims();
     let (h_out, w_out) = (s.h_out(), s.w_out());
     let taps = s.c_in * K * K;
@@ -281,7 +306,7 @@ unsafe fn accumulate_avx2_fma(
                 for o in 0..OC_BLOCK {
                     let dst =
                         &mut out[((block * OC_BLOCK + o) * h_out + oy) * w_out + ox..][..LANES];
-                    _mm256_storeu_ps(dst.as_mut_ptr(), acc[o]);
+                    _mm256_storeu_ps(dst.as_mut_ptr(), _mm256_max_ps(floor, acc[o]));
                 }
             }
         }
@@ -299,6 +324,7 @@ fn accumulate<const FUSED: bool>(
     planes: &[f32],
     weights: &[f32],
     bias: &[f32],
+    act: Activation,
     out: &mut [f32],
 ) {
     let (rows, half) = s.plane_dims();
@@ -340,7 +366,9 @@ fn accumulate<const FUSED: bool>(
                 }
                 for o in 0..OC_BLOCK {
                     let dst = ((block * OC_BLOCK + o) * h_out + oy) * w_out + ox;
-                    out[dst..dst + LANES].copy_from_slice(&acc[o]);
+                    for (value, &sum) in out[dst..dst + LANES].iter_mut().zip(&acc[o]) {
+                        *value = act.apply(sum);
+                    }
                 }
             }
         }
@@ -414,7 +442,7 @@ mod tests {
     }
 
     #[test]
-    fn the_portable_loop_agrees_with_the_dispatched_one() {
+    fn both_loops_apply_the_activation() {
         let s = StridedConvShape {
             c_in: 4,
             h: 8,
@@ -422,13 +450,18 @@ mod tests {
             oc: 8,
         };
         let (x, kernel, bias) = (values(4 * 8 * 32, 4), values(8 * 4 * 16, 5), values(8, 6));
-        let mut dispatched = vec![0.0; 8 * 4 * 16];
-        conv4x4_stride2(&s, &x, &kernel, &bias, &mut dispatched);
-        let mut portable = vec![0.0; 8 * 4 * 16];
         let (planes, weights) = (parity_planes(&s, &x), blocked_weights(&s, &kernel));
-        accumulate::<false>(&s, &planes, &weights, &bias, &mut portable);
-        for (a, b) in dispatched.iter().zip(&portable) {
-            assert!((a - b).abs() <= 1e-5, "{a} vs {b}");
+        for act in [Activation::Identity, Activation::Relu] {
+            let mut want = reference(&s, &x, &kernel, &bias);
+            want.iter_mut().for_each(|v| *v = act.apply(*v));
+            let mut dispatched = vec![0.0; 8 * 4 * 16];
+            run_blocked(&s, &x, &weights, &bias, act, &mut dispatched);
+            let mut portable = vec![0.0; 8 * 4 * 16];
+            accumulate::<false>(&s, &planes, &weights, &bias, act, &mut portable);
+            for (name, got) in [("dispatched", &dispatched), ("portable", &portable)] {
+                let worst = max_abs_difference(got, &want);
+                assert!(worst <= 1e-5, "{name} {act:?}: max abs difference {worst}");
+            }
         }
     }
 

@@ -30,7 +30,8 @@ use tract_onnx::tract_core::ops::cnn::{Deconv, KernelFormat, PaddingSpec};
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
 use crate::direct_conv::{
-    batch_one_f32_map, host_has_avx2_fma, replace_with_direct_ops, ConstantWeights,
+    batch_one_f32_map, host_has_avx2_fma, replace_with_direct_ops, Activation, ConstantWeights,
+    FusesActivation,
 };
 
 /// Input columns computed together: eight f32, one 256-bit vector.
@@ -128,7 +129,7 @@ impl EvalOp for DirectStridedConvTranspose {
             inputs,
             s.c_in * s.h * s.w,
             &output_shape,
-            |x, weights, bias, out| run(&s, x, weights, bias, out),
+            |x, weights, bias, out| run(&s, x, weights, bias, self.activation(), out),
         )
     }
 }
@@ -140,6 +141,21 @@ impl TypedOp for DirectStridedConvTranspose {
     }
 
     tract_onnx::tract_core::as_op!();
+}
+
+impl FusesActivation for DirectStridedConvTranspose {
+    fn activation(&self) -> Activation {
+        self.constants.activation()
+    }
+
+    /// The wide loop (the decoder's layers, each followed by a ReLU) applies it; the few-channel
+    /// one (the output layer) does not.
+    fn with_activation(&self, activation: Activation) -> Option<Self> {
+        let constants = self.constants.with_activation(activation);
+        self.shape
+            .is_wide()
+            .then_some(DirectStridedConvTranspose { constants, ..*self })
+    }
 }
 
 /// The shape a tract `Deconv` node would hand this op, or None where it does not fit exactly.
@@ -233,9 +249,21 @@ fn padded(s: &TransposedShape, x: &[f32]) -> Vec<f32> {
     out
 }
 
-/// `x` `[c_in, h, w]` into `out` `[oc, 2h, 2w]`, with the weights of [`phase_weights`].
-fn run(s: &TransposedShape, x: &[f32], weights: &[f32], bias: &[f32], out: &mut [f32]) {
+/// `x` `[c_in, h, w]` into `out` `[oc, 2h, 2w]`, with the weights of [`phase_weights`], each
+/// value written through `act` (the wide loop's shapes only).
+fn run(
+    s: &TransposedShape,
+    x: &[f32],
+    weights: &[f32],
+    bias: &[f32],
+    act: Activation,
+    out: &mut [f32],
+) {
     assert!(s.supported(), "unsupported shape {s:?}");
+    assert!(
+        act == Activation::Identity || s.is_wide(),
+        "{act:?} on {s:?}"
+    );
     assert_eq!(x.len(), s.c_in * s.h * s.w);
     assert_eq!(weights.len(), s.c_in * s.oc * K * K);
     assert_eq!(bias.len(), s.oc);
@@ -247,7 +275,9 @@ fn run(s: &TransposedShape, x: &[f32], weights: &[f32], bias: &[f32], out: &mut 
             // SAFETY: the CPU has AVX2 and FMA; the sizes are checked above.
             unsafe {
                 match s.oc {
-                    _ if s.is_wide() => wide::accumulate_avx2_fma(s, &padded, weights, bias, out),
+                    _ if s.is_wide() => {
+                        wide::accumulate_avx2_fma(s, &padded, weights, bias, act, out)
+                    }
                     1 => accumulate_avx2_fma::<1>(s, &padded, weights, bias, out),
                     2 => accumulate_avx2_fma::<2>(s, &padded, weights, bias, out),
                     3 => accumulate_avx2_fma::<3>(s, &padded, weights, bias, out),
@@ -258,7 +288,7 @@ fn run(s: &TransposedShape, x: &[f32], weights: &[f32], bias: &[f32], out: &mut 
         }
     }
     if s.is_wide() {
-        wide::accumulate_portable(s, &padded, weights, bias, out);
+        wide::accumulate_portable(s, &padded, weights, bias, act, out);
     } else {
         accumulate_portable(s, &padded, weights, bias, out);
     }
@@ -449,20 +479,31 @@ mod tests {
             let x = values(s.c_in * s.h * s.w, 1);
             let kernel = values(s.c_in * s.oc * K * K, 2);
             let bias = values(s.oc, 3);
-            let want = reference(&s, &x, &kernel, &bias);
             let weights = layout(&s, &kernel);
-            let mut fast = vec![f32::NAN; want.len()];
-            run(&s, &x, &weights, &bias, &mut fast);
-            let mut portable = vec![f32::NAN; want.len()];
-            let portable_loop = if s.is_wide() {
-                wide::accumulate_portable
+            let activations = if s.is_wide() {
+                &[Activation::Identity, Activation::Relu][..]
             } else {
-                accumulate_portable
+                &[Activation::Identity][..]
             };
-            portable_loop(&s, &padded(&s, &x), &weights, &bias, &mut portable);
-            for (name, got) in [("dispatched", &fast), ("portable", &portable)] {
-                let worst = max_abs_difference(got, &want);
-                assert!(worst <= 1e-5, "{name} {s:?}: max abs difference {worst}");
+            for &act in activations {
+                let mut want = reference(&s, &x, &kernel, &bias);
+                want.iter_mut().for_each(|v| *v = act.apply(*v));
+                let mut fast = vec![f32::NAN; want.len()];
+                run(&s, &x, &weights, &bias, act, &mut fast);
+                let mut portable = vec![f32::NAN; want.len()];
+                let padded = padded(&s, &x);
+                if s.is_wide() {
+                    wide::accumulate_portable(&s, &padded, &weights, &bias, act, &mut portable);
+                } else {
+                    accumulate_portable(&s, &padded, &weights, &bias, &mut portable);
+                }
+                for (name, got) in [("dispatched", &fast), ("portable", &portable)] {
+                    let worst = max_abs_difference(got, &want);
+                    assert!(
+                        worst <= 1e-5,
+                        "{name} {act:?} {s:?}: max abs difference {worst}"
+                    );
+                }
             }
         }
     }

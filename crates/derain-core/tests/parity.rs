@@ -292,6 +292,15 @@ fn the_direct_strided_convolutions_are_in_the_plan_where_they_fit() {
         };
         assert_eq!(lane_nodes(&LoadOptions::default()), 5);
         assert_eq!(lane_nodes(&off), 0);
+        // and the ReLU after each of them is in its loop, not a node of its own
+        let steering = derain_core::ContractKind::Steering;
+        let relus = nodes_in(
+            "pilotnet.onnx",
+            steering,
+            &LoadOptions::default(),
+            "OptMaxByScalar",
+        );
+        assert_eq!(relus, 0);
         // the skip mix over the 128² map, its Concat absorbed
         assert!(direct_nodes(&LoadOptions::default(), "PointwiseConv") >= 1);
         assert_eq!(direct_nodes(&off, "PointwiseConv"), 0);

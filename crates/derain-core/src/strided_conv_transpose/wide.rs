@@ -13,6 +13,7 @@
 //! builds for these layers.
 
 use super::{phase_rows, TransposedShape, K};
+use crate::direct_conv::Activation;
 
 /// Output channels per vector: eight f32 lanes.
 pub(super) const OC_BLOCK: usize = 8;
@@ -56,6 +57,7 @@ pub(super) fn accumulate_portable(
     padded: &[f32],
     weights: &[f32],
     bias: &[f32],
+    act: Activation,
     out: &mut [f32],
 ) {
     let (hp, wp) = (s.h + 2, s.w + 2);
@@ -76,8 +78,8 @@ pub(super) fn accumulate_portable(
                             odd += p[2] * w(0) + p[1] * w(2);
                         }
                     }
-                    out[(o * ho + oy) * wo + 2 * x] = even;
-                    out[(o * ho + oy) * wo + 2 * x + 1] = odd;
+                    out[(o * ho + oy) * wo + 2 * x] = act.apply(even);
+                    out[(o * ho + oy) * wo + 2 * x + 1] = act.apply(odd);
                 }
             }
         }
@@ -98,6 +100,7 @@ pub(super) unsafe fn accumulate_avx2_fma(
     padded: &[f32],
     weights: &[f32],
     bias: &[f32],
+    act: Activation,
     out: &mut [f32],
 ) {
     use std::arch::x86_64::*;
@@ -112,6 +115,7 @@ pub(super) unsafe fn accumulate_avx2_fma(
                 weights: weights.as_ptr().add(weight_offset(s, ob, a, 0)),
                 rows: phase_rows(a, y),
                 bias,
+                floor: _mm256_set1_ps(act.floor()),
                 ob,
                 oy,
             };
@@ -139,6 +143,8 @@ struct Block<'a> {
     weights: *const f32,
     rows: [(usize, usize); 2],
     bias: std::arch::x86_64::__m256,
+    /// What every value is raised to as it is written ([`Activation::floor`]).
+    floor: std::arch::x86_64::__m256,
     ob: usize,
     oy: usize,
 }
@@ -188,8 +194,14 @@ unsafe fn block<const P: usize>(at: &Block, x0: usize, out: &mut [f32]) {
     // Lanes are output channels: through a small buffer into the channels' rows (NCHW).
     let mut columns = [[0.0f32; OC_BLOCK]; 2 * COLUMNS];
     for k in 0..P {
-        _mm256_storeu_ps(columns[2 * k].as_mut_ptr(), even[k]);
-        _mm256_storeu_ps(columns[2 * k + 1].as_mut_ptr(), odd[k]);
+        _mm256_storeu_ps(
+            columns[2 * k].as_mut_ptr(),
+            _mm256_max_ps(at.floor, even[k]),
+        );
+        _mm256_storeu_ps(
+            columns[2 * k + 1].as_mut_ptr(),
+            _mm256_max_ps(at.floor, odd[k]),
+        );
     }
     for l in 0..OC_BLOCK {
         let o = at.ob * OC_BLOCK + l;
