@@ -50,7 +50,8 @@ pub struct LoadOptions {
     /// (`strided_conv_transpose.rs`, not a product and a scatter-add), and every other
     /// convolution with a kernel larger than one pixel with its output channels in the vector
     /// lanes (`lane_conv.rs`: PilotNet's, not im2col and a product), and the 1×1 skip mixes over
-    /// wide maps (`pointwise_conv.rs`, not a packed product). On by default; a
+    /// wide maps (`pointwise_conv.rs`, not a packed product), each with the ReLU after it in its
+    /// loop (`direct_conv::fuse_relus`). On by default; a
     /// deployer (or a benchmark measuring it) turns it off with `DERAIN_NO_DIRECT_CONV=1`.
     pub direct_strided_conv: bool,
 }

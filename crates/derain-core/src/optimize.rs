@@ -23,10 +23,10 @@
 //! Every other convolution with a kernel larger than one pixel (PilotNet's, derain_net's narrow last
 //! layers) becomes `LaneConv` (`lane_conv.rs`, output channels in the vector lanes), and, before
 //! the declutter, the 1×1 skip mixes over wide maps `PointwiseConv` (`pointwise_conv.rs`: pixels in
-//! the lanes, the `Concat` before them absorbed, no packing of the activations).
-//! On the 2-core Zen 4 they take the shipped model from 17.6-18.0 to 9.45-9.49 ms a frame,
-//! onnxruntime's 9.23-9.30 ms in the same run, and PilotNet from 1.55 to 1.04-1.06 ms (the crate's
-//! README).
+//! the lanes, the `Concat` before them absorbed, no packing of the activations). The ReLU after
+//! each of them goes into its loop (`direct_conv::fuse_relus`).
+//! On the 2-core Zen 4 they take the shipped model from about 1.9-2.2× onnxruntime's one-thread
+//! time to 0.98-1.13×, and PilotNet from 1.8-2.3× to 0.78-1.12× (the crate's README).
 //!
 //! **Lowering knobs.** tract picks a direct spatial convolution for the 3-channel input layer and
 //! eager im2col for 2×2 kernels; im2col with a lazily packed matrix product is faster for both
