@@ -13,7 +13,7 @@ use tract_onnx::tract_core::ops::nn::DataFormat;
 
 /// What a direct op does to each value as it writes it out: nothing, or the `Relu` that followed
 /// it in the graph. Fused, the map is not read and written a second time by a node of its own
-/// (PilotNet's five ReLUs were 4% of its time on the 2-core Zen 4).
+/// (PilotNet's five ReLUs were 2-3% of its time on the 2-core Zen 4).
 #[derive(Debug, Clone, Copy, Default, Hash, PartialEq, Eq)]
 pub enum Activation {
     #[default]
