@@ -50,6 +50,9 @@ class TrainSettings:
     beta2: float = 0.999
     lr_schedule: str = "constant"  # the paper's; cosine decays to LR_FLOOR x lr over the run
     loss: str | None = None  # mse (derain_net) | ssim (PReNet's own) | ssim_l1 | mse_ssim; resolved per model
+    #: > 0: the MSE counts the rows PilotNet reads (the steering contract's road crop) this many
+    #: times the rest of the frame, normalised so the loss keeps MSE's scale; None = every row alike
+    road_weight: float | None = None
     seed: int = 0
     scheme: str = "strb"  # batching scheme: stsb | strb | rtrb
     bn_batches: int = 20  # training batches that re-estimate BatchNorm statistics after each epoch
@@ -190,6 +193,13 @@ class TrainSettings:
                 raise ValueError(f"--{name} must be a range 0 < LOW <= HIGH, got {low} {high}")
         if not self.lr > 0:
             raise ValueError(f"--lr must be positive, got {self.lr}")
+        if self.road_weight is not None:
+            if not 0 < self.road_weight <= 100:
+                raise ValueError(f"--road-weight must be in (0, 100], got {self.road_weight}")
+            if self.model != "derain_net" or self.loss not in (None, "mse"):
+                raise ValueError("--road-weight weighs derain_net's MSE loss only (--loss mse)")
+            if self.patch_size is not None:
+                raise ValueError("--road-weight needs whole frames: the road crop's rows, not --patch-size")
         if not 0.0 <= self.weight_decay < 1.0:
             raise ValueError(f"--weight-decay must be in [0, 1), got {self.weight_decay}")
         if not 0.0 <= self.identity_share < 1.0:

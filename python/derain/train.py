@@ -97,11 +97,18 @@ MSE_SSIM_WEIGHT = 0.02
 LOSSES = ("mse", "ssim", "ssim_l1", "mse_ssim")
 
 
-def make_loss(name: str) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+def make_loss(
+    name: str, road_weight: float | None = None
+) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
     """The training loss by name: ``mse`` (the paper's), ``ssim`` (PReNet's own, 1 - SSIM) or
     ``ssim_l1``, which weighs structure (1 - SSIM, blind to the 5-pixel border its window cannot
     centre on) and per-pixel error (L1, which covers that border) as Zhao et al. did, or
-    ``mse_ssim``: MSE plus a structure term weighted so that both pull about equally."""
+    ``mse_ssim``: MSE plus a structure term weighted so that both pull about equally.
+    ``road_weight`` (``mse`` only): :func:`road_weighted_mse`."""
+    if road_weight is not None:
+        if name != "mse":
+            raise ValueError(f"a road weight applies to the mse loss only, not {name!r}")
+        return road_weighted_mse(road_weight)
     if name == "mse":
         return lambda y, t: nn.functional.mse_loss(y.float(), t.float())
     if name == "ssim":
@@ -127,6 +134,29 @@ def make_loss(name: str) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
         return mse_ssim
     raise ValueError(f"unknown loss {name!r}; choose one of {', '.join(LOSSES)}")
+
+
+def road_weighted_mse(road_weight: float) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    """MSE over (N, C, 256, 256) frames in which the rows PilotNet reads (the steering contract's
+    road crop, rows 100-227 by default) count ``road_weight`` times the others. The row weights
+    are divided by their mean, so weight 1 is exactly the MSE and the loss keeps its scale (and the
+    learning rate its meaning). Why: on the simulator the steering judge sees only those rows, and
+    candidates closer to the clear frame overall have been further from it there."""
+    from derain import contract
+
+    crop = contract.default_contract("steering")["road_crop"]
+    size = contract.default_contract("derain")["frame"]["size"]
+    rows = torch.ones(size)
+    rows[crop["top"] : crop["top"] + crop["height"]] = float(road_weight)
+    rows = rows / rows.mean()
+
+    def loss(y: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        if y.shape[-2] != size:
+            raise ValueError(f"the road-weighted loss needs {size}-row frames, got {tuple(y.shape)}")
+        error = (y.float() - t.float()) ** 2
+        return (error * rows.to(error.device)[:, None]).mean()
+
+    return loss
 
 
 def _prepare_images(
@@ -218,7 +248,7 @@ def derain_task(settings: TrainSettings, device: torch.device) -> Task:
         train=train,
         val=val,
         test=test,
-        loss=make_loss(settings.loss),
+        loss=make_loss(settings.loss, settings.road_weight),
         metrics=image_metrics,
         prepare=_prepare_images,
         train_lengths=train.lengths,
@@ -919,6 +949,12 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
         choices=LOSSES,
         help="default mse (derain_net), ssim (prenet); ssim_l1 = 0.84 (1 - SSIM) + 0.16 L1 (Zhao et al.); "
         "mse_ssim = MSE + 0.02 (1 - SSIM), the two gradients about equal",
+    )
+    parser.add_argument(
+        "--road-weight",
+        type=float,
+        help="weigh the MSE on the rows PilotNet reads (the steering contract's road crop) this many "
+        "times the rest of the frame (normalised: 1 = plain MSE)",
     )
     parser.add_argument(
         "--residual",

@@ -167,6 +167,33 @@ def test_mse_ssim_loss_adds_a_structure_term_to_mse():
     assert value.item() > MSE_SSIM_WEIGHT * (1 - ssim(noisy, target).mean()).item() > 0
 
 
+def test_road_weighted_mse_counts_the_road_rows_more_and_keeps_the_mse_scale():
+    torch.manual_seed(0)
+    target = torch.rand(2, 3, 256, 256)
+    noisy = (target + 0.1 * torch.randn_like(target)).clamp(0, 1)
+    # weight 1 is the MSE exactly
+    assert make_loss("mse", 1.0)(noisy, target).item() == pytest.approx(
+        make_loss("mse")(noisy, target).item(), rel=1e-6
+    )
+    # an error on the road rows (the steering contract's road crop, rows 100-227) costs
+    # three times an equal error above them at weight 3
+    road, sky = target.clone(), target.clone()
+    road[..., 150, :] += 0.5
+    sky[..., 20, :] += 0.5
+    weighted = make_loss("mse", 3.0)
+    assert weighted(road, target).item() == pytest.approx(3 * weighted(sky, target).item(), rel=1e-5)
+    # a uniform error costs what the MSE says: the weights are normalised
+    assert weighted(target + 0.1, target).item() == pytest.approx(0.01, rel=1e-4)
+    with pytest.raises(ValueError, match="256-row"):
+        weighted(target[..., :64, :], target[..., :64, :])
+    with pytest.raises(ValueError, match="mse loss only"):
+        make_loss("ssim", 2.0)
+    with pytest.raises(ValueError, match="--road-weight"):
+        TrainSettings(road_weight=0.0).check()
+    with pytest.raises(ValueError, match="--road-weight"):
+        TrainSettings(road_weight=2.0, loss="ssim").check()
+
+
 def test_prenet_trains_through_the_same_loop(tmp_path):
     config = streak_config(
         tmp_path / "prenet",
