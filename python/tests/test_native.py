@@ -273,9 +273,7 @@ def _progress_inside_calls(call, calls: int) -> int:
 def test_the_gil_is_released_during_inference_and_preprocessing(models):
     derainer = derain.Derainer(models["derain_net_wide"].path)
     frame = random_frame((720, 1280, 3), seed=9)
-    # long enough (about 50 ms) that the spinner is scheduled inside the middle third of the call
-    # even when other processes hold both cores: a 2000² frame (5 ms) failed that on a loaded CI machine
-    big = random_frame((4000, 4000, 3), seed=10)
+    big = random_frame((2000, 2000, 3), seed=10)
     assert _progress_inside_calls(lambda: derainer.derain(frame), calls=6) >= 4
     assert _progress_inside_calls(lambda: contract.prepare_frame(big), calls=6) >= 4
 
