@@ -16,6 +16,7 @@ SUBCOMMANDS: list[tuple[str, str, str]] = [
     ("train", "derain.train", "train a deraining network (derain_net or prenet)"),
     ("train-steering", "derain.train_steering", "train PilotNet on clear frames"),
     ("export", "derain.export", "export a trained run to ONNX with its contract"),
+    ("interpolate", "derain.interpolate", "blend a fine-tuned model with its base, weight by weight"),
     ("eval", "derain.evaluate", "evaluate an ONNX model on a split"),
     ("experiment", "derain.experiments.cli", "regenerate the paper's tables and figures"),
     ("video", "derain.video", "derain a dashcam video"),

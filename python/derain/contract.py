@@ -43,6 +43,13 @@ def default_contract_json(kind: ContractKind, frames: int = 1) -> str:
     return _native.default_contract_json(kind, frames)
 
 
+def road_rows() -> tuple[int, int]:
+    """The rows of a prepared 256x256 frame that PilotNet reads (the steering contract's road
+    crop), as ``(top, bottom)``, bottom exclusive: ``frame[top:bottom]``."""
+    crop = default_contract("steering")["road_crop"]
+    return int(crop["top"]), int(crop["top"]) + int(crop["height"])
+
+
 def prepare_frame(frame: np.ndarray) -> np.ndarray:
     """A camera frame (uint8 HxW, HxWx1, HxWx3 RGB or HxWx4 RGBA, any size at least 256 on its
     short side) centre-cropped and resized to the contract's (256, 256, 3) uint8 RGB frame."""

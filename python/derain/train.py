@@ -144,10 +144,10 @@ def road_weighted_mse(road_weight: float) -> Callable[[torch.Tensor, torch.Tenso
     candidates closer to the clear frame overall have been further from it there."""
     from derain import contract
 
-    crop = contract.default_contract("steering")["road_crop"]
+    top, bottom = contract.road_rows()
     size = contract.default_contract("derain")["frame"]["size"]
     rows = torch.ones(size)
-    rows[crop["top"] : crop["top"] + crop["height"]] = float(road_weight)
+    rows[top:bottom] = float(road_weight)
     rows = rows / rows.mean()
 
     def loss(y: torch.Tensor, t: torch.Tensor) -> torch.Tensor:

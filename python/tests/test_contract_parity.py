@@ -74,6 +74,21 @@ def test_steering_input_matches_the_spec(seed):
     np.testing.assert_allclose(ours, ref, atol=1.0 + 1e-3)
 
 
+def test_road_rows_are_the_rows_pilotnet_reads():
+    top, bottom = contract.road_rows()
+    assert 0 <= top < bottom <= 256
+    frame = contract.prepare_frame(camera_like((288, 384, 3), seed=5))
+    reference = contract.steering_input(frame)
+    outside = frame.copy()
+    outside[:top] = 255 - outside[:top]
+    outside[bottom:] = 255 - outside[bottom:]
+    np.testing.assert_array_equal(contract.steering_input(outside), reference)
+    inside = frame.copy()
+    inside[top] = 255 - inside[top]
+    inside[bottom - 1] = 255 - inside[bottom - 1]
+    assert not np.array_equal(contract.steering_input(inside), reference)
+
+
 def test_training_datasets_feed_what_the_contract_makes(tiny_recording):
     from derain.data.datasets import PairedFrames
     from derain.data.layout import Recording

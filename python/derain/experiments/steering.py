@@ -122,8 +122,7 @@ def image_scores(image: np.ndarray, clear: np.ndarray) -> dict[str, float]:
     from derain.metrics import psnr, ssim
 
     a, b = _as_float(image), _as_float(clear)
-    crop = contract.default_contract("steering")["road_crop"]
-    top, bottom = crop["top"], crop["top"] + crop["height"]
+    top, bottom = contract.road_rows()
     return {
         "psnr": float(psnr(a, b)[0]),
         "ssim": float(ssim(a, b)[0]),
