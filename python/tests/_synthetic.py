@@ -154,3 +154,24 @@ def identity_streak_task(settings: TrainSettings, device: torch.device) -> Task:
     settings = PhotometricAugment()
     task.augment = lambda x, t, g: augment_pair(x, t, settings, g)
     return task
+
+
+def trained_looking_net(seed: int, arch: dict | None = None) -> torch.nn.Module:
+    """A small derain_net (width 4, residual unless ``arch`` says otherwise) whose BatchNorms have
+    non-trivial statistics and affine parameters and whose residual head is non-zero, as a trained
+    one's are: exporting folds real values, and blending two of them changes the output."""
+    from derain.models import build_model
+
+    torch.manual_seed(seed)
+    net = build_model("derain_net", arch or {"width": 4, "residual": True})
+    with torch.no_grad():
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.1, 0.1)
+        # the residual head starts at zero (the identity); give it weights so the tests see it
+        for p in net.head.parameters():
+            p.normal_(0, 0.05)
+    return net.eval()

@@ -7,7 +7,7 @@ import json
 
 import pytest
 import torch
-from _synthetic import streak_config, streak_task
+from _synthetic import streak_config, streak_task, trained_looking_net
 
 from derain import checkpoint as run_files
 from derain.export import export_onnx, export_run
@@ -18,29 +18,11 @@ from derain.train import fit, same_weights
 ARCH = {"width": 4, "residual": True}
 
 
-def _trained_looking_net(seed: int) -> torch.nn.Module:
-    """A small derain_net whose BatchNorms have non-trivial statistics and affine parameters, so
-    the exporter's folding changes the weights it writes."""
-    torch.manual_seed(seed)
-    net = build_model("derain_net", ARCH)
-    with torch.no_grad():
-        for m in net.modules():
-            if isinstance(m, torch.nn.BatchNorm2d):
-                m.running_mean.uniform_(-0.2, 0.2)
-                m.running_var.uniform_(0.5, 2.0)
-                m.weight.uniform_(0.5, 1.5)
-                m.bias.uniform_(-0.1, 0.1)
-        # the residual head starts at zero (the identity); give it weights so the test sees it
-        for p in net.head.parameters():
-            p.normal_(0, 0.05)
-    return net.eval()
-
-
 def test_weights_come_back_exactly_folded_batch_norms_included(tmp_path):
-    source = _trained_looking_net(0)
+    source = trained_looking_net(0)
     path = tmp_path / "model.onnx"
     export_onnx(source, "derain", path, {"run": "test"})
-    target = _trained_looking_net(1)
+    target = trained_looking_net(1)
     folded = load_onnx_weights(target, path)
     assert folded and all(name.endswith(".1") for name in folded)  # the Conv's BatchNorm successor
     x = torch.rand(2, 3, 256, 256)
@@ -49,7 +31,7 @@ def test_weights_come_back_exactly_folded_batch_norms_included(tmp_path):
 
 
 def test_calibration_keeps_eval_outputs_and_makes_training_mode_start_where_eval_is(tmp_path):
-    source = _trained_looking_net(0)
+    source = trained_looking_net(0)
     path = tmp_path / "model.onnx"
     export_onnx(source, "derain", path, {"run": "test"})
     target = build_model("derain_net", ARCH)
@@ -70,7 +52,7 @@ def test_calibration_keeps_eval_outputs_and_makes_training_mode_start_where_eval
 
 def test_a_different_network_is_refused_with_the_file_named(tmp_path):
     path = tmp_path / "model.onnx"
-    export_onnx(_trained_looking_net(0), "derain", path, {"run": "test"})
+    export_onnx(trained_looking_net(0), "derain", path, {"run": "test"})
     with pytest.raises(OnnxWeightsError, match="model.onnx"):
         load_onnx_weights(build_model("derain_net", {"width": 8, "residual": True}), path)
 

@@ -8,29 +8,17 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 import torch
+from _synthetic import trained_looking_net
 
 from derain.cli import main
 from derain.export import export_onnx, read_metadata
 from derain.interpolate import InterpolateError, batch_norms_as_affine, blend_weights, interpolate
-from derain.models import build_model
 
 ARCH = {"width": 4, "residual": True}
 
 
 def _net(seed: int, arch: dict = ARCH) -> torch.nn.Module:
-    """A small derain_net with non-trivial BatchNorm statistics and a non-zero residual head."""
-    torch.manual_seed(seed)
-    net = build_model("derain_net", arch)
-    with torch.no_grad():
-        for m in net.modules():
-            if isinstance(m, torch.nn.BatchNorm2d):
-                m.running_mean.uniform_(-0.2, 0.2)
-                m.running_var.uniform_(0.5, 2.0)
-                m.weight.uniform_(0.5, 1.5)
-                m.bias.uniform_(-0.1, 0.1)
-        for p in net.head.parameters():
-            p.normal_(0, 0.05)
-    return net.eval()
+    return trained_looking_net(seed, arch)
 
 
 def _run_onnx(path, x: torch.Tensor) -> np.ndarray:
