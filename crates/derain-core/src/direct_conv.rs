@@ -43,7 +43,8 @@ impl Activation {
     }
 }
 
-/// A direct op's kernel in the layout its loop reads, and one bias per output channel.
+/// A direct op's kernel in the layout its loop reads, and one bias per output channel (zero-extended
+/// to whole vectors where a loop reads them so).
 #[derive(Debug, Clone, Hash, PartialEq, Eq)]
 pub(crate) struct ConstantWeights {
     weights: Arc<Tensor>,
@@ -82,6 +83,23 @@ impl ConstantWeights {
             weights: Arc::new(Tensor::from_shape(&[weights.len()], &weights)?),
             bias: Arc::new(Tensor::from_shape(&[oc], &bias)?),
             activation: Activation::Identity,
+        })
+    }
+
+    /// The same weights with the bias zero-extended to `len` values (a loop that reads whole
+    /// vectors of output channels), done here at plan time rather than on every run.
+    pub(crate) fn with_bias_padded_to(self, len: usize) -> TractResult<Self> {
+        let bias = self.bias.try_as_plain_ram()?;
+        let mut padded = bias.as_slice::<f32>()?.to_vec();
+        ensure!(
+            padded.len() <= len,
+            "bias has {} values, more than {len}",
+            padded.len()
+        );
+        padded.resize(len, 0.0);
+        Ok(ConstantWeights {
+            bias: Arc::new(Tensor::from_shape(&[len], &padded)?),
+            ..self
         })
     }
 
@@ -216,6 +234,9 @@ pub(crate) trait FusesActivation: TypedOp + Clone {
 /// constant zero of the input's rank (its declutter keeps it as a `TypedBinOp`).
 pub(crate) fn fuse_relus<T: FusesActivation>(model: &mut TypedModel) -> TractResult<usize> {
     let mut fused = 0;
+    // read once: a fusion moves only a ReLU's outlet among the outputs (to its fused node), and
+    // neither is a candidate afterwards (a ReLU is no `T`; the fused node has an activation)
+    let outputs = model.output_outlets()?.to_vec();
     for id in model.eval_order()? {
         let node = model.node(id);
         let Some(op) = node.op_as::<T>() else {
@@ -224,7 +245,7 @@ pub(crate) fn fuse_relus<T: FusesActivation>(model: &mut TypedModel) -> TractRes
         let outlet = OutletId::new(id, 0);
         let successors = &node.outputs[0].successors;
         if op.activation() != Activation::Identity
-            || model.output_outlets()?.contains(&outlet)
+            || outputs.contains(&outlet)
             || successors.len() != 1
             || !is_relu_of(model, model.node(successors[0].node), outlet)?
         {

@@ -98,7 +98,8 @@ impl LaneConv {
         let kernel_len = shape.oc * shape.c_in * shape.kh * shape.kw;
         let constants = ConstantWeights::new(kernel, bias, kernel_len, shape.oc, |kernel| {
             layout(&shape, kernel)
-        })?;
+        })?
+        .with_bias_padded_to(shape.blocks() * LANES)?;
         Ok(LaneConv { shape, constants })
     }
 }
@@ -248,7 +249,8 @@ fn padded(s: &LaneConvShape, x: &[f32]) -> Vec<f32> {
 }
 
 /// `x` `[c_in, h, w]` into `out` `[oc, h_out, w_out]`, with the weights of [`layout`] and `bias`
-/// `[oc]`, each value written through `act`.
+/// padded the same way (`[oc]` zero-extended to whole blocks of eight), each value written
+/// through `act`.
 fn run(
     s: &LaneConvShape,
     x: &[f32],
@@ -260,7 +262,7 @@ fn run(
     assert!(s.supported(), "unsupported shape {s:?}");
     assert_eq!(x.len(), s.c_in * s.h * s.w);
     assert_eq!(weights.len(), s.blocks() * LANES * s.c_in * s.kh * s.kw);
-    assert_eq!(bias.len(), s.oc);
+    assert_eq!(bias.len(), s.blocks() * LANES);
     assert_eq!(out.len(), s.oc * s.h_out() * s.w_out());
     // PilotNet's layers have no padding: they read the input in place.
     let padded = if s.pad == [0; 4] {
@@ -268,17 +270,15 @@ fn run(
     } else {
         std::borrow::Cow::Owned(padded(s, x))
     };
-    let mut lane_bias = bias.to_vec();
-    lane_bias.resize(s.blocks() * LANES, 0.0);
     #[cfg(target_arch = "x86_64")]
     {
         if host_has_avx2_fma() {
             // SAFETY: the CPU has AVX2 and FMA; the sizes are checked above.
-            unsafe { accumulate_avx2_fma(s, &padded, weights, &lane_bias, act, out) };
+            unsafe { accumulate_avx2_fma(s, &padded, weights, bias, act, out) };
             return;
         }
     }
-    accumulate_portable(s, &padded, weights, &lane_bias, act, out);
+    accumulate_portable(s, &padded, weights, bias, act, out);
 }
 
 /// The loop in plain Rust (the tests' second opinion; the op runs the AVX2 + FMA loop).
@@ -549,7 +549,7 @@ mod tests {
                 let mut want = reference(&s, &x, &kernel, &bias);
                 want.iter_mut().for_each(|v| *v = act.apply(*v));
                 let mut fast = vec![f32::NAN; want.len()];
-                run(&s, &x, &weights, &bias, act, &mut fast);
+                run(&s, &x, &weights, &lane_bias, act, &mut fast);
                 let mut portable = vec![f32::NAN; want.len()];
                 accumulate_portable(
                     &s,
