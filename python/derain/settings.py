@@ -53,6 +53,11 @@ class TrainSettings:
     #: > 0: the MSE counts the rows PilotNet reads (the steering contract's road crop) this many
     #: times the rest of the frame, normalised so the loss keeps MSE's scale; None = every row alike
     road_weight: float | None = None
+    #: > 0: add this many times the frozen steering model's disagreement between the derained and
+    #: the clear frame (derain.steering_loss) to the pixel loss; None = the pixel loss alone
+    steering_weight: float | None = None
+    #: the exported PilotNet that --steering-weight reads with (None: models/pilotnet.onnx)
+    steering_model: str | None = None
     seed: int = 0
     scheme: str = "strb"  # batching scheme: stsb | strb | rtrb
     bn_batches: int = 20  # training batches that re-estimate BatchNorm statistics after each epoch
@@ -200,6 +205,17 @@ class TrainSettings:
                 raise ValueError("--road-weight weighs derain_net's MSE loss only (--loss mse)")
             if self.patch_size is not None:
                 raise ValueError("--road-weight needs whole frames: the road crop's rows, not --patch-size")
+        if self.steering_weight is not None:
+            if not 0 < self.steering_weight <= 100:
+                raise ValueError(f"--steering-weight must be in (0, 100], got {self.steering_weight}")
+            if self.model != "derain_net":
+                raise ValueError("--steering-weight trains derain_net only")
+            if self.patch_size is not None:
+                raise ValueError(
+                    "--steering-weight needs whole frames: the road crop's rows, not --patch-size"
+                )
+        elif self.steering_model is not None:
+            raise ValueError("--steering-model applies with --steering-weight only")
         if not 0.0 <= self.weight_decay < 1.0:
             raise ValueError(f"--weight-decay must be in [0, 1), got {self.weight_decay}")
         if not 0.0 <= self.identity_share < 1.0:

@@ -136,6 +136,22 @@ def make_loss(
     raise ValueError(f"unknown loss {name!r}; choose one of {', '.join(LOSSES)}")
 
 
+#: the steering model ``--steering-weight`` reads with when ``--steering-model`` is not given
+DEFAULT_STEERING_MODEL = "models/pilotnet.onnx"
+
+
+def training_loss(settings: TrainSettings) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    """The deraining run's training loss: the pixel loss (:func:`make_loss`) and, with
+    ``--steering-weight``, the frozen steering model's disagreement (:mod:`derain.steering_loss`)."""
+    pixel = make_loss(settings.loss, settings.road_weight)
+    if settings.steering_weight is None:
+        return pixel
+    from derain.steering_loss import SteeringFeatureLoss, load_pilotnet, with_steering_loss
+
+    steering = SteeringFeatureLoss(load_pilotnet(settings.steering_model or DEFAULT_STEERING_MODEL))
+    return with_steering_loss(pixel, steering, settings.steering_weight)
+
+
 def road_weighted_mse(road_weight: float) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
     """MSE over (N, C, 256, 256) frames in which the rows PilotNet reads (the steering contract's
     road crop, rows 100-227 by default) count ``road_weight`` times the others. The row weights
@@ -248,7 +264,7 @@ def derain_task(settings: TrainSettings, device: torch.device) -> Task:
         train=train,
         val=val,
         test=test,
-        loss=make_loss(settings.loss, settings.road_weight),
+        loss=training_loss(settings),
         metrics=image_metrics,
         prepare=_prepare_images,
         train_lengths=train.lengths,
@@ -854,6 +870,8 @@ def derain_config(args: dict[str, Any], saved: dict[str, Any] | None) -> TrainSe
             if settings.guided_scale and settings.guided_scale != 1:
                 arch["guided_scale"] = int(settings.guided_scale)
         settings = settings.replace(arch=arch, loss=settings.loss or "mse")
+        if settings.steering_weight is not None and settings.steering_model is None:
+            settings = settings.replace(steering_model=DEFAULT_STEERING_MODEL)  # recorded as used
     elif settings.model == "prenet":
         if settings.residual:
             raise ValueError("--residual applies to derain_net only")
@@ -955,6 +973,16 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
         type=float,
         help="weigh the MSE on the rows PilotNet reads (the steering contract's road crop) this many "
         "times the rest of the frame (normalised: 1 = plain MSE)",
+    )
+    parser.add_argument(
+        "--steering-weight",
+        type=float,
+        help="add W times the frozen steering model's disagreement between the derained and the clear "
+        "frame (its activations and angle; no steering labels needed) to the pixel loss",
+    )
+    parser.add_argument(
+        "--steering-model",
+        help=f"the exported PilotNet --steering-weight reads with (default {DEFAULT_STEERING_MODEL})",
     )
     parser.add_argument(
         "--residual",
