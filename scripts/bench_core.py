@@ -12,7 +12,8 @@ median what a busy machine gave.
   ``scripts/setup.sh`` in the dev profile with dependencies at opt-level 3; no LTO), so it needs no
   extra build. The frame rows prepare a 1280x720 camera frame (the contract's centre crop + resize),
   decode a 1280x720 camera JPEG (``derain.decode_image``: libjpeg-turbo; Pillow's decode of the
-  same bytes beside it) and do both in one go.
+  same bytes beside it), do both in one go, and take the service's way in
+  (``derain.decode_and_prepare``: only the JPEG's centre square decoded, then resized).
 - ``--cargo`` also runs the release build's criterion benchmarks (``cargo bench -p derain-core``:
   ``inference`` and ``frame_path``, fat LTO; a cold build takes minutes) and prints their medians,
   including the JPEG decode of a 1280x720 frame (synthetic, and a real dashcam frame when
@@ -108,6 +109,8 @@ def tract_calls(derain: Path, steering: Path, jpeg: bytes) -> dict[str, Callable
         "frame/prepare_1280x720": lambda: _native.prepare_frame(camera),
         "frame/decode_jpeg": lambda: _native.decode_image(jpeg),
         "frame/decode_and_prepare_jpeg": lambda: _native.prepare_frame(_native.decode_image(jpeg)),
+        # the service's way in: only the centre square decoded, no array between decode and resize
+        "frame/decode_and_prepare_jpeg_centre": lambda: _native.decode_and_prepare(jpeg),
     }
 
 
@@ -268,6 +271,7 @@ def main() -> int:
         ("frame/decode_jpeg", "tract"): tract["frame/decode_jpeg"],
         ("frame/decode_jpeg", "ort"): pillow_decode_call(jpeg),
         ("frame/decode_and_prepare_jpeg", "tract"): tract["frame/decode_and_prepare_jpeg"],
+        ("frame/decode_and_prepare_jpeg_centre", "tract"): tract["frame/decode_and_prepare_jpeg_centre"],
     }
     times = time_interleaved(calls, args.rounds, args.runs)
 
@@ -287,6 +291,7 @@ def main() -> int:
         "frame/prepare_1280x720",
         "frame/decode_jpeg",
         "frame/decode_and_prepare_jpeg",
+        "frame/decode_and_prepare_jpeg_centre",
     )
     for name in rows:
         ours, theirs = times[(name, "tract")], times.get((name, "ort"))

@@ -60,6 +60,14 @@ def decode_image(data: bytes, max_pixels: int | None = None) -> Frame:
     Raises ImageError for corrupt, unsupported or empty data, or more than ``max_pixels`` pixels
     (default: the engine's limit, an 8K frame), InputError for ``max_pixels`` = 0."""
 
+def decode_and_prepare(data: bytes, max_pixels: int | None = None) -> Frame:
+    """PNG or JPEG bytes to the prepared (256, 256, 3) uint8 frame the way the service takes a frame
+    in: only a JPEG's centre square is decoded, then cropped and resized once; the pixels equal
+    ``prepare_frame(decode_image(data))``.
+
+    Raises ImageError as ``decode_image`` and ``prepare_frame`` do (corrupt or unsupported data,
+    too many pixels, a short side below 256), InputError for ``max_pixels`` = 0."""
+
 def prepare_frame(frame: Frame) -> Frame:
     """Centre crop to a square and triangle resize to (256, 256, 3) uint8 RGB.
 

@@ -71,3 +71,27 @@ def test_pixel_limit_is_checked_from_the_header():
     assert info.value.kind == "image_too_large"
     with pytest.raises(derain.InputError):
         derain.decode_image(data, max_pixels=0)
+
+
+@pytest.mark.parametrize(("height", "width"), [(720, 1280), (600, 400), (256, 256)])
+def test_decode_and_prepare_is_the_prepared_whole_decode(height, width):
+    """The service's way in decodes only a JPEG's centre square; the frame it prepares is the one
+    a whole decode and ``prepare_frame`` give, pixel for pixel, for wide, tall and square frames."""
+    data = encode(camera_like(height, width), "JPEG", quality=90, subsampling=2)
+    prepared = derain.decode_and_prepare(data)
+    assert prepared.shape == (256, 256, 3) and prepared.dtype == np.uint8
+    assert np.array_equal(prepared, derain.prepare_frame(derain.decode_image(data)))
+    png = encode(camera_like(height, width), "PNG")
+    assert np.array_equal(derain.decode_and_prepare(png), derain.prepare_frame(derain.decode_image(png)))
+
+
+def test_decode_and_prepare_refuses_what_cannot_be_a_frame():
+    with pytest.raises(derain.ImageError) as info:
+        derain.decode_and_prepare(b"not an image at all")
+    assert info.value.kind == "unsupported_format"
+    with pytest.raises(derain.ImageError) as info:
+        derain.decode_and_prepare(encode(camera_like(200, 320), "JPEG"))
+    assert info.value.kind == "image_too_small"
+    with pytest.raises(derain.ImageError) as info:
+        derain.decode_and_prepare(encode(camera_like(300, 300), "JPEG"), max_pixels=300 * 299)
+    assert info.value.kind == "image_too_large"
