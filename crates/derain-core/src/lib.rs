@@ -22,6 +22,7 @@
 pub mod contract;
 mod derain;
 mod direct_conv;
+pub mod encode;
 mod error;
 mod history;
 mod image_io;

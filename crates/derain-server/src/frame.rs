@@ -1,21 +1,15 @@
 //! One processed frame as the HTTP layer sees it: the encoded derained image, both steering
 //! angles and where the time went.
 
-use std::io::Cursor;
 use std::time::Duration;
 
 use axum::body::Bytes;
+use derain_core::encode::{encode_jpeg, encode_png, JPEG_QUALITY};
 use derain_core::HistoryReset;
-use image::codecs::jpeg::JpegEncoder;
-use image::codecs::png::{CompressionType, FilterType, PngEncoder};
-use image::{ExtendedColorType, ImageEncoder, RgbImage};
+use image::RgbImage;
 use serde::Serialize;
 
 use crate::error::ApiError;
-
-/// JPEG quality for derained frames: visually lossless for the 256×256 output, a few times
-/// smaller than PNG.
-const JPEG_QUALITY: u8 = 90;
 
 /// The encoding of the derained image sent back.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -32,26 +26,20 @@ impl ImageFormat {
         }
     }
 
-    /// Encodes the derained frame. PNG uses the fast compression level: a live feed cannot
-    /// spend more time squeezing bytes than the network spent deraining them.
+    /// Encodes the derained frame with the core's encoders (`derain_core::encode`: PNG at the
+    /// fast compression level, JPEG at quality 90).
     pub fn encode(self, image: &RgbImage) -> Result<Bytes, ApiError> {
-        let mut buffer = Cursor::new(Vec::with_capacity(image.as_raw().len() / 2));
-        let (width, height) = image.dimensions();
         let result = match self {
-            ImageFormat::Png => {
-                PngEncoder::new_with_quality(&mut buffer, CompressionType::Fast, FilterType::Sub)
-                    .write_image(image.as_raw(), width, height, ExtendedColorType::Rgb8)
-            }
-            ImageFormat::Jpeg => JpegEncoder::new_with_quality(&mut buffer, JPEG_QUALITY)
-                .write_image(image.as_raw(), width, height, ExtendedColorType::Rgb8),
+            ImageFormat::Png => encode_png(image),
+            ImageFormat::Jpeg => encode_jpeg(image, JPEG_QUALITY),
         };
-        result.map_err(|err| ApiError::Internal {
+        let bytes = result.map_err(|err| ApiError::Internal {
             reason: format!(
                 "encoding the derained frame as {}: {err}",
                 self.content_type()
             ),
         })?;
-        Ok(Bytes::from(buffer.into_inner()))
+        Ok(Bytes::from(bytes))
     }
 }
 
