@@ -11,8 +11,6 @@
 //!   dev-build measurements of the service (`derain-loadgen` from `cargo test`'s build) are no
 //!   longer dominated by the encoder.
 
-use std::io::Cursor;
-
 use image::codecs::jpeg::JpegEncoder;
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::{ExtendedColorType, ImageEncoder, ImageResult, RgbImage};
@@ -25,28 +23,24 @@ pub const JPEG_QUALITY: u8 = 90;
 /// more time squeezing bytes than the network spent deraining them (0.7 ms for a 256×256 frame,
 /// 86 KB; the adaptive filter saves 4% of the bytes for 30% more time).
 pub fn encode_png(image: &RgbImage) -> ImageResult<Vec<u8>> {
-    let mut buffer = Cursor::new(Vec::with_capacity(image.as_raw().len() / 2));
-    let (width, height) = image.dimensions();
-    PngEncoder::new_with_quality(&mut buffer, CompressionType::Fast, FilterType::Sub).write_image(
-        image.as_raw(),
-        width,
-        height,
-        ExtendedColorType::Rgb8,
+    let mut buffer = Vec::with_capacity(image.as_raw().len() / 2);
+    write_rgb8(
+        PngEncoder::new_with_quality(&mut buffer, CompressionType::Fast, FilterType::Sub),
+        image,
     )?;
-    Ok(buffer.into_inner())
+    Ok(buffer)
 }
 
 /// The frame as a baseline JPEG of `quality` (1-100; [`JPEG_QUALITY`] for the service's replies).
 pub fn encode_jpeg(image: &RgbImage, quality: u8) -> ImageResult<Vec<u8>> {
-    let mut buffer = Cursor::new(Vec::with_capacity(image.as_raw().len() / 8));
+    let mut buffer = Vec::with_capacity(image.as_raw().len() / 8);
+    write_rgb8(JpegEncoder::new_with_quality(&mut buffer, quality), image)?;
+    Ok(buffer)
+}
+
+fn write_rgb8(encoder: impl ImageEncoder, image: &RgbImage) -> ImageResult<()> {
     let (width, height) = image.dimensions();
-    JpegEncoder::new_with_quality(&mut buffer, quality).write_image(
-        image.as_raw(),
-        width,
-        height,
-        ExtendedColorType::Rgb8,
-    )?;
-    Ok(buffer.into_inner())
+    encoder.write_image(image.as_raw(), width, height, ExtendedColorType::Rgb8)
 }
 
 #[cfg(test)]
