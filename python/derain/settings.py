@@ -58,6 +58,14 @@ class TrainSettings:
     steering_weight: float | None = None
     #: the exported PilotNet that --steering-weight reads with (None: models/pilotnet.onnx)
     steering_model: str | None = None
+    #: a frozen deraining model whose output joins the target on the --data recording's rainy frames
+    #: (derain.anchor: keep what the parent does on the simulator while learning the other data)
+    anchor_model: str | None = None
+    #: the teacher's share of those targets, (0, 1]: (1 - B) clear + B teacher(rainy); None = 1
+    anchor_share: float | None = None
+    #: > 0: add this many times the frozen steering model's disagreement between the output and the
+    #: teacher's output on those frames alone (--steering-model reads); None = the pixel loss alone
+    anchor_steering_weight: float | None = None
     seed: int = 0
     scheme: str = "strb"  # batching scheme: stsb | strb | rtrb
     bn_batches: int = 20  # training batches that re-estimate BatchNorm statistics after each epoch
@@ -214,8 +222,22 @@ class TrainSettings:
                 raise ValueError(
                     "--steering-weight needs whole frames: the road crop's rows, not --patch-size"
                 )
-        elif self.steering_model is not None:
-            raise ValueError("--steering-model applies with --steering-weight only")
+        elif self.steering_model is not None and self.anchor_steering_weight is None:
+            raise ValueError(
+                "--steering-model applies with --steering-weight or --anchor-steering-weight only"
+            )
+        if self.anchor_model is not None:
+            if self.model != "derain_net":
+                raise ValueError("--anchor-model trains derain_net only")
+            if self.patch_size not in (None, 256):
+                raise ValueError("--anchor-model needs whole frames, the teacher's input, not --patch-size")
+            if self.anchor_share is not None and not 0.0 < self.anchor_share <= 1.0:
+                raise ValueError(f"--anchor-share must be in (0, 1], got {self.anchor_share}")
+            weight = self.anchor_steering_weight
+            if weight is not None and not 0 < weight <= 100:
+                raise ValueError(f"--anchor-steering-weight must be in (0, 100], got {weight}")
+        elif self.anchor_share is not None or self.anchor_steering_weight is not None:
+            raise ValueError("--anchor-share and --anchor-steering-weight apply with --anchor-model only")
         if not 0.0 <= self.weight_decay < 1.0:
             raise ValueError(f"--weight-decay must be in [0, 1), got {self.weight_decay}")
         if not 0.0 <= self.identity_share < 1.0:

@@ -75,6 +75,11 @@ class Task:
     augment: (
         Callable[[torch.Tensor, torch.Tensor, torch.Generator], tuple[torch.Tensor, torch.Tensor]] | None
     ) = None
+    #: training-only loss that needs the batch itself, ``(batch, input, output, target)``, in place
+    #: of ``loss`` (``--anchor-model``: the teacher's share of the target, :class:`derain.anchor.AnchoredLoss`)
+    batch_loss: Callable[[dict[str, Any], torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor] | None = (
+        None
+    )
 
 
 def image_metrics(prediction: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -260,17 +265,40 @@ def derain_task(settings: TrainSettings, device: torch.device) -> Task:
             a, b = augment_pair(x.cpu(), target.cpu(), camera, generator)
             return a.to(x.device), b.to(x.device)
 
+    loss = training_loss(settings)
+    batch_loss = None
+    if settings.anchor_model is not None:
+        batch_loss = anchored_loss(settings, train, loss, device)
+
     return Task(
         train=train,
         val=val,
         test=test,
-        loss=training_loss(settings),
+        loss=loss,
         metrics=image_metrics,
         prepare=_prepare_images,
         train_lengths=train.lengths,
         identity_sequences=train.identity_sequences,
         augment=augment,
+        batch_loss=batch_loss,
     )
+
+
+def anchored_loss(settings: TrainSettings, train: Dataset, pixel_loss, device: torch.device):
+    """``--anchor-model``'s loss (:class:`derain.anchor.AnchoredLoss`) over the training items."""
+    from derain.anchor import AnchoredLoss, anchored_items, load_teacher
+
+    teacher = load_teacher(settings.anchor_model, settings.arch).to(device)
+    if settings.channels_last:
+        teacher = teacher.to(memory_format=torch.channels_last)
+    steering = None
+    if settings.anchor_steering_weight is not None:
+        from derain.steering_loss import SteeringFeatureLoss, load_pilotnet
+
+        steering = SteeringFeatureLoss(load_pilotnet(settings.steering_model or DEFAULT_STEERING_MODEL))
+    share = 1.0 if settings.anchor_share is None else settings.anchor_share
+    weight = settings.anchor_steering_weight or 0.0
+    return AnchoredLoss(teacher, anchored_items(train), share, pixel_loss, steering, weight)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -713,7 +741,10 @@ def train_epoch(
             optimizer.zero_grad(set_to_none=True)
             with autocast(device, settings.precision_used):
                 y = model(x)
-            loss = task.loss(y, target)
+            if task.batch_loss is not None:
+                loss = task.batch_loss(batch, x, y, target)
+            else:
+                loss = task.loss(y, target)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"loss became {loss.item()} at epoch {epoch + 1}, step {steps + 1}")
             scaler.scale(loss).backward()
@@ -870,7 +901,8 @@ def derain_config(args: dict[str, Any], saved: dict[str, Any] | None) -> TrainSe
             if settings.guided_scale and settings.guided_scale != 1:
                 arch["guided_scale"] = int(settings.guided_scale)
         settings = settings.replace(arch=arch, loss=settings.loss or "mse")
-        if settings.steering_weight is not None and settings.steering_model is None:
+        steering = settings.steering_weight is not None or settings.anchor_steering_weight is not None
+        if steering and settings.steering_model is None:
             settings = settings.replace(steering_model=DEFAULT_STEERING_MODEL)  # recorded as used
     elif settings.model == "prenet":
         if settings.residual:
@@ -982,7 +1014,24 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
     )
     parser.add_argument(
         "--steering-model",
-        help=f"the exported PilotNet --steering-weight reads with (default {DEFAULT_STEERING_MODEL})",
+        help="the exported PilotNet --steering-weight and --anchor-steering-weight read with "
+        f"(default {DEFAULT_STEERING_MODEL})",
+    )
+    parser.add_argument(
+        "--anchor-model",
+        help="a frozen deraining model (usually the --init-from file) whose output joins the target on "
+        "--data's rainy frames: fine-tune on --extra-data while keeping the simulator behaviour",
+    )
+    parser.add_argument(
+        "--anchor-share",
+        type=float,
+        help="the teacher's share B of those targets, (1 - B) clear + B teacher(rainy), in (0, 1] (default 1)",
+    )
+    parser.add_argument(
+        "--anchor-steering-weight",
+        type=float,
+        help="add W times the frozen PilotNet's disagreement between the output and the teacher's "
+        "output on those frames alone (for a network that cannot match the teacher's pixels)",
     )
     parser.add_argument(
         "--residual",

@@ -111,7 +111,7 @@ def test_a_missing_or_wrong_steering_model_is_refused_with_its_name(tmp_path):
         ({"steering_weight": 0.0}, "--steering-weight must be in"),
         ({"steering_weight": 0.1, "model": "prenet"}, "derain_net only"),
         ({"steering_weight": 0.1, "patch_size": 100}, "whole frames"),
-        ({"steering_model": "models/pilotnet.onnx"}, "with --steering-weight only"),
+        ({"steering_model": "models/pilotnet.onnx"}, "--steering-model applies with --steering-weight or"),
     ],
 )
 def test_steering_settings_that_cannot_work_are_refused(settings, message):

@@ -245,7 +245,7 @@ class CachedPairs(Dataset):
             rainy = self.rainy.index_select(0, idx)
         size = self.source.patch_size
         if size is None or size == 256:
-            return {"rainy": rainy, "clear": clear}
+            return {"rainy": rainy, "clear": clear, "index": idx.cpu()}
         origins = [self.source.crop_origin(int(i)) for i in indices]
         rainy = torch.stack(
             [r[:, t : t + size, c : c + size] for r, (t, c) in zip(rainy, origins, strict=True)]
@@ -253,7 +253,7 @@ class CachedPairs(Dataset):
         clear = torch.stack(
             [r[:, t : t + size, c : c + size] for r, (t, c) in zip(clear, origins, strict=True)]
         )
-        return {"rainy": rainy, "clear": clear}
+        return {"rainy": rainy, "clear": clear, "index": idx.cpu()}
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         rainy = self.rainy[self.source.window(index)].flatten(0, 1).cpu()
