@@ -88,24 +88,24 @@ class AnchoredLoss:
         self.steering_weight = float(steering_weight)
 
     @torch.no_grad()
-    def taught(self, batch: dict[str, Any], x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The batch's anchored rows (a bool per row) and the teacher's output on them."""
+    def taught(self, batch: dict[str, Any], x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The batch's anchored rows (a bool per row) and the teacher's output on them (None when
+        the batch has none: the real footage's and the clear pairs' batches cost no teacher pass).
+        The teacher and the steering loss live on the training device (``train.anchored_loss``)."""
         mask = self.anchored[batch["index"].cpu()].to(x.device)
-        self.teacher.to(x.device).eval()
-        return mask, self.teacher(x[mask].float()).clamp(0.0, 1.0)
-
-    def _blend(self, target: torch.Tensor, mask: torch.Tensor, taught: torch.Tensor) -> torch.Tensor:
         if not bool(mask.any()):
-            return target
-        target = target.clone()
-        target[mask] = torch.lerp(target[mask], taught.to(target.dtype), self.share)
-        return target
+            return mask, None
+        return mask, self.teacher(x[mask].float()).clamp(0.0, 1.0)
 
     def __call__(
         self, batch: dict[str, Any], x: torch.Tensor, y: torch.Tensor, target: torch.Tensor
     ) -> torch.Tensor:
         mask, taught = self.taught(batch, x)
-        loss = self.pixel_loss(y, self._blend(target, mask, taught))
-        if self.steering is not None and bool(mask.any()):
-            loss = loss + self.steering_weight * self.steering.to(y.device)(y[mask], taught)
+        if taught is None:
+            return self.pixel_loss(y, target)
+        target = target.clone()
+        target[mask] = torch.lerp(target[mask], taught.to(target.dtype), self.share)
+        loss = self.pixel_loss(y, target)
+        if self.steering is not None:
+            loss = loss + self.steering_weight * self.steering(y[mask], taught)
         return loss

@@ -295,7 +295,8 @@ def anchored_loss(settings: TrainSettings, train: Dataset, pixel_loss, device: t
     if settings.anchor_steering_weight is not None:
         from derain.steering_loss import SteeringFeatureLoss, load_pilotnet
 
-        steering = SteeringFeatureLoss(load_pilotnet(settings.steering_model or DEFAULT_STEERING_MODEL))
+        model = load_pilotnet(settings.steering_model or DEFAULT_STEERING_MODEL)
+        steering = SteeringFeatureLoss(model).to(device)
     share = 1.0 if settings.anchor_share is None else settings.anchor_share
     weight = settings.anchor_steering_weight or 0.0
     return AnchoredLoss(teacher, anchored_items(train), share, pixel_loss, steering, weight)
