@@ -21,7 +21,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     };
     let runs: usize = args.next().map(|r| r.parse()).transpose()?.unwrap_or(10);
     // DERAIN_TRACT_DEFAULTS=1 profiles tract's own lowering, the baseline of `optimize.rs`;
-    // DERAIN_NO_SUBPIXEL=1, DERAIN_NO_IM2COL=1 or DERAIN_NO_DIRECT_CONV=1 turn off one of the
+    // DERAIN_NO_SUBPIXEL=1, DERAIN_NO_IM2COL=1, DERAIN_NO_DIRECT_CONV=1 or
+    // DERAIN_NO_NARROW_AXIS_OPS=1 turn off one of the
     // crate's choices;
     // DERAIN_MIN_PHASE_CHANNELS=N moves the sub-pixel rewrite's threshold (1: every layer).
     let flag = |name: &str| std::env::var_os(name).is_some();
@@ -39,6 +40,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             subpixel_min_phase_channels: min_phase_channels,
             prefer_im2col: !flag("DERAIN_NO_IM2COL"),
             direct_strided_conv: defaults.direct_strided_conv,
+            narrow_axis_ops: defaults.narrow_axis_ops,
         }
     };
     println!("kernels: {}", derain_core::apply_kernel_policy());

@@ -31,6 +31,7 @@ mod jpeg;
 mod kernels;
 mod lane_conv;
 mod model;
+mod narrow_axis_ops;
 mod optimize;
 mod pipeline;
 mod pointwise_conv;

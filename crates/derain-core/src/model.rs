@@ -54,6 +54,11 @@ pub struct LoadOptions {
     /// loop (`direct_conv::fuse_relus`). On by default; a
     /// deployer (or a benchmark measuring it) turns it off with `DERAIN_NO_DIRECT_CONV=1`.
     pub direct_strided_conv: bool,
+    /// Run the running sums along a last axis, the sums and means over interior axes and the
+    /// concatenations of short pieces (the guided output's box means, block means and
+    /// interleaves) with this crate's row-wise loops (`narrow_axis_ops.rs`) instead of tract's
+    /// element-wise ones. On by default; `DERAIN_NO_NARROW_AXIS_OPS=1` turns it off.
+    pub narrow_axis_ops: bool,
 }
 
 impl Default for LoadOptions {
@@ -63,6 +68,7 @@ impl Default for LoadOptions {
             subpixel_min_phase_channels: crate::optimize::MIN_PHASE_CHANNELS,
             prefer_im2col: true,
             direct_strided_conv: std::env::var_os("DERAIN_NO_DIRECT_CONV").is_none(),
+            narrow_axis_ops: std::env::var_os("DERAIN_NO_NARROW_AXIS_OPS").is_none(),
         }
     }
 }
@@ -75,6 +81,7 @@ impl LoadOptions {
             subpixel_conv_transpose: false,
             prefer_im2col: false,
             direct_strided_conv: false,
+            narrow_axis_ops: false,
             ..LoadOptions::default()
         }
     }

@@ -70,6 +70,9 @@ pub(crate) fn optimize(
         fuse_relus::<crate::lane_conv::LaneConv>(&mut model)?;
         fuse_relus::<crate::pointwise_conv::PointwiseConv>(&mut model)?;
     }
+    if options.narrow_axis_ops {
+        crate::narrow_axis_ops::use_narrow_axis_ops(&mut model)?;
+    }
     let plan = move || {
         model.optimize()?;
         model.into_runnable()

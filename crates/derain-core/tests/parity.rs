@@ -109,6 +109,10 @@ fn every_lowering_matches_torch_and_onnxruntime() {
             direct_strided_conv: false,
             ..LoadOptions::default()
         },
+        LoadOptions {
+            narrow_axis_ops: false,
+            ..LoadOptions::default()
+        },
         // every ConvTranspose rewritten, the 3-channel output layer too
         LoadOptions {
             subpixel_min_phase_channels: 1,
@@ -305,6 +309,32 @@ fn the_direct_strided_convolutions_are_in_the_plan_where_they_fit() {
         assert!(direct_nodes(&LoadOptions::default(), "PointwiseConv") >= 1);
         assert_eq!(direct_nodes(&off, "PointwiseConv"), 0);
     }
+}
+
+/// The fast guided output's running sums along the rows, its 2×2 block means and its bilinear
+/// interleave run in the crate's row-wise loops (`narrow_axis_ops.rs`), and only with the option
+/// on; `every_lowering_matches_torch_and_onnxruntime` checks both plans compute the same.
+#[test]
+fn the_guided_outputs_narrow_axis_ops_are_in_the_plan() {
+    let count = |options: &LoadOptions, op: &str| {
+        let kind = derain_core::ContractKind::Derain;
+        derain_core::profile::node_profile(fixture("derain_guided_fast.onnx"), kind, options, 1)
+            .unwrap()
+            .into_iter()
+            .filter(|node| node.op == op)
+            .count()
+    };
+    let off = LoadOptions {
+        narrow_axis_ops: false,
+        ..LoadOptions::default()
+    };
+    // the guide's and the correction's block means; the box sums along the rows, twice
+    for (op, at_least) in [("BlockReduce", 2), ("RowRunningSum", 2), ("ShortConcat", 1)] {
+        assert!(count(&LoadOptions::default(), op) >= at_least, "{op}");
+        assert_eq!(count(&off, op), 0, "{op}");
+    }
+    assert_eq!(count(&LoadOptions::default(), "Reduce<Mean>"), 0);
+    assert_eq!(count(&off, "Reduce<Mean>"), 2);
 }
 
 fn avx2_fma() -> bool {
