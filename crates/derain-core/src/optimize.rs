@@ -28,6 +28,11 @@
 //! On the 2-core Zen 4 they take the shipped model from about 1.9-2.2× onnxruntime's one-thread
 //! time to 0.98-1.13×, and PilotNet from 1.8-2.3× to 0.78-1.12× (the crate's README).
 //!
+//! **Row-wise data movement.** After those, `narrow_axis_ops.rs` takes the running sums along a
+//! last axis, the sums and means over interior axes and the concatenations of short pieces, the
+//! guided output's box means, 2×2 block means and interleave, from tract's one-value-a-step loops
+//! (on the shipped model 15.1-15.5 → 12.0-12.8 ms a frame, the 2-core AMD EPYC Zen 3).
+//!
 //! **Lowering knobs.** tract picks a direct spatial convolution for the 3-channel input layer and
 //! eager im2col for 2×2 kernels; im2col with a lazily packed matrix product is faster for both
 //! here.
