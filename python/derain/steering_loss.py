@@ -118,9 +118,10 @@ class SteeringFeatureLoss(nn.Module):
 
 
 def with_steering_loss(pixel_loss, steering: SteeringFeatureLoss, weight: float):
-    """``pixel_loss(y, t) + weight · steering(y, t)``: the training loss of ``--steering-weight``."""
+    """``pixel_loss(y, t) + weight · steering(y, t)``: the training loss of ``--steering-weight``;
+    ``steering`` is already on the batches' device (``train.training_loss`` puts it there)."""
 
     def loss(y: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        return pixel_loss(y, t) + weight * steering.to(y.device)(y, t)
+        return pixel_loss(y, t) + weight * steering(y, t)
 
     return loss

@@ -145,15 +145,19 @@ def make_loss(
 DEFAULT_STEERING_MODEL = "models/pilotnet.onnx"
 
 
-def training_loss(settings: TrainSettings) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+def training_loss(
+    settings: TrainSettings, device: torch.device | str = "cpu"
+) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
     """The deraining run's training loss: the pixel loss (:func:`make_loss`) and, with
-    ``--steering-weight``, the frozen steering model's disagreement (:mod:`derain.steering_loss`)."""
+    ``--steering-weight``, the frozen steering model's disagreement (:mod:`derain.steering_loss`),
+    placed once on ``device``, where the batches are."""
     pixel = make_loss(settings.loss, settings.road_weight)
     if settings.steering_weight is None:
         return pixel
     from derain.steering_loss import SteeringFeatureLoss, load_pilotnet, with_steering_loss
 
-    steering = SteeringFeatureLoss(load_pilotnet(settings.steering_model or DEFAULT_STEERING_MODEL))
+    model = load_pilotnet(settings.steering_model or DEFAULT_STEERING_MODEL)
+    steering = SteeringFeatureLoss(model).to(device)
     return with_steering_loss(pixel, steering, settings.steering_weight)
 
 
@@ -265,7 +269,7 @@ def derain_task(settings: TrainSettings, device: torch.device) -> Task:
             a, b = augment_pair(x.cpu(), target.cpu(), camera, generator)
             return a.to(x.device), b.to(x.device)
 
-    loss = training_loss(settings)
+    loss = training_loss(settings, device)
     batch_loss = None
     if settings.anchor_model is not None:
         batch_loss = anchored_loss(settings, train, loss, device)

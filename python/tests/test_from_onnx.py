@@ -30,6 +30,33 @@ def test_weights_come_back_exactly_folded_batch_norms_included(tmp_path):
         assert torch.allclose(target.eval()(x), source(x), atol=1e-5)
 
 
+def test_weights_stored_once_for_several_layers_come_back_to_each(tmp_path):
+    # Two BatchNorms of one width with equal statistics: the exporter keeps one tensor and makes
+    # the other an Identity of it, as in a model exported after a fine-tune from an ONNX file.
+    source = trained_looking_net(0)
+    # the decoder's: after a ConvTranspose, which the export does not fold them into
+    norms = [
+        m
+        for n, m in source.named_modules()
+        if n.startswith("decoder") and isinstance(m, torch.nn.BatchNorm2d)
+    ]
+    first, second = next(
+        (a, b) for a in norms for b in norms if a is not b and a.num_features == b.num_features
+    )
+    second.running_mean.copy_(first.running_mean)
+    second.running_var.copy_(first.running_var)
+    path = tmp_path / "model.onnx"
+    export_onnx(source, "derain", path, {"run": "test"})
+    import onnx
+
+    assert any(node.op_type == "Identity" for node in onnx.load(str(path)).graph.node)
+    target = trained_looking_net(1)
+    load_onnx_weights(target, path)
+    x = torch.rand(2, 3, 256, 256)
+    with torch.no_grad():
+        assert torch.allclose(target.eval()(x), source(x), atol=1e-5)
+
+
 def test_calibration_keeps_eval_outputs_and_makes_training_mode_start_where_eval_is(tmp_path):
     source = trained_looking_net(0)
     path = tmp_path / "model.onnx"
