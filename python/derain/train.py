@@ -593,7 +593,7 @@ def fit(
         )
         if is_main():
             print(
-                f"--init-from {settings.init_from}: {len(folded_norms)} folded BatchNorms fitted on {frames} frames"
+                f"--init-from {settings.init_from}: {len(folded_norms)} folded or blended BatchNorms fitted on {frames} frames"
             )
     averaged = make_averaged(model, settings)
     if averaged is not None and resume:
@@ -794,7 +794,8 @@ def same_weights(arch: Any, other: Any) -> bool:
 @torch.no_grad()
 def init_from_onnx(model: nn.Module, settings: TrainSettings) -> tuple[list[str], TrainSettings]:
     """Loads an exported model's weights into ``model`` (``--init-from FILE.onnx``); returns the
-    BatchNorms the export had folded away, and the settings with the file's training budget."""
+    BatchNorms to fit to data (those the export had folded away and those of a blend, with neutral
+    statistics), and the settings with the file's training budget."""
     path = Path(settings.init_from or "")
     if not path.is_file():
         raise ValueError(f"--init-from {path}: no such file")

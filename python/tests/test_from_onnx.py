@@ -77,6 +77,30 @@ def test_calibration_keeps_eval_outputs_and_makes_training_mode_start_where_eval
     assert after < 0.25 * before, (before, after)
 
 
+def test_a_blends_batch_norms_are_calibrated_too(tmp_path):
+    # `derain interpolate` writes every BatchNorm as its eval-mode map with neutral statistics;
+    # fine-tuned from such a file without calibration, training mode would renormalise them all.
+    from derain.interpolate import batch_norms_as_affine
+
+    source = batch_norms_as_affine(trained_looking_net(0)).eval()
+    path = tmp_path / "blend.onnx"
+    export_onnx(source, "derain", path, {"run": "test"})
+    target = build_model("derain_net", ARCH)
+    to_fit = load_onnx_weights(target, path)
+    assert any(name.startswith("decoder") for name in to_fit)  # not folded: a ConvTranspose's
+    torch.manual_seed(3)
+    batches = [torch.rand(4, 3, 256, 256) for _ in range(3)]
+    with torch.no_grad():
+        expected = source(batches[0])
+        uncalibrated = copy.deepcopy(target).train()(batches[0])
+    calibrate_folded_batch_norms(target, to_fit, batches)
+    with torch.no_grad():
+        assert torch.allclose(target.eval()(batches[0]), expected, atol=1e-5)
+        calibrated = copy.deepcopy(target).train()(batches[0])
+    before, after = (uncalibrated - expected).abs().mean(), (calibrated - expected).abs().mean()
+    assert after < 0.25 * before, (before, after)
+
+
 def test_a_different_network_is_refused_with_the_file_named(tmp_path):
     path = tmp_path / "model.onnx"
     export_onnx(trained_looking_net(0), "derain", path, {"run": "test"})

@@ -99,14 +99,30 @@ def load_onnx_weights(model: nn.Module, path: Path) -> list[str]:
             f"{path}: holds no weights for {', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}"
         )
     model.load_state_dict({**state, **new})
-    return folded
+    return folded + [name for name in neutral_batch_norms(model) if name not in folded]
+
+
+def neutral_batch_norms(model: nn.Module) -> list[str]:
+    """The BatchNorms whose running statistics are the neutral mean 0, variance 1 - eps that
+    ``derain interpolate`` writes (its blend keeps each BatchNorm as the affine map ``weight · x +
+    bias`` it computes in eval mode). Their statistics say nothing of their input: in training mode,
+    normalised by the batch's own, such a network computes something else entirely, so they are
+    calibrated to data as the folded ones are. No BatchNorm fitted to data has exactly these."""
+    names = []
+    for name, module in model.named_modules():
+        if isinstance(module, nn.modules.batchnorm._BatchNorm) and module.track_running_stats:
+            neutral_var = torch.full_like(module.running_var, 1.0 - module.eps)
+            if not module.running_mean.any() and torch.equal(module.running_var, neutral_var):
+                names.append(name)
+    return names
 
 
 @torch.no_grad()
 def calibrate_folded_batch_norms(model: nn.Module, folded: list[str], batches: Iterable[torch.Tensor]) -> int:
-    """Gives each folded BatchNorm (still ``x + bias`` in eval mode) its input's per-channel mean
-    and spread over ``batches`` as running statistics and as its scale and shift, so that it stays
-    ``x + bias`` in eval mode and is about that in training mode. Returns the frames seen."""
+    """Gives each named BatchNorm (a folded one, ``x + bias`` in eval mode, or a blend's, ``scale · x
+    + shift``) its input's per-channel mean and spread over ``batches`` as running statistics, and
+    the scale and shift that keep its eval-mode map exactly what it was, so that in training mode
+    (normalised by the batch) it computes about the same. Returns the frames seen."""
     modules = dict(model.named_modules())
     sums: dict[str, list[torch.Tensor]] = {name: [] for name in folded}
     hooks = [
@@ -132,11 +148,13 @@ def calibrate_folded_batch_norms(model: nn.Module, folded: list[str], batches: I
         bn = modules[name]
         moments = torch.stack(sums[name]).mean(0)
         mean, var = moments[0], (moments[1] - moments[0] ** 2).clamp_min(bn.eps * 4)
-        shift = bn.bias.detach().clone()  # the folded bias: the output is x + shift
+        # the eval-mode map before, x · scale + shift (a folded one: scale 1, shift its bias)
+        scale = bn.weight.detach() * (bn.running_var + bn.eps).rsqrt()
+        shift = bn.bias.detach() - bn.running_mean * scale
         bn.running_mean.copy_(mean)
         bn.running_var.copy_(var - bn.eps)
-        bn.weight.copy_(var.sqrt())
-        bn.bias.copy_(mean + shift)
+        bn.weight.copy_(scale * var.sqrt())
+        bn.bias.copy_(shift + scale * mean)
     return frames
 
 
