@@ -46,9 +46,9 @@ def load_onnx_weights(model: nn.Module, path: Path) -> list[str]:
 
     proto = onnx.load(str(path), load_external_data=False)
     arrays = {t.name: numpy_helper.to_array(t) for t in proto.graph.initializer}
-    # The exporter stores equal tensors once and names the others as Identity nodes of it: a model
-    # fine-tuned from an exported file has its folded BatchNorms at mean 0 and variance 1 - eps,
-    # the same in every layer of a width (the shipped model of 2026-12-22 is one).
+    # The exporter stores equal tensors once and names the others as Identity nodes of it: a blend
+    # (`derain interpolate`, the shipped model of 2026-12-22) has every BatchNorm's statistics at
+    # mean 0 and variance 1 - eps, the same tensors in every layer of a width.
     for node in proto.graph.node:
         if node.op_type == "Identity" and node.input and node.input[0] in arrays:
             arrays.setdefault(node.output[0], arrays[node.input[0]])
