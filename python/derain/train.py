@@ -154,11 +154,19 @@ def training_loss(
     pixel = make_loss(settings.loss, settings.road_weight)
     if settings.steering_weight is None:
         return pixel
-    from derain.steering_loss import SteeringFeatureLoss, load_pilotnet, with_steering_loss
+    from derain.steering_loss import with_steering_loss
+
+    return with_steering_loss(pixel, frozen_steering_loss(settings, device), settings.steering_weight)
+
+
+def frozen_steering_loss(settings: TrainSettings, device: torch.device | str):
+    """The frozen steering model (``--steering-model``, default :data:`DEFAULT_STEERING_MODEL`) as
+    a :class:`derain.steering_loss.SteeringFeatureLoss` on ``device``: what ``--steering-weight``
+    and ``--anchor-steering-weight`` weigh."""
+    from derain.steering_loss import SteeringFeatureLoss, load_pilotnet
 
     model = load_pilotnet(settings.steering_model or DEFAULT_STEERING_MODEL)
-    steering = SteeringFeatureLoss(model).to(device)
-    return with_steering_loss(pixel, steering, settings.steering_weight)
+    return SteeringFeatureLoss(model).to(device)
 
 
 def road_weighted_mse(road_weight: float) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
@@ -297,10 +305,7 @@ def anchored_loss(settings: TrainSettings, train: Dataset, pixel_loss, device: t
         teacher = teacher.to(memory_format=torch.channels_last)
     steering = None
     if settings.anchor_steering_weight is not None:
-        from derain.steering_loss import SteeringFeatureLoss, load_pilotnet
-
-        model = load_pilotnet(settings.steering_model or DEFAULT_STEERING_MODEL)
-        steering = SteeringFeatureLoss(model).to(device)
+        steering = frozen_steering_loss(settings, device)
     share = 1.0 if settings.anchor_share is None else settings.anchor_share
     weight = settings.anchor_steering_weight or 0.0
     return AnchoredLoss(teacher, anchored_items(train), share, pixel_loss, steering, weight)

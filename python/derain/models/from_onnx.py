@@ -39,8 +39,9 @@ def onnx_provenance(path: Path) -> dict[str, Any]:
 
 def load_onnx_weights(model: nn.Module, path: Path) -> list[str]:
     """Copies the weights of the ONNX file at ``path`` into ``model`` (same network and config);
-    returns the names of the BatchNorms that were folded into a convolution by the export, which
-    :func:`calibrate_folded_batch_norms` then fits to data."""
+    returns the names of the BatchNorms whose statistics say nothing of their input (those the
+    export folded into a convolution, set here to neutral statistics, and a blend's: see
+    :func:`neutral_batch_norms`), which :func:`calibrate_folded_batch_norms` then fits to data."""
     import onnx
     from onnx import numpy_helper
 
@@ -67,7 +68,6 @@ def load_onnx_weights(model: nn.Module, path: Path) -> list[str]:
             put(key, arrays[key])
 
     modules = dict(model.named_modules())
-    folded: list[str] = []
     for node in proto.graph.node:
         if node.op_type != "Conv" or len(node.input) < 2 or node.input[1] not in arrays:
             continue
@@ -91,7 +91,6 @@ def load_onnx_weights(model: nn.Module, path: Path) -> list[str]:
         put(f"{bn_name}.bias", bias.astype(np.float32))
         put(f"{bn_name}.running_mean", np.zeros(channels, np.float32))
         put(f"{bn_name}.running_var", np.full(channels, 1.0 - bn.eps, np.float32))
-        folded.append(bn_name)
 
     missing = [k for k in state if k not in new and not k.endswith("num_batches_tracked")]
     if missing:
@@ -99,7 +98,8 @@ def load_onnx_weights(model: nn.Module, path: Path) -> list[str]:
             f"{path}: holds no weights for {', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}"
         )
     model.load_state_dict({**state, **new})
-    return folded + [name for name in neutral_batch_norms(model) if name not in folded]
+    # the folded ones were given neutral statistics above, so this finds them with a blend's
+    return neutral_batch_norms(model)
 
 
 def neutral_batch_norms(model: nn.Module) -> list[str]:
@@ -107,7 +107,8 @@ def neutral_batch_norms(model: nn.Module) -> list[str]:
     ``derain interpolate`` writes (its blend keeps each BatchNorm as the affine map ``weight · x +
     bias`` it computes in eval mode). Their statistics say nothing of their input: in training mode,
     normalised by the batch's own, such a network computes something else entirely, so they are
-    calibrated to data as the folded ones are. No BatchNorm fitted to data has exactly these."""
+    calibrated to data, as the folded ones (which :func:`load_onnx_weights` gives these statistics)
+    are. No BatchNorm fitted to data has exactly these."""
     names = []
     for name, module in model.named_modules():
         if isinstance(module, nn.modules.batchnorm._BatchNorm) and module.track_running_stats:
