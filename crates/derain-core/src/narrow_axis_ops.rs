@@ -85,27 +85,25 @@ impl TypedOp for RowRunningSum {
 /// Replaces `data` (rows of `len` values) by each row's running sums, in place: value `i` becomes
 /// the sum of values `0..=i` (`0..i` when `exclusive`), counted from the row's end when `reverse`.
 pub(crate) fn running_sums(data: &mut [f32], len: usize, exclusive: bool, reverse: bool) {
-    let order = |i: usize| if reverse { len - 1 - i } else { i };
     let mut blocks = data.chunks_exact_mut(len * SCAN_ROWS);
     for block in &mut blocks {
-        let mut sums = [0.0f32; SCAN_ROWS];
-        for i in 0..len {
-            let at = order(i);
-            for (r, sum) in sums.iter_mut().enumerate() {
-                let value = &mut block[r * len + at];
-                let before = *sum;
-                *sum += *value;
-                *value = if exclusive { before } else { *sum };
-            }
-        }
+        scan_rows::<SCAN_ROWS>(block, len, exclusive, reverse);
     }
     for row in blocks.into_remainder().chunks_exact_mut(len) {
-        let mut sum = 0.0f32;
-        for i in 0..len {
-            let value = &mut row[order(i)];
-            let before = sum;
-            sum += *value;
-            *value = if exclusive { before } else { sum };
+        scan_rows::<1>(row, len, exclusive, reverse);
+    }
+}
+
+/// [`running_sums`] of `ROWS` rows of `len` values side by side, one chain of additions each.
+fn scan_rows<const ROWS: usize>(block: &mut [f32], len: usize, exclusive: bool, reverse: bool) {
+    let mut sums = [0.0f32; ROWS];
+    for i in 0..len {
+        let at = if reverse { len - 1 - i } else { i };
+        for (r, sum) in sums.iter_mut().enumerate() {
+            let value = &mut block[r * len + at];
+            let before = *sum;
+            *sum += *value;
+            *value = if exclusive { before } else { *sum };
         }
     }
 }
