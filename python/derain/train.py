@@ -146,17 +146,20 @@ DEFAULT_STEERING_MODEL = "models/pilotnet.onnx"
 
 
 def training_loss(
-    settings: TrainSettings, device: torch.device | str = "cpu"
+    settings: TrainSettings, device: torch.device | str = "cpu", steering=None
 ) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
     """The deraining run's training loss: the pixel loss (:func:`make_loss`) and, with
     ``--steering-weight``, the frozen steering model's disagreement (:mod:`derain.steering_loss`),
-    placed once on ``device``, where the batches are."""
+    placed once on ``device``, where the batches are. ``steering`` is that frozen model when the
+    caller has it already (``--anchor-steering-weight`` reads the same one), else it is loaded."""
     pixel = make_loss(settings.loss, settings.road_weight)
     if settings.steering_weight is None:
         return pixel
     from derain.steering_loss import with_steering_loss
 
-    return with_steering_loss(pixel, frozen_steering_loss(settings, device), settings.steering_weight)
+    if steering is None:
+        steering = frozen_steering_loss(settings, device)
+    return with_steering_loss(pixel, steering, settings.steering_weight)
 
 
 def frozen_steering_loss(settings: TrainSettings, device: torch.device | str):
@@ -277,10 +280,14 @@ def derain_task(settings: TrainSettings, device: torch.device) -> Task:
             a, b = augment_pair(x.cpu(), target.cpu(), camera, generator)
             return a.to(x.device), b.to(x.device)
 
-    loss = training_loss(settings, device)
+    # One frozen PilotNet for both steering terms: loaded once, one copy on the device.
+    steering = None
+    if settings.steering_weight is not None or settings.anchor_steering_weight is not None:
+        steering = frozen_steering_loss(settings, device)
+    loss = training_loss(settings, device, steering)
     batch_loss = None
     if settings.anchor_model is not None:
-        batch_loss = anchored_loss(settings, train, loss, device)
+        batch_loss = anchored_loss(settings, train, loss, device, steering)
 
     return Task(
         train=train,
@@ -296,15 +303,17 @@ def derain_task(settings: TrainSettings, device: torch.device) -> Task:
     )
 
 
-def anchored_loss(settings: TrainSettings, train: Dataset, pixel_loss, device: torch.device):
-    """``--anchor-model``'s loss (:class:`derain.anchor.AnchoredLoss`) over the training items."""
+def anchored_loss(settings: TrainSettings, train: Dataset, pixel_loss, device: torch.device, steering=None):
+    """``--anchor-model``'s loss (:class:`derain.anchor.AnchoredLoss`) over the training items;
+    ``steering`` is the frozen PilotNet ``--anchor-steering-weight`` weighs (loaded if not given)."""
     from derain.anchor import AnchoredLoss, anchored_items, load_teacher
 
     teacher = load_teacher(settings.anchor_model, settings.arch).to(device)
     if settings.channels_last:
         teacher = teacher.to(memory_format=torch.channels_last)
-    steering = None
-    if settings.anchor_steering_weight is not None:
+    if settings.anchor_steering_weight is None:
+        steering = None
+    elif steering is None:
         steering = frozen_steering_loss(settings, device)
     share = 1.0 if settings.anchor_share is None else settings.anchor_share
     weight = settings.anchor_steering_weight or 0.0

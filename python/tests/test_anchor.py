@@ -201,3 +201,38 @@ def test_the_loop_trains_on_the_batch_loss(tmp_path):
     assert sorted(torch.cat(seen).tolist()) == list(range(12))  # every training item, once
     assert run_files.read_metrics(tmp_path / "retargeted")[0]["train_loss"] == 0.0
     assert run_files.read_metrics(tmp_path / "plain")[0]["train_loss"] > 1e-3
+
+
+def test_both_steering_terms_share_one_frozen_pilotnet(tiny_recording, tmp_path, teacher_file, monkeypatch):
+    """``--steering-weight`` with ``--anchor-steering-weight``: the PilotNet file is read once and
+    the same frozen module weighs both terms (one copy on the device, not two)."""
+    import derain.train as train
+    from derain.models import build_model
+
+    pilotnet = tmp_path / "pilotnet.onnx"
+    provenance = {"model": "pilotnet", "arch": {"output_scale": 20.0}}
+    export_onnx(build_model("pilotnet", {"output_scale": 20.0}).eval(), "steering", pilotnet, provenance)
+    built = []
+
+    def counting(settings, device):
+        built.append(train.frozen_steering_loss.__wrapped__(settings, device))
+        return built[-1]
+
+    counting.__wrapped__ = train.frozen_steering_loss
+    monkeypatch.setattr(train, "frozen_steering_loss", counting)
+    settings = TrainSettings(
+        data=str(tiny_recording),
+        out=str(tmp_path / "run"),
+        arch=ARCH,
+        loss="mse",
+        anchor_model=str(teacher_file),
+        steering_weight=0.1,
+        anchor_steering_weight=0.1,
+        steering_model=str(pilotnet),
+        max_frames_per_town=2,
+        max_eval_frames_per_town=1,
+    )
+    settings.check()
+    task = train.derain_task(settings, torch.device("cpu"))
+    assert len(built) == 1
+    assert task.batch_loss.steering is built[0]
