@@ -40,6 +40,7 @@ pub mod resize;
 mod steer;
 mod strided_conv;
 mod strided_conv_transpose;
+mod window_sum;
 
 pub use contract::{Contract, ContractKind, FrameSpec, RoadCrop};
 pub use derain::Derainer;

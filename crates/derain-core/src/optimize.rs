@@ -31,7 +31,9 @@
 //! **Row-wise data movement.** After those, `narrow_axis_ops.rs` takes the running sums along a
 //! last axis, the sums and means over interior axes and the concatenations of short pieces, the
 //! guided output's box means, 2×2 block means and interleave, from tract's one-value-a-step loops
-//! (on the shipped model 15.1-15.5 → 12.0-12.8 ms a frame, the 2-core AMD EPYC Zen 3).
+//! (on the shipped model 15.1-15.5 → 12.0-12.8 ms a frame, the 2-core AMD EPYC Zen 3). Before the
+//! declutter, `window_sum.rs` puts one `WindowSum` in the place of each box sum the exporter
+//! wrote as a running sum, four slices, two concatenations and a difference.
 //!
 //! **Lowering knobs.** tract picks a direct spatial convolution for the 3-channel input layer and
 //! eager im2col for 2×2 kernels; im2col with a lazily packed matrix product is faster for both
@@ -59,6 +61,10 @@ pub(crate) fn optimize(
     // between, where its `Conv` and `Deconv` nodes have their final form and are not lowered yet.
     // Decluttering reads none of the knobs scoped below, only the codegen does.
     let mut model = model;
+    if options.window_sums {
+        // before the declutter, which splits the box sums' slices per channel group
+        crate::window_sum::use_window_sums(&mut model)?;
+    }
     if options.direct_strided_conv {
         // before the declutter, which turns 1×1 convolutions into `EinSum`s split over a `Concat`
         crate::pointwise_conv::use_pointwise_convs(&mut model)?;

@@ -113,6 +113,10 @@ fn every_lowering_matches_torch_and_onnxruntime() {
             narrow_axis_ops: false,
             ..LoadOptions::default()
         },
+        LoadOptions {
+            window_sums: false,
+            ..LoadOptions::default()
+        },
         // every ConvTranspose rewritten, the 3-channel output layer too
         LoadOptions {
             subpixel_min_phase_channels: 1,
@@ -324,17 +328,51 @@ fn the_guided_outputs_narrow_axis_ops_are_in_the_plan() {
             .filter(|node| node.op == op)
             .count()
     };
+    // the box sums as the exporter wrote them (running sums), not as window sums
+    let on = LoadOptions {
+        window_sums: false,
+        ..LoadOptions::default()
+    };
     let off = LoadOptions {
         narrow_axis_ops: false,
-        ..LoadOptions::default()
+        ..on
     };
     // the guide's and the correction's block means; the box sums along the rows, twice
     for (op, at_least) in [("BlockReduce", 2), ("RowRunningSum", 2), ("ShortConcat", 1)] {
-        assert!(count(&LoadOptions::default(), op) >= at_least, "{op}");
+        assert!(count(&on, op) >= at_least, "{op}");
         assert_eq!(count(&off, op), 0, "{op}");
     }
-    assert_eq!(count(&LoadOptions::default(), "Reduce<Mean>"), 0);
+    assert_eq!(count(&on, "Reduce<Mean>"), 0);
     assert_eq!(count(&off, "Reduce<Mean>"), 2);
+    // with the window sums, the block means and the interleave stay row-wise
+    for op in ["BlockReduce", "ShortConcat"] {
+        assert!(count(&LoadOptions::default(), op) >= 1, "{op}");
+    }
+}
+
+/// Each of the fast guided output's four box sums (two box means, along the rows and the columns)
+/// is one `WindowSum` with the option on, and none of their running sums is left; with it off
+/// they stay running sums, slices and concatenations.
+#[test]
+fn the_guided_outputs_box_sums_are_window_sums_in_the_plan() {
+    let ops = |options: &LoadOptions| -> Vec<String> {
+        let kind = derain_core::ContractKind::Derain;
+        derain_core::profile::node_profile(fixture("derain_guided_fast.onnx"), kind, options, 1)
+            .unwrap()
+            .into_iter()
+            .map(|node| node.op)
+            .collect()
+    };
+    let count = |ops: &[String], op: &str| ops.iter().filter(|o| o.as_str() == op).count();
+    let on = ops(&LoadOptions::default());
+    assert_eq!(count(&on, "WindowSum"), 4);
+    assert_eq!(count(&on, "RowRunningSum") + count(&on, "CumSum"), 0);
+    let off = ops(&LoadOptions {
+        window_sums: false,
+        ..LoadOptions::default()
+    });
+    assert_eq!(count(&off, "WindowSum"), 0);
+    assert_eq!(count(&off, "RowRunningSum") + count(&off, "CumSum"), 4);
 }
 
 fn avx2_fma() -> bool {

@@ -1,0 +1,535 @@
+//! The guided output's box sums along one axis as one op: `WindowSum`, the sum over positions
+//! `i - before ..= i + after` (those inside the axis) of every position `i`.
+//!
+//! `python/derain/models/guided.py` exports each box sum as ONNX's plain operators: a `CumSum`
+//! along the axis, four `Slice`s of it, a multiplication by zero, two `Concat`s and a `Sub` (the
+//! running sum at the window's last position minus the one before its first). tract 0.23 runs
+//! every one of those as its own pass over the map, and its declutter then splits the slices and
+//! concatenations per channel group where a `Split` follows: on the shipped model the four box
+//! sums' slices and concatenations took 1.0-1.2 ms of the guided output's 2.6 (node profile,
+//! 2-core AMD EPYC Zen 3). For the short windows of the guided filter (three positions at radius 1)
+//! adding the shifted neighbours directly is one pass: each output is `before + after + 1` adds of
+//! values already in L1, with no running sum to carry.
+//!
+//! [`use_window_sums`] finds that pattern on the typed graph *before* tract's declutter (which
+//! would split it into pieces no longer recognisable as one), checks that the slices compose to
+//! exactly the clipped windows, and puts one `WindowSum` in the `Sub`'s place. The values are the
+//! same sums in another order (within float rounding; closer to the exact sums, since no running
+//! sum of a whole row is subtracted from another), except where the input holds an infinity or a
+//! NaN: the running sums carry it to every later position, the window only to the windows that
+//! contain it.
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::array::{CumSum, Slice, StridedSlice, TypedConcat};
+use tract_onnx::tract_core::ops::binary::TypedBinOp;
+use tract_onnx::tract_core::ops::math::{Mul, Sub};
+
+/// The longest window (`before + after + 1` positions) taken: each output costs one add per
+/// position, where the running sums cost a few passes whatever the length.
+const MAX_WINDOW: usize = 9;
+
+/// Sums along `axis` of an f32 tensor over the windows `i - before ..= i + after`, cut at the
+/// axis's ends.
+#[derive(Debug, Clone, Copy, Hash, PartialEq, Eq)]
+pub struct WindowSum {
+    pub axis: usize,
+    pub before: usize,
+    pub after: usize,
+}
+
+impl Op for WindowSum {
+    fn name(&self) -> StaticName {
+        "WindowSum".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!(
+            "axis {}: i - {} ..= i + {}",
+            self.axis, self.before, self.after
+        )])
+    }
+
+    tract_onnx::tract_core::op_as_typed_op!();
+}
+
+impl EvalOp for WindowSum {
+    tract_onnx::tract_core::op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let input = args_1!(inputs);
+        let shape = input.shape().to_vec();
+        ensure!(self.axis < shape.len(), "axis {} of {:?}", self.axis, shape);
+        let len = shape[self.axis];
+        let inner: usize = shape[self.axis + 1..].iter().product();
+        let view = input.try_as_plain_ram()?;
+        let x = view.as_slice::<f32>()?;
+        let mut output = Tensor::zero::<f32>(&shape)?;
+        {
+            let mut out_view = output.try_as_plain_ram_mut()?;
+            let out = out_view.as_slice_mut::<f32>()?;
+            window_sums(x, out, len, inner, self.before, self.after);
+        }
+        Ok(tvec!(output.into_tvalue()))
+    }
+}
+
+impl TypedOp for WindowSum {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        ensure!(
+            inputs[0].datum_type == f32::datum_type(),
+            "WindowSum takes f32"
+        );
+        Ok(tvec!(f32::fact(inputs[0].shape.clone())))
+    }
+
+    tract_onnx::tract_core::as_op!();
+}
+
+/// Writes into `out` the window sums of `x` (blocks of `len` positions × `inner` values): block by
+/// block (one channel plane of the guided output, in cache), the block itself, then each
+/// position's neighbours `1..=after` ahead and `1..=before` behind that lie inside the block added,
+/// one vectorisable pass of whole shifted runs per neighbour.
+pub(crate) fn window_sums(
+    x: &[f32],
+    out: &mut [f32],
+    len: usize,
+    inner: usize,
+    before: usize,
+    after: usize,
+) {
+    let block = len * inner;
+    if block == 0 {
+        return;
+    }
+    for (out, x) in out.chunks_exact_mut(block).zip(x.chunks_exact(block)) {
+        out.copy_from_slice(x);
+        for k in 1..=after.min(len - 1) {
+            add(&mut out[..block - k * inner], &x[k * inner..]);
+        }
+        for k in 1..=before.min(len - 1) {
+            add(&mut out[k * inner..], &x[..block - k * inner]);
+        }
+    }
+}
+
+fn add(out: &mut [f32], x: &[f32]) {
+    for (o, v) in out.iter_mut().zip(x) {
+        *o += *v;
+    }
+}
+
+/// One input of a `Concat`: positions `start .. start + len` of the running sum along the axis,
+/// or `len` zeros (a slice of it multiplied by a constant zero).
+struct Piece {
+    running: Option<OutletId>,
+    start: usize,
+    len: usize,
+}
+
+/// The positions a `Slice` or single-axis `StridedSlice` of `outlet` takes along `axis`, and
+/// what it slices.
+fn slice_along(model: &TypedModel, outlet: OutletId, axis: usize) -> Option<(OutletId, usize)> {
+    let node = model.node(outlet.node);
+    let source = *node.inputs.first()?;
+    let input = model
+        .outlet_fact(source)
+        .ok()?
+        .shape
+        .as_concrete()?
+        .to_vec();
+    let output = model
+        .outlet_fact(outlet)
+        .ok()?
+        .shape
+        .as_concrete()?
+        .to_vec();
+    let others_kept =
+        input.len() == output.len() && (0..input.len()).all(|d| d == axis || input[d] == output[d]);
+    if !others_kept {
+        return None;
+    }
+    if let Some(slice) = node.op_as::<Slice>() {
+        let start = slice.start.to_usize().ok()?;
+        return (slice.axis == axis).then_some((source, start));
+    }
+    let strided = node.op_as::<StridedSlice>()?;
+    let plain = strided.optional_axes_input == Some(3)
+        && strided.optional_steps_input.is_none()
+        && strided.begin_mask == 0
+        && strided.end_mask == 0
+        && strided.shrink_axis_mask == 0
+        && node.inputs.len() == 4;
+    if !plain {
+        return None;
+    }
+    let constant = |i: usize| -> Option<i64> {
+        let fact = model.outlet_fact(node.inputs[i]).ok()?;
+        let tensor = fact.konst.as_ref()?.cast_to::<i64>().ok()?;
+        let values = tensor.try_as_plain_ram().ok()?;
+        match values.as_slice::<i64>().ok()? {
+            [v] => Some(*v),
+            _ => None,
+        }
+    };
+    let rank = input.len() as i64;
+    let sliced_axis = constant(3)?;
+    if sliced_axis.rem_euclid(rank) != axis as i64 {
+        return None;
+    }
+    let n = input[axis] as i64;
+    let begin = constant(1)?;
+    let begin = if begin < 0 { begin + n } else { begin };
+    (0..n).contains(&begin).then_some((source, begin as usize))
+}
+
+/// Whether `outlet` is a constant of zeros.
+fn is_zeros(model: &TypedModel, outlet: OutletId) -> bool {
+    let Ok(fact) = model.outlet_fact(outlet) else {
+        return false;
+    };
+    let Some(tensor) = fact.konst.as_ref() else {
+        return false;
+    };
+    tensor
+        .try_as_plain_ram()
+        .ok()
+        .and_then(|t| {
+            t.as_slice::<f32>()
+                .ok()
+                .map(|v| v.iter().all(|&x| x == 0.0))
+        })
+        .unwrap_or(false)
+}
+
+/// The `Concat` input `outlet` as a [`Piece`], or `None` where it is neither form.
+fn piece(model: &TypedModel, outlet: OutletId, axis: usize) -> Option<Piece> {
+    let len = *model
+        .outlet_fact(outlet)
+        .ok()?
+        .shape
+        .as_concrete()?
+        .get(axis)?;
+    let node = model.node(outlet.node);
+    if let Some(bin) = node.op_as::<TypedBinOp>() {
+        if !bin.0.is::<Mul>() || node.inputs.len() != 2 {
+            return None;
+        }
+        let (sliced, zero) = (node.inputs[0], node.inputs[1]);
+        let (sliced, zero) = if is_zeros(model, zero) {
+            (sliced, zero)
+        } else {
+            (zero, sliced)
+        };
+        // zeros of the piece's own shape: the product broadcasts nothing onto the slice
+        let same_shape =
+            model.outlet_fact(sliced).ok()?.shape == model.outlet_fact(outlet).ok()?.shape;
+        return (is_zeros(model, zero) && same_shape && slice_along(model, sliced, axis).is_some())
+            .then_some(Piece {
+                running: None,
+                start: 0,
+                len,
+            });
+    }
+    let (running, start) = slice_along(model, outlet, axis)?;
+    Some(Piece {
+        running: Some(running),
+        start,
+        len,
+    })
+}
+
+/// A `Concat` along `axis` of [`Piece`]s, as the position of the running sum each output position
+/// reads (`None`: zero), and the one running sum they all slice.
+fn concat_positions(
+    model: &TypedModel,
+    outlet: OutletId,
+    axis: usize,
+) -> Option<(Vec<Option<usize>>, OutletId)> {
+    let node = model.node(outlet.node);
+    let concat = node.op_as::<TypedConcat>()?;
+    if concat.axis != axis || outlet.slot != 0 {
+        return None;
+    }
+    let mut positions = Vec::new();
+    let mut running = None;
+    for &input in &node.inputs {
+        let piece = piece(model, input, axis)?;
+        if let Some(source) = piece.running {
+            if *running.get_or_insert(source) != source {
+                return None;
+            }
+            positions.extend((piece.start..piece.start + piece.len).map(Some));
+        } else {
+            positions.extend(std::iter::repeat_n(None, piece.len));
+        }
+    }
+    Some((positions, running?))
+}
+
+/// Where `node` is `upper - lower` with both `Concat`s of slices of one forward, inclusive
+/// `CumSum` of `x`, composing to the windows of a [`WindowSum`]: `x` and that op.
+pub(crate) fn window_sum_at(model: &TypedModel, node: &TypedNode) -> Option<(OutletId, WindowSum)> {
+    let bin = node.op_as::<TypedBinOp>()?;
+    if !bin.0.is::<Sub>() || node.inputs.len() != 2 {
+        return None;
+    }
+    let concat = model.node(node.inputs[0].node).op_as::<TypedConcat>()?;
+    let axis = concat.axis;
+    let (upper, running) = concat_positions(model, node.inputs[0], axis)?;
+    let (lower, lower_running) = concat_positions(model, node.inputs[1], axis)?;
+    let cumsum_node = model.node(running.node);
+    let cumsum = cumsum_node.op_as::<CumSum>()?;
+    if lower_running != running || cumsum.axis != axis || cumsum.exclusive || cumsum.reverse {
+        return None;
+    }
+    let x = cumsum_node.inputs[0];
+    let fact = model.outlet_fact(x).ok()?;
+    let shape = fact.shape.as_concrete()?;
+    let output = model.outlet_fact(OutletId::new(node.id, 0)).ok()?;
+    if fact.datum_type != f32::datum_type() || output.shape.as_concrete() != Some(shape) {
+        return None;
+    }
+    let n = shape[axis];
+    // position i sums x over lo_i ..= hi_i: S[hi_i] - S[lo_i - 1] (S[-1] = 0)
+    let windows: Vec<(usize, usize)> = (0..n)
+        .map(|i| {
+            let hi = upper.get(i).copied().flatten()?;
+            let lo = match lower.get(i)? {
+                Some(l) => l + 1,
+                None => 0,
+            };
+            (lo <= i && i <= hi).then_some((lo, hi))
+        })
+        .collect::<Option<_>>()?;
+    if upper.len() != n || lower.len() != n {
+        return None;
+    }
+    let middle = n / 2;
+    let op = WindowSum {
+        axis,
+        before: middle - windows[middle].0,
+        after: windows[middle].1 - middle,
+    };
+    let exact = windows
+        .iter()
+        .enumerate()
+        .all(|(i, &(lo, hi))| lo == i.saturating_sub(op.before) && hi == (i + op.after).min(n - 1));
+    (exact && op.before + op.after < MAX_WINDOW).then_some((x, op))
+}
+
+/// Replaces, in a typed `model` not yet decluttered, every box sum exported as running sums,
+/// slices and concatenations by one [`WindowSum`]; returns how many.
+pub(crate) fn use_window_sums(model: &mut TypedModel) -> TractResult<usize> {
+    let mut replaced = 0;
+    for id in model.eval_order()? {
+        let node = model.node(id);
+        let Some((x, op)) = window_sum_at(model, node) else {
+            continue;
+        };
+        let patch = TypedModelPatch::replace_single_op(model, node, &[x], op)?;
+        patch.apply(model)?;
+        replaced += 1;
+    }
+    Ok(replaced)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::direct_conv::{max_abs_difference, test_values};
+    use tract_onnx::tract_core::ops::math;
+
+    /// The window sums by their definition, in f64.
+    fn reference(x: &[f32], shape: &[usize], op: WindowSum) -> Vec<f32> {
+        let len = shape[op.axis];
+        let inner: usize = shape[op.axis + 1..].iter().product();
+        let mut out = vec![0.0f32; x.len()];
+        for (b, block) in x.chunks_exact(len * inner).enumerate() {
+            for i in 0..len {
+                for j in 0..inner {
+                    let lo = i.saturating_sub(op.before);
+                    let hi = (i + op.after).min(len - 1);
+                    let sum: f64 = (lo..=hi).map(|p| block[p * inner + j] as f64).sum();
+                    out[b * len * inner + i * inner + j] = sum as f32;
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn window_sums_match_the_definition() {
+        for (shape, axis) in [
+            (vec![1, 3, 5, 7], 3),
+            (vec![1, 3, 5, 7], 2),
+            (vec![2, 4, 9], 1),
+            (vec![2, 4, 9], 0),
+            (vec![1, 1, 1, 6], 2),
+            (vec![1, 2, 3, 1], 3),
+        ] {
+            for (before, after) in [(1, 1), (3, 3), (0, 2), (2, 0), (4, 4)] {
+                let op = WindowSum {
+                    axis,
+                    before,
+                    after,
+                };
+                let x = test_values(shape.iter().product(), 5);
+                let input = Tensor::from_shape(&shape, &x).unwrap().into_tvalue();
+                let got = op
+                    .eval(&EvalContext::out_of_plan(), tvec!(input))
+                    .unwrap()
+                    .remove(0);
+                assert_eq!(got.shape(), &shape[..]);
+                let got = got
+                    .try_as_plain_ram()
+                    .unwrap()
+                    .as_slice::<f32>()
+                    .unwrap()
+                    .to_vec();
+                let diff = max_abs_difference(&got, &reference(&x, &shape, op));
+                assert!(diff <= 1e-5, "{shape:?} {op:?}: {diff}");
+            }
+        }
+    }
+
+    /// `x`'s box sum along `axis` as `guided.py` exports it (before tract's declutter): the running
+    /// sum, the slices of it (ONNX `Slice`s become `StridedSlice`s with constant bounds), the
+    /// zeroed head, the two `Concat`s and the `Sub`. The exporter's radius `r` is
+    /// `Slicing { upper_start: r, head: r + 1, tail_start: 0 }`.
+    fn exported_box_sum(
+        model: &mut TypedModel,
+        x: OutletId,
+        axis: usize,
+        slicing: Slicing,
+    ) -> TractResult<OutletId> {
+        let n = model.outlet_fact(x)?.shape[axis].to_usize()? as i64;
+        let Slicing {
+            upper_start,
+            head,
+            tail_start,
+        } = slicing;
+        let running = model.wire_node(
+            "cumsum",
+            CumSum {
+                axis,
+                exclusive: false,
+                reverse: false,
+            },
+            &[x],
+        )?[0];
+        let axes = model.add_const("axes", tensor1(&[axis as i64]))?;
+        let mut count = 0;
+        let mut slice = |model: &mut TypedModel, begin: i64, end: i64| -> TractResult<OutletId> {
+            count += 1;
+            let b = model.add_const(format!("begin{count}"), tensor1(&[begin]))?;
+            let e = model.add_const(format!("end{count}"), tensor1(&[end]))?;
+            let op = StridedSlice {
+                optional_axes_input: Some(3),
+                optional_steps_input: None,
+                begin_mask: 0,
+                end_mask: 0,
+                shrink_axis_mask: 0,
+            };
+            Ok(model.wire_node(format!("slice{count}"), op, &[running, b, e, axes])?[0])
+        };
+        let mut upper_pieces = vec![slice(model, upper_start as i64, n)?];
+        let last = slice(model, n - 1, n)?;
+        upper_pieces.extend(std::iter::repeat_n(last, upper_start));
+        let upper = model.wire_node("upper", TypedConcat { axis }, &upper_pieces)?[0];
+        let head_slice = slice(model, 0, head as i64)?;
+        let rank = model.outlet_fact(x)?.rank();
+        let zero = model.add_const("zero", tensor0(0f32).broadcast_into_rank(rank)?)?;
+        let head = model.wire_node("head", math::mul(), &[head_slice, zero])?[0];
+        let tail_end = tail_start as i64 + n - slicing.head as i64;
+        let tail = slice(model, tail_start as i64, tail_end)?;
+        let lower = model.wire_node("lower", TypedConcat { axis }, &[head, tail])?[0];
+        Ok(model.wire_node("box", math::sub(), &[upper, lower])?[0])
+    }
+
+    /// Where the pattern's slices start and how long its zeroed head is.
+    #[derive(Debug, Clone, Copy)]
+    struct Slicing {
+        upper_start: usize,
+        head: usize,
+        tail_start: usize,
+    }
+
+    fn radius(r: usize) -> Slicing {
+        Slicing {
+            upper_start: r,
+            head: r + 1,
+            tail_start: 0,
+        }
+    }
+
+    /// The pattern's value through tract's own ops, and with the rewrite (`replaced` windows).
+    fn run(shape: &[usize], axis: usize, slicing: Slicing, rewrite: bool) -> (Vec<f32>, usize) {
+        let mut model = TypedModel::default();
+        let x = model.add_source("x", f32::fact(shape)).unwrap();
+        let out = exported_box_sum(&mut model, x, axis, slicing).unwrap();
+        model.select_output_outlets(&[out]).unwrap();
+        let replaced = if rewrite {
+            use_window_sums(&mut model).unwrap()
+        } else {
+            0
+        };
+        let plan = model.into_optimized().unwrap().into_runnable().unwrap();
+        let values = test_values(shape.iter().product(), 9);
+        let input = Tensor::from_shape(shape, &values).unwrap().into_tvalue();
+        let out = plan.run(tvec!(input)).unwrap().remove(0);
+        let out = out
+            .try_as_plain_ram()
+            .unwrap()
+            .as_slice::<f32>()
+            .unwrap()
+            .to_vec();
+        (out, replaced)
+    }
+
+    #[test]
+    fn the_exported_box_sums_become_one_op_with_the_same_values() {
+        let asymmetric = Slicing {
+            upper_start: 2,
+            head: 2,
+            tail_start: 0,
+        };
+        for (shape, axis, slicing, want_op) in [
+            (vec![1, 12, 16, 16], 3, radius(1), (1, 1)),
+            (vec![1, 12, 16, 16], 2, radius(1), (1, 1)),
+            (vec![1, 2, 20, 9], 2, radius(3), (3, 3)),
+            (vec![1, 2, 5, 30], 3, radius(4), (4, 4)),
+            // i - 1 ..= i + 2
+            (vec![1, 3, 7, 11], 3, asymmetric, (1, 2)),
+        ] {
+            let (want, _) = run(&shape, axis, slicing, false);
+            let (got, replaced) = run(&shape, axis, slicing, true);
+            assert_eq!(replaced, 1, "{shape:?} axis {axis} {slicing:?}");
+            let diff = max_abs_difference(&got, &want);
+            assert!(diff <= 1e-5, "{shape:?} axis {axis}: {diff}");
+            let mut model = TypedModel::default();
+            let x = model.add_source("x", f32::fact(&shape)).unwrap();
+            let out = exported_box_sum(&mut model, x, axis, slicing).unwrap();
+            let (_, op) = window_sum_at(&model, model.node(out.node)).unwrap();
+            assert_eq!((op.axis, op.before, op.after), (axis, want_op.0, want_op.1));
+        }
+    }
+
+    #[test]
+    fn other_slicings_and_long_windows_are_left_to_tract() {
+        let shape = [1, 2, 12, 12];
+        // the lower running sums shifted by one: position 1 sums 0 ..= 2, position 2 only 2 ..= 3,
+        // not one window for every position
+        let shifted = Slicing {
+            tail_start: 1,
+            ..radius(1)
+        };
+        // a window of 11 positions: the running sums are cheaper
+        for slicing in [shifted, radius(5)] {
+            let (want, _) = run(&shape, 3, slicing, false);
+            let (got, replaced) = run(&shape, 3, slicing, true);
+            assert_eq!(replaced, 0, "{slicing:?}");
+            assert_eq!(got, want);
+        }
+    }
+}
