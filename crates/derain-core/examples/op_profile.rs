@@ -22,7 +22,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let runs: usize = args.next().map(|r| r.parse()).transpose()?.unwrap_or(10);
     // DERAIN_TRACT_DEFAULTS=1 profiles tract's own lowering, the baseline of `optimize.rs`;
     // DERAIN_NO_SUBPIXEL=1, DERAIN_NO_IM2COL=1, DERAIN_NO_DIRECT_CONV=1 or
-    // DERAIN_NO_NARROW_AXIS_OPS=1, DERAIN_NO_WINDOW_SUMS=1 turn off one of the
+    // DERAIN_NO_NARROW_AXIS_OPS=1, DERAIN_NO_EXPORTED_PATTERNS=1 turn off one of the
     // crate's choices;
     // DERAIN_MIN_PHASE_CHANNELS=N moves the sub-pixel rewrite's threshold (1: every layer).
     let flag = |name: &str| std::env::var_os(name).is_some();
@@ -41,7 +41,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             prefer_im2col: !flag("DERAIN_NO_IM2COL"),
             direct_strided_conv: defaults.direct_strided_conv,
             narrow_axis_ops: defaults.narrow_axis_ops,
-            window_sums: defaults.window_sums,
+            exported_patterns: defaults.exported_patterns,
         }
     };
     println!("kernels: {}", derain_core::apply_kernel_policy());

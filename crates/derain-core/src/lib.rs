@@ -19,11 +19,13 @@
 //! # Ok::<(), derain_core::Error>(())
 //! ```
 
+mod bilinear_upsample;
 pub mod contract;
 mod derain;
 mod direct_conv;
 pub mod encode;
 mod error;
+mod exported_patterns;
 mod history;
 mod image_io;
 #[cfg(feature = "libjpeg-turbo")]

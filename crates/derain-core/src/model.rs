@@ -59,10 +59,11 @@ pub struct LoadOptions {
     /// interleaves) with this crate's row-wise loops (`narrow_axis_ops.rs`) instead of tract's
     /// element-wise ones. On by default; `DERAIN_NO_NARROW_AXIS_OPS=1` turns it off.
     pub narrow_axis_ops: bool,
-    /// Compute each box sum the guided output exports as a running sum, slices, concatenations
-    /// and a difference as one pass of window sums (`window_sum.rs`). On by default;
-    /// `DERAIN_NO_WINDOW_SUMS=1` turns it off.
-    pub window_sums: bool,
+    /// Compute each box sum and each 2× bilinear upsampling the guided output exports as slices,
+    /// concatenations and arithmetic as one op: a pass of window sums (`window_sum.rs`) or of
+    /// blends (`bilinear_upsample.rs`). On by default; `DERAIN_NO_EXPORTED_PATTERNS=1` turns it
+    /// off.
+    pub exported_patterns: bool,
 }
 
 impl Default for LoadOptions {
@@ -73,7 +74,7 @@ impl Default for LoadOptions {
             prefer_im2col: true,
             direct_strided_conv: std::env::var_os("DERAIN_NO_DIRECT_CONV").is_none(),
             narrow_axis_ops: std::env::var_os("DERAIN_NO_NARROW_AXIS_OPS").is_none(),
-            window_sums: std::env::var_os("DERAIN_NO_WINDOW_SUMS").is_none(),
+            exported_patterns: std::env::var_os("DERAIN_NO_EXPORTED_PATTERNS").is_none(),
         }
     }
 }
@@ -87,7 +88,7 @@ impl LoadOptions {
             prefer_im2col: false,
             direct_strided_conv: false,
             narrow_axis_ops: false,
-            window_sums: false,
+            exported_patterns: false,
             ..LoadOptions::default()
         }
     }

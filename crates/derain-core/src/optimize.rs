@@ -33,7 +33,9 @@
 //! guided output's box means, 2×2 block means and interleave, from tract's one-value-a-step loops
 //! (on the shipped model 15.1-15.5 → 12.0-12.8 ms a frame, the 2-core AMD EPYC Zen 3). Before the
 //! declutter, `window_sum.rs` puts one `WindowSum` in the place of each box sum the exporter
-//! wrote as a running sum, four slices, two concatenations and a difference.
+//! wrote as a running sum, four slices, two concatenations and a difference, and
+//! `bilinear_upsample.rs` one `Upsample2` in the place of each axis of the 2× bilinear
+//! upsampling (shifted copies, blends, an interleave).
 //!
 //! **Lowering knobs.** tract picks a direct spatial convolution for the 3-channel input layer and
 //! eager im2col for 2×2 kernels; im2col with a lazily packed matrix product is faster for both
@@ -61,9 +63,10 @@ pub(crate) fn optimize(
     // between, where its `Conv` and `Deconv` nodes have their final form and are not lowered yet.
     // Decluttering reads none of the knobs scoped below, only the codegen does.
     let mut model = model;
-    if options.window_sums {
-        // before the declutter, which splits the box sums' slices per channel group
+    if options.exported_patterns {
+        // before the declutter, which splits their slices per channel group
         crate::window_sum::use_window_sums(&mut model)?;
+        crate::bilinear_upsample::use_bilinear_upsamples(&mut model)?;
     }
     if options.direct_strided_conv {
         // before the declutter, which turns 1×1 convolutions into `EinSum`s split over a `Concat`

@@ -21,9 +21,11 @@
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
-use tract_onnx::tract_core::ops::array::{CumSum, Slice, StridedSlice, TypedConcat};
+use tract_onnx::tract_core::ops::array::{CumSum, TypedConcat};
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
-use tract_onnx::tract_core::ops::math::{Mul, Sub};
+use tract_onnx::tract_core::ops::math::Sub;
+
+use crate::exported_patterns::concat_positions;
 
 /// The longest window (`before + after + 1` positions) taken: each output costs one add per
 /// position, where the running sums cost a few passes whatever the length.
@@ -64,7 +66,8 @@ impl EvalOp for WindowSum {
         let inner: usize = shape[self.axis + 1..].iter().product();
         let view = input.try_as_plain_ram()?;
         let x = view.as_slice::<f32>()?;
-        let mut output = Tensor::zero::<f32>(&shape)?;
+        // SAFETY: `window_sums` copies every block of the input into the output before it adds.
+        let mut output = unsafe { Tensor::uninitialized::<f32>(&shape)? };
         {
             let mut out_view = output.try_as_plain_ram_mut()?;
             let out = out_view.as_slice_mut::<f32>()?;
@@ -117,154 +120,6 @@ fn add(out: &mut [f32], x: &[f32]) {
     for (o, v) in out.iter_mut().zip(x) {
         *o += *v;
     }
-}
-
-/// One input of a `Concat`: positions `start .. start + len` of the running sum along the axis,
-/// or `len` zeros (a slice of it multiplied by a constant zero).
-struct Piece {
-    running: Option<OutletId>,
-    start: usize,
-    len: usize,
-}
-
-/// The positions a `Slice` or single-axis `StridedSlice` of `outlet` takes along `axis`, and
-/// what it slices.
-fn slice_along(model: &TypedModel, outlet: OutletId, axis: usize) -> Option<(OutletId, usize)> {
-    let node = model.node(outlet.node);
-    let source = *node.inputs.first()?;
-    let input = model
-        .outlet_fact(source)
-        .ok()?
-        .shape
-        .as_concrete()?
-        .to_vec();
-    let output = model
-        .outlet_fact(outlet)
-        .ok()?
-        .shape
-        .as_concrete()?
-        .to_vec();
-    let others_kept =
-        input.len() == output.len() && (0..input.len()).all(|d| d == axis || input[d] == output[d]);
-    if !others_kept {
-        return None;
-    }
-    if let Some(slice) = node.op_as::<Slice>() {
-        let start = slice.start.to_usize().ok()?;
-        return (slice.axis == axis).then_some((source, start));
-    }
-    let strided = node.op_as::<StridedSlice>()?;
-    let plain = strided.optional_axes_input == Some(3)
-        && strided.optional_steps_input.is_none()
-        && strided.begin_mask == 0
-        && strided.end_mask == 0
-        && strided.shrink_axis_mask == 0
-        && node.inputs.len() == 4;
-    if !plain {
-        return None;
-    }
-    let constant = |i: usize| -> Option<i64> {
-        let fact = model.outlet_fact(node.inputs[i]).ok()?;
-        let tensor = fact.konst.as_ref()?.cast_to::<i64>().ok()?;
-        let values = tensor.try_as_plain_ram().ok()?;
-        match values.as_slice::<i64>().ok()? {
-            [v] => Some(*v),
-            _ => None,
-        }
-    };
-    let rank = input.len() as i64;
-    let sliced_axis = constant(3)?;
-    if sliced_axis.rem_euclid(rank) != axis as i64 {
-        return None;
-    }
-    let n = input[axis] as i64;
-    let begin = constant(1)?;
-    let begin = if begin < 0 { begin + n } else { begin };
-    (0..n).contains(&begin).then_some((source, begin as usize))
-}
-
-/// Whether `outlet` is a constant of zeros.
-fn is_zeros(model: &TypedModel, outlet: OutletId) -> bool {
-    let Ok(fact) = model.outlet_fact(outlet) else {
-        return false;
-    };
-    let Some(tensor) = fact.konst.as_ref() else {
-        return false;
-    };
-    tensor
-        .try_as_plain_ram()
-        .ok()
-        .and_then(|t| {
-            t.as_slice::<f32>()
-                .ok()
-                .map(|v| v.iter().all(|&x| x == 0.0))
-        })
-        .unwrap_or(false)
-}
-
-/// The `Concat` input `outlet` as a [`Piece`], or `None` where it is neither form.
-fn piece(model: &TypedModel, outlet: OutletId, axis: usize) -> Option<Piece> {
-    let len = *model
-        .outlet_fact(outlet)
-        .ok()?
-        .shape
-        .as_concrete()?
-        .get(axis)?;
-    let node = model.node(outlet.node);
-    if let Some(bin) = node.op_as::<TypedBinOp>() {
-        if !bin.0.is::<Mul>() || node.inputs.len() != 2 {
-            return None;
-        }
-        let (sliced, zero) = (node.inputs[0], node.inputs[1]);
-        let (sliced, zero) = if is_zeros(model, zero) {
-            (sliced, zero)
-        } else {
-            (zero, sliced)
-        };
-        // zeros of the piece's own shape: the product broadcasts nothing onto the slice
-        let same_shape =
-            model.outlet_fact(sliced).ok()?.shape == model.outlet_fact(outlet).ok()?.shape;
-        return (is_zeros(model, zero) && same_shape && slice_along(model, sliced, axis).is_some())
-            .then_some(Piece {
-                running: None,
-                start: 0,
-                len,
-            });
-    }
-    let (running, start) = slice_along(model, outlet, axis)?;
-    Some(Piece {
-        running: Some(running),
-        start,
-        len,
-    })
-}
-
-/// A `Concat` along `axis` of [`Piece`]s, as the position of the running sum each output position
-/// reads (`None`: zero), and the one running sum they all slice.
-fn concat_positions(
-    model: &TypedModel,
-    outlet: OutletId,
-    axis: usize,
-) -> Option<(Vec<Option<usize>>, OutletId)> {
-    let node = model.node(outlet.node);
-    let concat = node.op_as::<TypedConcat>()?;
-    if concat.axis != axis || outlet.slot != 0 {
-        return None;
-    }
-    let mut positions = Vec::new();
-    let mut running = None;
-    for &input in &node.inputs {
-        let piece = piece(model, input, axis)?;
-        if let Some(source) = piece.running {
-            if *running.get_or_insert(source) != source {
-                return None;
-            }
-            positions.extend((piece.start..piece.start + piece.len).map(Some));
-        } else {
-            positions.extend(std::iter::repeat_n(None, piece.len));
-        }
-    }
-    Some((positions, running?))
 }
 
 /// Where `node` is `upper - lower` with both `Concat`s of slices of one forward, inclusive
@@ -338,6 +193,7 @@ pub(crate) fn use_window_sums(model: &mut TypedModel) -> TractResult<usize> {
 mod tests {
     use super::*;
     use crate::direct_conv::{max_abs_difference, test_values};
+    use tract_onnx::tract_core::ops::array::StridedSlice;
     use tract_onnx::tract_core::ops::math;
 
     /// The window sums by their definition, in f64.

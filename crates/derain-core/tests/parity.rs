@@ -114,7 +114,7 @@ fn every_lowering_matches_torch_and_onnxruntime() {
             ..LoadOptions::default()
         },
         LoadOptions {
-            window_sums: false,
+            exported_patterns: false,
             ..LoadOptions::default()
         },
         // every ConvTranspose rewritten, the 3-channel output layer too
@@ -330,7 +330,7 @@ fn the_guided_outputs_narrow_axis_ops_are_in_the_plan() {
     };
     // the box sums as the exporter wrote them (running sums), not as window sums
     let on = LoadOptions {
-        window_sums: false,
+        exported_patterns: false,
         ..LoadOptions::default()
     };
     let off = LoadOptions {
@@ -344,17 +344,16 @@ fn the_guided_outputs_narrow_axis_ops_are_in_the_plan() {
     }
     assert_eq!(count(&on, "Reduce<Mean>"), 0);
     assert_eq!(count(&off, "Reduce<Mean>"), 2);
-    // with the window sums, the block means and the interleave stay row-wise
-    for op in ["BlockReduce", "ShortConcat"] {
-        assert!(count(&LoadOptions::default(), op) >= 1, "{op}");
-    }
+    // with the exported patterns taken as single ops, the block means stay row-wise
+    assert!(count(&LoadOptions::default(), "BlockReduce") >= 2);
 }
 
 /// Each of the fast guided output's four box sums (two box means, along the rows and the columns)
-/// is one `WindowSum` with the option on, and none of their running sums is left; with it off
-/// they stay running sums, slices and concatenations.
+/// is one `WindowSum` with the option on, none of their running sums left, and each axis of its
+/// bilinear upsampling one `Upsample2`; with it off they stay running sums, slices and
+/// concatenations.
 #[test]
-fn the_guided_outputs_box_sums_are_window_sums_in_the_plan() {
+fn the_guided_outputs_exported_patterns_are_single_ops_in_the_plan() {
     let ops = |options: &LoadOptions| -> Vec<String> {
         let kind = derain_core::ContractKind::Derain;
         derain_core::profile::node_profile(fixture("derain_guided_fast.onnx"), kind, options, 1)
@@ -367,11 +366,12 @@ fn the_guided_outputs_box_sums_are_window_sums_in_the_plan() {
     let on = ops(&LoadOptions::default());
     assert_eq!(count(&on, "WindowSum"), 4);
     assert_eq!(count(&on, "RowRunningSum") + count(&on, "CumSum"), 0);
+    assert_eq!(count(&on, "Upsample2"), 2);
     let off = ops(&LoadOptions {
-        window_sums: false,
+        exported_patterns: false,
         ..LoadOptions::default()
     });
-    assert_eq!(count(&off, "WindowSum"), 0);
+    assert_eq!(count(&off, "WindowSum") + count(&off, "Upsample2"), 0);
     assert_eq!(count(&off, "RowRunningSum") + count(&off, "CumSum"), 4);
 }
 
