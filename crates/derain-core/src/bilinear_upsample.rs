@@ -21,7 +21,7 @@ use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::change_axes::AxisOp;
 use tract_onnx::tract_core::ops::math::Add;
 
-use crate::exported_patterns::{concat_positions, scaled};
+use crate::exported_patterns::{along_axis_mapping, concat_positions, eval_along_axis, scaled};
 
 /// One output phase: `own · x[k] + neighbour · x[k + offset]`, the position clamped to the axis.
 #[derive(Debug, Clone, Copy)]
@@ -76,23 +76,13 @@ impl EvalOp for Upsample2 {
     tract_onnx::tract_core::op_out_of_plan!();
 
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let input = args_1!(inputs);
-        let shape = input.shape().to_vec();
-        ensure!(self.axis < shape.len(), "axis {} of {:?}", self.axis, shape);
-        let n = shape[self.axis];
-        let inner: usize = shape[self.axis + 1..].iter().product();
-        let mut output_shape = shape.clone();
-        output_shape[self.axis] = 2 * n;
-        let view = input.try_as_plain_ram()?;
-        let x = view.as_slice::<f32>()?;
-        // SAFETY: `upsample2` writes every value of the output before it is read.
-        let mut output = unsafe { Tensor::uninitialized::<f32>(&output_shape)? };
-        {
-            let mut out_view = output.try_as_plain_ram_mut()?;
-            let out = out_view.as_slice_mut::<f32>()?;
-            upsample2(x, out, n, inner, self.even, self.odd);
-        }
-        Ok(tvec!(output.into_tvalue()))
+        let (even, odd) = (self.even, self.odd);
+        eval_along_axis(
+            inputs,
+            self.axis,
+            |n| 2 * n,
+            |x, out, n, inner| upsample2(x, out, n, inner, even, odd),
+        )
     }
 }
 
@@ -105,6 +95,33 @@ impl TypedOp for Upsample2 {
         let mut shape = inputs[0].shape.to_tvec();
         shape[self.axis] = shape[self.axis].clone() * 2;
         Ok(tvec!(f32::fact(shape)))
+    }
+
+    fn axes_mapping(
+        &self,
+        inputs: &[&TypedFact],
+        _outputs: &[&TypedFact],
+    ) -> TractResult<AxesMapping> {
+        along_axis_mapping(self.axis, inputs[0].rank())
+    }
+
+    /// A slice along any other axis is the op on the sliced input (the guided filter's channel
+    /// `Split`s move above it, and no copy of the whole output is made to split it).
+    fn slice(
+        &self,
+        patch: &mut TypedModelPatch,
+        _model: &TypedModel,
+        node: &TypedNode,
+        prefix: &str,
+        inputs: &[OutletId],
+        output_axis: usize,
+        _start: &TDim,
+        _end: &TDim,
+    ) -> TractResult<Option<TVec<OutletId>>> {
+        if output_axis == self.axis {
+            return Ok(None);
+        }
+        patch.wire_node(prefix, &node.op, inputs).map(Some)
     }
 
     tract_onnx::tract_core::as_op!();
@@ -263,7 +280,7 @@ pub(crate) fn use_bilinear_upsamples(model: &mut TypedModel) -> TractResult<usiz
 mod tests {
     use super::*;
     use crate::direct_conv::test_values;
-    use tract_onnx::tract_core::ops::array::StridedSlice;
+    use crate::exported_patterns::test_graphs::{onnx_slice, run_plan};
     use tract_onnx::tract_core::ops::math;
 
     /// `_upsample2_axis(x, axis)` as the exporter writes it (before tract's declutter), with the
@@ -276,23 +293,10 @@ mod tests {
     ) -> TractResult<OutletId> {
         let n = model.outlet_fact(x)?.shape[axis].to_usize()? as i64;
         let rank = model.outlet_fact(x)?.rank();
-        let axes = model.add_const("axes", tensor1(&[axis as i64]))?;
-        let mut count = 0;
-        let mut slice = |model: &mut TypedModel, begin: i64, end: i64| -> TractResult<OutletId> {
-            count += 1;
-            let b = model.add_const(format!("begin{count}"), tensor1(&[begin]))?;
-            let e = model.add_const(format!("end{count}"), tensor1(&[end]))?;
-            let op = StridedSlice {
-                optional_axes_input: Some(3),
-                optional_steps_input: None,
-                begin_mask: 0,
-                end_mask: 0,
-                shrink_axis_mask: 0,
-            };
-            Ok(model.wire_node(format!("slice{count}"), op, &[x, b, e, axes])?[0])
-        };
+        let slice =
+            |model: &mut TypedModel, begin: i64, end: i64| onnx_slice(model, x, axis, (begin, end));
         // x moved by `shift` positions (edge repeated): shift -1 is [x0, x0 .. x(n-2)]
-        let mut shifted = |model: &mut TypedModel, shift: isize| -> TractResult<OutletId> {
+        let shifted = |model: &mut TypedModel, shift: isize| -> TractResult<OutletId> {
             let pieces = match shift {
                 -1 => vec![slice(model, 0, 1)?, slice(model, 0, n - 1)?],
                 1 => vec![slice(model, 1, n)?, slice(model, n - 1, n)?],
@@ -339,17 +343,7 @@ mod tests {
         } else {
             0
         };
-        let plan = model.into_optimized().unwrap().into_runnable().unwrap();
-        let values = test_values(shape.iter().product(), 4);
-        let input = Tensor::from_shape(shape, &values).unwrap().into_tvalue();
-        let out = plan.run(tvec!(input)).unwrap().remove(0);
-        let out = out
-            .try_as_plain_ram()
-            .unwrap()
-            .as_slice::<f32>()
-            .unwrap()
-            .to_vec();
-        (out, replaced)
+        (run_plan(model, shape, 4), replaced)
     }
 
     #[test]

@@ -5,6 +5,9 @@
 //!
 //! Before the declutter an ONNX `Slice` with constant bounds is a `StridedSlice` whose bounds are
 //! `Const` inputs, a scalar constant a `Const` of the operand's rank with every axis 1.
+//!
+//! [`eval_along_axis`] is the evaluation both ops share: one f32 input, the work done along one
+//! axis.
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
@@ -196,4 +199,90 @@ pub(crate) fn scaled(model: &TypedModel, outlet: OutletId) -> Option<(OutletId, 
     let same_shape =
         model.outlet_fact(operand).ok()?.shape == model.outlet_fact(outlet).ok()?.shape;
     same_shape.then_some((operand, c))
+}
+
+/// Evaluates an op along `axis` of its one f32 input: `kernel(x, out, len, inner)` with `len` the
+/// axis's size and `inner` the values per position along it, into an output of `output_len(len)`
+/// positions along the axis.
+///
+/// `kernel` must write every value of `out`: the output is not zeroed first (a pass over the whole
+/// map, measurable beside these ops' one pass).
+pub(crate) fn eval_along_axis(
+    inputs: TVec<TValue>,
+    axis: usize,
+    output_len: impl FnOnce(usize) -> usize,
+    kernel: impl FnOnce(&[f32], &mut [f32], usize, usize),
+) -> TractResult<TVec<TValue>> {
+    let input = args_1!(inputs);
+    let shape = input.shape().to_vec();
+    ensure!(axis < shape.len(), "axis {axis} of {shape:?}");
+    let len = shape[axis];
+    let inner: usize = shape[axis + 1..].iter().product();
+    let mut output_shape = shape;
+    output_shape[axis] = output_len(len);
+    let view = input.try_as_plain_ram()?;
+    let x = view.as_slice::<f32>()?;
+    // SAFETY: the kernel writes every value before anything reads it (this function's contract).
+    let mut output = unsafe { Tensor::uninitialized::<f32>(&output_shape)? };
+    {
+        let mut out_view = output.try_as_plain_ram_mut()?;
+        kernel(x, out_view.as_slice_mut::<f32>()?, len, inner);
+    }
+    Ok(tvec!(output.into_tvalue()))
+}
+
+/// The axes of an op working along `axis` of its one input: every other axis maps to itself (a
+/// `Slice` along it may move above the op), `axis` is the op's own on each side.
+pub(crate) fn along_axis_mapping(axis: usize, rank: usize) -> TractResult<AxesMapping> {
+    let mut letters = 'a'..;
+    let mut axes = tvec!();
+    for ix in 0..rank {
+        let mut letter = || letters.next().unwrap_or('?');
+        if ix == axis {
+            axes.push(Axis::new(letter(), 1, 1).input(0, ix));
+            axes.push(Axis::new(letter(), 1, 1).output(0, ix));
+        } else {
+            axes.push(Axis::new(letter(), 1, 1).input(0, ix).output(0, ix));
+        }
+    }
+    AxesMapping::new(1, 1, axes)
+}
+
+#[cfg(test)]
+pub(crate) mod test_graphs {
+    //! What the two ops' tests build: the exporter's slices and the values of a plan's output.
+    use super::*;
+
+    /// `source[begin..end]` along `axis` as an ONNX `Slice` with constant bounds is before tract's
+    /// declutter: a `StridedSlice` with `Const` begin, end and axes.
+    pub(crate) fn onnx_slice(
+        model: &mut TypedModel,
+        source: OutletId,
+        axis: usize,
+        (begin, end): (i64, i64),
+    ) -> TractResult<OutletId> {
+        let name = model.unique_name("slice").into_owned();
+        let b = model.add_const(format!("{name}.begin"), tensor1(&[begin]))?;
+        let e = model.add_const(format!("{name}.end"), tensor1(&[end]))?;
+        let axes = model.add_const(format!("{name}.axes"), tensor1(&[axis as i64]))?;
+        let op = StridedSlice {
+            optional_axes_input: Some(3),
+            optional_steps_input: None,
+            begin_mask: 0,
+            end_mask: 0,
+            shrink_axis_mask: 0,
+        };
+        Ok(model.wire_node(name, op, &[source, b, e, axes])?[0])
+    }
+
+    /// Plans `model` (one f32 input of `shape`) with tract's optimiser and returns its output's
+    /// values for the crate's test values.
+    pub(crate) fn run_plan(model: TypedModel, shape: &[usize], seed: u32) -> Vec<f32> {
+        let plan = model.into_optimized().unwrap().into_runnable().unwrap();
+        let values = crate::direct_conv::test_values(shape.iter().product(), seed);
+        let input = Tensor::from_shape(shape, &values).unwrap().into_tvalue();
+        let out = plan.run(tvec!(input)).unwrap().remove(0);
+        let out = out.try_as_plain_ram().unwrap();
+        out.as_slice::<f32>().unwrap().to_vec()
+    }
 }

@@ -25,7 +25,7 @@ use tract_onnx::tract_core::ops::array::{CumSum, TypedConcat};
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::math::Sub;
 
-use crate::exported_patterns::concat_positions;
+use crate::exported_patterns::{along_axis_mapping, concat_positions, eval_along_axis};
 
 /// The longest window (`before + after + 1` positions) taken: each output costs one add per
 /// position, where the running sums cost a few passes whatever the length.
@@ -59,21 +59,13 @@ impl EvalOp for WindowSum {
     tract_onnx::tract_core::op_out_of_plan!();
 
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let input = args_1!(inputs);
-        let shape = input.shape().to_vec();
-        ensure!(self.axis < shape.len(), "axis {} of {:?}", self.axis, shape);
-        let len = shape[self.axis];
-        let inner: usize = shape[self.axis + 1..].iter().product();
-        let view = input.try_as_plain_ram()?;
-        let x = view.as_slice::<f32>()?;
-        // SAFETY: `window_sums` copies every block of the input into the output before it adds.
-        let mut output = unsafe { Tensor::uninitialized::<f32>(&shape)? };
-        {
-            let mut out_view = output.try_as_plain_ram_mut()?;
-            let out = out_view.as_slice_mut::<f32>()?;
-            window_sums(x, out, len, inner, self.before, self.after);
-        }
-        Ok(tvec!(output.into_tvalue()))
+        let (before, after) = (self.before, self.after);
+        eval_along_axis(
+            inputs,
+            self.axis,
+            |len| len,
+            |x, out, len, inner| window_sums(x, out, len, inner, before, after),
+        )
     }
 }
 
@@ -86,11 +78,39 @@ impl TypedOp for WindowSum {
         Ok(tvec!(f32::fact(inputs[0].shape.clone())))
     }
 
+    fn axes_mapping(
+        &self,
+        inputs: &[&TypedFact],
+        _outputs: &[&TypedFact],
+    ) -> TractResult<AxesMapping> {
+        along_axis_mapping(self.axis, inputs[0].rank())
+    }
+
+    /// A slice along any other axis is the op on the sliced input (the guided filter's channel
+    /// `Split`s move above it, and no copy of the whole output is made to split it).
+    fn slice(
+        &self,
+        patch: &mut TypedModelPatch,
+        _model: &TypedModel,
+        node: &TypedNode,
+        prefix: &str,
+        inputs: &[OutletId],
+        output_axis: usize,
+        _start: &TDim,
+        _end: &TDim,
+    ) -> TractResult<Option<TVec<OutletId>>> {
+        if output_axis == self.axis {
+            return Ok(None);
+        }
+        patch.wire_node(prefix, &node.op, inputs).map(Some)
+    }
+
     tract_onnx::tract_core::as_op!();
 }
 
-/// Writes into `out` the window sums of `x` (blocks of `len` positions × `inner` values): block by
-/// block (one channel plane of the guided output, in cache), the block itself, then each
+/// Writes into `out` (every value) the window sums of `x` (blocks of `len` positions × `inner`
+/// values): block by block (one channel plane of the guided output, in cache), the block itself,
+/// then each
 /// position's neighbours `1..=after` ahead and `1..=before` behind that lie inside the block added,
 /// one vectorisable pass of whole shifted runs per neighbour.
 pub(crate) fn window_sums(
@@ -193,7 +213,8 @@ pub(crate) fn use_window_sums(model: &mut TypedModel) -> TractResult<usize> {
 mod tests {
     use super::*;
     use crate::direct_conv::{max_abs_difference, test_values};
-    use tract_onnx::tract_core::ops::array::StridedSlice;
+    use crate::exported_patterns::test_graphs::{onnx_slice, run_plan};
+    use tract_onnx::tract_core::ops::array::Slice;
     use tract_onnx::tract_core::ops::math;
 
     /// The window sums by their definition, in f64.
@@ -274,20 +295,8 @@ mod tests {
             },
             &[x],
         )?[0];
-        let axes = model.add_const("axes", tensor1(&[axis as i64]))?;
-        let mut count = 0;
-        let mut slice = |model: &mut TypedModel, begin: i64, end: i64| -> TractResult<OutletId> {
-            count += 1;
-            let b = model.add_const(format!("begin{count}"), tensor1(&[begin]))?;
-            let e = model.add_const(format!("end{count}"), tensor1(&[end]))?;
-            let op = StridedSlice {
-                optional_axes_input: Some(3),
-                optional_steps_input: None,
-                begin_mask: 0,
-                end_mask: 0,
-                shrink_axis_mask: 0,
-            };
-            Ok(model.wire_node(format!("slice{count}"), op, &[running, b, e, axes])?[0])
+        let slice = |model: &mut TypedModel, begin: i64, end: i64| {
+            onnx_slice(model, running, axis, (begin, end))
         };
         let mut upper_pieces = vec![slice(model, upper_start as i64, n)?];
         let last = slice(model, n - 1, n)?;
@@ -330,17 +339,7 @@ mod tests {
         } else {
             0
         };
-        let plan = model.into_optimized().unwrap().into_runnable().unwrap();
-        let values = test_values(shape.iter().product(), 9);
-        let input = Tensor::from_shape(shape, &values).unwrap().into_tvalue();
-        let out = plan.run(tvec!(input)).unwrap().remove(0);
-        let out = out
-            .try_as_plain_ram()
-            .unwrap()
-            .as_slice::<f32>()
-            .unwrap()
-            .to_vec();
-        (out, replaced)
+        (run_plan(model, shape, 9), replaced)
     }
 
     #[test]
@@ -387,5 +386,51 @@ mod tests {
             assert_eq!(replaced, 0, "{slicing:?}");
             assert_eq!(got, want);
         }
+    }
+
+    /// A `Split` of the op's output along another axis (the guided filter's channels) moves above
+    /// it: two ops on the two halves, the same values, no slice of the whole output left.
+    #[test]
+    fn a_split_along_another_axis_moves_above_the_op() {
+        let shape = [1, 4, 6, 10];
+        let op = WindowSum {
+            axis: 3,
+            before: 1,
+            after: 1,
+        };
+        let mut model = TypedModel::default();
+        let x = model.add_source("x", f32::fact(shape)).unwrap();
+        let sums = model.wire_node("sums", op, &[x]).unwrap()[0];
+        let halves: Vec<OutletId> = [(0, 2), (2, 4)]
+            .into_iter()
+            .map(|(start, end)| {
+                let half = Slice::new(1, start, end);
+                model
+                    .wire_node(format!("half{start}"), half, &[sums])
+                    .unwrap()[0]
+            })
+            .collect();
+        let product = model.wire_node("product", math::mul(), &halves).unwrap()[0];
+        model.select_output_outlets(&[product]).unwrap();
+        let decluttered = model.clone().into_decluttered().unwrap();
+        let ops: Vec<String> = decluttered
+            .nodes()
+            .iter()
+            .map(|n| n.op.name().to_string())
+            .collect();
+        assert_eq!(
+            ops.iter().filter(|o| *o == "WindowSum").count(),
+            2,
+            "{ops:?}"
+        );
+        let values = test_values(shape.iter().product(), 9);
+        let whole = reference(&values, &shape, op);
+        let plane = 6 * 10;
+        let want: Vec<f32> = (0..2 * plane)
+            .map(|i| whole[i] * whole[2 * plane + i])
+            .collect();
+        assert_eq!(run_plan(model, &shape, 9).len(), want.len());
+        let diff = max_abs_difference(&run_plan(decluttered, &shape, 9), &want);
+        assert!(diff <= 1e-5, "{diff}");
     }
 }

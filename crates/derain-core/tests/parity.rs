@@ -348,10 +348,11 @@ fn the_guided_outputs_narrow_axis_ops_are_in_the_plan() {
     assert!(count(&LoadOptions::default(), "BlockReduce") >= 2);
 }
 
-/// Each of the fast guided output's four box sums (two box means, along the rows and the columns)
-/// is one `WindowSum` with the option on, none of their running sums left, and each axis of its
-/// bilinear upsampling one `Upsample2`; with it off they stay running sums, slices and
-/// concatenations.
+/// The fast guided output's four box sums (two box means, along the rows and the columns) are
+/// `WindowSum`s with the option on, none of their running sums left, and each axis of its bilinear
+/// upsampling an `Upsample2` (tract moves the filter's channel `Split`s above them, so each runs
+/// once per channel group: at least once per sum and axis); with it off they stay running sums,
+/// slices and concatenations.
 #[test]
 fn the_guided_outputs_exported_patterns_are_single_ops_in_the_plan() {
     let ops = |options: &LoadOptions| -> Vec<String> {
@@ -364,9 +365,9 @@ fn the_guided_outputs_exported_patterns_are_single_ops_in_the_plan() {
     };
     let count = |ops: &[String], op: &str| ops.iter().filter(|o| o.as_str() == op).count();
     let on = ops(&LoadOptions::default());
-    assert_eq!(count(&on, "WindowSum"), 4);
+    assert!(count(&on, "WindowSum") >= 4);
     assert_eq!(count(&on, "RowRunningSum") + count(&on, "CumSum"), 0);
-    assert_eq!(count(&on, "Upsample2"), 2);
+    assert!(count(&on, "Upsample2") >= 2);
     let off = ops(&LoadOptions {
         exported_patterns: false,
         ..LoadOptions::default()
