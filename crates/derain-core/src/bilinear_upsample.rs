@@ -21,7 +21,7 @@ use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::change_axes::AxisOp;
 use tract_onnx::tract_core::ops::math::Add;
 
-use crate::exported_patterns::{along_axis_mapping, concat_positions, eval_along_axis, scaled};
+use crate::exported_patterns::{concat_positions, eval_along_axis, scaled};
 
 /// One output phase: `own · x[k] + neighbour · x[k + offset]`, the position clamped to the axis.
 #[derive(Debug, Clone, Copy)]
@@ -97,32 +97,7 @@ impl TypedOp for Upsample2 {
         Ok(tvec!(f32::fact(shape)))
     }
 
-    fn axes_mapping(
-        &self,
-        inputs: &[&TypedFact],
-        _outputs: &[&TypedFact],
-    ) -> TractResult<AxesMapping> {
-        along_axis_mapping(self.axis, inputs[0].rank())
-    }
-
-    /// A slice along any other axis is the op on the sliced input (the guided filter's channel
-    /// `Split`s move above it, and no copy of the whole output is made to split it).
-    fn slice(
-        &self,
-        patch: &mut TypedModelPatch,
-        _model: &TypedModel,
-        node: &TypedNode,
-        prefix: &str,
-        inputs: &[OutletId],
-        output_axis: usize,
-        _start: &TDim,
-        _end: &TDim,
-    ) -> TractResult<Option<TVec<OutletId>>> {
-        if output_axis == self.axis {
-            return Ok(None);
-        }
-        patch.wire_node(prefix, &node.op, inputs).map(Some)
-    }
+    crate::exported_patterns::along_axis_hooks!();
 
     tract_onnx::tract_core::as_op!();
 }

@@ -248,6 +248,40 @@ pub(crate) fn along_axis_mapping(axis: usize, rank: usize) -> TractResult<AxesMa
     AxesMapping::new(1, 1, axes)
 }
 
+/// The `TypedOp` methods of an op along `self.axis` of its one input: its axes
+/// ([`along_axis_mapping`]), and a slice along any other axis as the op on the sliced input (the
+/// guided filter's channel `Split`s move above it, and no copy of its whole output is made to
+/// split it).
+macro_rules! along_axis_hooks {
+    () => {
+        fn axes_mapping(
+            &self,
+            inputs: &[&TypedFact],
+            _outputs: &[&TypedFact],
+        ) -> TractResult<AxesMapping> {
+            $crate::exported_patterns::along_axis_mapping(self.axis, inputs[0].rank())
+        }
+
+        fn slice(
+            &self,
+            patch: &mut TypedModelPatch,
+            _model: &TypedModel,
+            node: &TypedNode,
+            prefix: &str,
+            inputs: &[OutletId],
+            output_axis: usize,
+            _start: &TDim,
+            _end: &TDim,
+        ) -> TractResult<Option<TVec<OutletId>>> {
+            if output_axis == self.axis {
+                return Ok(None);
+            }
+            patch.wire_node(prefix, &node.op, inputs).map(Some)
+        }
+    };
+}
+pub(crate) use along_axis_hooks;
+
 #[cfg(test)]
 pub(crate) mod test_graphs {
     //! What the two ops' tests build: the exporter's slices and the values of a plan's output.

@@ -25,7 +25,7 @@ use tract_onnx::tract_core::ops::array::{CumSum, TypedConcat};
 use tract_onnx::tract_core::ops::binary::TypedBinOp;
 use tract_onnx::tract_core::ops::math::Sub;
 
-use crate::exported_patterns::{along_axis_mapping, concat_positions, eval_along_axis};
+use crate::exported_patterns::{concat_positions, eval_along_axis};
 
 /// The longest window (`before + after + 1` positions) taken: each output costs one add per
 /// position, where the running sums cost a few passes whatever the length.
@@ -78,32 +78,7 @@ impl TypedOp for WindowSum {
         Ok(tvec!(f32::fact(inputs[0].shape.clone())))
     }
 
-    fn axes_mapping(
-        &self,
-        inputs: &[&TypedFact],
-        _outputs: &[&TypedFact],
-    ) -> TractResult<AxesMapping> {
-        along_axis_mapping(self.axis, inputs[0].rank())
-    }
-
-    /// A slice along any other axis is the op on the sliced input (the guided filter's channel
-    /// `Split`s move above it, and no copy of the whole output is made to split it).
-    fn slice(
-        &self,
-        patch: &mut TypedModelPatch,
-        _model: &TypedModel,
-        node: &TypedNode,
-        prefix: &str,
-        inputs: &[OutletId],
-        output_axis: usize,
-        _start: &TDim,
-        _end: &TDim,
-    ) -> TractResult<Option<TVec<OutletId>>> {
-        if output_axis == self.axis {
-            return Ok(None);
-        }
-        patch.wire_node(prefix, &node.op, inputs).map(Some)
-    }
+    crate::exported_patterns::along_axis_hooks!();
 
     tract_onnx::tract_core::as_op!();
 }
