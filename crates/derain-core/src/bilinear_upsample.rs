@@ -6,7 +6,7 @@
 //! the two interleaved (`Unsqueeze`, `Concat` on a new axis, `Reshape`). tract runs every one of
 //! those as a pass over the map, and its declutter splits them per channel group where a `Split`
 //! follows: on the shipped model the two axes' slices, concatenations, products and sums took
-//! about 1.1 ms a frame (node profile, 2-core AMD EPYC Zen 3), for a map of 6 × 256 × 256 values.
+//! about 0.9 ms a frame (node profile, 2-core AMD EPYC Zen 3), for a map of 6 × 256 × 256 values.
 //! Here each output value is computed once, from the two input values it blends.
 //!
 //! [`use_bilinear_upsamples`] finds the pattern on the typed graph before tract's declutter, reads

@@ -6,7 +6,7 @@
 //! running sum at the window's last position minus the one before its first). tract 0.23 runs
 //! every one of those as its own pass over the map, and its declutter then splits the slices and
 //! concatenations per channel group where a `Split` follows: on the shipped model the four box
-//! sums' slices and concatenations took 1.0-1.2 ms of the guided output's 2.6 (node profile,
+//! sums' slices and concatenations took 0.97 ms of the guided output's 2.59 (node profile,
 //! 2-core AMD EPYC Zen 3). For the short windows of the guided filter (three positions at radius 1)
 //! adding the shifted neighbours directly is one pass: each output is `before + after + 1` adds of
 //! values already in L1, with no running sum to carry.
