@@ -238,17 +238,9 @@ pub(crate) fn upsample2_at(model: &TypedModel, node: &TypedNode) -> Option<(Outl
 /// Replaces, in a typed `model` not yet decluttered, every 2× bilinear upsampling exported as
 /// slices, blends and an interleave by one [`Upsample2`]; returns how many.
 pub(crate) fn use_bilinear_upsamples(model: &mut TypedModel) -> TractResult<usize> {
-    let mut replaced = 0;
-    for id in model.eval_order()? {
-        let node = model.node(id);
-        let Some((x, op)) = upsample2_at(model, node) else {
-            continue;
-        };
-        let patch = TypedModelPatch::replace_single_op(model, node, &[x], op)?;
-        patch.apply(model)?;
-        replaced += 1;
-    }
-    Ok(replaced)
+    crate::optimize::replace_nodes(model, |model, node| {
+        Ok(upsample2_at(model, node).map(|(x, op)| (tvec![x], op)))
+    })
 }
 
 #[cfg(test)]

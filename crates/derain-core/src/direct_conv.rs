@@ -203,22 +203,16 @@ pub(crate) fn replace_with_ops_reading<S, O: TypedOp>(
     eligible: impl Fn(&TypedModel, &TypedNode) -> Option<(S, TVec<OutletId>)>,
     make: impl Fn(S, &Tensor, &Tensor) -> TractResult<O>,
 ) -> TractResult<usize> {
-    let mut replaced = 0;
-    for id in model.eval_order()? {
-        let node = model.node(id);
+    crate::optimize::replace_nodes(model, |model, node| {
         let Some((shape, inputs)) = eligible(model, node) else {
-            continue;
+            return Ok(None);
         };
         let konst = |i: usize| constant(model, node.inputs[i]);
         let (Some(kernel), Some(bias)) = (konst(1)?, konst(2)?) else {
-            continue;
+            return Ok(None);
         };
-        let op = make(shape, &kernel, &bias)?;
-        let patch = TypedModelPatch::replace_single_op(model, node, &inputs, op)?;
-        patch.apply(model)?;
-        replaced += 1;
-    }
-    Ok(replaced)
+        Ok(Some((inputs, make(shape, &kernel, &bias)?)))
+    })
 }
 
 /// A direct op whose loop can apply an [`Activation`] as it writes.

@@ -115,21 +115,22 @@ pub(crate) fn piece(model: &TypedModel, outlet: OutletId, axis: usize) -> Option
         if !bin.0.is::<Mul>() || node.inputs.len() != 2 {
             return None;
         }
-        let (sliced, zero) = (node.inputs[0], node.inputs[1]);
-        let (sliced, zero) = if is_zeros(model, zero) {
-            (sliced, zero)
+        let (a, b) = (node.inputs[0], node.inputs[1]);
+        let sliced = if is_zeros(model, b) {
+            a
+        } else if is_zeros(model, a) {
+            b
         } else {
-            (zero, sliced)
+            return None;
         };
         // zeros of the piece's own shape: the product broadcasts nothing onto the slice
         let same_shape =
             model.outlet_fact(sliced).ok()?.shape == model.outlet_fact(outlet).ok()?.shape;
-        return (is_zeros(model, zero) && same_shape && slice_along(model, sliced, axis).is_some())
-            .then_some(Piece {
-                source: None,
-                start: 0,
-                len,
-            });
+        return (same_shape && slice_along(model, sliced, axis).is_some()).then_some(Piece {
+            source: None,
+            start: 0,
+            len,
+        });
     }
     let (running, start) = slice_along(model, outlet, axis)?;
     Some(Piece {

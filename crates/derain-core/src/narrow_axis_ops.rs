@@ -418,18 +418,9 @@ fn replacement(model: &TypedModel, node: &TypedNode) -> Option<Box<dyn TypedOp>>
 /// `Reduce<Mean>` over interior axes and `Concat` of short pieces by the ops above; returns how
 /// many nodes were replaced.
 pub(crate) fn use_narrow_axis_ops(model: &mut TypedModel) -> TractResult<usize> {
-    let mut replaced = 0;
-    for id in model.eval_order()? {
-        let node = model.node(id);
-        let Some(op) = replacement(model, node) else {
-            continue;
-        };
-        let inputs = node.inputs.clone();
-        let patch = TypedModelPatch::replace_single_op(model, node, &inputs, op)?;
-        patch.apply(model)?;
-        replaced += 1;
-    }
-    Ok(replaced)
+    crate::optimize::replace_nodes(model, |model, node| {
+        Ok(replacement(model, node).map(|op| (node.inputs.iter().copied().collect(), op)))
+    })
 }
 
 #[cfg(test)]

@@ -102,6 +102,26 @@ pub(crate) fn optimize(
     .enter(plan)
 }
 
+/// Replaces every node of `model` for which `find` gives the outlets a new op reads and that op
+/// (in eval order, each node's match read on the graph as the earlier replacements left it);
+/// returns how many. The one loop behind every pass of this crate's ops.
+pub(crate) fn replace_nodes<O: Into<Box<dyn TypedOp>>>(
+    model: &mut TypedModel,
+    find: impl Fn(&TypedModel, &TypedNode) -> TractResult<Option<(TVec<OutletId>, O)>>,
+) -> TractResult<usize> {
+    let mut replaced = 0;
+    for id in model.eval_order()? {
+        let node = model.node(id);
+        let Some((inputs, op)) = find(model, node)? else {
+            continue;
+        };
+        let patch = TypedModelPatch::replace_single_op(model, node, &inputs, op)?;
+        patch.apply(model)?;
+        replaced += 1;
+    }
+    Ok(replaced)
+}
+
 /// The fewest output channels (phases × Cout) worth one convolution: below it the matrix product
 /// has too few rows to fill its tiles. Measured on derain_net's 3-channel output layer (12 phase
 /// channels): 2.3 ms rewritten against 1.8 ms in tract's own lowering; every layer with 64 or

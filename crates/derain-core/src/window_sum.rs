@@ -141,20 +141,20 @@ pub(crate) fn window_sum_at(model: &TypedModel, node: &TypedNode) -> Option<(Out
         return None;
     }
     let n = shape[axis];
-    // position i sums x over lo_i ..= hi_i: S[hi_i] - S[lo_i - 1] (S[-1] = 0)
-    let windows: Vec<(usize, usize)> = (0..n)
-        .map(|i| {
-            let hi = upper.get(i).copied().flatten()?;
-            let lo = match lower.get(i)? {
-                Some(l) => l + 1,
-                None => 0,
-            };
-            (lo <= i && i <= hi).then_some((lo, hi))
-        })
-        .collect::<Option<_>>()?;
     if upper.len() != n || lower.len() != n {
         return None;
     }
+    // position i sums x over lo_i ..= hi_i: S[hi_i] - S[lo_i - 1] (S[-1] = 0)
+    let windows: Vec<(usize, usize)> = upper
+        .iter()
+        .zip(&lower)
+        .enumerate()
+        .map(|(i, (&hi, &lower))| {
+            let hi = hi?;
+            let lo = lower.map_or(0, |l| l + 1);
+            (lo <= i && i <= hi).then_some((lo, hi))
+        })
+        .collect::<Option<_>>()?;
     let middle = n / 2;
     let op = WindowSum {
         axis,
@@ -171,17 +171,9 @@ pub(crate) fn window_sum_at(model: &TypedModel, node: &TypedNode) -> Option<(Out
 /// Replaces, in a typed `model` not yet decluttered, every box sum exported as running sums,
 /// slices and concatenations by one [`WindowSum`]; returns how many.
 pub(crate) fn use_window_sums(model: &mut TypedModel) -> TractResult<usize> {
-    let mut replaced = 0;
-    for id in model.eval_order()? {
-        let node = model.node(id);
-        let Some((x, op)) = window_sum_at(model, node) else {
-            continue;
-        };
-        let patch = TypedModelPatch::replace_single_op(model, node, &[x], op)?;
-        patch.apply(model)?;
-        replaced += 1;
-    }
-    Ok(replaced)
+    crate::optimize::replace_nodes(model, |model, node| {
+        Ok(window_sum_at(model, node).map(|(x, op)| (tvec![x], op)))
+    })
 }
 
 #[cfg(test)]
