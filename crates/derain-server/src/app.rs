@@ -8,6 +8,7 @@ use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
+use axum::serve::ListenerExt;
 use axum::Router;
 use derain_core::Limits;
 use tokio::net::TcpListener;
@@ -173,6 +174,13 @@ pub async fn serve(
     signal: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
     let draining = state.clone();
+    // Replies go out as soon as they are written: Nagle's algorithm would hold a reply's last
+    // segment back until the client acknowledges the ones before it.
+    let listener = listener.tap_io(|stream| {
+        if let Err(err) = stream.set_nodelay(true) {
+            tracing::warn!("cannot set TCP_NODELAY on a connection: {err}");
+        }
+    });
     axum::serve(listener, app(state.clone()))
         .with_graceful_shutdown(async move {
             signal.await;

@@ -1,20 +1,28 @@
 //! Bounded inference workers, off the async runtime.
 //!
 //! Decoding, the networks and encoding are all CPU-bound; on the async executor they would stall
-//! every connection on that thread. So each frame becomes a job on one bounded channel drained by
-//! `workers` plain OS threads. The channel's capacity is the only queue: a full queue is answered
-//! at once (503) by [`Pool::try_submit`], or waited on by [`Pool::submit`] for streams that apply
+//! every connection on that thread. So each frame becomes a job for one of `workers` plain OS
+//! threads. One bounded queue holds the jobs no worker is free for: a full queue is answered at
+//! once (503) by [`Pool::try_submit`], or waited on by [`Pool::submit`] for streams that apply
 //! their own back-pressure. Memory therefore stays bounded by `queue × max-body` however many
-//! connections arrive, because the limit lives in one shared channel rather than per connection.
+//! connections arrive, because the limit lives in one shared queue rather than per connection.
+//!
+//! A job goes straight to the worker that became idle last (a stack, not a line). Below full
+//! load, as with one camera or one sequential client, the same worker then takes every frame and
+//! finds its plan's buffers and the weights still in its caches. Taking turns, as workers did
+//! when they queued for one receiver, cost each frame 0.6 ms more network time with two workers
+//! (the worker's work 17.41 ms against the core's 16.82 in `derain-loadgen --overhead-rounds 6`,
+//! and 16.42 against 16.54 with one worker; 2-core AMD EPYC family 25, 1280×720 JPEGs).
 
+use std::collections::VecDeque;
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::{Arc, Mutex, PoisonError};
+use std::sync::{mpsc as std_mpsc, Arc, Mutex, MutexGuard, PoisonError};
 use std::time::Instant;
 
 use axum::body::Bytes;
 use derain_core::{decode_frame, Limits, Pipeline, PipelineOutput};
 use image::DynamicImage;
-use tokio::sync::{mpsc, oneshot};
+use tokio::sync::{oneshot, OwnedSemaphorePermit, Semaphore, TryAcquireError};
 
 use crate::error::ApiError;
 use crate::frame::{FrameResult, FrameTimings, ImageFormat, WindowUse};
@@ -82,10 +90,40 @@ struct Job {
     turn: Option<Turn>,
 }
 
+/// A job waiting in the queue, holding its place there until a worker takes it.
+struct Waiting {
+    job: Job,
+    _room: OwnedSemaphorePermit,
+}
+
+/// What the submitters and the workers share.
+struct Dispatch {
+    state: Mutex<DispatchState>,
+    /// One permit per free place in the queue: `try_submit` takes one or refuses, `submit`
+    /// waits for one; a job handed straight to a worker gives its permit back at once.
+    room: Arc<Semaphore>,
+}
+
+#[derive(Default)]
+struct DispatchState {
+    /// Jobs no worker was free for, oldest first. Never holds a job while a worker is idle.
+    queue: VecDeque<Waiting>,
+    /// One sender per idle worker, the most recently idle last.
+    idle: Vec<std_mpsc::Sender<Job>>,
+    /// The pool was dropped: workers finish the queue and exit.
+    closed: bool,
+}
+
+impl Dispatch {
+    fn state(&self) -> MutexGuard<'_, DispatchState> {
+        self.state.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+}
+
 /// The inference workers and their queue. Dropping the pool lets the workers finish the queued
 /// jobs and exit.
 pub struct Pool {
-    sender: mpsc::Sender<Job>,
+    dispatch: Arc<Dispatch>,
     workers: usize,
     queue: usize,
     frames: usize,
@@ -118,22 +156,24 @@ impl Pool {
         let workers = workers.max(1);
         let queue = queue.max(1);
         let frames = engine.frames().max(1);
-        let (sender, receiver) = mpsc::channel::<Job>(queue);
-        let receiver = Arc::new(Mutex::new(receiver));
+        let dispatch = Arc::new(Dispatch {
+            state: Mutex::new(DispatchState::default()),
+            room: Arc::new(Semaphore::new(queue)),
+        });
         let limits = Arc::new(limits);
         for index in 0..workers {
             let worker = Worker {
                 engine: Arc::clone(&engine),
                 limits: Arc::clone(&limits),
                 metrics: Arc::clone(&metrics),
-                receiver: Arc::clone(&receiver),
+                dispatch: Arc::clone(&dispatch),
             };
             std::thread::Builder::new()
                 .name(format!("derain-worker-{index}"))
                 .spawn(move || worker.run())?;
         }
         Ok(Pool {
-            sender,
+            dispatch,
             workers,
             queue,
             frames,
@@ -169,7 +209,12 @@ impl Pool {
 
     /// Frames waiting for a worker now.
     pub fn queue_depth(&self) -> usize {
-        self.queue - self.sender.capacity()
+        self.dispatch.state().queue.len()
+    }
+
+    /// Workers waiting for a frame now.
+    pub fn idle_workers(&self) -> usize {
+        self.dispatch.state().idle.len()
     }
 
     /// Queues a frame, or refuses it at once when the queue is full. With `history`, the frame
@@ -180,16 +225,16 @@ impl Pool {
         format: ImageFormat,
         history: Option<&Arc<SharedHistory>>,
     ) -> Result<Ticket, ApiError> {
-        match self.sender.try_reserve() {
-            Ok(permit) => Ok(self.send(permit, frame, format, history)),
-            Err(mpsc::error::TrySendError::Full(())) => {
+        match Arc::clone(&self.dispatch.room).try_acquire_owned() {
+            Ok(room) => self.send(room, frame, format, history),
+            Err(TryAcquireError::NoPermits) => {
                 self.metrics.queue_rejected.inc();
                 Err(ApiError::Overloaded {
                     workers: self.workers,
                     queue: self.queue,
                 })
             }
-            Err(mpsc::error::TrySendError::Closed(())) => Err(ApiError::ShuttingDown),
+            Err(TryAcquireError::Closed) => Err(ApiError::ShuttingDown),
         }
     }
 
@@ -202,35 +247,55 @@ impl Pool {
         format: ImageFormat,
         history: Option<&Arc<SharedHistory>>,
     ) -> Result<Ticket, ApiError> {
-        let permit = self
-            .sender
-            .reserve()
+        let room = Arc::clone(&self.dispatch.room)
+            .acquire_owned()
             .await
             .map_err(|_| ApiError::ShuttingDown)?;
-        Ok(self.send(permit, frame, format, history))
+        self.send(room, frame, format, history)
     }
 
-    /// Sends into a reserved slot; counting before the send keeps the gauge from dipping below
-    /// zero when a worker takes the job at once. The stream's turn is issued here, with the
-    /// slot in hand, so turns follow queue order (what lets a worker wait for earlier turns).
+    /// Hands the job to the most recently idle worker, or queues it (holding `room`) when every
+    /// worker is busy. The stream's turn is issued under the dispatch lock, so turns follow the
+    /// order in which workers get the jobs (what lets a worker wait for earlier turns).
     fn send(
         &self,
-        permit: mpsc::Permit<'_, Job>,
+        room: OwnedSemaphorePermit,
         frame: Bytes,
         format: ImageFormat,
         history: Option<&Arc<SharedHistory>>,
-    ) -> Ticket {
+    ) -> Result<Ticket, ApiError> {
         let (reply, receiver) = oneshot::channel();
-        let job = Job {
+        let mut state = self.dispatch.state();
+        if state.closed {
+            return Err(ApiError::ShuttingDown);
+        }
+        let mut job = Job {
             frame,
             format,
             enqueued: Instant::now(),
             reply,
             turn: history.map(SharedHistory::issue),
         };
+        while let Some(worker) = state.idle.pop() {
+            match worker.send(job) {
+                Ok(()) => return Ok(Ticket(receiver)),
+                // A worker that has exited (it panicked outside a job): try the next one.
+                Err(std_mpsc::SendError(returned)) => job = returned,
+            }
+        }
         self.metrics.queue_depth.inc();
-        permit.send(job);
-        Ticket(receiver)
+        state.queue.push_back(Waiting { job, _room: room });
+        Ok(Ticket(receiver))
+    }
+}
+
+impl Drop for Pool {
+    fn drop(&mut self) {
+        let mut state = self.dispatch.state();
+        state.closed = true;
+        // Idle workers wake to an empty inbox and exit; busy ones finish the queue first.
+        state.idle.clear();
+        self.dispatch.room.close();
     }
 }
 
@@ -238,21 +303,12 @@ struct Worker {
     engine: Arc<dyn Engine>,
     limits: Arc<Limits>,
     metrics: Arc<Metrics>,
-    receiver: Arc<Mutex<mpsc::Receiver<Job>>>,
+    dispatch: Arc<Dispatch>,
 }
 
 impl Worker {
     fn run(self) {
-        loop {
-            // Only the idle worker waiting for the next job holds the lock; the others are busy
-            // or queued behind it, so the lock costs nothing.
-            let job = self
-                .receiver
-                .lock()
-                .unwrap_or_else(PoisonError::into_inner)
-                .blocking_recv();
-            let Some(mut job) = job else { return };
-            self.metrics.queue_depth.dec();
+        while let Some(mut job) = self.next_job() {
             if job.reply.is_closed() {
                 // The client went away (disconnect, timeout, a dropped stale frame): skip the work
                 // (dropping the job gives its stream turn up).
@@ -269,6 +325,31 @@ impl Worker {
                 });
             // A closed receiver means the client gave up meanwhile; nothing to tell.
             let _ = job.reply.send(outcome);
+        }
+    }
+
+    /// The oldest queued job, or else the next one handed to this worker once it is idle; None
+    /// when the pool is dropped and the queue is empty.
+    fn next_job(&self) -> Option<Job> {
+        loop {
+            let inbox = {
+                let mut state = self.dispatch.state();
+                if let Some(waiting) = state.queue.pop_front() {
+                    self.metrics.queue_depth.dec();
+                    // Dropping `waiting`'s permit frees its place in the queue.
+                    return Some(waiting.job);
+                }
+                if state.closed {
+                    return None;
+                }
+                let (sender, inbox) = std_mpsc::channel();
+                state.idle.push(sender);
+                inbox
+            };
+            // Err: the pool was dropped while this worker was idle; look at the queue again.
+            if let Ok(job) = inbox.recv() {
+                return Some(job);
+            }
         }
     }
 
@@ -318,5 +399,171 @@ impl Worker {
             timings,
             window,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Condvar;
+    use std::time::Duration;
+
+    use derain_core::image::{codecs::png::PngEncoder, ExtendedColorType, ImageEncoder};
+
+    use super::*;
+
+    /// Answers every frame with itself, once `open`, and records which worker ran it.
+    #[derive(Default)]
+    struct Recorder {
+        /// Frames that reached the engine (ran or waiting for the gate).
+        entered: std::sync::atomic::AtomicUsize,
+        open: Mutex<bool>,
+        opened: Condvar,
+        threads: Mutex<Vec<String>>,
+    }
+
+    impl Recorder {
+        fn gated() -> Arc<Recorder> {
+            Arc::new(Recorder::default())
+        }
+
+        fn open() -> Arc<Recorder> {
+            let recorder = Recorder::gated();
+            recorder.let_through();
+            recorder
+        }
+
+        fn let_through(&self) {
+            *self.open.lock().unwrap() = true;
+            self.opened.notify_all();
+        }
+
+        fn entered(&self) -> usize {
+            self.entered.load(std::sync::atomic::Ordering::SeqCst)
+        }
+
+        fn threads(&self) -> Vec<String> {
+            self.threads.lock().unwrap().clone()
+        }
+    }
+
+    impl Engine for Recorder {
+        fn run(&self, frame: &DynamicImage) -> derain_core::Result<PipelineOutput> {
+            self.entered
+                .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            let mut open = self.open.lock().unwrap();
+            while !*open {
+                open = self.opened.wait(open).unwrap();
+            }
+            drop(open);
+            let thread = std::thread::current().name().unwrap_or("?").to_owned();
+            self.threads.lock().unwrap().push(thread);
+            Ok(PipelineOutput {
+                derained: frame.to_rgb8(),
+                steering_derained_deg: 0.0,
+                steering_raw_deg: 0.0,
+                timings: Default::default(),
+                history_reset: None,
+            })
+        }
+    }
+
+    fn frame() -> Bytes {
+        let mut png = Vec::new();
+        PngEncoder::new(&mut png)
+            .write_image(&[90; 8 * 8 * 3], 8, 8, ExtendedColorType::Rgb8)
+            .unwrap();
+        Bytes::from(png)
+    }
+
+    fn pool(engine: &Arc<Recorder>, workers: usize, queue: usize) -> Pool {
+        let metrics = Arc::new(Metrics::new().unwrap());
+        Pool::start(engine.clone(), Limits::default(), workers, queue, metrics).unwrap()
+    }
+
+    async fn until(mut condition: impl FnMut() -> bool) {
+        let waited = tokio::time::timeout(Duration::from_secs(20), async {
+            while !condition() {
+                tokio::time::sleep(Duration::from_millis(2)).await;
+            }
+        })
+        .await;
+        assert!(waited.is_ok(), "condition not reached");
+    }
+
+    #[tokio::test]
+    async fn one_client_at_a_time_keeps_to_the_worker_idle_last() {
+        let engine = Recorder::open();
+        let pool = pool(&engine, 3, 4);
+        for _ in 0..8 {
+            // As a sequential client does: the next frame comes after the reply, with the
+            // worker back among the idle ones.
+            until(|| pool.idle_workers() == 3).await;
+            let ticket = pool.try_submit(frame(), ImageFormat::Png, None).unwrap();
+            ticket.result().await.unwrap();
+        }
+        let threads = engine.threads();
+        assert_eq!(threads.len(), 8);
+        assert!(
+            threads.iter().all(|thread| *thread == threads[0]),
+            "frames taken in turns: {threads:?}"
+        );
+    }
+
+    #[tokio::test]
+    async fn busy_workers_queue_frames_until_the_queue_is_full() {
+        let engine = Recorder::gated();
+        let pool = pool(&engine, 2, 2);
+        let running: Vec<_> = (0..2)
+            .map(|_| pool.try_submit(frame(), ImageFormat::Png, None).unwrap())
+            .collect();
+        until(|| engine.entered() == 2).await;
+        let queued: Vec<_> = (0..2)
+            .map(|_| pool.try_submit(frame(), ImageFormat::Png, None).unwrap())
+            .collect();
+        assert_eq!(pool.queue_depth(), 2);
+        let refused = pool.try_submit(frame(), ImageFormat::Png, None);
+        assert!(matches!(refused, Err(ApiError::Overloaded { .. })));
+
+        // A stream's frame waits for room instead, and gets in once a worker takes a frame.
+        let waiting = pool.submit(frame(), ImageFormat::Png, None);
+        engine.let_through();
+        let waited = waiting.await.unwrap();
+        for ticket in running.into_iter().chain(queued).chain([waited]) {
+            ticket.result().await.unwrap();
+        }
+        assert_eq!(engine.threads().len(), 5);
+        assert_eq!(pool.queue_depth(), 0);
+    }
+
+    #[tokio::test]
+    async fn dropping_the_pool_finishes_the_queued_frames_and_stops_the_workers() {
+        let engine = Recorder::gated();
+        let pool = pool(&engine, 1, 4);
+        let first = pool.try_submit(frame(), ImageFormat::Png, None).unwrap();
+        until(|| engine.entered() == 1).await;
+        let queued: Vec<_> = (0..3)
+            .map(|_| pool.try_submit(frame(), ImageFormat::Png, None).unwrap())
+            .collect();
+        drop(pool);
+        engine.let_through();
+        for ticket in std::iter::once(first).chain(queued) {
+            ticket.result().await.unwrap();
+        }
+        // The worker's handle on the engine goes with its thread.
+        until(|| Arc::strong_count(&engine) == 1).await;
+    }
+
+    #[tokio::test]
+    async fn a_frame_whose_client_left_is_skipped() {
+        let engine = Recorder::gated();
+        let pool = pool(&engine, 1, 4);
+        let first = pool.try_submit(frame(), ImageFormat::Png, None).unwrap();
+        until(|| engine.entered() == 1).await;
+        drop(pool.try_submit(frame(), ImageFormat::Png, None).unwrap());
+        let last = pool.try_submit(frame(), ImageFormat::Png, None).unwrap();
+        engine.let_through();
+        first.result().await.unwrap();
+        last.result().await.unwrap();
+        assert_eq!(engine.threads().len(), 2, "the abandoned frame never ran");
     }
 }

@@ -25,6 +25,10 @@ use derain_server::{serve, AppState, Settings};
 use futures_util::{SinkExt, StreamExt};
 use tokio_tungstenite::tungstenite::Message;
 
+mod overhead;
+
+use overhead::{overhead_rounds, FrameBreakdown};
+
 #[derive(Debug, Parser)]
 #[command(about = "Load-test derain-server against the core, with the same frames")]
 struct Args {
@@ -121,6 +125,8 @@ struct Tally {
     latencies: Vec<Duration>,
     errors: usize,
     refused_503: usize,
+    /// HTTP frames only: where each answered frame's time went, from its `server-timing`.
+    breakdowns: Vec<FrameBreakdown>,
 }
 
 impl Tally {
@@ -128,6 +134,7 @@ impl Tally {
         self.latencies.extend(other.latencies);
         self.errors += other.errors;
         self.refused_503 += other.refused_503;
+        self.breakdowns.extend(other.breakdowns);
     }
 }
 
@@ -387,46 +394,56 @@ async fn http_stage(
 ) -> anyhow::Result<Stage> {
     let started = Instant::now();
     let url = format!("http://{addr}/derain");
-    let tasks: Vec<_> = (0..clients)
-        .map(|client_index| {
-            let frames = Arc::clone(frames);
-            let url = url.clone();
-            tokio::spawn(async move {
-                let client = reqwest::Client::new();
-                let mut tally = Tally::default();
-                for i in 0..per_client {
-                    if started.elapsed() > cap {
-                        break;
-                    }
-                    let t0 = Instant::now();
-                    let frame = &frames[(i + client_index) % frames.len()];
-                    let sent = client
-                        .post(&url)
-                        .header("content-type", frame.content_type)
-                        .body(frame.bytes.clone())
-                        .send()
-                        .await;
-                    match sent {
-                        Ok(response) if response.status().is_success() => {
-                            if response.bytes().await.is_ok() {
-                                tally.latencies.push(t0.elapsed());
-                            } else {
-                                tally.errors += 1;
+    let tasks: Vec<_> =
+        (0..clients)
+            .map(|client_index| {
+                let frames = Arc::clone(frames);
+                let url = url.clone();
+                tokio::spawn(async move {
+                    let client = reqwest::Client::new();
+                    let mut tally = Tally::default();
+                    for i in 0..per_client {
+                        if started.elapsed() > cap {
+                            break;
+                        }
+                        let t0 = Instant::now();
+                        let frame = &frames[(i + client_index) % frames.len()];
+                        let sent = client
+                            .post(&url)
+                            .header("content-type", frame.content_type)
+                            .body(frame.bytes.clone())
+                            .send()
+                            .await;
+                        match sent {
+                            Ok(response) if response.status().is_success() => {
+                                let server_timing = response
+                                    .headers()
+                                    .get("server-timing")
+                                    .and_then(|value| value.to_str().ok())
+                                    .map(str::to_owned);
+                                if response.bytes().await.is_ok() {
+                                    let latency = t0.elapsed();
+                                    tally.latencies.push(latency);
+                                    tally.breakdowns.extend(server_timing.and_then(|timing| {
+                                        FrameBreakdown::parse(&timing, latency)
+                                    }));
+                                } else {
+                                    tally.errors += 1;
+                                }
                             }
+                            Ok(response) if response.status() == 503 => {
+                                tally.refused_503 += 1;
+                                // Honour Retry-After loosely: back off one frame's time, not a second,
+                                // so the stage measures the server rather than the wait.
+                                tokio::time::sleep(Duration::from_millis(20)).await;
+                            }
+                            Ok(_) | Err(_) => tally.errors += 1,
                         }
-                        Ok(response) if response.status() == 503 => {
-                            tally.refused_503 += 1;
-                            // Honour Retry-After loosely: back off one frame's time, not a second,
-                            // so the stage measures the server rather than the wait.
-                            tokio::time::sleep(Duration::from_millis(20)).await;
-                        }
-                        Ok(_) | Err(_) => tally.errors += 1,
                     }
-                }
-                tally
+                    tally
+                })
             })
-        })
-        .collect();
+            .collect();
     let mut tallies = Vec::with_capacity(clients);
     for task in tasks {
         tallies.push(task.await?);
@@ -574,79 +591,6 @@ async fn soak(
     Ok(())
 }
 
-/// The core and one sequential HTTP client, taking turns round by round. On a shared machine the
-/// speed drifts between stages run minutes apart (the table's overhead row moved by +-8 points
-/// between runs); alternating puts each pair seconds apart. Prints each round and the summary.
-async fn overhead_rounds(
-    pipeline: &Arc<Pipeline>,
-    addr: SocketAddr,
-    frames: &Arc<Vec<Frame>>,
-    per_round: usize,
-    rounds: usize,
-    cap: Duration,
-) -> anyhow::Result<()> {
-    println!("\n| round | core p50 ms | HTTP POST p50 ms | overhead |");
-    println!("|---:|---:|---:|---:|");
-    let (mut core_p50s, mut http_p50s) = (Vec::with_capacity(rounds), Vec::with_capacity(rounds));
-    for round in 1..=rounds {
-        let core = core_stage(pipeline, frames, 1, per_round, cap).await?;
-        let http = http_stage(addr, frames, 1, per_round, cap).await?;
-        if core.frames() == 0 || http.frames() == 0 || http.tally.errors > 0 {
-            bail!(
-                "overhead round {round}: {} core frames, {} HTTP frames, {} HTTP errors",
-                core.frames(),
-                http.frames(),
-                http.tally.errors
-            );
-        }
-        let (core_p50, http_p50) = (core.percentile(0.5), http.percentile(0.5));
-        println!(
-            "| {round} | {core_p50:.2} | {http_p50:.2} | {:+.1}% |",
-            (http_p50 / core_p50 - 1.0) * 100.0
-        );
-        core_p50s.push(core_p50);
-        http_p50s.push(http_p50);
-    }
-    let summary = overhead_summary(&core_p50s, &http_p50s);
-    println!(
-        "sequential HTTP overhead over {rounds} alternating rounds: {:+.1}% of the best p50s ({:.2} vs {:.2} ms), median of the rounds {:+.1}%",
-        summary.best_percent, summary.best_http_ms, summary.best_core_ms, summary.median_percent
-    );
-    Ok(())
-}
-
-/// The overhead of the rounds: best (lowest) p50 of each side, and the median of the per-round
-/// ratios, in percent of the core's time.
-#[derive(Debug, PartialEq)]
-struct OverheadSummary {
-    best_core_ms: f64,
-    best_http_ms: f64,
-    best_percent: f64,
-    median_percent: f64,
-}
-
-fn overhead_summary(core_p50s: &[f64], http_p50s: &[f64]) -> OverheadSummary {
-    let best = |values: &[f64]| values.iter().copied().fold(f64::INFINITY, f64::min);
-    let (best_core_ms, best_http_ms) = (best(core_p50s), best(http_p50s));
-    let mut ratios: Vec<f64> = core_p50s
-        .iter()
-        .zip(http_p50s)
-        .map(|(core, http)| (http / core - 1.0) * 100.0)
-        .collect();
-    ratios.sort_by(f64::total_cmp);
-    let median_percent = match ratios.len() {
-        0 => f64::NAN,
-        n if n % 2 == 1 => ratios[n / 2],
-        n => (ratios[n / 2 - 1] + ratios[n / 2]) / 2.0,
-    };
-    OverheadSummary {
-        best_core_ms,
-        best_http_ms,
-        best_percent: (best_http_ms / best_core_ms - 1.0) * 100.0,
-        median_percent,
-    }
-}
-
 fn print_table(stages: &[Stage], workers: usize) {
     let core_1 = stages.first().map(|core| core.percentile(0.5));
     let core_n_fps = stages.get(1).map(Stage::fps);
@@ -696,19 +640,6 @@ fn print_rss(label: &str) {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn overhead_is_the_best_p50s_and_the_median_of_the_rounds() {
-        let summary = overhead_summary(&[20.0, 22.0, 21.0], &[21.0, 22.0, 23.1]);
-        assert_eq!(summary.best_core_ms, 20.0);
-        assert_eq!(summary.best_http_ms, 21.0);
-        assert!((summary.best_percent - 5.0).abs() < 1e-9);
-        // rounds: +5%, 0%, +10%: the median is +5%
-        assert!((summary.median_percent - 5.0).abs() < 1e-9);
-        let even = overhead_summary(&[10.0, 10.0], &[11.0, 10.0]);
-        assert!((even.median_percent - 5.0).abs() < 1e-9);
-        assert!(overhead_summary(&[], &[]).median_percent.is_nan());
-    }
 
     #[test]
     fn sizes_parse_as_a_side_or_width_by_height() {
