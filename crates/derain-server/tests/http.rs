@@ -599,6 +599,17 @@ async fn operations_endpoints() {
     assert_eq!(ready["status"], "ready");
     assert_eq!(ready["workers"], 2);
     assert_eq!(ready["queue_capacity"], 8);
+    // Nothing to do: both workers wait (they register as they start).
+    eventually(|| async {
+        let ready: Value = reqwest::get(server.url("/readyz"))
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        ready["idle_workers"] == 2
+    })
+    .await;
 
     let models = server.get_json("/models").await;
     assert_eq!(models["derain"]["kind"], "derain");

@@ -25,6 +25,7 @@ pub async fn readyz(State(state): State<AppState>) -> Response {
         "workers": state.pool.workers(),
         "queue_capacity": state.pool.queue_capacity(),
         "queue_depth": state.pool.queue_depth(),
+        "idle_workers": state.pool.idle_workers(),
     }))
     .into_response()
 }
