@@ -21,7 +21,9 @@ median what a busy machine gave.
 - ``--server`` also runs ``derain-loadgen`` (the release build, ``cargo build --release -p
   derain-server``, or else the dev build ``cargo test`` leaves) with camera-sized JPEG frames, real ones from ``../shared/real/`` when
   present: one sequential HTTP client against the core (the HTTP overhead, also from 5 rounds in
-  which the two take turns) and one WebSocket stream (frames/s derain + steer), and prints its table.
+  which the two take turns, each round's HTTP frames split by their ``server-timing`` into work,
+  encoding, queue and the rest) and one WebSocket stream (frames/s derain + steer), and prints its
+  table.
 
 Without ``models/derain.onnx`` / ``models/pilotnet.onnx`` (and no flags) it exports random-initialised
 stand-ins (derain_net width 32, PilotNet) to ``target/bench-models/``: speed does not depend on the
