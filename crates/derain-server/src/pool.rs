@@ -535,12 +535,18 @@ mod tests {
         assert_eq!(pool.queue_depth(), 0);
     }
 
-    #[tokio::test]
-    async fn dropping_the_pool_finishes_the_queued_frames_and_stops_the_workers() {
+    /// One worker held at the gate by a first frame (returned), room for four more.
+    async fn one_busy_worker() -> (Arc<Recorder>, Pool, Ticket) {
         let engine = Recorder::gated();
         let pool = pool(&engine, 1, 4);
         let first = pool.try_submit(frame(), ImageFormat::Png, None).unwrap();
         until(|| engine.entered() == 1).await;
+        (engine, pool, first)
+    }
+
+    #[tokio::test]
+    async fn dropping_the_pool_finishes_the_queued_frames_and_stops_the_workers() {
+        let (engine, pool, first) = one_busy_worker().await;
         let queued: Vec<_> = (0..3)
             .map(|_| pool.try_submit(frame(), ImageFormat::Png, None).unwrap())
             .collect();
@@ -555,10 +561,7 @@ mod tests {
 
     #[tokio::test]
     async fn a_frame_whose_client_left_is_skipped() {
-        let engine = Recorder::gated();
-        let pool = pool(&engine, 1, 4);
-        let first = pool.try_submit(frame(), ImageFormat::Png, None).unwrap();
-        until(|| engine.entered() == 1).await;
+        let (engine, pool, first) = one_busy_worker().await;
         drop(pool.try_submit(frame(), ImageFormat::Png, None).unwrap());
         let last = pool.try_submit(frame(), ImageFormat::Png, None).unwrap();
         engine.let_through();
