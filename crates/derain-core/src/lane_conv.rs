@@ -1,6 +1,6 @@
 //! A direct convolution of any kernel size, stride and padding with the output channels in the
-//! vector lanes, as a tract op: PilotNet's 5×5 stride-2 and 3×3 layers, derain_net's narrow
-//! encoder and code layers.
+//! vector lanes, as a tract op: PilotNet's 5×5 stride-2 and 3×3 layers, derain_net's 4×4 stride-2
+//! encoder and its code layer.
 //!
 //! tract 0.23 computes these as an im2col matrix product whose rows are the output channels
 //! (24-64 here: one or two of its tiles, 36 fits none) and whose depth is `C_in · k²`: on the 2-core
@@ -514,6 +514,9 @@ mod tests {
         for s in [
             // PilotNet's first two layers, shrunk: 5×5 stride 2, no padding, 36 channels
             shape(3, 13, 29, 24, 5, 2, [0; 4]),
+            // derain_net's encoder, shrunk: 4×4 stride 2, one pixel of padding
+            shape(3, 16, 34, 16, 4, 2, [1; 4]),
+            shape(16, 8, 10, 32, 4, 2, [1; 4]),
             shape(4, 11, 17, 36, 5, 2, [0; 4]),
             // 3×3 stride 1, an odd block count, every remainder width
             shape(5, 6, 9, 8, 3, 1, [0; 4]),

@@ -19,15 +19,21 @@
 //! It replaces a `Conv` only where it fits exactly ([`eligible`]): f32, NCHW, one group, a 4×4
 //! kernel in OIHW with stride 2, no dilation, one pixel of padding on every side, an even input,
 //! a multiple of eight output channels and an output at least eight pixels wide and a multiple of
-//! eight. The x86-64 build picks an AVX2 + FMA copy of the loop at run time and falls back to the
-//! portable one elsewhere.
+//! eight.
+//!
+//! On a CPU with AVX2 + FMA these layers go to [`crate::lane_conv`] instead, which is planned
+//! first: its loop (output channels in the lanes, twelve accumulators, two weight vectors and six
+//! broadcasts for twelve multiply-adds, where this one loads nine vectors for eight) ran the
+//! shipped model's encoder.1-3 15-22% faster than this op's AVX2 copy (node profile, two pairs on
+//! the 2-core Zen 3: 1.09 → 0.92, 1.13 → 0.88, 1.02 → 0.85 ms; encoder.0 and .4 level), the whole
+//! model 12.28 → 11.43 and 14.67 → 13.21 ms. That copy is gone; this op is the portable loop for
+//! the CPUs the lane loop does not run on.
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 
 use crate::direct_conv::{
-    host_has_avx2_fma, plain_conv, replace_with_direct_ops, Activation, ConstantWeights,
-    FusesActivation,
+    plain_conv, replace_with_direct_ops, Activation, ConstantWeights, FusesActivation,
 };
 
 /// Output pixels computed together: eight f32, one 256-bit vector.
@@ -203,15 +209,7 @@ fn run_blocked(
     assert_eq!(bias.len(), s.oc);
     assert_eq!(out.len(), s.oc * s.h_out() * s.w_out());
     let planes = parity_planes(s, x);
-    #[cfg(target_arch = "x86_64")]
-    {
-        if host_has_avx2_fma() {
-            // SAFETY: the CPU has AVX2 and FMA, the only features the function is compiled for.
-            unsafe { accumulate_avx2_fma(s, &planes, weights, bias, act, out) };
-            return;
-        }
-    }
-    accumulate::<false>(s, &planes, weights, bias, act, out);
+    accumulate(s, &planes, weights, bias, act, out);
 }
 
 /// The zero-padded input split by padded column parity: `[c_in][parity][h + 2][w / 2 + 1]`.
@@ -251,75 +249,12 @@ fn blocked_weights(s: &StridedConvShape, kernel: &[f32]) -> Vec<f32> {
     out
 }
 
-/// [`accumulate`] written with AVX2 + FMA intrinsics, so that the register blocking (eight 8-lane
-/// accumulators, each loaded input vector feeding eight FMAs) does not depend on the
-/// auto-vectoriser: 1.1 ms for the second encoder layer (32 × 256 × 4096, 59 GFLOP/s) on the 2-core
-/// Zen 4, where tract's lazy im2col product takes 3.0 ms and OpenBLAS's GEMM alone 1.4 ms.
-///
-/// # Safety
-/// The CPU must have AVX2 and FMA, and the slices the sizes [`conv4x4_stride2`] checks.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[allow(clippy::needless_range_loop)] // constant-index accumulators stay in registers
-unsafe fn accumulate_avx2_fma(
-    s: &StridedConvShape,
-    planes: &[f32],
-    weights: &[f32],
-    bias: &[f32],
-    act: Activation,
-    out: &mut [f32],
-) {
-    use std::arch::x86_64::*;
-    const { assert!(LANES == 8 && OC_BLOCK == 8) };
-    let floor = _mm256_set1_ps(act.floor());
-    let (rows, half) = s.plane_dims();
-    let (h_out, w_out) = (s.h_out(), s.w_out());
-    let taps = s.c_in * K * K;
-    let planes = planes.as_ptr();
-    for block in 0..s.oc / OC_BLOCK {
-        let block_weights = weights[block * taps * OC_BLOCK..][..taps * OC_BLOCK].as_ptr();
-        let block_bias = &bias[block * OC_BLOCK..][..OC_BLOCK];
-        for oy in 0..h_out {
-            for ox in (0..w_out).step_by(LANES) {
-                let mut acc = [_mm256_setzero_ps(); OC_BLOCK];
-                for o in 0..OC_BLOCK {
-                    acc[o] = _mm256_set1_ps(block_bias[o]);
-                }
-                let mut w = block_weights;
-                for c in 0..s.c_in {
-                    for ky in 0..K {
-                        // SAFETY (every pointer below): rows 2·oy + ky ≤ h + 1 < rows, and the
-                        // eight floats from ox + kx / 2 end at most at w_out < half.
-                        let row = 2 * oy + ky;
-                        let even = planes.add(((c * 2) * rows + row) * half + ox);
-                        let odd = planes.add(((c * 2 + 1) * rows + row) * half + ox);
-                        for input in [even, odd, even.add(1), odd.add(1)] {
-                            let v = _mm256_loadu_ps(input);
-                            for o in 0..OC_BLOCK {
-                                acc[o] =
-                                    _mm256_fmadd_ps(v, _mm256_broadcast_ss(&*w.add(o)), acc[o]);
-                            }
-                            w = w.add(OC_BLOCK);
-                        }
-                    }
-                }
-                for o in 0..OC_BLOCK {
-                    let dst =
-                        &mut out[((block * OC_BLOCK + o) * h_out + oy) * w_out + ox..][..LANES];
-                    _mm256_storeu_ps(dst.as_mut_ptr(), _mm256_max_ps(floor, acc[o]));
-                }
-            }
-        }
-    }
-}
-
-/// The register-blocked loop. `FUSED`: multiply-add as one rounding (`mul_add`, an FMA
-/// instruction where the caller is compiled with it; a library call otherwise, so the portable
-/// path multiplies and adds).
+/// The register-blocked loop (portable: eight output channels × eight pixels of accumulators, each
+/// loaded input vector feeding eight multiply-adds, left to the compiler's vectoriser).
 // Index loops over the constant-size accumulator keep it in registers (see tract's BlockedConv).
 #[allow(clippy::needless_range_loop)]
 #[inline(always)]
-fn accumulate<const FUSED: bool>(
+fn accumulate(
     s: &StridedConvShape,
     planes: &[f32],
     weights: &[f32],
@@ -354,11 +289,7 @@ fn accumulate<const FUSED: bool>(
                                 .expect("a slice of OC_BLOCK floats");
                             for o in 0..OC_BLOCK {
                                 for l in 0..LANES {
-                                    acc[o][l] = if FUSED {
-                                        v[l].mul_add(wv[o], acc[o][l])
-                                    } else {
-                                        acc[o][l] + v[l] * wv[o]
-                                    };
+                                    acc[o][l] += v[l] * wv[o];
                                 }
                             }
                         }
@@ -442,7 +373,7 @@ mod tests {
     }
 
     #[test]
-    fn both_loops_apply_the_activation() {
+    fn the_loop_applies_the_activation() {
         let s = StridedConvShape {
             c_in: 4,
             h: 8,
@@ -450,18 +381,14 @@ mod tests {
             oc: 8,
         };
         let (x, kernel, bias) = (values(4 * 8 * 32, 4), values(8 * 4 * 16, 5), values(8, 6));
-        let (planes, weights) = (parity_planes(&s, &x), blocked_weights(&s, &kernel));
+        let weights = blocked_weights(&s, &kernel);
         for act in [Activation::Identity, Activation::Relu] {
             let mut want = reference(&s, &x, &kernel, &bias);
             want.iter_mut().for_each(|v| *v = act.apply(*v));
-            let mut dispatched = vec![0.0; 8 * 4 * 16];
-            run_blocked(&s, &x, &weights, &bias, act, &mut dispatched);
-            let mut portable = vec![0.0; 8 * 4 * 16];
-            accumulate::<false>(&s, &planes, &weights, &bias, act, &mut portable);
-            for (name, got) in [("dispatched", &dispatched), ("portable", &portable)] {
-                let worst = max_abs_difference(got, &want);
-                assert!(worst <= 1e-5, "{name} {act:?}: max abs difference {worst}");
-            }
+            let mut got = vec![0.0; 8 * 4 * 16];
+            run_blocked(&s, &x, &weights, &bias, act, &mut got);
+            let worst = max_abs_difference(&got, &want);
+            assert!(worst <= 1e-5, "{act:?}: max abs difference {worst}");
         }
     }
 

@@ -258,10 +258,10 @@ fn the_conv_transpose_rewrite_changes_nothing_but_speed() {
     assert!(diff <= 1e-5, "rewrite moved the output by {diff:e}");
 }
 
-/// The encoder's 4×4 stride-2 layers (eight or more output channels in eights, an output eight or
-/// more pixels wide in eights), the decoder's upsamplers (output channels in eights) and the
-/// 3-channel output layer run in the crate's direct loops, PilotNet's convolutions in the
-/// lane loop, tract's lowering everywhere else; `every_lowering_matches_torch_and_onnxruntime`
+/// The encoder's 4×4 stride-2 layers and PilotNet's convolutions run in the lane loop (the
+/// strided loop where the CPU has no AVX2 + FMA), the decoder's upsamplers (output channels in
+/// eights) and the 3-channel output layer in the crate's direct transposed loops, tract's lowering
+/// everywhere else; `every_lowering_matches_torch_and_onnxruntime`
 /// checks both compute the same.
 #[test]
 fn the_direct_strided_convolutions_are_in_the_plan_where_they_fit() {
@@ -285,10 +285,19 @@ fn the_direct_strided_convolutions_are_in_the_plan_where_they_fit() {
         direct_strided_conv: false,
         ..LoadOptions::default()
     };
-    assert!(direct_nodes(&LoadOptions::default(), "DirectStridedConv4x4") >= 1);
     assert_eq!(direct_nodes(&off, "DirectStridedConv4x4"), 0);
-    // the transposed loop needs AVX2 + FMA; elsewhere tract's lowering stays
-    if cfg!(target_arch = "x86_64") && avx2_fma() {
+    // the transposed and lane loops need AVX2 + FMA; elsewhere tract's lowering stays, and the
+    // encoder's 4×4 stride-2 layers go to the portable strided loop
+    if !(cfg!(target_arch = "x86_64") && avx2_fma()) {
+        assert!(direct_nodes(&LoadOptions::default(), "DirectStridedConv4x4") >= 1);
+    } else {
+        // the encoder's 4×4 stride-2 layers (and the code layer) in the lane loop
+        assert_eq!(
+            direct_nodes(&LoadOptions::default(), "DirectStridedConv4x4"),
+            0
+        );
+        assert!(direct_nodes(&LoadOptions::default(), "LaneConv") >= 2);
+        assert_eq!(direct_nodes(&off, "LaneConv"), 0);
         // the output layer and the decoder's upsamplers with output channels in eights
         let op = "DirectStridedConvTranspose4x4";
         assert!(direct_nodes(&LoadOptions::default(), op) >= 2);
