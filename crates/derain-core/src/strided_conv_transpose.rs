@@ -326,6 +326,10 @@ fn accumulate_portable(
 
 /// The loop with AVX2 + FMA: per output row and eight input columns, two 8-lane accumulators per
 /// output channel (even and odd output columns), three loads per input row serving both.
+/// Measured and dropped (2026-12-24, node profile of the shipped model's 3-channel output layer,
+/// alternating builds on the 2-core Zen 3): two blocks of eight columns together (twelve
+/// accumulators) 0.66-0.74 ms, and four accumulators per channel to shorten the chains of
+/// dependent multiply-adds 0.79-0.83 ms, against 0.58-0.63 ms for this loop.
 ///
 /// # Safety
 /// The CPU must have AVX2 and FMA, `OC == s.oc`, and the slices the sizes [`run`] checks.
