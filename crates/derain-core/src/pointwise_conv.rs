@@ -34,7 +34,11 @@ const VECTORS: usize = 3;
 /// The smallest map worth this op. tract's product packs (transposes) the activations first, which
 /// costs most on wide maps: on the 2-core Zen 4 (node profile, tract's time → this op's) the shipped
 /// model's 128² mix 1.85-1.95 → 0.70-0.90 ms, the 64² one 0.46 → 0.55, 32² 0.41-0.50 → 0.47,
-/// 16² (256 input channels) 0.28 → 0.43: below 90² pixels tract's product stays.
+/// 16² (256 input channels) 0.28 → 0.43: below 90² pixels tract's product stays. The 2-core Zen 3
+/// (2026-12-24, the same profile, alternating thresholds) favours this op further down: 64²
+/// 0.68-0.72 → 0.53-0.57 ms, 32² 0.60 → 0.48-0.51, 16² 0.38 → 0.44-0.46. The two CPUs disagree on
+/// 64² and 32², so the threshold stays where both gain; a prefetch of the planes' next lines and
+/// output channels as the outer loop changed nothing measurable there.
 const MIN_PIXELS: usize = 8192;
 
 /// Inputs `[1, c_i, h, w]` (their channels concatenated in order), output `[1, oc, h, w]`.
