@@ -32,14 +32,14 @@ const CHANNELS: usize = 4;
 const VECTORS: usize = 3;
 
 /// The smallest map worth this op. tract's product packs (transposes) the activations first, which
-/// costs most on wide maps: on the 2-core Zen 4 (node profile, tract's time → this op's) the shipped
-/// model's 128² mix 1.85-1.95 → 0.70-0.90 ms, the 64² one 0.46 → 0.55, 32² 0.41-0.50 → 0.47,
-/// 16² (256 input channels) 0.28 → 0.43: below 90² pixels tract's product stays. The 2-core Zen 3
-/// (2026-12-24, the same profile, alternating thresholds) favours this op further down: 64²
-/// 0.68-0.72 → 0.53-0.57 ms, 32² 0.60 → 0.48-0.51, 16² 0.38 → 0.44-0.46. The two CPUs disagree on
-/// 64² and 32², so the threshold stays where both gain; a prefetch of the planes' next lines and
-/// output channels as the outer loop changed nothing measurable there.
-const MIN_PIXELS: usize = 8192;
+/// costs most on wide maps. With the weights loaded as broadcast vectors ([`layout`]) this op
+/// takes the shipped model's 32² and 64² mixes from tract too (node profile of the 2-core Zen 3,
+/// three alternating rounds, the mix's nodes added up: 32² 0.57-0.61 → 0.41-0.43 ms, 64²
+/// 0.66-0.76 → 0.45-0.48; the 128² one, already this op's, 0.73-0.77 → 0.60-0.68 with the vector
+/// weights), and leaves the 16² one (256 input channels), where tract stays ahead (0.37-0.40
+/// against 0.44-0.48). Before the vector weights the 2-core Zen 4 had this op behind tract at 64²
+/// (0.55 against 0.46 ms) and level at 32² (0.47 against 0.41-0.50).
+const MIN_PIXELS: usize = 1024;
 
 /// Inputs `[1, c_i, h, w]` (their channels concatenated in order), output `[1, oc, h, w]`.
 #[derive(Debug, Clone, Hash, PartialEq, Eq)]
@@ -191,27 +191,44 @@ pub(crate) fn use_pointwise_convs(model: &mut TypedModel) -> TractResult<usize> 
     replace_with_ops_reading(model, eligible, PointwiseConv::new)
 }
 
-/// The OIHW kernel `[oc][c_in]` as `[oc / 4][c_in][4]` for the blocks of [`CHANNELS`] output
-/// channels (a block's four broadcasts side by side, its weights contiguous), then `[c_in][rest]`
-/// for the `oc % 4` channels left; [`weight`] says where each value went.
+/// The OIHW kernel `[oc][c_in]` as `[oc / 4][c_in][4][8]` for the blocks of [`CHANNELS`] output
+/// channels, each weight repeated across the eight lanes, then `[c_in][rest]` for the `oc % 4`
+/// channels left; [`weight`] says where each value went (its first lane).
+///
+/// The repeated weights are loaded as plain vectors: a broadcast from memory costs the loop's
+/// vector pipes a shuffle besides the load, and with four of them for every twelve multiply-adds
+/// the 1×1 loop ran 25-30% slower (a stand-alone copy of the loop, one core of the 2-core Zen 3:
+/// 32 → 16 channels over 128² pixels 0.56 → 0.44 ms, 256 → 128 over 16² 0.40 → 0.30 ms). Eight
+/// times the bytes: 16 KiB for the shipped model's 128² mix.
 fn layout(s: &PointwiseShape, kernel: &[f32]) -> Vec<f32> {
     let c_in = s.c_in();
-    let mut out = vec![0.0f32; s.oc * c_in];
+    let mut out = vec![0.0f32; weights_len(s)];
+    let full = s.oc - s.oc % CHANNELS;
     for o in 0..s.oc {
         for c in 0..c_in {
-            out[weight(s, o, c)] = kernel[o * c_in + c];
+            let value = kernel[o * c_in + c];
+            let at = weight(s, o, c);
+            let lanes = if o < full { LANES } else { 1 };
+            out[at..at + lanes].fill(value);
         }
     }
     out
 }
 
-/// Where [`layout`] puts output channel `o`'s weight for input channel `c`.
+/// How many floats [`layout`] writes.
+fn weights_len(s: &PointwiseShape) -> usize {
+    let full = s.oc - s.oc % CHANNELS;
+    s.c_in() * (full * LANES + (s.oc - full))
+}
+
+/// Where [`layout`] puts output channel `o`'s weight for input channel `c` (the first of its eight
+/// copies in a full block).
 fn weight(s: &PointwiseShape, o: usize, c: usize) -> usize {
     let (c_in, full) = (s.c_in(), s.oc - s.oc % CHANNELS);
     if o < full {
-        ((o / CHANNELS) * c_in + c) * CHANNELS + o % CHANNELS
+        (((o / CHANNELS) * c_in + c) * CHANNELS + o % CHANNELS) * LANES
     } else {
-        full * c_in + c * (s.oc - full) + (o - full)
+        full * c_in * LANES + c * (s.oc - full) + (o - full)
     }
 }
 
@@ -229,7 +246,7 @@ fn run(
     for (x, c) in xs.iter().zip(&s.channels) {
         assert_eq!(x.len(), c * s.pixels());
     }
-    assert_eq!(weights.len(), s.c_in() * s.oc);
+    assert_eq!(weights.len(), weights_len(s));
     assert_eq!(bias.len(), s.oc);
     assert_eq!(out.len(), s.oc * s.pixels());
     let planes: Vec<&[f32]> = xs.iter().flat_map(|x| x.chunks_exact(s.pixels())).collect();
@@ -351,12 +368,12 @@ unsafe fn block<const V: usize>(at: &Block, p0: usize, o0: usize, out: &mut [f32
             acc[o][v] = bias;
         }
     }
-    let weights = at.weights.add(o0 * s.c_in());
+    let weights = at.weights.add(o0 * s.c_in() * LANES);
     for (c, &plane) in at.planes.iter().enumerate() {
         let x: [__m256; V] = std::array::from_fn(|v| _mm256_loadu_ps(plane.add(p0 + v * LANES)));
-        let w = weights.add(c * CHANNELS);
+        let w = weights.add(c * CHANNELS * LANES);
         for o in 0..CHANNELS {
-            let wv = _mm256_broadcast_ss(&*w.add(o));
+            let wv = _mm256_loadu_ps(w.add(o * LANES));
             for v in 0..V {
                 acc[o][v] = _mm256_fmadd_ps(wv, x[v], acc[o][v]);
             }
