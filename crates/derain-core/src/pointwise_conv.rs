@@ -37,7 +37,7 @@ const VECTORS: usize = 3;
 /// three alternating rounds, the mix's nodes added up: 32² 0.57-0.61 → 0.41-0.43 ms, 64²
 /// 0.66-0.76 → 0.45-0.48; the 128² one, already this op's, 0.73-0.77 → 0.60-0.68 with the vector
 /// weights), and leaves the 16² one (256 input channels), where tract stays ahead (0.37-0.40
-/// against 0.44-0.48). Before the vector weights the 2-core Zen 4 had this op behind tract at 64²
+/// against 0.47-0.48). Before the vector weights the 2-core Zen 4 had this op behind tract at 64²
 /// (0.55 against 0.46 ms) and level at 32² (0.47 against 0.41-0.50).
 const MIN_PIXELS: usize = 1024;
 
