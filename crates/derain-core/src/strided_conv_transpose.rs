@@ -329,7 +329,9 @@ fn accumulate_portable(
 /// Measured and dropped (2026-12-24, node profile of the shipped model's 3-channel output layer,
 /// alternating builds on the 2-core Zen 3): two blocks of eight columns together (twelve
 /// accumulators) 0.66-0.74 ms, and four accumulators per channel to shorten the chains of
-/// dependent multiply-adds 0.79-0.83 ms, against 0.58-0.63 ms for this loop.
+/// dependent multiply-adds 0.79-0.83 ms, against 0.58-0.63 ms for this loop; the weights stored
+/// as vectors (what sped up `pointwise_conv.rs`) 0.64-0.80 against 0.65-0.90 ms, within the host's
+/// noise, for eight times the weights' bytes.
 ///
 /// # Safety
 /// The CPU must have AVX2 and FMA, `OC == s.oc`, and the slices the sizes [`run`] checks.
