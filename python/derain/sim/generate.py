@@ -210,6 +210,57 @@ def _frame_done(root: Path, town: str, frame: int) -> bool:
 _WORKER: dict = {}
 
 
+#: fresh process pools a render may use when a worker process dies under it
+RENDER_ATTEMPTS = 3
+
+
+def _render_in_processes(tasks: list, workers: int, update, render=None) -> None:
+    """Render ``tasks`` in ``workers`` spawned processes, calling ``update(frames)`` per chunk
+    (``render``: what renders one chunk, ``_render_chunk`` unless a test says otherwise).
+
+    A worker that dies (a crash in the OpenGL driver, the OOM killer) breaks the pool at once
+    instead of losing its chunk: ``multiprocessing.Pool`` replaces the process and waits forever for
+    the chunk it had, which hung the test suite once. The chunks not finished then run again in a
+    fresh pool (their frames already on disk are skipped), up to ``RENDER_ATTEMPTS`` pools."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    pending = list(tasks)
+    for attempt in range(1, RENDER_ATTEMPTS + 1):
+        context = mp.get_context("spawn")
+        with ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init) as pool:
+            futures = {pool.submit(render or _render_chunk, task): task for task in pending}
+            try:
+                for future in as_completed(futures):
+                    update(future.result())
+                    pending.remove(futures[future])
+                return
+            except BrokenProcessPool as err:
+                if attempt == RENDER_ATTEMPTS:
+                    towns = sorted({task[1] for task in pending})
+                    raise RuntimeError(
+                        f"rendering stopped: a worker process died in each of {RENDER_ATTEMPTS} "
+                        f"process pools; {len(pending)} chunk(s) of {', '.join(towns)} are not "
+                        "rendered (run the command again to resume, or use --workers 1)"
+                    ) from err
+                print(
+                    f"a render worker process died ({err}); rendering the {len(pending)} "
+                    f"unfinished chunk(s) in a fresh pool",
+                    flush=True,
+                )
+                # frames rendered meanwhile are on disk; the chunks skip them when resumed
+                pending = [_without_done(task) for task in pending]
+                pending = [task for task in pending if task[6]]
+
+
+def _without_done(task):
+    """``task`` with the frames already on disk taken out of its chunk."""
+    root, town_name = Path(task[0]), task[1]
+    frames = [f for f in task[6] if not _frame_done(root, town_name, f)]
+    return (*task[:6], frames, *task[7:])
+
+
 def _worker_init() -> None:
     # one rasteriser thread per process: the processes already use every core
     os.environ.setdefault("LP_NUM_THREADS", "1")
@@ -304,10 +355,6 @@ def generate(
         for task in tasks:
             bar.update(_render_chunk(task))
     else:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
-            for done in pool.imap_unordered(_render_chunk, tasks):
-                bar.update(done)
+        _render_in_processes(tasks, workers, bar.update)
     bar.close()
     return GenerateSummary(root, total, todo_frames, time.perf_counter() - start)
