@@ -55,18 +55,64 @@ pub struct FrameTimings {
     pub encode: Duration,
 }
 
+/// The stages' names in order, as metrics, `Server-Timing` and JSON use them.
+const STAGE_NAMES: [&str; 7] = [
+    "queue",
+    "decode",
+    "preprocess",
+    "derain",
+    "steer_derained",
+    "steer_raw",
+    "encode",
+];
+
 impl FrameTimings {
+    fn durations_mut(&mut self) -> [&mut Duration; 7] {
+        [
+            &mut self.queue,
+            &mut self.decode,
+            &mut self.preprocess,
+            &mut self.derain,
+            &mut self.steer_derained,
+            &mut self.steer_raw,
+            &mut self.encode,
+        ]
+    }
+
     /// The stages in order, with the names used in metrics, `Server-Timing` and JSON.
     pub fn stages(&self) -> [(&'static str, Duration); 7] {
-        [
-            ("queue", self.queue),
-            ("decode", self.decode),
-            ("preprocess", self.preprocess),
-            ("derain", self.derain),
-            ("steer_derained", self.steer_derained),
-            ("steer_raw", self.steer_raw),
-            ("encode", self.encode),
-        ]
+        let durations = [
+            self.queue,
+            self.decode,
+            self.preprocess,
+            self.derain,
+            self.steer_derained,
+            self.steer_raw,
+            self.encode,
+        ];
+        std::array::from_fn(|i| (STAGE_NAMES[i], durations[i]))
+    }
+
+    /// The timings back from a [`FrameTimings::server_timing`] value (what a client such as
+    /// `derain-loadgen` reads); None unless every stage is there once with a duration in ms.
+    pub fn from_server_timing(value: &str) -> Option<FrameTimings> {
+        let mut timings = FrameTimings::default();
+        let mut seen = [false; 7];
+        for metric in value.split(',') {
+            let mut params = metric.split(';');
+            let name = params.next()?.trim();
+            let ms = params
+                .find_map(|param| param.trim().strip_prefix("dur="))?
+                .parse::<f64>()
+                .ok()
+                .filter(|ms| ms.is_finite() && *ms >= 0.0)?;
+            let stage = STAGE_NAMES.iter().position(|stage| *stage == name)?;
+            if std::mem::replace(&mut seen[stage], true) {
+                return None;
+            }
+            *timings.durations_mut()[stage] = Duration::from_secs_f64(ms / 1e3);
+        }
+        seen.iter().all(|&seen| seen).then_some(timings)
     }
 
     /// The `Server-Timing` header value (milliseconds), readable in browser dev tools and curl.
@@ -197,5 +243,30 @@ mod tests {
         assert!(header.starts_with("queue;dur=0.000, decode;dur=0.000"));
         assert!(header.contains("derain;dur=41.500"));
         assert_eq!(header.split(", ").count(), 7);
+    }
+
+    #[test]
+    fn a_server_timing_value_reads_back_to_its_timings() {
+        let timings = FrameTimings {
+            queue: Duration::from_micros(30),
+            decode: Duration::from_micros(2_100),
+            derain: Duration::from_micros(9_000),
+            encode: Duration::from_micros(450),
+            ..FrameTimings::default()
+        };
+        let back = FrameTimings::from_server_timing(&timings.server_timing()).unwrap();
+        for ((name, want), (_, got)) in timings.stages().into_iter().zip(back.stages()) {
+            let off = want.as_secs_f64() - got.as_secs_f64();
+            assert!(off.abs() < 1e-9, "{name}: {want:?} read back as {got:?}");
+        }
+        for bad in [
+            "",
+            "derain;dur=9",
+            "queue;dur=0.1, encode;dur=x",
+            "queue;dur=-1, encode;dur=0.5",
+            "queue;dur=0.1, queue;dur=0.1, decode;dur=1, preprocess;dur=1, derain;dur=1, steer_derained;dur=1, encode;dur=1",
+        ] {
+            assert!(FrameTimings::from_server_timing(bad).is_none(), "{bad:?}");
+        }
     }
 }

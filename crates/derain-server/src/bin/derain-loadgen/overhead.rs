@@ -14,6 +14,7 @@ use std::time::Duration;
 
 use anyhow::bail;
 use derain_core::Pipeline;
+use derain_server::frame::FrameTimings;
 
 use crate::{core_stage, http_stage, Frame};
 
@@ -33,29 +34,21 @@ pub struct FrameBreakdown {
 }
 
 impl FrameBreakdown {
-    /// From a `server-timing` value (`queue;dur=0.012, decode;dur=2.1, ...`, as the server
-    /// writes it) and the client's latency; None when `queue` or `encode` is missing or a
-    /// duration is not a number of milliseconds.
+    /// From a `server-timing` value as the server writes it
+    /// ([`FrameTimings::from_server_timing`] reads it) and the client's latency; None when the
+    /// value does not read back.
     pub fn parse(server_timing: &str, latency: Duration) -> Option<FrameBreakdown> {
-        let mut breakdown = FrameBreakdown::default();
-        let (mut queue, mut encode) = (false, false);
-        for metric in server_timing.split(',') {
-            let mut params = metric.split(';');
-            let name = params.next()?.trim();
-            let ms = params
-                .find_map(|param| param.trim().strip_prefix("dur="))?
-                .parse::<f64>()
-                .ok()
-                .filter(|ms| ms.is_finite() && *ms >= 0.0)?;
-            match name {
-                "queue" => (breakdown.queue, queue) = (breakdown.queue + ms, true),
-                "encode" => (breakdown.encode, encode) = (breakdown.encode + ms, true),
-                _ => breakdown.work += ms,
-            }
-        }
-        breakdown.outside =
-            latency.as_secs_f64() * 1e3 - breakdown.queue - breakdown.work - breakdown.encode;
-        (queue && encode).then_some(breakdown)
+        let timings = FrameTimings::from_server_timing(server_timing)?;
+        let ms = |d: Duration| d.as_secs_f64() * 1e3;
+        let (queue, encode) = (ms(timings.queue), ms(timings.encode));
+        let total: f64 = timings.stages().iter().map(|&(_, d)| ms(d)).sum();
+        let work = total - queue - encode;
+        Some(FrameBreakdown {
+            queue,
+            work,
+            encode,
+            outside: ms(latency) - total,
+        })
     }
 }
 
@@ -196,7 +189,7 @@ mod tests {
 
     #[test]
     fn the_servers_own_header_parses() {
-        let timings = derain_server::frame::FrameTimings {
+        let timings = FrameTimings {
             queue: Duration::from_micros(30),
             derain: Duration::from_millis(9),
             encode: Duration::from_micros(450),
