@@ -136,6 +136,36 @@ impl Tally {
         self.refused_503 += other.refused_503;
         self.breakdowns.extend(other.breakdowns);
     }
+
+    /// Counts one HTTP POST sent at `t0`: its latency once the whole reply is read (and where
+    /// its time went, from `server-timing`), a 503, or an error.
+    async fn record(&mut self, sent: reqwest::Result<reqwest::Response>, t0: Instant) {
+        match sent {
+            Ok(response) if response.status().is_success() => {
+                let server_timing = response
+                    .headers()
+                    .get("server-timing")
+                    .and_then(|value| value.to_str().ok())
+                    .map(str::to_owned);
+                if response.bytes().await.is_ok() {
+                    let latency = t0.elapsed();
+                    self.latencies.push(latency);
+                    self.breakdowns.extend(
+                        server_timing.and_then(|timing| FrameBreakdown::parse(&timing, latency)),
+                    );
+                } else {
+                    self.errors += 1;
+                }
+            }
+            Ok(response) if response.status() == 503 => {
+                self.refused_503 += 1;
+                // Honour Retry-After loosely: back off one frame's time, not a second, so the
+                // stage measures the server rather than the wait.
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+            Ok(_) | Err(_) => self.errors += 1,
+        }
+    }
 }
 
 /// One stage's measurements.
@@ -394,56 +424,31 @@ async fn http_stage(
 ) -> anyhow::Result<Stage> {
     let started = Instant::now();
     let url = format!("http://{addr}/derain");
-    let tasks: Vec<_> =
-        (0..clients)
-            .map(|client_index| {
-                let frames = Arc::clone(frames);
-                let url = url.clone();
-                tokio::spawn(async move {
-                    let client = reqwest::Client::new();
-                    let mut tally = Tally::default();
-                    for i in 0..per_client {
-                        if started.elapsed() > cap {
-                            break;
-                        }
-                        let t0 = Instant::now();
-                        let frame = &frames[(i + client_index) % frames.len()];
-                        let sent = client
-                            .post(&url)
-                            .header("content-type", frame.content_type)
-                            .body(frame.bytes.clone())
-                            .send()
-                            .await;
-                        match sent {
-                            Ok(response) if response.status().is_success() => {
-                                let server_timing = response
-                                    .headers()
-                                    .get("server-timing")
-                                    .and_then(|value| value.to_str().ok())
-                                    .map(str::to_owned);
-                                if response.bytes().await.is_ok() {
-                                    let latency = t0.elapsed();
-                                    tally.latencies.push(latency);
-                                    tally.breakdowns.extend(server_timing.and_then(|timing| {
-                                        FrameBreakdown::parse(&timing, latency)
-                                    }));
-                                } else {
-                                    tally.errors += 1;
-                                }
-                            }
-                            Ok(response) if response.status() == 503 => {
-                                tally.refused_503 += 1;
-                                // Honour Retry-After loosely: back off one frame's time, not a second,
-                                // so the stage measures the server rather than the wait.
-                                tokio::time::sleep(Duration::from_millis(20)).await;
-                            }
-                            Ok(_) | Err(_) => tally.errors += 1,
-                        }
+    let tasks: Vec<_> = (0..clients)
+        .map(|client_index| {
+            let frames = Arc::clone(frames);
+            let url = url.clone();
+            tokio::spawn(async move {
+                let client = reqwest::Client::new();
+                let mut tally = Tally::default();
+                for i in 0..per_client {
+                    if started.elapsed() > cap {
+                        break;
                     }
-                    tally
-                })
+                    let t0 = Instant::now();
+                    let frame = &frames[(i + client_index) % frames.len()];
+                    let sent = client
+                        .post(&url)
+                        .header("content-type", frame.content_type)
+                        .body(frame.bytes.clone())
+                        .send()
+                        .await;
+                    tally.record(sent, t0).await;
+                }
+                tally
             })
-            .collect();
+        })
+        .collect();
     let mut tallies = Vec::with_capacity(clients);
     for task in tasks {
         tallies.push(task.await?);
