@@ -7,7 +7,8 @@
 //! activations, and on the 2-core Zen 4 that packing cost as much as the product itself (fuse.5 of
 //! the shipped model: 0.46 ms packing + 0.46 ms product for 17 MFLOP). In NCHW a channel's pixels
 //! are already contiguous: here blocks of three 8-pixel vectors × four output channels (twelve
-//! accumulators in registers) take, per input channel, three loads and four broadcast weights.
+//! accumulators in registers) take, per input channel, three loads and four broadcast weights,
+//! over tiles of 96 pixels copied out of the input planes first ([`TILE`]).
 //! Exact fp32 apart from the order of the sums.
 //!
 //! It replaces, before tract's declutter turns it into an `EinSum`, a `Conv` where it fits
@@ -298,8 +299,22 @@ fn accumulate_portable(
     }
 }
 
-/// The loop with AVX2 + FMA: pixel blocks of [`VECTORS`] · 8 (then of 8), each against every
-/// block of [`CHANNELS`] output channels while its inputs are in L1; remainders portable.
+/// Pixels per tile that [`accumulate_avx2_fma`] copies out of the input planes first: four
+/// register blocks wide. The shipped model's three mixes on one core of the 2-core Zen 3, the loop
+/// alone on warm inputs, best of 300 alternating calls: 32² (128 → 64 channels) 0.39-0.41 →
+/// 0.32-0.34 ms, 64² (64 → 32) 0.39-0.43 → 0.24-0.25, 128² (32 → 16) 0.42-0.45 → 0.27-0.29 without
+/// → with the copy; tiles of 48 and 192 pixels were slower (0.32/0.25/0.31 and 0.34/0.25/0.29). In
+/// the whole network (node profile, three alternating rounds) the three nodes went 0.37-0.41 →
+/// 0.33-0.38, 0.41-0.43 → 0.34-0.37 and 0.54-0.65 → 0.54-0.60 ms: their inputs come from L2 and L3 there.
+const TILE: usize = 4 * VECTORS * LANES;
+
+/// The loop with AVX2 + FMA: tiles of [`TILE`] pixels, each copied from every input plane into
+/// one contiguous scratch block, then register blocks of [`VECTORS`] · 8 pixels (then of 8) against
+/// every block of [`CHANNELS`] output channels; remainders portable.
+///
+/// Why the copy: the planes of a map are a power of two apart (64 KiB at 128², 16 KiB at 64²,
+/// 4 KiB at 32²), so the same pixel of every input channel falls in the same L1 set, and 32 to 128
+/// of them cannot stay in an 8-way cache between one block of output channels and the next.
 ///
 /// # Safety
 /// The CPU must have AVX2 and FMA, and the slices the sizes [`run`] checks.
@@ -308,31 +323,35 @@ fn accumulate_portable(
 unsafe fn accumulate_avx2_fma(operands: &Operands, out: &mut [f32]) {
     let s = operands.s;
     let full_channels = s.oc - s.oc % CHANNELS;
-    let wide = VECTORS * LANES;
-    let wide_end = s.pixels() - s.pixels() % wide;
     let vector_end = s.pixels() - s.pixels() % LANES;
+    let tile = TILE;
+    let mut scratch = vec![0.0f32; s.c_in() * tile];
     let at = Block {
         s,
-        planes: &operands
-            .planes
-            .iter()
-            .map(|p| p.as_ptr())
-            .collect::<Vec<_>>(),
+        tile: scratch.as_ptr(),
+        stride: tile,
         weights: operands.weights.as_ptr(),
         bias: operands.bias,
         floor: operands.act.floor(),
     };
-    let mut p0 = 0;
-    while p0 < vector_end {
-        let vectors = if p0 < wide_end { VECTORS } else { 1 };
-        for o0 in (0..full_channels).step_by(CHANNELS) {
-            if vectors == VECTORS {
-                block::<VECTORS>(&at, p0, o0, out);
-            } else {
-                block::<1>(&at, p0, o0, out);
-            }
+    for t0 in (0..vector_end).step_by(tile) {
+        let n = tile.min(vector_end - t0);
+        for (row, plane) in scratch.chunks_exact_mut(tile).zip(operands.planes) {
+            row[..n].copy_from_slice(&plane[t0..t0 + n]);
         }
-        p0 += vectors * LANES;
+        let wide_end = n - n % (VECTORS * LANES);
+        let mut p = 0;
+        while p < n {
+            let vectors = if p < wide_end { VECTORS } else { 1 };
+            for o0 in (0..full_channels).step_by(CHANNELS) {
+                if vectors == VECTORS {
+                    block::<VECTORS>(&at, p, t0, o0, out);
+                } else {
+                    block::<1>(&at, p, t0, o0, out);
+                }
+            }
+            p += vectors * LANES;
+        }
     }
     accumulate_portable(operands, out, 0..vector_end, full_channels..s.oc);
     accumulate_portable(operands, out, vector_end..s.pixels(), 0..s.oc);
@@ -342,23 +361,25 @@ unsafe fn accumulate_avx2_fma(operands: &Operands, out: &mut [f32]) {
 #[cfg(target_arch = "x86_64")]
 struct Block<'a> {
     s: &'a PointwiseShape,
-    /// The input channel planes, `[pixels]` each.
-    planes: &'a [*const f32],
+    /// The tile's copy of the input planes: `[c_in][stride]`.
+    tile: *const f32,
+    stride: usize,
     weights: *const f32,
     bias: &'a [f32],
     /// What every value is raised to as it is written ([`Activation::floor`]).
     floor: f32,
 }
 
-/// Pixels `p0 .. p0 + 8·V`, output channels `o0 .. o0 + CHANNELS`.
+/// The tile's pixels `p .. p + 8·V` (the map's `t0 + p ..`), output channels `o0 .. o0 + CHANNELS`.
 ///
 /// # Safety
-/// As [`accumulate_avx2_fma`], `p0 + 8·V <= pixels` and `o0 + CHANNELS <= oc`.
+/// As [`accumulate_avx2_fma`], `p + 8·V <= stride`, `t0 + p + 8·V <= pixels` and
+/// `o0 + CHANNELS <= oc`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 #[allow(clippy::needless_range_loop)] // constant-index accumulators stay in registers
-unsafe fn block<const V: usize>(at: &Block, p0: usize, o0: usize, out: &mut [f32]) {
+unsafe fn block<const V: usize>(at: &Block, p: usize, t0: usize, o0: usize, out: &mut [f32]) {
     use std::arch::x86_64::*;
     let s = at.s;
     let mut acc = [[_mm256_setzero_ps(); V]; CHANNELS];
@@ -369,8 +390,9 @@ unsafe fn block<const V: usize>(at: &Block, p0: usize, o0: usize, out: &mut [f32
         }
     }
     let weights = at.weights.add(o0 * s.c_in() * LANES);
-    for (c, &plane) in at.planes.iter().enumerate() {
-        let x: [__m256; V] = std::array::from_fn(|v| _mm256_loadu_ps(plane.add(p0 + v * LANES)));
+    for c in 0..s.c_in() {
+        let row = at.tile.add(c * at.stride + p);
+        let x: [__m256; V] = std::array::from_fn(|v| _mm256_loadu_ps(row.add(v * LANES)));
         let w = weights.add(c * CHANNELS * LANES);
         for o in 0..CHANNELS {
             let wv = _mm256_loadu_ps(w.add(o * LANES));
@@ -381,7 +403,7 @@ unsafe fn block<const V: usize>(at: &Block, p0: usize, o0: usize, out: &mut [f32
     }
     let floor = _mm256_set1_ps(at.floor);
     for o in 0..CHANNELS {
-        let dst = out.as_mut_ptr().add((o0 + o) * s.pixels() + p0);
+        let dst = out.as_mut_ptr().add((o0 + o) * s.pixels() + t0 + p);
         for v in 0..V {
             _mm256_storeu_ps(dst.add(v * LANES), _mm256_max_ps(floor, acc[o][v]));
         }
@@ -395,12 +417,16 @@ mod tests {
 
     #[test]
     fn both_loops_match_the_definition() {
-        // the skip mix at two sizes, one input, and remainders in pixels (5×7) and channels (6)
+        // the skip mix at two sizes, one input, remainders in pixels (5×7) and channels (6), and
+        // maps of several tiles: 221 pixels end in a wide block and five left, 110 in one vector
+        // and six left
         for (channels, h, w, oc) in [
             (tvec![16, 16], 8, 8, 16),
             (tvec![64, 64], 4, 4, 128),
             (tvec![5], 5, 7, 6),
             (tvec![3, 2, 4], 6, 9, 9),
+            (tvec![8, 5], 13, 17, 6),
+            (tvec![4, 4], 10, 11, 8),
         ] {
             let s = PointwiseShape { channels, h, w, oc };
             let xs: Vec<Vec<f32>> = s
