@@ -1,8 +1,9 @@
 //! What the crate's direct convolution ops (`strided_conv.rs`, `strided_conv_transpose.rs`,
-//! `lane_conv.rs`, `pointwise_conv.rs`) share:
-//! their constant weights, laid out once when the plan is made, the activation their loops apply
-//! as they write (the `Relu` after them, fused by [`fuse_relus`]), the evaluation wrapper around
-//! their loops, and the CPU check for their AVX2 + FMA paths.
+//! `lane_conv.rs`, `pointwise_conv.rs`) share: the tract op itself ([`DirectOp`], one definition
+//! of the name, description, evaluation and output fact, generic over the shape whose
+//! [`DirectLoop`] each op's file implements), their constant weights, laid out once when the plan
+//! is made, the activation their loops apply as they write (the `Relu` after them, fused by
+//! [`fuse_relus`]), and the CPU check for their AVX2 + FMA paths.
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
@@ -116,22 +117,9 @@ impl ConstantWeights {
         }
     }
 
-    /// Evaluates a direct op: its one input (checked to hold `input_len` values) and these
-    /// weights through `run(input, weights, bias, output)` into a zeroed `output_shape` tensor.
-    pub(crate) fn eval(
-        &self,
-        inputs: TVec<TValue>,
-        input_len: usize,
-        output_shape: &[usize],
-        run: impl FnOnce(&[f32], &[f32], &[f32], &mut [f32]),
-    ) -> TractResult<TVec<TValue>> {
-        self.eval_many(inputs, &[input_len], output_shape, |xs, w, b, out| {
-            run(xs[0], w, b, out)
-        })
-    }
-
-    /// [`Self::eval`] for an op with several inputs, `input_lens[i]` values in input `i`.
-    pub(crate) fn eval_many(
+    /// Evaluates a direct op: its inputs (checked to hold `input_lens[i]` values each) and these
+    /// weights through `run(inputs, weights, bias, output)` into a zeroed `output_shape` tensor.
+    fn eval(
         &self,
         inputs: TVec<TValue>,
         input_lens: &[usize],
@@ -215,25 +203,96 @@ pub(crate) fn replace_with_ops_reading<S, O: TypedOp>(
     })
 }
 
-/// A direct op whose loop can apply an [`Activation`] as it writes.
-pub(crate) trait FusesActivation: TypedOp + Clone {
-    /// The activation it applies now.
-    fn activation(&self) -> Activation;
-    /// This op writing through `activation`, or None where its loop cannot.
-    fn with_activation(&self, activation: Activation) -> Option<Self>;
+/// What one direct op's file defines: the shape of the convolutions it takes and its loop.
+/// [`DirectOp`] is the tract op around it.
+pub(crate) trait DirectLoop:
+    std::fmt::Debug + Clone + std::hash::Hash + PartialEq + Eq + Send + Sync + 'static
+{
+    /// The op's name in plans and node profiles.
+    const NAME: &'static str;
+    /// The shape in words, for the plan's `info`.
+    fn describe(&self) -> String;
+    /// How many f32 values each input holds.
+    fn input_lens(&self) -> TVec<usize>;
+    /// The output, `[1, oc, h, w]`.
+    fn output_shape(&self) -> [usize; 4];
+    /// Whether the loop can write its values through `activation`.
+    fn writes_through(&self, _activation: Activation) -> bool {
+        true
+    }
+    /// The loop: the inputs, the weights as the op's layout wrote them, the bias, into `out`
+    /// (zeroed, `output_shape`), each value written through `act`.
+    fn run(&self, xs: &[&[f32]], weights: &[f32], bias: &[f32], act: Activation, out: &mut [f32]);
 }
 
-/// Fuses every ReLU that alone reads the output of a `T` node of a decluttered `model` into that
-/// node; returns how many. A ReLU is what tract's ONNX importer makes of `Relu`: `Max` with a
+/// A direct convolution as a tract op: the shape `S` (and so its loop) with its constant weights.
+/// Each op's file names its own (`LaneConv = DirectOp<LaneConvShape>`, ...) and its constructor.
+#[derive(Debug, Clone, Hash, PartialEq, Eq)]
+pub struct DirectOp<S> {
+    pub shape: S,
+    pub(crate) constants: ConstantWeights,
+}
+
+impl<S: DirectLoop> DirectOp<S> {
+    /// What the loop applies as it writes each value.
+    pub(crate) fn activation(&self) -> Activation {
+        self.constants.activation()
+    }
+
+    /// This op writing through `activation`, or None where its loop cannot.
+    pub(crate) fn with_activation(&self, activation: Activation) -> Option<Self> {
+        self.shape.writes_through(activation).then(|| DirectOp {
+            shape: self.shape.clone(),
+            constants: self.constants.with_activation(activation),
+        })
+    }
+}
+
+impl<S: DirectLoop> Op for DirectOp<S> {
+    fn name(&self) -> StaticName {
+        S::NAME.into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![self.shape.describe()])
+    }
+
+    tract_onnx::tract_core::op_as_typed_op!();
+}
+
+impl<S: DirectLoop> EvalOp for DirectOp<S> {
+    tract_onnx::tract_core::op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let act = self.activation();
+        self.constants.eval(
+            inputs,
+            &self.shape.input_lens(),
+            &self.shape.output_shape(),
+            |xs, weights, bias, out| self.shape.run(xs, weights, bias, act, out),
+        )
+    }
+}
+
+impl<S: DirectLoop> TypedOp for DirectOp<S> {
+    fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        Ok(tvec!(f32::fact(self.shape.output_shape())))
+    }
+
+    tract_onnx::tract_core::as_op!();
+}
+
+/// Fuses every ReLU that alone reads the output of a `DirectOp<S>` node of a decluttered `model`
+/// into that node; returns how many. A ReLU is what tract's ONNX importer makes of `Relu`: `Max` with a
 /// constant zero of the input's rank (its declutter keeps it as a `TypedBinOp`).
-pub(crate) fn fuse_relus<T: FusesActivation>(model: &mut TypedModel) -> TractResult<usize> {
+pub(crate) fn fuse_relus<S: DirectLoop>(model: &mut TypedModel) -> TractResult<usize> {
     let mut fused = 0;
     // read once: a fusion moves only a ReLU's outlet among the outputs (to its fused node), and
-    // neither is a candidate afterwards (a ReLU is no `T`; the fused node has an activation)
+    // neither is a candidate afterwards (a ReLU is no direct op; the fused node has an activation)
     let outputs = model.output_outlets()?.to_vec();
     for id in model.eval_order()? {
         let node = model.node(id);
-        let Some(op) = node.op_as::<T>() else {
+        let Some(op) = node.op_as::<DirectOp<S>>() else {
             continue;
         };
         let outlet = OutletId::new(id, 0);

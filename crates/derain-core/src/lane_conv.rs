@@ -22,7 +22,7 @@ use tract_onnx::tract_core::internal::*;
 
 use crate::direct_conv::{
     host_has_avx2_fma, plain_conv, replace_with_direct_ops, Activation, ConstantWeights,
-    FusesActivation,
+    DirectLoop, DirectOp,
 };
 
 /// Output channels per vector: eight f32 lanes.
@@ -82,14 +82,10 @@ impl LaneConvShape {
     }
 }
 
-/// The direct convolution, its constant weights laid out once, at plan time.
-#[derive(Debug, Clone, Hash, PartialEq, Eq)]
-pub struct LaneConv {
-    pub shape: LaneConvShape,
-    /// The kernel as `[oc / 8][c_in][kh][kw][8]` (zeros past the last output channel), and the
-    /// bias padded the same way.
-    constants: ConstantWeights,
-}
+/// The direct convolution, its constant weights laid out once, at plan time: the kernel as
+/// `[oc / 8][c_in][kh][kw][8]` (zeros past the last output channel), and the bias padded the same
+/// way.
+pub type LaneConv = DirectOp<LaneConvShape>;
 
 impl LaneConv {
     /// The op for `shape` from an OIHW `kernel` and a `bias` of `oc` values, one value, or none.
@@ -104,14 +100,12 @@ impl LaneConv {
     }
 }
 
-impl Op for LaneConv {
-    fn name(&self) -> StaticName {
-        "LaneConv".into()
-    }
+impl DirectLoop for LaneConvShape {
+    const NAME: &'static str = "LaneConv";
 
-    fn info(&self) -> TractResult<Vec<String>> {
-        let s = self.shape;
-        Ok(vec![format!(
+    fn describe(&self) -> String {
+        let s = self;
+        format!(
             "{}×{}×{} → {}×{}×{} ({}×{}, stride {}, pad {:?})",
             s.c_in,
             s.h,
@@ -123,44 +117,19 @@ impl Op for LaneConv {
             s.kw,
             s.stride,
             s.pad
-        )])
-    }
-
-    tract_onnx::tract_core::op_as_typed_op!();
-}
-
-impl EvalOp for LaneConv {
-    tract_onnx::tract_core::op_out_of_plan!();
-
-    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let s = self.shape;
-        let output_shape = [1, s.oc, s.h_out(), s.w_out()];
-        self.constants.eval(
-            inputs,
-            s.c_in * s.h * s.w,
-            &output_shape,
-            |x, weights, bias, out| run(&s, x, weights, bias, self.activation(), out),
         )
     }
-}
 
-impl TypedOp for LaneConv {
-    fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        let s = self.shape;
-        Ok(tvec!(f32::fact([1, s.oc, s.h_out(), s.w_out()])))
+    fn input_lens(&self) -> TVec<usize> {
+        tvec![self.c_in * self.h * self.w]
     }
 
-    tract_onnx::tract_core::as_op!();
-}
-
-impl FusesActivation for LaneConv {
-    fn activation(&self) -> Activation {
-        self.constants.activation()
+    fn output_shape(&self) -> [usize; 4] {
+        [1, self.oc, self.h_out(), self.w_out()]
     }
 
-    fn with_activation(&self, activation: Activation) -> Option<Self> {
-        let constants = self.constants.with_activation(activation);
-        Some(LaneConv { constants, ..*self })
+    fn run(&self, xs: &[&[f32]], weights: &[f32], bias: &[f32], act: Activation, out: &mut [f32]) {
+        run(self, xs[0], weights, bias, act, out)
     }
 }
 

@@ -82,10 +82,10 @@ pub(crate) fn optimize(
         crate::strided_conv_transpose::use_direct_conv_transposes(&mut model)?;
         // after the replacements: the ReLUs read their ops' outputs now
         use crate::direct_conv::fuse_relus;
-        fuse_relus::<crate::strided_conv::DirectStridedConv>(&mut model)?;
-        fuse_relus::<crate::strided_conv_transpose::DirectStridedConvTranspose>(&mut model)?;
-        fuse_relus::<crate::lane_conv::LaneConv>(&mut model)?;
-        fuse_relus::<crate::pointwise_conv::PointwiseConv>(&mut model)?;
+        fuse_relus::<crate::strided_conv::StridedConvShape>(&mut model)?;
+        fuse_relus::<crate::strided_conv_transpose::TransposedShape>(&mut model)?;
+        fuse_relus::<crate::lane_conv::LaneConvShape>(&mut model)?;
+        fuse_relus::<crate::pointwise_conv::PointwiseShape>(&mut model)?;
     }
     if options.narrow_axis_ops {
         crate::narrow_axis_ops::use_narrow_axis_ops(&mut model)?;

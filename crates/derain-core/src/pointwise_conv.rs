@@ -22,7 +22,7 @@ use tract_onnx::tract_core::ops::array::TypedConcat;
 
 use crate::direct_conv::{
     batch_one_f32_map, host_has_avx2_fma, plain_conv, replace_with_ops_reading, Activation,
-    ConstantWeights, FusesActivation,
+    ConstantWeights, DirectLoop, DirectOp,
 };
 
 /// Pixels per vector: eight f32 lanes.
@@ -61,13 +61,9 @@ impl PointwiseShape {
     }
 }
 
-/// The 1×1 convolution, its constant weights laid out once, at plan time.
-#[derive(Debug, Clone, Hash, PartialEq, Eq)]
-pub struct PointwiseConv {
-    pub shape: PointwiseShape,
-    /// The kernel as [`layout`] writes it, the bias `[oc]`.
-    constants: ConstantWeights,
-}
+/// The 1×1 convolution, its constant weights laid out once, at plan time: the kernel as
+/// [`layout`] writes it, the bias `[oc]`.
+pub type PointwiseConv = DirectOp<PointwiseShape>;
 
 impl PointwiseConv {
     /// The op for `shape` from an OIHW `kernel` `[oc, c_in, 1, 1]` and a `bias` of `oc` values,
@@ -84,59 +80,29 @@ impl PointwiseConv {
     }
 }
 
-impl Op for PointwiseConv {
-    fn name(&self) -> StaticName {
-        "PointwiseConv".into()
-    }
+impl DirectLoop for PointwiseShape {
+    const NAME: &'static str = "PointwiseConv";
 
-    fn info(&self) -> TractResult<Vec<String>> {
-        let s = &self.shape;
-        Ok(vec![format!(
+    fn describe(&self) -> String {
+        format!(
             "{:?} × {}×{} → {}",
-            s.channels.as_slice(),
-            s.h,
-            s.w,
-            s.oc
-        )])
-    }
-
-    tract_onnx::tract_core::op_as_typed_op!();
-}
-
-impl EvalOp for PointwiseConv {
-    tract_onnx::tract_core::op_out_of_plan!();
-
-    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let s = &self.shape;
-        let lens: TVec<usize> = s.channels.iter().map(|c| c * s.pixels()).collect();
-        self.constants.eval_many(
-            inputs,
-            &lens,
-            &[1, s.oc, s.h, s.w],
-            |xs, weights, bias, out| run(s, xs, weights, bias, self.activation(), out),
+            self.channels.as_slice(),
+            self.h,
+            self.w,
+            self.oc
         )
     }
-}
 
-impl TypedOp for PointwiseConv {
-    fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        let s = &self.shape;
-        Ok(tvec!(f32::fact([1, s.oc, s.h, s.w])))
+    fn input_lens(&self) -> TVec<usize> {
+        self.channels.iter().map(|c| c * self.pixels()).collect()
     }
 
-    tract_onnx::tract_core::as_op!();
-}
-
-impl FusesActivation for PointwiseConv {
-    fn activation(&self) -> Activation {
-        self.constants.activation()
+    fn output_shape(&self) -> [usize; 4] {
+        [1, self.oc, self.h, self.w]
     }
 
-    fn with_activation(&self, activation: Activation) -> Option<Self> {
-        Some(PointwiseConv {
-            shape: self.shape.clone(),
-            constants: self.constants.with_activation(activation),
-        })
+    fn run(&self, xs: &[&[f32]], weights: &[f32], bias: &[f32], act: Activation, out: &mut [f32]) {
+        run(self, xs, weights, bias, act, out)
     }
 }
 

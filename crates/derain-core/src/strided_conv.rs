@@ -33,7 +33,7 @@ use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 
 use crate::direct_conv::{
-    plain_conv, replace_with_direct_ops, Activation, ConstantWeights, FusesActivation,
+    plain_conv, replace_with_direct_ops, Activation, ConstantWeights, DirectLoop, DirectOp,
 };
 
 /// Output pixels computed together: eight f32, one 256-bit vector.
@@ -78,13 +78,8 @@ impl StridedConvShape {
 }
 
 /// The 4×4 stride-2 convolution of one NCHW input, its constant weights laid out for the loop
-/// once, when the plan is made.
-#[derive(Debug, Clone, Hash, PartialEq, Eq)]
-pub struct DirectStridedConv {
-    pub shape: StridedConvShape,
-    /// The kernel as [`blocked_weights`] lays it out, and the bias.
-    constants: ConstantWeights,
-}
+/// once, when the plan is made: the kernel as [`blocked_weights`] lays it out, and the bias.
+pub type DirectStridedConv = DirectOp<StridedConvShape>;
 
 impl DirectStridedConv {
     /// The op for `shape` from an OIHW `kernel` and a `bias` of `oc` values, one value, or none.
@@ -98,14 +93,12 @@ impl DirectStridedConv {
     }
 }
 
-impl Op for DirectStridedConv {
-    fn name(&self) -> StaticName {
-        "DirectStridedConv4x4".into()
-    }
+impl DirectLoop for StridedConvShape {
+    const NAME: &'static str = "DirectStridedConv4x4";
 
-    fn info(&self) -> TractResult<Vec<String>> {
-        let s = self.shape;
-        Ok(vec![format!(
+    fn describe(&self) -> String {
+        let s = self;
+        format!(
             "{}×{}×{} → {}×{}×{} (4×4, stride 2, pad 1)",
             s.c_in,
             s.h,
@@ -113,44 +106,19 @@ impl Op for DirectStridedConv {
             s.oc,
             s.h_out(),
             s.w_out()
-        )])
-    }
-
-    tract_onnx::tract_core::op_as_typed_op!();
-}
-
-impl EvalOp for DirectStridedConv {
-    tract_onnx::tract_core::op_out_of_plan!();
-
-    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let s = self.shape;
-        let output_shape = [1, s.oc, s.h_out(), s.w_out()];
-        self.constants.eval(
-            inputs,
-            s.c_in * s.h * s.w,
-            &output_shape,
-            |x, weights, bias, out| run_blocked(&s, x, weights, bias, self.activation(), out),
         )
     }
-}
 
-impl TypedOp for DirectStridedConv {
-    fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        let s = self.shape;
-        Ok(tvec!(f32::fact([1, s.oc, s.h_out(), s.w_out()])))
+    fn input_lens(&self) -> TVec<usize> {
+        tvec![self.c_in * self.h * self.w]
     }
 
-    tract_onnx::tract_core::as_op!();
-}
-
-impl FusesActivation for DirectStridedConv {
-    fn activation(&self) -> Activation {
-        self.constants.activation()
+    fn output_shape(&self) -> [usize; 4] {
+        [1, self.oc, self.h_out(), self.w_out()]
     }
 
-    fn with_activation(&self, activation: Activation) -> Option<Self> {
-        let constants = self.constants.with_activation(activation);
-        Some(DirectStridedConv { constants, ..*self })
+    fn run(&self, xs: &[&[f32]], weights: &[f32], bias: &[f32], act: Activation, out: &mut [f32]) {
+        run_blocked(self, xs[0], weights, bias, act, out)
     }
 }
 

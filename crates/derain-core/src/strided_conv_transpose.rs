@@ -31,7 +31,7 @@ use tract_onnx::tract_core::ops::nn::DataFormat;
 
 use crate::direct_conv::{
     batch_one_f32_map, host_has_avx2_fma, replace_with_direct_ops, Activation, ConstantWeights,
-    FusesActivation,
+    DirectLoop, DirectOp,
 };
 
 /// Input columns computed together: eight f32, one 256-bit vector.
@@ -74,16 +74,12 @@ fn phase_rows(a: usize, y: usize) -> [(usize, usize); 2] {
     }
 }
 
-/// The direct transposed convolution, its constant weights laid out once, at plan time.
-#[derive(Debug, Clone, Hash, PartialEq, Eq)]
-pub struct DirectStridedConvTranspose {
-    pub shape: TransposedShape,
-    /// The kernel as the loop reads it, and the bias. Few channels: `[a][c_in][j][4][oc]`, for row
-    /// phase `a`, input channel `c` and its `j`-th row pair, the weights of kernel columns 1 and 3
-    /// (even output columns, inputs `x` and `x - 1`), then 0 and 2 (odd output columns, inputs
-    /// `x + 1` and `x`), each for every output channel. Wide: `wide::layout`.
-    constants: ConstantWeights,
-}
+/// The direct transposed convolution, its constant weights laid out once, at plan time: the
+/// kernel as the loop reads it, and the bias. Few channels: `[a][c_in][j][4][oc]`, for row phase
+/// `a`, input channel `c` and its `j`-th row pair, the weights of kernel columns 1 and 3 (even
+/// output columns, inputs `x` and `x - 1`), then 0 and 2 (odd output columns, inputs `x + 1` and
+/// `x`), each for every output channel. Wide: `wide::layout`.
+pub type DirectStridedConvTranspose = DirectOp<TransposedShape>;
 
 impl DirectStridedConvTranspose {
     /// The op for `shape` from tract's OIHW `[oc, c_in, 4, 4]` `kernel` (ONNX's `[c_in, oc, 4, 4]`
@@ -98,14 +94,12 @@ impl DirectStridedConvTranspose {
     }
 }
 
-impl Op for DirectStridedConvTranspose {
-    fn name(&self) -> StaticName {
-        "DirectStridedConvTranspose4x4".into()
-    }
+impl DirectLoop for TransposedShape {
+    const NAME: &'static str = "DirectStridedConvTranspose4x4";
 
-    fn info(&self) -> TractResult<Vec<String>> {
-        let s = self.shape;
-        Ok(vec![format!(
+    fn describe(&self) -> String {
+        let s = self;
+        format!(
             "{}×{}×{} → {}×{}×{} (4×4, stride 2, pad 1)",
             s.c_in,
             s.h,
@@ -113,48 +107,25 @@ impl Op for DirectStridedConvTranspose {
             s.oc,
             2 * s.h,
             2 * s.w
-        )])
-    }
-
-    tract_onnx::tract_core::op_as_typed_op!();
-}
-
-impl EvalOp for DirectStridedConvTranspose {
-    tract_onnx::tract_core::op_out_of_plan!();
-
-    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
-        let s = self.shape;
-        let output_shape = [1, s.oc, 2 * s.h, 2 * s.w];
-        self.constants.eval(
-            inputs,
-            s.c_in * s.h * s.w,
-            &output_shape,
-            |x, weights, bias, out| run(&s, x, weights, bias, self.activation(), out),
         )
     }
-}
 
-impl TypedOp for DirectStridedConvTranspose {
-    fn output_facts(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
-        let s = self.shape;
-        Ok(tvec!(f32::fact([1, s.oc, 2 * s.h, 2 * s.w])))
+    fn input_lens(&self) -> TVec<usize> {
+        tvec![self.c_in * self.h * self.w]
     }
 
-    tract_onnx::tract_core::as_op!();
-}
-
-impl FusesActivation for DirectStridedConvTranspose {
-    fn activation(&self) -> Activation {
-        self.constants.activation()
+    fn output_shape(&self) -> [usize; 4] {
+        [1, self.oc, 2 * self.h, 2 * self.w]
     }
 
-    /// The wide loop (the decoder's layers, each followed by a ReLU) applies it; the few-channel
-    /// one (the output layer) does not.
-    fn with_activation(&self, activation: Activation) -> Option<Self> {
-        let constants = self.constants.with_activation(activation);
-        self.shape
-            .is_wide()
-            .then_some(DirectStridedConvTranspose { constants, ..*self })
+    /// The wide loop (the decoder's layers, each followed by a ReLU) applies any; the few-channel
+    /// one (the output layer) none.
+    fn writes_through(&self, activation: Activation) -> bool {
+        self.is_wide() || activation == Activation::Identity
+    }
+
+    fn run(&self, xs: &[&[f32]], weights: &[f32], bias: &[f32], act: Activation, out: &mut [f32]) {
+        run(self, xs[0], weights, bias, act, out)
     }
 }
 
