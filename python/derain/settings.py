@@ -19,7 +19,7 @@ PRECISIONS = ("auto", "bf16", "fp32")
 LR_SCHEDULES = ("constant", "cosine")
 #: settings a run may change when it is resumed: where and how fast it runs, not what it learns
 MACHINE_SETTINGS = frozenset(
-    {"device", "workers", "threads", "progress", "cache", "precision", "channels_last"}
+    {"device", "workers", "threads", "progress", "cache", "precision", "channels_last", "time_budget_min"}
 )
 #: keys older run folders wrote that no setting carries any more (read and dropped)
 LEGACY_KEYS = frozenset({"amp", "width"})
@@ -44,6 +44,10 @@ class TrainSettings:
 
     # -- the optimisation (the paper: 100 epochs, batch 10, Adam 2e-4, betas 0.5/0.999, MSE)
     epochs: int = 100
+    #: > 0: fit this invocation's epochs into this many minutes (derain.train.epochs_within_budget):
+    #: after each epoch the run's epochs become what the rest of the budget holds at that epoch's
+    #: pace, at most the epochs asked for, so a cosine schedule still ends; None = the epochs alone
+    time_budget_min: float | None = None
     batch_size: int = 10
     lr: float = 2e-4
     beta1: float = 0.5
@@ -132,6 +136,7 @@ class TrainSettings:
     flops_per_frame: int | None = None
     data_meta: Mapping[str, Any] | None = None
     init_budget: Mapping[str, Any] | None = None  # what the --init-from weights had cost
+    epochs_requested: int | None = None  # the epochs asked for, where --time-budget changed ``epochs``
     commit: str | None = None
     started: str | None = None
 
@@ -206,6 +211,8 @@ class TrainSettings:
                 raise ValueError(f"--{name} must be a range 0 < LOW <= HIGH, got {low} {high}")
         if not self.lr > 0:
             raise ValueError(f"--lr must be positive, got {self.lr}")
+        if self.time_budget_min is not None and not self.time_budget_min > 0:
+            raise ValueError(f"--time-budget must be positive (minutes), got {self.time_budget_min}")
         if self.road_weight is not None:
             if not 0 < self.road_weight <= 100:
                 raise ValueError(f"--road-weight must be in (0, 100], got {self.road_weight}")
@@ -275,6 +282,8 @@ def resolve(
             raise ValueError(f"cannot change a resumed run's settings: {', '.join(conflicts)}")
         merged = dict(saved)
         merged.update({k: v for k, v in args.items() if k in MACHINE_SETTINGS | {"epochs"} and v is not None})
+        if args.get("epochs") is not None:
+            merged["epochs_requested"] = None  # a new ask replaces what a time budget had shortened
     else:
         merged = dict(defaults)
         merged.update({k: v for k, v in args.items() if v is not None})

@@ -439,6 +439,18 @@ def learning_rate(settings: TrainSettings, progress: float) -> float:
     raise ValueError(f"unknown lr schedule {settings.lr_schedule!r}; choose constant or cosine")
 
 
+def epochs_within_budget(requested: int, done: int, left_s: float, epoch_s: float) -> int:
+    """How many epochs a run under a time budget should have in all, after ``done`` of them, with
+    ``left_s`` seconds of the budget left and the last epoch having taken ``epoch_s``: as many as
+    the rest holds at that pace, at most ``requested``, never fewer than ``done`` (no time left:
+    the run ends now). The last epoch's pace rather than the mean, since the first epoch of a
+    cached run also decodes every frame."""
+    if epoch_s <= 0 or not math.isfinite(left_s):
+        return max(done, requested)
+    more = max(0, int(left_s // epoch_s))
+    return max(done, min(requested, done + more))
+
+
 def batch_generator(settings: TrainSettings, epoch: int, step: int) -> torch.Generator:
     """The augmentation's random stream for one step, a pure function of (seed, epoch, step)."""
     return torch.Generator().manual_seed(int(settings.seed) * 1_000_003 + epoch * 100_003 + step)
@@ -630,14 +642,39 @@ def fit(
         if resume and is_main()
         else math.inf
     )
-    for epoch in range(start_epoch, settings.epochs):
+    # --time-budget: this invocation's epochs (each with its validation) and the final test must fit
+    budget_s = settings.time_budget_min * 60.0 if settings.time_budget_min else None
+    requested = settings.epochs_requested or settings.epochs
+    loop_started = time.perf_counter()
+    epoch = start_epoch
+    while epoch < settings.epochs:
+        epoch_started = time.perf_counter()
         sampler.set_epoch(epoch)
         task.train.set_epoch(epoch)
         row = train_epoch(train_model, task, sampler, optimizer, scaler, settings, device, epoch, averaged)
         row["bn_batches"] = recalibrate_batchnorm(kept_model, task, sampler, settings, device)
+        val_started = time.perf_counter()
         val = evaluate(kept_model, task, task.val, settings, device)
         row.update({f"val_{k}": v for k, v in val.items()})
         row["val_loss"] = val[task.val_loss_metric]
+        epoch += 1
+        if budget_s is not None:
+            now = time.perf_counter()
+            # the ranks agree on one plan: the mean of their clocks (all_reduce gives each the same)
+            elapsed, epoch_s, val_s = (
+                v / world_size
+                for v in _all_sum([now - loop_started, now - epoch_started, now - val_started], device)
+            )
+            # keep one validation's time for the test at the end
+            planned = epochs_within_budget(requested, epoch, budget_s - elapsed - val_s, epoch_s)
+            if planned != settings.epochs:
+                settings = settings.replace(epochs=planned, epochs_requested=requested)
+                if is_main():
+                    run_files.write_json(run_dir / run_files.CONFIG, settings.to_dict())
+                    print(
+                        f"--time-budget {settings.time_budget_min:g} min: {planned} epochs in all "
+                        f"(of {requested}; {elapsed / 60:.1f} min gone, {epoch_s:.0f} s per epoch)"
+                    )
         if is_main():
             run_files.save_checkpoint(
                 run_dir,
@@ -647,7 +684,7 @@ def fit(
                     "state_dict": kept_model.state_dict(),
                     "optimizer": optimizer.state_dict(),
                     "scaler": scaler.state_dict() if use_scaler else None,
-                    "epoch": epoch + 1,
+                    "epoch": epoch,
                     "settings": settings,
                     **(
                         {"live_state_dict": model.state_dict(), "ema_updates": int(averaged.n_averaged)}
@@ -666,7 +703,7 @@ def fit(
                         "model": settings.model,
                         "arch": settings.arch,
                         "state_dict": kept_model.state_dict(),
-                        "epoch": epoch + 1,
+                        "epoch": epoch,
                     },
                 )
         if distributed:
@@ -684,6 +721,7 @@ def fit(
     summary = {
         "complete": True,
         "epochs": settings.epochs,
+        **({"epochs_requested": requested, "time_budget_min": settings.time_budget_min} if budget_s else {}),
         **kept,
         "final": rows[-1] if rows else {},
         "test": {f"test_{k}": v for k, v in test.items()},
@@ -948,6 +986,15 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     parser.add_argument(
         "--epochs", type=int, help="epochs in total (extend a resumed run with a larger value)"
+    )
+    parser.add_argument(
+        "--time-budget",
+        dest="time_budget_min",
+        type=float,
+        metavar="MINUTES",
+        help="fit this invocation's epochs and the final test into MINUTES: after each epoch the run "
+        "gets the epochs the rest holds at that epoch's pace (at most --epochs; a cosine schedule "
+        "ends with them); the first epoch always runs",
     )
     parser.add_argument("--batch-size", type=int)
     parser.add_argument("--lr", type=float)

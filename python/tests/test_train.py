@@ -15,6 +15,7 @@ from derain.settings import TrainSettings, resolve
 from derain.train import (
     MSE_SSIM_WEIGHT,
     SSIM_L1_WEIGHT,
+    epochs_within_budget,
     evaluate,
     fit,
     image_metrics,
@@ -85,6 +86,42 @@ def test_resume_refuses_changed_settings_but_extends_epochs():
         resolve({"scheme": "rtrb", "epochs": None}, {}, saved)
     settings = resolve({"scheme": "strb", "epochs": 5, "device": "cuda", "seed": None}, {}, saved)
     assert (settings.epochs, settings.device, settings.seed) == (5, "cuda", 0)
+
+
+def test_epochs_within_budget_are_what_the_rest_holds_at_the_last_pace():
+    assert epochs_within_budget(10, 1, left_s=35.0, epoch_s=10.0) == 4  # three more fit
+    assert epochs_within_budget(10, 1, left_s=500.0, epoch_s=10.0) == 10  # never more than asked
+    assert epochs_within_budget(10, 2, left_s=9.9, epoch_s=10.0) == 2  # not one more: stop now
+    assert epochs_within_budget(10, 3, left_s=-5.0, epoch_s=10.0) == 3  # over budget: stop now
+    assert epochs_within_budget(4, 6, left_s=100.0, epoch_s=1.0) == 6  # never fewer than done
+
+
+def test_a_spent_time_budget_ends_the_run_after_its_first_epoch(tmp_path):
+    run = tmp_path / "run"
+    config = streak_config(run, epochs=5, lr_schedule="cosine", time_budget_min=1e-6)
+    summary = fit(config, streak_task, resume=False)
+    assert [r["epoch"] for r in run_files.read_metrics(run)] == [1]  # the first epoch always runs
+    assert summary["complete"] and (summary["epochs"], summary["epochs_requested"]) == (1, 5)
+    saved = json.loads((run / "config.json").read_text())
+    assert (saved["epochs"], saved["epochs_requested"], saved["time_budget_min"]) == (1, 5, 1e-6)
+    assert run_files.load_checkpoint(run)["epoch"] == 1
+    assert set(summary["test"]) == {"test_mse", "test_psnr", "test_ssim"}
+
+
+def test_a_time_budget_that_holds_the_run_changes_nothing(tmp_path):
+    summary = fit(streak_config(tmp_path / "run", epochs=2, time_budget_min=600.0), streak_task, resume=False)
+    assert (summary["epochs"], summary["epochs_requested"]) == (2, 2)
+    assert [r["epoch"] for r in run_files.read_metrics(tmp_path / "run")] == [1, 2]
+
+
+def test_time_budget_is_checked_and_a_new_epoch_count_replaces_a_shortened_one():
+    with pytest.raises(ValueError, match="--time-budget must be positive"):
+        TrainSettings(time_budget_min=0.0).check()
+    saved = {"scheme": "strb", "epochs": 3, "epochs_requested": 20, "time_budget_min": 5.0, "out": "x"}
+    kept = resolve({"epochs": None, "time_budget_min": 30.0}, {}, saved)  # a machine setting
+    assert (kept.epochs, kept.epochs_requested, kept.time_budget_min) == (3, 20, 30.0)
+    extended = resolve({"epochs": 8}, {}, saved)
+    assert (extended.epochs, extended.epochs_requested) == (8, None)
 
 
 def test_settings_are_one_frozen_record_that_round_trips_through_config_json():
