@@ -29,6 +29,9 @@
 #   rest equally but for PRENET_SHARE=0.1 of it) WORKERS=<cores - 1, at most 12>
 # DERAIN is the command, split into words: DERAIN="python3 -m derain.cli" where the package is on
 # PYTHONPATH rather than installed.
+# On a lent machine without the package: scripts/gpu_carry.sh here prepares .gpu/ and prints the one
+# command to run there (carry [".gpu"]); that command, minus its dpkg and pip steps, ran the tiny
+# smoke test below here to the end with the carried release build of the bindings (2026-12-24).
 # A CPU smoke test of the whole script:
 #   PRESET=tiny EPOCHS=1 WIDTH=4 STEER_EPOCHS=1 PRENET_EPOCHS=1 DEVICE=cpu EXTRA="--patch-size 32" \
 #     scripts/train_gpu.sh /tmp/gpu-smoke
