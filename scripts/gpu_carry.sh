@@ -10,12 +10,16 @@
 #
 # Usage: scripts/gpu_carry.sh            (from the repository root, after scripts/setup.sh)
 # Settings (environment): DEADLINE_MIN=8.5 (the script's minutes there; a call runs 10 at most)
-#   TRAIN_ENV="" (more settings for train_gpu.sh, e.g. "PRESET=cpu PRODUCT_SHARE=0.6")
+#   TRAIN_ENV="PRESET=cpu" (settings for train_gpu.sh). The `cpu` preset by default: rendering the
+#   `paper` preset took 39 min on 2 cores here, so even spread over the machine's 16 it would take
+#   about half of a 10-minute call; the `cpu` preset (3 min 50 s on 2 cores) leaves the call to
+#   training. TRAIN_ENV="PRESET=paper" where a lease is longer. (No GPU has been lent to this
+#   project yet, so these are estimates from the CPU timings, not measurements there.)
 #   CARGO_TARGET_DIR (where the release build goes; default target/)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DEADLINE_MIN=${DEADLINE_MIN:-8.5}
-TRAIN_ENV=${TRAIN_ENV:-}
+TRAIN_ENV=${TRAIN_ENV-PRESET=cpu}
 PYTHON=${PYTHON:-.venv/bin/python}
 LIMIT_MIB=64
 say() { echo "[gpu_carry] $*" >&2; }

@@ -23,7 +23,7 @@
 # Usage: scripts/train_gpu.sh OUT            (from the repository root, with the package installed)
 # Settings (environment): PRESET=paper EPOCHS=100 WIDTH=64 SCHEMES="strb rtrb stsb" SEEDS="0"
 #   RAIN=heavy_rain STEER_EPOCHS=30 PRENET_EPOCHS=10 DEVICE=cuda DERAIN=derain DATA=OUT/data
-#   PRODUCT_EPOCHS=100 PRODUCT_WIDTH=16 REAL=<folder of clean real frames, optional>
+#   PRODUCT_EPOCHS=100 PRODUCT_WIDTH=16 PRODUCT_BATCH=10 REAL=<folder of clean real frames, optional>
 #   DEADLINE_MIN=<minutes for the whole script, optional> RESULTS=OUT/results
 #   PRODUCT_SHARE=0.5 STEER_SHARE=0.3 (of the minutes left when each starts; the schemes share the
 #   rest equally but for PRENET_SHARE=0.1 of it) WORKERS=<cores - 1, at most 12>
@@ -51,6 +51,7 @@ DATA=${DATA:-$OUT/data}
 EXTRA=${EXTRA:-}  # extra arguments for the PReNet run, e.g. a smaller --patch-size
 PRODUCT_EPOCHS=${PRODUCT_EPOCHS:-100}
 PRODUCT_WIDTH=${PRODUCT_WIDTH:-16}  # the service's real-time budget on 2 CPU cores
+PRODUCT_BATCH=${PRODUCT_BATCH:-10}  # the paper's; a GPU may want more (and --lr with it)
 REAL=${REAL:-}
 DEADLINE_MIN=${DEADLINE_MIN:-}
 RESULTS=${RESULTS:-$OUT/results}
@@ -157,6 +158,7 @@ if [[ -n "$REAL" ]]; then
 fi
 if train_run product "$PRODUCT_SHARE" train --residual --width "$PRODUCT_WIDTH" --rain both \
   --identity-share 0.2 --augment --lr 3e-4 --lr-schedule cosine --epochs "$PRODUCT_EPOCHS" --seed 0 \
+  --batch-size "$PRODUCT_BATCH" \
   --cache device "${product_extra[@]}"; then
   if export_run product "$OUT/models/product.onnx"; then
     cp "$OUT/models/product.onnx" "$OUT/models/derain.onnx"
