@@ -63,6 +63,11 @@ WORKERS=${WORKERS:-$(($(nproc) > 13 ? 12 : $(nproc) - 1))}
 mkdir -p "$OUT/runs" "$OUT/models" "$OUT/logs" "$RESULTS"
 log() { echo "[$(date -u +%H:%M:%S)] $*" | tee -a "$OUT/logs/train_gpu.log"; }
 if [[ "$DEVICE" == cuda* ]]; then
+  # say so at once, not after the data has been rendered
+  if ! command -v nvidia-smi >/dev/null; then
+    log "DEVICE=$DEVICE, but this machine has no nvidia-smi (no NVIDIA GPU or driver); DEVICE=cpu trains on the CPU"
+    exit 1
+  fi
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/logs/gpu.txt"
 fi
 

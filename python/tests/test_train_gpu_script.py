@@ -65,3 +65,21 @@ def test_the_checkout_leaves_room_for_what_a_gpu_machine_is_sent():
         f"the tracked files are {total:.1f} MiB: with .gpu/ a device call would pass its 64 MiB; "
         f"largest: {[str(f.relative_to(REPO)) for f in largest]}"
     )
+
+
+def test_asked_for_a_gpu_on_a_machine_without_one_it_stops_before_the_data(tmp_path):
+    if shutil.which("nvidia-smi"):
+        pytest.skip("this machine has nvidia-smi")
+    out = tmp_path / "gpu"
+    env = {**os.environ, "DEVICE": "cuda", "DERAIN": f"{sys.executable} -m derain.cli"}
+    done = subprocess.run(
+        ["bash", "scripts/train_gpu.sh", str(out)],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 1
+    assert "DEVICE=cuda, but this machine has no nvidia-smi" in done.stdout
+    assert not (out / "data").exists(), "no frame was rendered"
