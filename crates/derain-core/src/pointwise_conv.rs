@@ -290,19 +290,16 @@ unsafe fn accumulate_avx2_fma(operands: &Operands, out: &mut [f32]) {
     let s = operands.s;
     let full_channels = s.oc - s.oc % CHANNELS;
     let vector_end = s.pixels() - s.pixels() % LANES;
-    let tile = TILE;
-    let mut scratch = vec![0.0f32; s.c_in() * tile];
+    let mut tile = vec![0.0f32; s.c_in() * TILE];
     let at = Block {
         s,
-        tile: scratch.as_ptr(),
-        stride: tile,
         weights: operands.weights.as_ptr(),
         bias: operands.bias,
         floor: operands.act.floor(),
     };
-    for t0 in (0..vector_end).step_by(tile) {
-        let n = tile.min(vector_end - t0);
-        for (row, plane) in scratch.chunks_exact_mut(tile).zip(operands.planes) {
+    for t0 in (0..vector_end).step_by(TILE) {
+        let n = TILE.min(vector_end - t0);
+        for (row, plane) in tile.chunks_exact_mut(TILE).zip(operands.planes) {
             row[..n].copy_from_slice(&plane[t0..t0 + n]);
         }
         let wide_end = n - n % (VECTORS * LANES);
@@ -311,9 +308,9 @@ unsafe fn accumulate_avx2_fma(operands: &Operands, out: &mut [f32]) {
             let vectors = if p < wide_end { VECTORS } else { 1 };
             for o0 in (0..full_channels).step_by(CHANNELS) {
                 if vectors == VECTORS {
-                    block::<VECTORS>(&at, p, t0, o0, out);
+                    block::<VECTORS>(&at, &tile, p, t0, o0, out);
                 } else {
-                    block::<1>(&at, p, t0, o0, out);
+                    block::<1>(&at, &tile, p, t0, o0, out);
                 }
             }
             p += vectors * LANES;
@@ -327,25 +324,30 @@ unsafe fn accumulate_avx2_fma(operands: &Operands, out: &mut [f32]) {
 #[cfg(target_arch = "x86_64")]
 struct Block<'a> {
     s: &'a PointwiseShape,
-    /// The tile's copy of the input planes: `[c_in][stride]`.
-    tile: *const f32,
-    stride: usize,
     weights: *const f32,
     bias: &'a [f32],
     /// What every value is raised to as it is written ([`Activation::floor`]).
     floor: f32,
 }
 
-/// The tile's pixels `p .. p + 8·V` (the map's `t0 + p ..`), output channels `o0 .. o0 + CHANNELS`.
+/// The tile's pixels `p .. p + 8·V` (the map's `t0 + p ..`), output channels `o0 .. o0 + CHANNELS`;
+/// `tile` is the input planes' copy, `[c_in][TILE]`.
 ///
 /// # Safety
-/// As [`accumulate_avx2_fma`], `p + 8·V <= stride`, `t0 + p + 8·V <= pixels` and
+/// As [`accumulate_avx2_fma`], `p + 8·V <= TILE`, `t0 + p + 8·V <= pixels` and
 /// `o0 + CHANNELS <= oc`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 #[allow(clippy::needless_range_loop)] // constant-index accumulators stay in registers
-unsafe fn block<const V: usize>(at: &Block, p: usize, t0: usize, o0: usize, out: &mut [f32]) {
+unsafe fn block<const V: usize>(
+    at: &Block,
+    tile: &[f32],
+    p: usize,
+    t0: usize,
+    o0: usize,
+    out: &mut [f32],
+) {
     use std::arch::x86_64::*;
     let s = at.s;
     let mut acc = [[_mm256_setzero_ps(); V]; CHANNELS];
@@ -357,7 +359,7 @@ unsafe fn block<const V: usize>(at: &Block, p: usize, t0: usize, o0: usize, out:
     }
     let weights = at.weights.add(o0 * s.c_in() * LANES);
     for c in 0..s.c_in() {
-        let row = at.tile.add(c * at.stride + p);
+        let row = tile.as_ptr().add(c * TILE + p);
         let x: [__m256; V] = std::array::from_fn(|v| _mm256_loadu_ps(row.add(v * LANES)));
         let w = weights.add(c * CHANNELS * LANES);
         for o in 0..CHANNELS {
