@@ -67,6 +67,7 @@ const STAGE_NAMES: [&str; 7] = [
 ];
 
 impl FrameTimings {
+    /// The stages' durations in [`STAGE_NAMES`]' order: the one place that lists the fields.
     fn durations_mut(&mut self) -> [&mut Duration; 7] {
         [
             &mut self.queue,
@@ -81,15 +82,8 @@ impl FrameTimings {
 
     /// The stages in order, with the names used in metrics, `Server-Timing` and JSON.
     pub fn stages(&self) -> [(&'static str, Duration); 7] {
-        let durations = [
-            self.queue,
-            self.decode,
-            self.preprocess,
-            self.derain,
-            self.steer_derained,
-            self.steer_raw,
-            self.encode,
-        ];
+        let mut copy = *self;
+        let durations = copy.durations_mut().map(|duration| *duration);
         std::array::from_fn(|i| (STAGE_NAMES[i], durations[i]))
     }
 
