@@ -60,6 +60,7 @@ STEER_SHARE=${STEER_SHARE:-0.3}
 PRENET_SHARE=${PRENET_SHARE:-0.1}
 # data-loader processes: the first epoch of a cached run decodes every frame through them
 WORKERS=${WORKERS:-$(($(nproc) > 13 ? 12 : $(nproc) - 1))}
+failed=0  # runs and exports that failed; the script goes on and exits 1 at the end
 mkdir -p "$OUT/runs" "$OUT/models" "$OUT/logs" "$RESULTS"
 log() { echo "[$(date -u +%H:%M:%S)] $*" | tee -a "$OUT/logs/train_gpu.log"; }
 if [[ "$DEVICE" == cuda* ]]; then
@@ -71,25 +72,15 @@ if [[ "$DEVICE" == cuda* ]]; then
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/logs/gpu.txt"
 fi
 
-# Minutes left before DEADLINE_MIN (a large number without one), with 30 s kept for the exports.
+# Minutes left before DEADLINE_MIN, with 30 s kept for the exports.
 minutes_left() {
-  if [[ -z "$DEADLINE_MIN" ]]; then
-    echo 1000000
-  else
-    python3 -c "print(max(0.0, $DEADLINE_MIN - $SECONDS / 60 - 0.5))"
-  fi
+  python3 -c "print(max(0.0, $DEADLINE_MIN - $SECONDS / 60 - 0.5))"
 }
 # The --time-budget arguments for a run given SHARE of the minutes left, or nothing without a
 # deadline; fails (so the caller skips the run) when that is under a minute.
 budget_args() {
   [[ -z "$DEADLINE_MIN" ]] && return 0
-  local minutes
-  minutes=$(python3 -c "print(f'{$(minutes_left) * $1:.2f}')")
-  if python3 -c "import sys; sys.exit(0 if $minutes >= 1 else 1)"; then
-    echo "--time-budget $minutes"
-  else
-    return 1
-  fi
+  python3 -c "import sys; m = $(minutes_left) * $1; print(f'--time-budget {m:.2f}') if m >= 1 else sys.exit(1)"
 }
 # Bring RESULTS up to date: the small ONNX files, every run's result files and the logs.
 collect() {
@@ -132,7 +123,6 @@ train_run() {
   fi
   log "$name: trained in $((SECONDS - started)) s"
 }
-failed=0
 # Export a run unless its ONNX file is already newer than its checkpoint: export_run RUN FILE
 export_run() {
   [[ -f "$OUT/runs/$1/summary.json" ]] || return 0
@@ -149,7 +139,7 @@ export_run() {
 log "generating the $PRESET preset into $DATA"
 started=$SECONDS
 "${DERAIN_CMD[@]}" data generate --preset "$PRESET" --out "$DATA" 2>&1 | tee -a "$OUT/logs/generate.log"
-log "data ready in $((SECONDS - started)) s; $(minutes_left) minutes left"
+log "data ready in $((SECONDS - started)) s${DEADLINE_MIN:+; $(minutes_left) minutes left}"
 
 # 1. The product model: input + learnt correction, do-no-harm training (see models/README.md).
 product_extra=()
@@ -178,12 +168,7 @@ if train_run pilotnet "$STEER_SHARE" train-steering --epochs "$STEER_EPOCHS" --l
 fi
 
 # 3. Table 1: the paper's network with each batching scheme, sharing what is left but PReNet's part.
-runs=0
-for seed in $SEEDS; do
-  for scheme in $SCHEMES; do
-    runs=$((runs + 1))
-  done
-done
+runs=$(($(wc -w <<<"$SEEDS") * $(wc -w <<<"$SCHEMES")))
 for seed in $SEEDS; do
   for scheme in $SCHEMES; do
     name="derain_${scheme}_seed${seed}"

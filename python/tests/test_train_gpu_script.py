@@ -17,27 +17,31 @@ REPO = Path(__file__).resolve().parents[2]
 RUNS = ["product", "pilotnet", "derain_strb_seed0", "derain_rtrb_seed0", "derain_stsb_seed0", "prenet"]
 
 
-def test_a_spent_deadline_skips_every_run_and_still_writes_the_results(tiny_recording, tmp_path):
-    data = tmp_path / "data"
-    shutil.copytree(tiny_recording, data)  # its frames are there: the generator skips them
-    out = tmp_path / "gpu"
+def train_gpu(out: Path, timeout: float, **settings: str) -> subprocess.CompletedProcess:
+    """The script into ``out`` with these environment settings, run as the device runs it: the
+    package on PYTHONPATH, ``DERAIN`` a Python command."""
     env = {
         **os.environ,
-        "PRESET": "tiny",
-        "DATA": str(data),
-        "DEVICE": "cpu",
-        "DEADLINE_MIN": "0.01",  # under the half minute kept for exports: nothing fits
-        "DERAIN": f"{sys.executable} -m derain.cli",  # as on the device: the package on PYTHONPATH
+        "DERAIN": f"{sys.executable} -m derain.cli",
         "PYTHONPATH": str(REPO / "python"),
+        **settings,
     }
-    done = subprocess.run(
+    return subprocess.run(
         ["bash", "scripts/train_gpu.sh", str(out)],
         cwd=REPO,
         env=env,
         capture_output=True,
         text=True,
-        timeout=600,
+        timeout=timeout,
     )
+
+
+def test_a_spent_deadline_skips_every_run_and_still_writes_the_results(tiny_recording, tmp_path):
+    data = tmp_path / "data"
+    shutil.copytree(tiny_recording, data)  # its frames are there: the generator skips them
+    out = tmp_path / "gpu"
+    # DEADLINE_MIN under the half minute kept for exports: nothing fits
+    done = train_gpu(out, 600, PRESET="tiny", DATA=str(data), DEVICE="cpu", DEADLINE_MIN="0.01")
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     log = (out / "logs" / "train_gpu.log").read_text()
     for name in RUNS:
@@ -71,15 +75,7 @@ def test_asked_for_a_gpu_on_a_machine_without_one_it_stops_before_the_data(tmp_p
     if shutil.which("nvidia-smi"):
         pytest.skip("this machine has nvidia-smi")
     out = tmp_path / "gpu"
-    env = {**os.environ, "DEVICE": "cuda", "DERAIN": f"{sys.executable} -m derain.cli"}
-    done = subprocess.run(
-        ["bash", "scripts/train_gpu.sh", str(out)],
-        cwd=REPO,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    done = train_gpu(out, 60, DEVICE="cuda")
     assert done.returncode == 1
     assert "DEVICE=cuda, but this machine has no nvidia-smi" in done.stdout
     assert not (out / "data").exists(), "no frame was rendered"
