@@ -42,9 +42,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             direct_strided_conv: defaults.direct_strided_conv,
             narrow_axis_ops: defaults.narrow_axis_ops,
             exported_patterns: defaults.exported_patterns,
+            direct_lanes: defaults.direct_lanes,
         }
     };
     println!("kernels: {}", derain_core::apply_kernel_policy());
+    println!("direct ops' vectors: {}", derain_core::VectorWidth::host());
     if std::env::var_os("DERAIN_PROFILE_NODES").is_some() {
         let nodes = node_profile(&path, kind, &options, runs)?;
         let total: f64 = nodes.iter().map(|n| n.per_run.as_secs_f64()).sum();

@@ -24,17 +24,23 @@ use crate::direct_conv::{
     host_has_avx2_fma, plain_conv, replace_with_direct_ops, Activation, ConstantWeights,
     DirectLoop, DirectOp,
 };
+#[cfg(target_arch = "x86_64")]
+use crate::vector::{host_runs_avx512, Avx2, Avx2Pair, Avx512, F32Vector};
 
-/// Output channels per vector: eight f32 lanes.
-const LANES: usize = 8;
-/// Output pixels per register block of two channel blocks: `6 × 2` accumulators, two weight
-/// vectors, one broadcast.
+/// Output pixels per register block of two 8-lane channel blocks: `6 × 2` accumulators, two
+/// weight vectors, one broadcast (of AVX2's sixteen registers); the narrowest remainder block
+/// below the wide ones.
 const COLUMNS: usize = 6;
-/// Output pixels per register block of one channel block: twelve accumulators, one weight vector.
+/// Output pixels per register block of one channel block, and of two 16-lane ones (`12 × 2`
+/// accumulators of AVX-512's thirty-two registers): the widest block.
 const SINGLE_COLUMNS: usize = 12;
+/// The most lanes a vector has ([`crate::vector::Avx512`]).
+const MAX_LANES: usize = 16;
 
 /// Input `[1, c_in, h, w]`, kernel `[oc, c_in, kh, kw]`, stride `stride` both ways, padding
-/// `[top, left, bottom, right]`; output `[1, oc, h_out, w_out]`.
+/// `[top, left, bottom, right]`; output `[1, oc, h_out, w_out]`; `lanes` output channels per
+/// vector (8 for AVX2, 16 for AVX-512: [`crate::VectorWidth`]), which the weights are laid out
+/// for.
 #[derive(Debug, Clone, Copy, Hash, PartialEq, Eq)]
 pub struct LaneConvShape {
     pub c_in: usize,
@@ -45,6 +51,7 @@ pub struct LaneConvShape {
     pub kw: usize,
     pub stride: usize,
     pub pad: [usize; 4],
+    pub lanes: usize,
 }
 
 impl LaneConvShape {
@@ -64,13 +71,14 @@ impl LaneConvShape {
         (self.padded_w() - self.kw) / self.stride + 1
     }
 
-    /// Output channel blocks of eight (the last one padded with zero weights).
+    /// Output channel blocks of `lanes` (the last one padded with zero weights).
     fn blocks(&self) -> usize {
-        self.oc.div_ceil(LANES)
+        self.oc.div_ceil(self.lanes)
     }
 
     fn supported(&self) -> bool {
-        self.c_in > 0
+        matches!(self.lanes, 8 | 16)
+            && self.c_in > 0
             && self.oc > 0
             && self.stride > 0
             && self.kh > 0
@@ -83,8 +91,8 @@ impl LaneConvShape {
 }
 
 /// The direct convolution, its constant weights laid out once, at plan time: the kernel as
-/// `[oc / 8][c_in][kh][kw][8]` (zeros past the last output channel), and the bias padded the same
-/// way.
+/// `[oc / lanes][c_in][kh][kw][lanes]` (zeros past the last output channel), and the bias padded
+/// the same way.
 pub type LaneConv = DirectOp<LaneConvShape>;
 
 impl LaneConv {
@@ -95,7 +103,7 @@ impl LaneConv {
         let constants = ConstantWeights::new(kernel, bias, kernel_len, shape.oc, |kernel| {
             layout(&shape, kernel)
         })?
-        .with_bias_padded_to(shape.blocks() * LANES)?;
+        .with_bias_padded_to(shape.blocks() * shape.lanes)?;
         Ok(LaneConv { shape, constants })
     }
 }
@@ -106,7 +114,7 @@ impl DirectLoop for LaneConvShape {
     fn describe(&self) -> String {
         let s = self;
         format!(
-            "{}×{}×{} → {}×{}×{} ({}×{}, stride {}, pad {:?})",
+            "{}×{}×{} → {}×{}×{} ({}×{}, stride {}, pad {:?}, {} lanes)",
             s.c_in,
             s.h,
             s.w,
@@ -116,7 +124,8 @@ impl DirectLoop for LaneConvShape {
             s.kh,
             s.kw,
             s.stride,
-            s.pad
+            s.pad,
+            s.lanes
         )
     }
 
@@ -133,8 +142,13 @@ impl DirectLoop for LaneConvShape {
     }
 }
 
-/// The shape a tract `Conv` node would hand this op, or None where it does not fit exactly.
-pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<LaneConvShape> {
+/// The shape a tract `Conv` node would hand this op with `lanes` output channels per vector, or
+/// None where it does not fit exactly.
+pub(crate) fn eligible(
+    model: &TypedModel,
+    node: &TypedNode,
+    lanes: usize,
+) -> Option<LaneConvShape> {
     let (conv, [c_in, h, w]) = plain_conv(model, node)?;
     let spec = &conv.pool_spec;
     let &[kh, kw] = spec.kernel_shape.as_slice() else {
@@ -165,6 +179,7 @@ pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<LaneConvS
             rows.pad_after,
             cols.pad_after,
         ],
+        lanes,
     };
     if !shape.supported() {
         return None;
@@ -178,19 +193,21 @@ pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<LaneConvS
 }
 
 /// Replaces every eligible `Conv` of a decluttered `model` whose kernel and bias are constants by
-/// [`LaneConv`]; returns how many were replaced.
-pub(crate) fn use_lane_convs(model: &mut TypedModel) -> TractResult<usize> {
+/// [`LaneConv`] with `lanes` output channels per vector; returns how many were replaced.
+pub(crate) fn use_lane_convs(model: &mut TypedModel, lanes: usize) -> TractResult<usize> {
+    let eligible = |model: &TypedModel, node: &TypedNode| eligible(model, node, lanes);
     replace_with_direct_ops(model, eligible, LaneConv::new)
 }
 
-/// The OIHW kernel `[oc][c_in][ky][kx]` as `[oc / 8][c_in][ky][kx][8]`, zeros past `oc`.
+/// The OIHW kernel `[oc][c_in][ky][kx]` as `[oc / lanes][c_in][ky][kx][lanes]`, zeros past `oc`.
 fn layout(s: &LaneConvShape, kernel: &[f32]) -> Vec<f32> {
-    let mut out = Vec::with_capacity(s.blocks() * LANES * s.c_in * s.kh * s.kw);
+    let lanes = s.lanes;
+    let mut out = Vec::with_capacity(s.blocks() * lanes * s.c_in * s.kh * s.kw);
     for ob in 0..s.blocks() {
         for c in 0..s.c_in {
             for ky in 0..s.kh {
                 for kx in 0..s.kw {
-                    for o in ob * LANES..(ob + 1) * LANES {
+                    for o in ob * lanes..(ob + 1) * lanes {
                         out.push(if o < s.oc {
                             kernel[((o * s.c_in + c) * s.kh + ky) * s.kw + kx]
                         } else {
@@ -218,7 +235,7 @@ fn padded(s: &LaneConvShape, x: &[f32]) -> Vec<f32> {
 }
 
 /// `x` `[c_in, h, w]` into `out` `[oc, h_out, w_out]`, with the weights of [`layout`] and `bias`
-/// padded the same way (`[oc]` zero-extended to whole blocks of eight), each value written
+/// padded the same way (`[oc]` zero-extended to whole blocks of `lanes`), each value written
 /// through `act`.
 fn run(
     s: &LaneConvShape,
@@ -230,8 +247,8 @@ fn run(
 ) {
     assert!(s.supported(), "unsupported shape {s:?}");
     assert_eq!(x.len(), s.c_in * s.h * s.w);
-    assert_eq!(weights.len(), s.blocks() * LANES * s.c_in * s.kh * s.kw);
-    assert_eq!(bias.len(), s.blocks() * LANES);
+    assert_eq!(weights.len(), s.blocks() * s.lanes * s.c_in * s.kh * s.kw);
+    assert_eq!(bias.len(), s.blocks() * s.lanes);
     assert_eq!(out.len(), s.oc * s.h_out() * s.w_out());
     // PilotNet's layers have no padding: they read the input in place.
     let padded = if s.pad == [0; 4] {
@@ -242,15 +259,24 @@ fn run(
     #[cfg(target_arch = "x86_64")]
     {
         if host_has_avx2_fma() {
-            // SAFETY: the CPU has AVX2 and FMA; the sizes are checked above.
-            unsafe { accumulate_avx2_fma(s, &padded, weights, bias, act, out) };
+            // SAFETY: the CPU has AVX2 and FMA (and AVX-512 where that loop runs); the sizes are
+            // checked above.
+            unsafe {
+                match s.lanes {
+                    16 if host_runs_avx512() => {
+                        accumulate_avx512(s, &padded, weights, bias, act, out)
+                    }
+                    16 => accumulate_avx2_pair(s, &padded, weights, bias, act, out),
+                    _ => accumulate_avx2_fma(s, &padded, weights, bias, act, out),
+                }
+            }
             return;
         }
     }
     accumulate_portable(s, &padded, weights, bias, act, out);
 }
 
-/// The loop in plain Rust (the tests' second opinion; the op runs the AVX2 + FMA loop).
+/// The loop in plain Rust (the tests' second opinion; the op runs a vector loop).
 fn accumulate_portable(
     s: &LaneConvShape,
     padded: &[f32],
@@ -262,9 +288,10 @@ fn accumulate_portable(
     let (hp, wp) = (s.padded_h(), s.padded_w());
     let (ho, wo) = (s.h_out(), s.w_out());
     let taps = s.c_in * s.kh * s.kw;
+    let lanes = s.lanes;
     for o in 0..s.oc {
-        let (ob, l) = (o / LANES, o % LANES);
-        let w = &weights[ob * taps * LANES..][..taps * LANES];
+        let (ob, l) = (o / lanes, o % lanes);
+        let w = &weights[ob * taps * lanes..][..taps * lanes];
         for oy in 0..ho {
             for ox in 0..wo {
                 let mut sum = bias[o];
@@ -272,7 +299,7 @@ fn accumulate_portable(
                     for ky in 0..s.kh {
                         let row = &padded[(c * hp + oy * s.stride + ky) * wp + ox * s.stride..];
                         for kx in 0..s.kw {
-                            sum += row[kx] * w[((c * s.kh + ky) * s.kw + kx) * LANES + l];
+                            sum += row[kx] * w[((c * s.kh + ky) * s.kw + kx) * lanes + l];
                         }
                     }
                 }
@@ -282,13 +309,10 @@ fn accumulate_portable(
     }
 }
 
-/// The loop with AVX2 + FMA: output channel blocks in pairs (the first one alone where their
-/// count is odd), each output row in register blocks of [`COLUMNS`] pixels ([`SINGLE_COLUMNS`]
-/// for a block alone), the remainder in narrower blocks.
+/// The loop with AVX2 + FMA, eight lanes: pairs of channel blocks [`COLUMNS`] pixels wide.
 ///
 /// # Safety
-/// The CPU must have AVX2 and FMA, and the slices the sizes [`run`] checks (`bias` padded to
-/// the blocks).
+/// The CPU must have AVX2 and FMA, `s.lanes` be 8, and the slices the sizes [`run`] checks.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn accumulate_avx2_fma(
@@ -299,6 +323,63 @@ unsafe fn accumulate_avx2_fma(
     act: Activation,
     out: &mut [f32],
 ) {
+    accumulate::<Avx2, COLUMNS>(s, padded, weights, bias, act, out)
+}
+
+/// The loop with AVX-512, sixteen lanes: pairs of channel blocks [`SINGLE_COLUMNS`] pixels wide.
+///
+/// # Safety
+/// The CPU must have AVX-512F, AVX2 and FMA, `s.lanes` be 16, and the slices the sizes [`run`]
+/// checks.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn accumulate_avx512(
+    s: &LaneConvShape,
+    padded: &[f32],
+    weights: &[f32],
+    bias: &[f32],
+    act: Activation,
+    out: &mut [f32],
+) {
+    accumulate::<Avx512, SINGLE_COLUMNS>(s, padded, weights, bias, act, out)
+}
+
+/// The AVX-512 loop's blocking on two 256-bit registers per vector (a sixteen-lane layout on a
+/// CPU without AVX-512; the tests run it there in place of [`accumulate_avx512`]).
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA, `s.lanes` be 16, and the slices the sizes [`run`] checks.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn accumulate_avx2_pair(
+    s: &LaneConvShape,
+    padded: &[f32],
+    weights: &[f32],
+    bias: &[f32],
+    act: Activation,
+    out: &mut [f32],
+) {
+    accumulate::<Avx2Pair, SINGLE_COLUMNS>(s, padded, weights, bias, act, out)
+}
+
+/// The vector loop: output channel blocks in pairs (the first one alone where their count is
+/// odd), each output row in register blocks of `PAIR` pixels (of [`SINGLE_COLUMNS`] for a block
+/// alone), the remainder in narrower blocks.
+///
+/// # Safety
+/// The CPU must have `V`'s features, `s.lanes == V::LANES`, and the slices the sizes [`run`]
+/// checks (`bias` padded to the blocks).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn accumulate<V: F32Vector, const PAIR: usize>(
+    s: &LaneConvShape,
+    padded: &[f32],
+    weights: &[f32],
+    bias: &[f32],
+    act: Activation,
+    out: &mut [f32],
+) {
+    debug_assert_eq!(s.lanes, V::LANES);
     let mut ob = 0;
     while ob < s.blocks() {
         // Pairs of channel blocks six pixels wide, an odd block alone twelve wide. Three blocks
@@ -316,9 +397,9 @@ unsafe fn accumulate_avx2_fma(
                 oy,
             };
             if group == 1 {
-                row::<1, SINGLE_COLUMNS>(&at, out);
+                row::<V, 1, SINGLE_COLUMNS>(&at, out);
             } else {
-                row::<2, COLUMNS>(&at, out);
+                row::<V, 2, PAIR>(&at, out);
             }
         }
         ob += group;
@@ -330,26 +411,25 @@ unsafe fn accumulate_avx2_fma(
 /// # Safety
 /// As [`block`] for every block; `P <= SINGLE_COLUMNS`.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-unsafe fn row<const B: usize, const P: usize>(at: &Row, out: &mut [f32]) {
+#[inline(always)]
+unsafe fn row<V: F32Vector, const B: usize, const P: usize>(at: &Row, out: &mut [f32]) {
     let wo = at.s.w_out();
     let (full, rest) = (wo / P, wo % P);
     for x0 in (0..full).map(|b| b * P) {
-        block::<P, B>(at, x0, out);
+        block::<V, P, B>(at, x0, out);
     }
     let (mut x0, mut rest) = (full * P, rest);
     if rest >= COLUMNS {
-        block::<COLUMNS, B>(at, x0, out);
+        block::<V, COLUMNS, B>(at, x0, out);
         x0 += COLUMNS;
         rest -= COLUMNS;
     }
     match rest {
-        1 => block::<1, B>(at, x0, out),
-        2 => block::<2, B>(at, x0, out),
-        3 => block::<3, B>(at, x0, out),
-        4 => block::<4, B>(at, x0, out),
-        5 => block::<5, B>(at, x0, out),
+        1 => block::<V, 1, B>(at, x0, out),
+        2 => block::<V, 2, B>(at, x0, out),
+        3 => block::<V, 3, B>(at, x0, out),
+        4 => block::<V, 4, B>(at, x0, out),
+        5 => block::<V, 5, B>(at, x0, out),
         _ => {}
     }
 }
@@ -374,26 +454,29 @@ struct Row<'a> {
 /// channel (the channels past `oc` dropped).
 ///
 /// # Safety
-/// As [`accumulate_avx2_fma`], `x0 + P <= w_out` and `at.ob + B <= blocks`.
+/// As [`accumulate`], `x0 + P <= w_out`, `at.ob + B <= blocks` and `P <= SINGLE_COLUMNS`.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[inline]
+#[inline(always)]
 #[allow(clippy::needless_range_loop)] // constant-index accumulators stay in registers
-unsafe fn block<const P: usize, const B: usize>(at: &Row, x0: usize, out: &mut [f32]) {
-    use std::arch::x86_64::*;
+unsafe fn block<V: F32Vector, const P: usize, const B: usize>(
+    at: &Row,
+    x0: usize,
+    out: &mut [f32],
+) {
     let s = at.s;
+    let lanes = V::LANES;
     let (hp, wp) = (s.padded_h(), s.padded_w());
     let (ho, wo) = (s.h_out(), s.w_out());
     let taps = s.c_in * s.kh * s.kw;
-    let mut acc = [[_mm256_setzero_ps(); B]; P];
+    let mut acc = [[V::zero(); B]; P];
     for b in 0..B {
-        let bias = _mm256_loadu_ps(at.bias.as_ptr().add((at.ob + b) * LANES));
+        let bias = V::load(at.bias.as_ptr().add((at.ob + b) * lanes));
         for k in 0..P {
             acc[k][b] = bias;
         }
     }
     let weights: [*const f32; B] =
-        std::array::from_fn(|b| at.weights.add((at.ob + b) * taps * LANES));
+        std::array::from_fn(|b| at.weights.add((at.ob + b) * taps * lanes));
     let mut tap = 0;
     for c in 0..s.c_in {
         for ky in 0..s.kh {
@@ -403,12 +486,11 @@ unsafe fn block<const P: usize, const B: usize>(at: &Row, x0: usize, out: &mut [
                 .padded
                 .add((c * hp + at.oy * s.stride + ky) * wp + x0 * s.stride);
             for kx in 0..s.kw {
-                let w: [__m256; B] =
-                    std::array::from_fn(|b| _mm256_loadu_ps(weights[b].add(tap * LANES)));
+                let w: [V; B] = std::array::from_fn(|b| V::load(weights[b].add(tap * lanes)));
                 for k in 0..P {
-                    let v = _mm256_broadcast_ss(&*row.add(k * s.stride + kx));
+                    let v = V::broadcast(row.add(k * s.stride + kx));
                     for b in 0..B {
-                        acc[k][b] = _mm256_fmadd_ps(v, w[b], acc[k][b]);
+                        acc[k][b] = acc[k][b].mul_add(v, w[b]);
                     }
                 }
                 tap += 1;
@@ -416,20 +498,22 @@ unsafe fn block<const P: usize, const B: usize>(at: &Row, x0: usize, out: &mut [
         }
     }
     // Lanes are output channels: through a small buffer into the channels' rows (NCHW).
-    let floor = _mm256_set1_ps(at.floor);
-    let mut pixels = [[0.0f32; LANES]; SINGLE_COLUMNS];
+    let floor = V::splat(at.floor);
+    let mut pixels = [0.0f32; MAX_LANES * SINGLE_COLUMNS];
     for b in 0..B {
         for k in 0..P {
-            _mm256_storeu_ps(pixels[k].as_mut_ptr(), _mm256_max_ps(floor, acc[k][b]));
+            acc[k][b]
+                .at_least(floor)
+                .store(pixels.as_mut_ptr().add(k * lanes));
         }
-        for l in 0..LANES {
-            let o = (at.ob + b) * LANES + l;
+        for l in 0..lanes {
+            let o = (at.ob + b) * lanes + l;
             if o >= s.oc {
                 break;
             }
             let dst = &mut out[(o * ho + at.oy) * wo + x0..][..P];
             for (k, value) in dst.iter_mut().enumerate() {
-                *value = pixels[k][l];
+                *value = pixels[k * lanes + l];
             }
         }
     }
@@ -479,6 +563,7 @@ mod tests {
             kw: k,
             stride,
             pad,
+            lanes: 8,
         };
         for s in [
             // PilotNet's first two layers, shrunk: 5×5 stride 2, no padding, 36 channels
@@ -509,14 +594,18 @@ mod tests {
                 shape(2, 3, w, 8, 3, 1, [0; 4]),
                 shape(2, 3, w, 20, 3, 1, [0; 4]),
             ]
-        })) {
+        }))
+        // every shape in both layouts: eight lanes (AVX2) and sixteen (AVX-512, or its stand-in
+        // of two AVX2 registers per vector on a CPU without it)
+        .flat_map(|s| [s, LaneConvShape { lanes: 16, ..s }])
+        {
             assert!(s.supported(), "{s:?}");
             let x = values(s.c_in * s.h * s.w, 1);
             let kernel = values(s.oc * s.c_in * s.kh * s.kw, 2);
             let bias = values(s.oc, 3);
             let weights = layout(&s, &kernel);
             let mut lane_bias = bias.clone();
-            lane_bias.resize(s.blocks() * LANES, 0.0);
+            lane_bias.resize(s.blocks() * s.lanes, 0.0);
             for act in [Activation::Identity, Activation::Relu] {
                 let mut want = reference(&s, &x, &kernel, &bias);
                 want.iter_mut().for_each(|v| *v = act.apply(*v));
@@ -553,8 +642,16 @@ mod tests {
             kw: 1,
             stride: 1,
             pad: [0; 4],
+            lanes: 8,
         };
         assert!(!s.supported());
+        assert!(!LaneConvShape {
+            lanes: 4,
+            kh: 3,
+            kw: 3,
+            ..s
+        }
+        .supported());
         assert!(LaneConvShape { kh: 3, kw: 3, ..s }.supported());
         assert!(!LaneConvShape {
             stride: 0,

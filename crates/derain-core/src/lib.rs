@@ -42,6 +42,7 @@ pub mod resize;
 mod steer;
 mod strided_conv;
 mod strided_conv_transpose;
+mod vector;
 mod window_sum;
 
 pub use contract::{Contract, ContractKind, FrameSpec, RoadCrop};
@@ -53,6 +54,7 @@ pub use kernels::{apply_kernel_policy, KernelPolicy};
 pub use model::{LoadOptions, ModelInfo};
 pub use pipeline::{Pipeline, PipelineOutput, Timings};
 pub use steer::Steerer;
+pub use vector::VectorWidth;
 
 /// Re-exported so callers name the same image types the API takes.
 pub use image;

@@ -64,6 +64,13 @@ pub struct LoadOptions {
     /// blends (`bilinear_upsample.rs`). On by default; `DERAIN_NO_EXPORTED_PATTERNS=1` turns it
     /// off.
     pub exported_patterns: bool,
+    /// Output channels (or, in the 1×1 loop, pixels) per vector in the direct ops' loops, which
+    /// their weights are laid out for: 16, 512-bit AVX-512, on a CPU that has it, else 8, 256-bit
+    /// AVX2 ([`crate::VectorWidth::host`]; `DERAIN_DIRECT_AVX512=0` makes it 8). 16 on a CPU
+    /// without AVX-512 runs the sixteen-lane loops on two AVX2 registers per vector: slower, and
+    /// what the parity tests do to check those loops' layouts on every x86-64 host. Other values
+    /// leave the convolutions to tract.
+    pub direct_lanes: usize,
 }
 
 impl Default for LoadOptions {
@@ -75,6 +82,10 @@ impl Default for LoadOptions {
             direct_strided_conv: std::env::var_os("DERAIN_NO_DIRECT_CONV").is_none(),
             narrow_axis_ops: std::env::var_os("DERAIN_NO_NARROW_AXIS_OPS").is_none(),
             exported_patterns: std::env::var_os("DERAIN_NO_EXPORTED_PATTERNS").is_none(),
+            direct_lanes: match crate::VectorWidth::host() {
+                crate::VectorWidth::Avx512 => 16,
+                _ => 8,
+            },
         }
     }
 }

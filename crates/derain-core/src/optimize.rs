@@ -70,16 +70,19 @@ pub(crate) fn optimize(
     }
     if options.direct_strided_conv {
         // before the declutter, which turns 1×1 convolutions into `EinSum`s split over a `Concat`
-        crate::pointwise_conv::use_pointwise_convs(&mut model)?;
+        crate::pointwise_conv::use_pointwise_convs(&mut model, options.direct_lanes)?;
     }
     model.declutter()?;
     if options.direct_strided_conv {
         // The lane loop first: on a CPU with AVX2 + FMA it takes every convolution with a kernel
         // larger than a pixel, the encoder's 4×4 stride-2 layers included (faster there than the
         // strided loop, see strided_conv.rs); the strided loop takes them on other CPUs.
-        crate::lane_conv::use_lane_convs(&mut model)?;
+        crate::lane_conv::use_lane_convs(&mut model, options.direct_lanes)?;
         crate::strided_conv::use_direct_strided_convs(&mut model)?;
-        crate::strided_conv_transpose::use_direct_conv_transposes(&mut model)?;
+        crate::strided_conv_transpose::use_direct_conv_transposes(
+            &mut model,
+            options.direct_lanes,
+        )?;
         // after the replacements: the ReLUs read their ops' outputs now
         use crate::direct_conv::fuse_relus;
         fuse_relus::<crate::strided_conv::StridedConvShape>(&mut model)?;

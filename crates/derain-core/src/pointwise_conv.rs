@@ -24,9 +24,9 @@ use crate::direct_conv::{
     batch_one_f32_map, host_has_avx2_fma, plain_conv, replace_with_ops_reading, Activation,
     ConstantWeights, DirectLoop, DirectOp,
 };
+#[cfg(target_arch = "x86_64")]
+use crate::vector::{host_runs_avx512, Avx2, Avx2Pair, Avx512, F32Vector};
 
-/// Pixels per vector: eight f32 lanes.
-const LANES: usize = 8;
 /// Output channels per register block.
 const CHANNELS: usize = 4;
 /// Pixel vectors per register block: `4 × 3` accumulators, three loads, one broadcast.
@@ -42,16 +42,32 @@ const VECTORS: usize = 3;
 /// (0.55 against 0.46 ms) and level at 32² (0.47 against 0.41-0.50).
 const MIN_PIXELS: usize = 1024;
 
-/// Inputs `[1, c_i, h, w]` (their channels concatenated in order), output `[1, oc, h, w]`.
+/// Inputs `[1, c_i, h, w]` (their channels concatenated in order), output `[1, oc, h, w]`;
+/// `lanes` pixels per vector (8 for AVX2, 16 for AVX-512: [`crate::VectorWidth`]), which the weights
+/// are laid out for ([`PointwiseShape::copies`]).
 #[derive(Debug, Clone, Hash, PartialEq, Eq)]
 pub struct PointwiseShape {
     pub channels: TVec<usize>,
     pub h: usize,
     pub w: usize,
     pub oc: usize,
+    pub lanes: usize,
 }
 
 impl PointwiseShape {
+    /// How many copies of each weight of a full block of [`CHANNELS`] [`layout`] writes: a
+    /// vector's worth with eight lanes, loaded as a plain vector (on AMD's Zen a broadcast from
+    /// memory also takes a shuffle: see [`layout`]), one with sixteen, broadcast from memory (a
+    /// plain load on Intel's cores; sixteen copies would take the 32² mix's weights from 32 KiB
+    /// to 512 KiB, past L1 and L2's share).
+    fn copies(&self) -> usize {
+        if self.lanes == 8 {
+            8
+        } else {
+            1
+        }
+    }
+
     fn c_in(&self) -> usize {
         self.channels.iter().sum()
     }
@@ -70,7 +86,7 @@ impl PointwiseConv {
     /// one value, or none.
     pub fn new(shape: PointwiseShape, kernel: &Tensor, bias: &Tensor) -> TractResult<Self> {
         ensure!(
-            shape.oc > 0 && shape.c_in() > 0 && shape.pixels() > 0,
+            shape.oc > 0 && shape.c_in() > 0 && shape.pixels() > 0 && matches!(shape.lanes, 8 | 16),
             "unsupported shape {shape:?}"
         );
         let (oc, c_in) = (shape.oc, shape.c_in());
@@ -85,11 +101,12 @@ impl DirectLoop for PointwiseShape {
 
     fn describe(&self) -> String {
         format!(
-            "{:?} × {}×{} → {}",
+            "{:?} × {}×{} → {} ({} lanes)",
             self.channels.as_slice(),
             self.h,
             self.w,
-            self.oc
+            self.oc,
+            self.lanes
         )
     }
 
@@ -111,6 +128,7 @@ impl DirectLoop for PointwiseShape {
 pub(crate) fn eligible(
     model: &TypedModel,
     node: &TypedNode,
+    lanes: usize,
 ) -> Option<(PointwiseShape, TVec<OutletId>)> {
     let (conv, [c_in, h, w]) = plain_conv(model, node)?;
     let spec = &conv.pool_spec;
@@ -132,8 +150,14 @@ pub(crate) fn eligible(
     }
     let (inputs, channels) =
         concat_parts(model, node.inputs[0]).unwrap_or_else(|| (tvec![node.inputs[0]], tvec![c_in]));
-    let shape = PointwiseShape { channels, h, w, oc };
-    Some((shape, inputs))
+    let shape = PointwiseShape {
+        channels,
+        h,
+        w,
+        oc,
+        lanes,
+    };
+    matches!(lanes, 8 | 16).then_some((shape, inputs))
 }
 
 /// The inputs of a `Concat` along the channels of f32 `[1, c, h, w]` maps that produces `outlet`
@@ -153,14 +177,17 @@ fn concat_parts(model: &TypedModel, outlet: OutletId) -> Option<(TVec<OutletId>,
 }
 
 /// Replaces every eligible `Conv` of a typed (not yet decluttered) `model` whose kernel and bias
-/// are constants by [`PointwiseConv`]; returns how many were replaced.
-pub(crate) fn use_pointwise_convs(model: &mut TypedModel) -> TractResult<usize> {
+/// are constants by [`PointwiseConv`] with `lanes` pixels per vector; returns how many were
+/// replaced.
+pub(crate) fn use_pointwise_convs(model: &mut TypedModel, lanes: usize) -> TractResult<usize> {
+    let eligible = |model: &TypedModel, node: &TypedNode| eligible(model, node, lanes);
     replace_with_ops_reading(model, eligible, PointwiseConv::new)
 }
 
-/// The OIHW kernel `[oc][c_in]` as `[oc / 4][c_in][4][8]` for the blocks of [`CHANNELS`] output
-/// channels, each weight repeated across the eight lanes, then `[c_in][rest]` for the `oc % 4`
-/// channels left; [`weight`] says where each value went (its first lane).
+/// The OIHW kernel `[oc][c_in]` as `[oc / 4][c_in][4][copies]` for the blocks of [`CHANNELS`]
+/// output channels, each weight repeated [`PointwiseShape::copies`] times (across the eight lanes
+/// of AVX2, once for AVX-512), then `[c_in][rest]` for the `oc % 4` channels left; [`weight`] says
+/// where each value went (its first copy).
 ///
 /// The repeated weights are loaded as plain vectors: a broadcast from memory costs the loop's
 /// vector pipes a shuffle besides the load, and with four of them for every twelve multiply-adds
@@ -175,8 +202,8 @@ fn layout(s: &PointwiseShape, kernel: &[f32]) -> Vec<f32> {
         for c in 0..c_in {
             let value = kernel[o * c_in + c];
             let at = weight(s, o, c);
-            let lanes = if o < full { LANES } else { 1 };
-            out[at..at + lanes].fill(value);
+            let copies = if o < full { s.copies() } else { 1 };
+            out[at..at + copies].fill(value);
         }
     }
     out
@@ -185,17 +212,17 @@ fn layout(s: &PointwiseShape, kernel: &[f32]) -> Vec<f32> {
 /// How many floats [`layout`] writes.
 fn weights_len(s: &PointwiseShape) -> usize {
     let full = s.oc - s.oc % CHANNELS;
-    s.c_in() * (full * LANES + (s.oc - full))
+    s.c_in() * (full * s.copies() + (s.oc - full))
 }
 
-/// Where [`layout`] puts output channel `o`'s weight for input channel `c` (the first of its eight
+/// Where [`layout`] puts output channel `o`'s weight for input channel `c` (the first of its
 /// copies in a full block).
 fn weight(s: &PointwiseShape, o: usize, c: usize) -> usize {
     let (c_in, full) = (s.c_in(), s.oc - s.oc % CHANNELS);
     if o < full {
-        (((o / CHANNELS) * c_in + c) * CHANNELS + o % CHANNELS) * LANES
+        (((o / CHANNELS) * c_in + c) * CHANNELS + o % CHANNELS) * s.copies()
     } else {
-        full * c_in * LANES + c * (s.oc - full) + (o - full)
+        full * c_in * s.copies() + c * (s.oc - full) + (o - full)
     }
 }
 
@@ -227,8 +254,15 @@ fn run(
     #[cfg(target_arch = "x86_64")]
     {
         if host_has_avx2_fma() {
-            // SAFETY: the CPU has AVX2 and FMA; the sizes are checked above.
-            unsafe { accumulate_avx2_fma(&operands, out) };
+            // SAFETY: the CPU has AVX2 and FMA (and AVX-512 where that loop runs); the sizes are
+            // checked above.
+            unsafe {
+                match s.lanes {
+                    16 if host_runs_avx512() => accumulate_avx512(&operands, out),
+                    16 => accumulate_avx2_pair(&operands, out),
+                    _ => accumulate_avx2_fma(&operands, out),
+                }
+            }
             return;
         }
     }
@@ -245,8 +279,8 @@ struct Operands<'a> {
     act: Activation,
 }
 
-/// Pixels `pixels` × output channels `channels` in plain Rust (the AVX2 loop's remainders and the
-/// tests' second opinion).
+/// Pixels `pixels` × output channels `channels` in plain Rust (the vector loops' remainders and
+/// the tests' second opinion).
 fn accumulate_portable(
     at: &Operands,
     out: &mut [f32],
@@ -265,31 +299,68 @@ fn accumulate_portable(
     }
 }
 
-/// Pixels per tile that [`accumulate_avx2_fma`] copies out of the input planes first: four
-/// register blocks wide. The shipped model's three mixes on one core of the 2-core Zen 3, the loop
-/// alone on warm inputs, best of 300 alternating calls: 32² (128 → 64 channels) 0.39-0.41 →
-/// 0.32-0.34 ms, 64² (64 → 32) 0.39-0.43 → 0.24-0.25, 128² (32 → 16) 0.42-0.45 → 0.27-0.29 without
-/// → with the copy; tiles of 48 and 192 pixels were slower (0.32/0.25/0.31 and 0.34/0.25/0.29). In
-/// the whole network (node profile, three alternating rounds) the three nodes went 0.37-0.41 →
-/// 0.33-0.38, 0.41-0.43 → 0.34-0.37 and 0.54-0.65 → 0.54-0.60 ms: their inputs come from L2 and L3 there.
-const TILE: usize = 4 * VECTORS * LANES;
+/// Pixels per tile that [`accumulate`] copies out of the input planes first: four register
+/// blocks of eight lanes wide (two of sixteen). The shipped model's three mixes on one core of the
+/// 2-core Zen 3, the loop alone on warm inputs, best of 300 alternating calls: 32² (128 → 64
+/// channels) 0.39-0.41 → 0.32-0.34 ms, 64² (64 → 32) 0.39-0.43 → 0.24-0.25, 128² (32 → 16)
+/// 0.42-0.45 → 0.27-0.29 without → with the copy; tiles of 48 and 192 pixels were slower
+/// (0.32/0.25/0.31 and 0.34/0.25/0.29). In the whole network (node profile, three alternating
+/// rounds) the three nodes went 0.37-0.41 → 0.33-0.38, 0.41-0.43 → 0.34-0.37 and 0.54-0.65 →
+/// 0.54-0.60 ms: their inputs come from L2 and L3 there.
+const TILE: usize = 96;
 
-/// The loop with AVX2 + FMA: tiles of [`TILE`] pixels, each copied from every input plane into
-/// one contiguous scratch block, then register blocks of [`VECTORS`] · 8 pixels (then of 8) against
-/// every block of [`CHANNELS`] output channels; remainders portable.
+/// Eight lanes, AVX2 + FMA, each weight loaded as a vector of its copies.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA, `s.lanes` be 8, and the slices the sizes [`run`] checks.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn accumulate_avx2_fma(operands: &Operands, out: &mut [f32]) {
+    accumulate::<Avx2, 8>(operands, out)
+}
+
+/// Sixteen lanes, AVX-512, each weight broadcast from memory.
+///
+/// # Safety
+/// The CPU must have AVX-512F, AVX2 and FMA, `s.lanes` be 16, and the slices the sizes [`run`]
+/// checks.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn accumulate_avx512(operands: &Operands, out: &mut [f32]) {
+    accumulate::<Avx512, 1>(operands, out)
+}
+
+/// Sixteen lanes as two AVX2 registers each (the tests run it in place of
+/// [`accumulate_avx512`] on a CPU without AVX-512).
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA, `s.lanes` be 16, and the slices the sizes [`run`] checks.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn accumulate_avx2_pair(operands: &Operands, out: &mut [f32]) {
+    accumulate::<Avx2Pair, 1>(operands, out)
+}
+
+/// The vector loop: tiles of [`TILE`] pixels, each copied from every input plane into one
+/// contiguous scratch block, then register blocks of [`VECTORS`] vectors of pixels (then of
+/// one) against every block of [`CHANNELS`] output channels; remainders portable. `COPIES` is
+/// [`PointwiseShape::copies`].
 ///
 /// Why the copy: the planes of a map are a power of two apart (64 KiB at 128², 16 KiB at 64²,
 /// 4 KiB at 32²), so the same pixel of every input channel falls in the same L1 set, and 32 to 128
 /// of them cannot stay in an 8-way cache between one block of output channels and the next.
 ///
 /// # Safety
-/// The CPU must have AVX2 and FMA, and the slices the sizes [`run`] checks.
+/// The CPU must have `V`'s features, `s.lanes == V::LANES`, `s.copies() == COPIES`, and the
+/// slices the sizes [`run`] checks.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn accumulate_avx2_fma(operands: &Operands, out: &mut [f32]) {
+#[inline(always)]
+unsafe fn accumulate<V: F32Vector, const COPIES: usize>(operands: &Operands, out: &mut [f32]) {
     let s = operands.s;
+    let lanes = V::LANES;
+    debug_assert!(s.lanes == lanes && s.copies() == COPIES && TILE % (VECTORS * lanes) == 0);
     let full_channels = s.oc - s.oc % CHANNELS;
-    let vector_end = s.pixels() - s.pixels() % LANES;
+    let vector_end = s.pixels() - s.pixels() % lanes;
     let mut tile = vec![0.0f32; s.c_in() * TILE];
     let at = Block {
         s,
@@ -302,18 +373,18 @@ unsafe fn accumulate_avx2_fma(operands: &Operands, out: &mut [f32]) {
         for (row, plane) in tile.chunks_exact_mut(TILE).zip(operands.planes) {
             row[..n].copy_from_slice(&plane[t0..t0 + n]);
         }
-        let wide_end = n - n % (VECTORS * LANES);
+        let wide_end = n - n % (VECTORS * lanes);
         let mut p = 0;
         while p < n {
             let vectors = if p < wide_end { VECTORS } else { 1 };
             for o0 in (0..full_channels).step_by(CHANNELS) {
                 if vectors == VECTORS {
-                    block::<VECTORS>(&at, &tile, p, t0, o0, out);
+                    block::<V, VECTORS, COPIES>(&at, &tile, p, t0, o0, out);
                 } else {
-                    block::<1>(&at, &tile, p, t0, o0, out);
+                    block::<V, 1, COPIES>(&at, &tile, p, t0, o0, out);
                 }
             }
-            p += vectors * LANES;
+            p += vectors * lanes;
         }
     }
     accumulate_portable(operands, out, 0..vector_end, full_channels..s.oc);
@@ -330,17 +401,16 @@ struct Block<'a> {
     floor: f32,
 }
 
-/// The tile's pixels `p .. p + 8·V` (the map's `t0 + p ..`), output channels `o0 .. o0 + CHANNELS`;
-/// `tile` is the input planes' copy, `[c_in][TILE]`.
+/// The tile's pixels `p .. p + V·lanes` (the map's `t0 + p ..`), output channels
+/// `o0 .. o0 + CHANNELS`; `tile` is the input planes' copy, `[c_in][TILE]`.
 ///
 /// # Safety
-/// As [`accumulate_avx2_fma`], `p + 8·V <= TILE`, `t0 + p + 8·V <= pixels` and
+/// As [`accumulate`], `p + V·lanes <= TILE`, `t0 + p + V·lanes <= pixels` and
 /// `o0 + CHANNELS <= oc`.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[inline]
+#[inline(always)]
 #[allow(clippy::needless_range_loop)] // constant-index accumulators stay in registers
-unsafe fn block<const V: usize>(
+unsafe fn block<V: F32Vector, const VS: usize, const COPIES: usize>(
     at: &Block,
     tile: &[f32],
     p: usize,
@@ -348,32 +418,36 @@ unsafe fn block<const V: usize>(
     o0: usize,
     out: &mut [f32],
 ) {
-    use std::arch::x86_64::*;
     let s = at.s;
-    let mut acc = [[_mm256_setzero_ps(); V]; CHANNELS];
+    let lanes = V::LANES;
+    let mut acc = [[V::zero(); VS]; CHANNELS];
     for o in 0..CHANNELS {
-        let bias = _mm256_set1_ps(at.bias[o0 + o]);
-        for v in 0..V {
+        let bias = V::splat(at.bias[o0 + o]);
+        for v in 0..VS {
             acc[o][v] = bias;
         }
     }
-    let weights = at.weights.add(o0 * s.c_in() * LANES);
+    let weights = at.weights.add(o0 * s.c_in() * COPIES);
     for c in 0..s.c_in() {
         let row = tile.as_ptr().add(c * TILE + p);
-        let x: [__m256; V] = std::array::from_fn(|v| _mm256_loadu_ps(row.add(v * LANES)));
-        let w = weights.add(c * CHANNELS * LANES);
+        let x: [V; VS] = std::array::from_fn(|v| V::load(row.add(v * lanes)));
+        let w = weights.add(c * CHANNELS * COPIES);
         for o in 0..CHANNELS {
-            let wv = _mm256_loadu_ps(w.add(o * LANES));
-            for v in 0..V {
-                acc[o][v] = _mm256_fmadd_ps(wv, x[v], acc[o][v]);
+            let wv = if COPIES == 1 {
+                V::broadcast(w.add(o))
+            } else {
+                V::load(w.add(o * COPIES))
+            };
+            for v in 0..VS {
+                acc[o][v] = acc[o][v].mul_add(wv, x[v]);
             }
         }
     }
-    let floor = _mm256_set1_ps(at.floor);
+    let floor = V::splat(at.floor);
     for o in 0..CHANNELS {
         let dst = out.as_mut_ptr().add((o0 + o) * s.pixels() + t0 + p);
-        for v in 0..V {
-            _mm256_storeu_ps(dst.add(v * LANES), _mm256_max_ps(floor, acc[o][v]));
+        for v in 0..VS {
+            acc[o][v].at_least(floor).store(dst.add(v * lanes));
         }
     }
 }
@@ -395,58 +469,70 @@ mod tests {
             (tvec![3, 2, 4], 6, 9, 9),
             (tvec![8, 5], 13, 17, 6),
             (tvec![4, 4], 10, 11, 8),
+            (tvec![6], 9, 16, 5),
         ] {
-            let s = PointwiseShape { channels, h, w, oc };
-            let xs: Vec<Vec<f32>> = s
-                .channels
-                .iter()
-                .enumerate()
-                .map(|(i, c)| values(c * s.pixels(), 1 + i as u32))
-                .collect();
-            let kernel = values(oc * s.c_in(), 7);
-            let bias = values(oc, 8);
-            let concat: Vec<f32> = xs.concat();
-            let mut want = vec![0.0f32; oc * s.pixels()];
-            for o in 0..oc {
-                for p in 0..s.pixels() {
-                    let mut sum = bias[o] as f64;
-                    for c in 0..s.c_in() {
-                        sum += concat[c * s.pixels() + p] as f64 * kernel[o * s.c_in() + c] as f64;
-                    }
-                    want[o * s.pixels() + p] = sum as f32;
-                }
-            }
-            // the op's own layout, from the constructor
-            let op = PointwiseConv::new(
-                s.clone(),
-                &Tensor::from_shape(&[oc, s.c_in(), 1, 1], &kernel).unwrap(),
-                &Tensor::from_shape(&[oc], &bias).unwrap(),
-            )
-            .unwrap();
-            let laid_out = op.constants.weights();
-            let weights = layout(&s, &kernel);
-            assert_eq!(weights, laid_out);
-            let refs: Vec<&[f32]> = xs.iter().map(|x| x.as_slice()).collect();
-            let planes: Vec<&[f32]> = concat.chunks_exact(s.pixels()).collect();
-            for act in [Activation::Identity, Activation::Relu] {
-                let want: Vec<f32> = want.iter().map(|&v| act.apply(v)).collect();
-                let mut dispatched = vec![f32::NAN; want.len()];
-                run(&s, &refs, &laid_out, &bias, act, &mut dispatched);
-                let mut portable = vec![f32::NAN; want.len()];
-                let operands = Operands {
-                    s: &s,
-                    planes: &planes,
-                    weights: &weights,
-                    bias: &bias,
-                    act,
+            // eight lanes (AVX2) and sixteen (AVX-512, or two AVX2 registers per vector without
+            // it), each with its own layout
+            for lanes in [8, 16] {
+                let s = PointwiseShape {
+                    channels: channels.clone(),
+                    h,
+                    w,
+                    oc,
+                    lanes,
                 };
-                accumulate_portable(&operands, &mut portable, 0..s.pixels(), 0..oc);
-                for (name, got) in [("dispatched", &dispatched), ("portable", &portable)] {
-                    let worst = max_abs_difference(got, &want);
-                    assert!(
-                        worst <= 1e-5,
-                        "{name} {act:?} {s:?}: max abs difference {worst}"
-                    );
+                let xs: Vec<Vec<f32>> = s
+                    .channels
+                    .iter()
+                    .enumerate()
+                    .map(|(i, c)| values(c * s.pixels(), 1 + i as u32))
+                    .collect();
+                let kernel = values(oc * s.c_in(), 7);
+                let bias = values(oc, 8);
+                let concat: Vec<f32> = xs.concat();
+                let mut want = vec![0.0f32; oc * s.pixels()];
+                for o in 0..oc {
+                    for p in 0..s.pixels() {
+                        let mut sum = bias[o] as f64;
+                        for c in 0..s.c_in() {
+                            sum +=
+                                concat[c * s.pixels() + p] as f64 * kernel[o * s.c_in() + c] as f64;
+                        }
+                        want[o * s.pixels() + p] = sum as f32;
+                    }
+                }
+                // the op's own layout, from the constructor
+                let op = PointwiseConv::new(
+                    s.clone(),
+                    &Tensor::from_shape(&[oc, s.c_in(), 1, 1], &kernel).unwrap(),
+                    &Tensor::from_shape(&[oc], &bias).unwrap(),
+                )
+                .unwrap();
+                let laid_out = op.constants.weights();
+                let weights = layout(&s, &kernel);
+                assert_eq!(weights, laid_out);
+                let refs: Vec<&[f32]> = xs.iter().map(|x| x.as_slice()).collect();
+                let planes: Vec<&[f32]> = concat.chunks_exact(s.pixels()).collect();
+                for act in [Activation::Identity, Activation::Relu] {
+                    let want: Vec<f32> = want.iter().map(|&v| act.apply(v)).collect();
+                    let mut dispatched = vec![f32::NAN; want.len()];
+                    run(&s, &refs, &laid_out, &bias, act, &mut dispatched);
+                    let mut portable = vec![f32::NAN; want.len()];
+                    let operands = Operands {
+                        s: &s,
+                        planes: &planes,
+                        weights: &weights,
+                        bias: &bias,
+                        act,
+                    };
+                    accumulate_portable(&operands, &mut portable, 0..s.pixels(), 0..oc);
+                    for (name, got) in [("dispatched", &dispatched), ("portable", &portable)] {
+                        let worst = max_abs_difference(got, &want);
+                        assert!(
+                            worst <= 1e-5,
+                            "{name} {act:?} {s:?}: max abs difference {worst}"
+                        );
+                    }
                 }
             }
         }

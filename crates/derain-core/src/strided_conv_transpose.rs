@@ -41,22 +41,43 @@ const K: usize = 4;
 /// The most output channels the loop keeps in registers (two accumulators each).
 const MAX_OC: usize = 4;
 
-/// Input `[1, c_in, h, w]`, kernel `[oc, c_in, 4, 4]` (tract's OIHW), output `[1, oc, 2h, 2w]`.
+/// Input `[1, c_in, h, w]`, kernel `[oc, c_in, 4, 4]` (tract's OIHW), output `[1, oc, 2h, 2w]`;
+/// `lanes` output channels per vector in the wide loop (8, or 16 with AVX-512: its weights are
+/// laid out for it), 8 for the few-channel loop, whose lanes are pixels.
 #[derive(Debug, Clone, Copy, Hash, PartialEq, Eq)]
 pub struct TransposedShape {
     pub c_in: usize,
     pub h: usize,
     pub w: usize,
     pub oc: usize,
+    pub lanes: usize,
 }
 
 impl TransposedShape {
-    fn supported(&self) -> bool {
-        let few = (1..=MAX_OC).contains(&self.oc) && self.w % LANES == 0;
-        self.c_in > 0 && self.h > 0 && self.w > 0 && (few || self.is_wide())
+    /// The shape with the lanes its loop uses when the direct ops run `lanes` per vector: sixteen
+    /// for the wide loop where they divide `oc`, else eight.
+    fn new(c_in: usize, h: usize, w: usize, oc: usize, lanes: usize) -> Self {
+        let lanes = if lanes == 16 && oc % 16 != 0 {
+            LANES
+        } else {
+            lanes
+        };
+        TransposedShape {
+            c_in,
+            h,
+            w,
+            oc,
+            lanes,
+        }
     }
 
-    /// Eight or more output channels, in blocks of eight: `wide.rs`'s loop.
+    fn supported(&self) -> bool {
+        let few = (1..=MAX_OC).contains(&self.oc) && self.w % LANES == 0 && self.lanes == LANES;
+        let wide = self.is_wide() && matches!(self.lanes, 8 | 16) && self.oc % self.lanes == 0;
+        self.c_in > 0 && self.h > 0 && self.w > 0 && (few || wide)
+    }
+
+    /// Eight or more output channels, in blocks of `lanes`: `wide.rs`'s loop.
     fn is_wide(&self) -> bool {
         self.oc > 0 && self.oc % wide::OC_BLOCK == 0
     }
@@ -100,13 +121,14 @@ impl DirectLoop for TransposedShape {
     fn describe(&self) -> String {
         let s = self;
         format!(
-            "{}×{}×{} → {}×{}×{} (4×4, stride 2, pad 1)",
+            "{}×{}×{} → {}×{}×{} (4×4, stride 2, pad 1, {} lanes)",
             s.c_in,
             s.h,
             s.w,
             s.oc,
             2 * s.h,
-            2 * s.w
+            2 * s.w,
+            s.lanes
         )
     }
 
@@ -129,8 +151,13 @@ impl DirectLoop for TransposedShape {
     }
 }
 
-/// The shape a tract `Deconv` node would hand this op, or None where it does not fit exactly.
-pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<TransposedShape> {
+/// The shape a tract `Deconv` node would hand this op with up to `lanes` output channels per
+/// vector, or None where it does not fit exactly.
+pub(crate) fn eligible(
+    model: &TypedModel,
+    node: &TypedNode,
+    lanes: usize,
+) -> Option<TransposedShape> {
     let deconv = node.op_as::<Deconv>()?;
     let spec = &deconv.pool_spec;
     let one_each_side = match &spec.padding {
@@ -157,7 +184,7 @@ pub(crate) fn eligible(model: &TypedModel, node: &TypedNode) -> Option<Transpose
         return None;
     };
     let kernel = model.outlet_fact(node.inputs[1]).ok()?;
-    let shape = TransposedShape { c_in, h, w, oc };
+    let shape = TransposedShape::new(c_in, h, w, oc, lanes);
     (kernel.shape.as_concrete() == Some(&[oc, c_in, K, K][..])
         && ho == 2 * h
         && wo == 2 * w
@@ -175,8 +202,13 @@ pub(crate) fn wide_loop_takes(kernel: [usize; 2], stride: usize, pad: usize, oc:
 }
 
 /// Replaces every eligible `ConvTranspose` (tract's `Deconv`) of a decluttered `model` whose
-/// kernel and bias are constants by [`DirectStridedConvTranspose`]; returns how many.
-pub(crate) fn use_direct_conv_transposes(model: &mut TypedModel) -> TractResult<usize> {
+/// kernel and bias are constants by [`DirectStridedConvTranspose`], with up to `lanes` output
+/// channels per vector; returns how many.
+pub(crate) fn use_direct_conv_transposes(
+    model: &mut TypedModel,
+    lanes: usize,
+) -> TractResult<usize> {
+    let eligible = |model: &TypedModel, node: &TypedNode| eligible(model, node, lanes);
     replace_with_direct_ops(model, eligible, DirectStridedConvTranspose::new)
 }
 
@@ -247,7 +279,7 @@ fn run(
             unsafe {
                 match s.oc {
                     _ if s.is_wide() => {
-                        wide::accumulate_avx2_fma(s, &padded, weights, bias, act, out)
+                        wide::accumulate_vectors(s, &padded, weights, bias, act, out)
                     }
                     1 => accumulate_avx2_fma::<1>(s, &padded, weights, bias, out),
                     2 => accumulate_avx2_fma::<2>(s, &padded, weights, bias, out),
@@ -408,24 +440,28 @@ mod tests {
                 h: 5,
                 w: 16,
                 oc: 3,
+                lanes: 8,
             },
             TransposedShape {
                 c_in: 2,
                 h: 1,
                 w: 8,
                 oc: 1,
+                lanes: 8,
             },
             TransposedShape {
                 c_in: 3,
                 h: 4,
                 w: 24,
                 oc: 4,
+                lanes: 8,
             },
             TransposedShape {
                 c_in: 4,
                 h: 3,
                 w: 8,
                 oc: 2,
+                lanes: 8,
             },
             // The wide loop: full register blocks of five columns, every narrower remainder.
             TransposedShape {
@@ -433,26 +469,52 @@ mod tests {
                 h: 3,
                 w: 13,
                 oc: 16,
+                lanes: 8,
             },
             TransposedShape {
                 c_in: 3,
                 h: 2,
                 w: 4,
                 oc: 8,
+                lanes: 8,
             },
             TransposedShape {
                 c_in: 2,
                 h: 1,
                 w: 1,
                 oc: 8,
+                lanes: 8,
             },
             TransposedShape {
                 c_in: 4,
                 h: 4,
                 w: 12,
                 oc: 24,
+                lanes: 8,
             },
-        ] {
+        ]
+        .into_iter()
+        // sixteen lanes (AVX-512, or two AVX2 registers per vector without it): blocks of ten
+        // columns, then of five, then the remainder (widths 13, 16, 19, 20, 4, 25)
+        .chain(
+            [
+                (5, 3, 13, 16),
+                (3, 2, 16, 32),
+                (2, 2, 19, 16),
+                (2, 1, 20, 16),
+                (3, 2, 4, 16),
+            ]
+            .into_iter()
+            .chain([(2, 1, 25, 48)])
+            .map(|(c_in, h, w, oc)| TransposedShape {
+                c_in,
+                h,
+                w,
+                oc,
+                lanes: 16,
+            }),
+        ) {
+            assert!(s.supported(), "{s:?}");
             let x = values(s.c_in * s.h * s.w, 1);
             let kernel = values(s.c_in * s.oc * K * K, 2);
             let bias = values(s.oc, 3);
@@ -492,6 +554,7 @@ mod tests {
             h: 128,
             w: 128,
             oc: 3,
+            lanes: 8,
         };
         assert!(ok.supported());
         assert!(!TransposedShape { oc: 5, ..ok }.supported());
@@ -501,5 +564,19 @@ mod tests {
         // Wide: any width, output channels in eights.
         assert!(TransposedShape { oc: 16, w: 4, ..ok }.supported());
         assert!(TransposedShape { oc: 8, w: 13, ..ok }.supported());
+        // Sixteen lanes: multiples of sixteen only, and never for the few-channel loop.
+        assert!(TransposedShape {
+            oc: 32,
+            lanes: 16,
+            ..ok
+        }
+        .supported());
+        assert!(!TransposedShape {
+            oc: 24,
+            lanes: 16,
+            ..ok
+        }
+        .supported());
+        assert!(!TransposedShape { lanes: 16, ..ok }.supported());
     }
 }

@@ -122,6 +122,16 @@ fn every_lowering_matches_torch_and_onnxruntime() {
             subpixel_min_phase_channels: 1,
             ..LoadOptions::default()
         },
+        // the direct ops' loops in both vector widths, whatever this CPU's default: AVX2's eight
+        // lanes, and AVX-512's sixteen (on a CPU without it, two AVX2 registers per vector)
+        LoadOptions {
+            direct_lanes: 8,
+            ..LoadOptions::default()
+        },
+        LoadOptions {
+            direct_lanes: 16,
+            ..LoadOptions::default()
+        },
     ] {
         for entry in &manifest.fixtures {
             check(entry, manifest.tolerance, &options);
@@ -322,6 +332,56 @@ fn the_direct_strided_convolutions_are_in_the_plan_where_they_fit() {
         assert!(direct_nodes(&LoadOptions::default(), "PointwiseConv") >= 1);
         assert_eq!(direct_nodes(&off, "PointwiseConv"), 0);
     }
+}
+
+/// With sixteen lanes per vector (AVX-512's default, asked for here on any CPU with AVX2 + FMA)
+/// the same convolutions run in the direct loops, laid out for sixteen lanes where they can be:
+/// every lane and 1×1 loop, the decoder's upsamplers with channels in sixteens (the 3-channel
+/// output layer keeps its eight pixels per vector); `every_lowering_matches_torch_and_onnxruntime`
+/// checks they compute what PyTorch and onnxruntime do.
+#[test]
+fn sixteen_lanes_lay_out_the_same_direct_ops() {
+    if !(cfg!(target_arch = "x86_64") && avx2_fma()) {
+        return;
+    }
+    let sixteen = LoadOptions {
+        direct_lanes: 16,
+        ..LoadOptions::default()
+    };
+    let direct = |model: &str, kind: derain_core::ContractKind| {
+        derain_core::profile::node_profile(fixture(model), kind, &sixteen, 1)
+            .unwrap()
+            .into_iter()
+            .filter(|node| {
+                node.op.starts_with("LaneConv")
+                    || node.op.contains("Pointwise")
+                    || node.op.contains("Transpose4x4")
+            })
+            .map(|node| (node.op, node.detail.join(" ")))
+            .collect::<Vec<_>>()
+    };
+    let derain = direct("derain_net.onnx", derain_core::ContractKind::Derain);
+    let count = |op: &str, lanes: &str| {
+        derain
+            .iter()
+            .filter(|(o, d)| o == op && d.ends_with(lanes))
+            .count()
+    };
+    assert!(count("LaneConv", "16 lanes)") >= 2, "{derain:?}");
+    assert!(count("PointwiseConv", "16 lanes)") >= 1, "{derain:?}");
+    let op = "DirectStridedConvTranspose4x4";
+    assert!(count(op, "16 lanes)") >= 1, "{derain:?}");
+    assert_eq!(
+        count(op, "16 lanes)") + count(op, " 8 lanes)"),
+        derain.iter().filter(|(o, _)| o == op).count()
+    );
+    assert_eq!(count("LaneConv", " 8 lanes)"), 0);
+    let steering = direct("pilotnet.onnx", derain_core::ContractKind::Steering);
+    assert_eq!(steering.len(), 5, "{steering:?}");
+    assert!(
+        steering.iter().all(|(_, d)| d.ends_with("16 lanes)")),
+        "{steering:?}"
+    );
 }
 
 /// The fast guided output's running sums along the rows, its 2×2 block means and its bilinear

@@ -98,6 +98,7 @@ async fn main() -> anyhow::Result<()> {
         workers,
         queue = args.queue,
         kernels = %derain_core::apply_kernel_policy(),
+        direct_vectors = %derain_core::VectorWidth::host(),
         "derain-server listening"
     );
     serve(listener, state, shutdown).await?;

@@ -1,0 +1,294 @@
+//! The f32 vectors the direct ops' loops are written over, so that one loop serves 256-bit AVX2 +
+//! FMA and 512-bit AVX-512 registers.
+//!
+//! On Intel's Xeons a core runs two 512-bit multiply-adds a cycle, twice the work of two 256-bit
+//! ones, and onnxruntime's kernels use them; AMD's Zen 4 splits 512-bit work in two, so there the
+//! width changes little. Each loop (`lane_conv.rs`, `strided_conv_transpose/wide.rs`,
+//! `pointwise_conv.rs`) is generic over [`F32Vector`] and `#[inline(always)]`; its entry points,
+//! one per vector type, carry the `#[target_feature]` the type needs, so the intrinsics are
+//! inlined into them. The lane count travels in the op's shape, since the weights are laid out for
+//! it when the plan is made.
+//!
+//! [`Avx2Pair`] is sixteen lanes as two 256-bit registers: what a sixteen-lane layout runs on a
+//! CPU with AVX2 but no AVX-512, so the sixteen-lane loops (their blocking, layouts and
+//! remainders, everything but the one-line wrappers of [`Avx512`]) are tested on every x86-64 host.
+
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+use std::sync::OnceLock;
+
+/// One vector of f32 lanes. Every method is a single instruction (two for [`Avx2Pair`]).
+///
+/// # Safety
+/// The methods may only run on a CPU with the type's features ([`VectorWidth::host`] decides),
+/// and the pointers must be valid for `LANES` floats (one for [`F32Vector::broadcast`]).
+pub(crate) trait F32Vector: Copy {
+    const LANES: usize;
+    unsafe fn zero() -> Self;
+    unsafe fn splat(x: f32) -> Self;
+    /// The float at `p` in every lane.
+    unsafe fn broadcast(p: *const f32) -> Self;
+    unsafe fn load(p: *const f32) -> Self;
+    unsafe fn store(self, p: *mut f32);
+    /// `a · b + self`, rounded once.
+    unsafe fn mul_add(self, a: Self, b: Self) -> Self;
+    /// `max(floor, self)` lane by lane, `self` where either is NaN (x86's `maxps` with `self`
+    /// second), as [`crate::direct_conv::Activation::apply`] does.
+    unsafe fn at_least(self, floor: Self) -> Self;
+}
+
+/// Eight lanes in a 256-bit AVX register (AVX2 + FMA).
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+pub(crate) struct Avx2(__m256);
+
+#[cfg(target_arch = "x86_64")]
+impl F32Vector for Avx2 {
+    const LANES: usize = 8;
+    #[inline(always)]
+    unsafe fn zero() -> Self {
+        Avx2(_mm256_setzero_ps())
+    }
+    #[inline(always)]
+    unsafe fn splat(x: f32) -> Self {
+        Avx2(_mm256_set1_ps(x))
+    }
+    #[inline(always)]
+    unsafe fn broadcast(p: *const f32) -> Self {
+        Avx2(_mm256_broadcast_ss(&*p))
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> Self {
+        Avx2(_mm256_loadu_ps(p))
+    }
+    #[inline(always)]
+    unsafe fn store(self, p: *mut f32) {
+        _mm256_storeu_ps(p, self.0)
+    }
+    #[inline(always)]
+    unsafe fn mul_add(self, a: Self, b: Self) -> Self {
+        Avx2(_mm256_fmadd_ps(a.0, b.0, self.0))
+    }
+    #[inline(always)]
+    unsafe fn at_least(self, floor: Self) -> Self {
+        Avx2(_mm256_max_ps(floor.0, self.0))
+    }
+}
+
+/// Sixteen lanes in a 512-bit AVX-512 register (AVX-512F).
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+pub(crate) struct Avx512(__m512);
+
+#[cfg(target_arch = "x86_64")]
+impl F32Vector for Avx512 {
+    const LANES: usize = 16;
+    #[inline(always)]
+    unsafe fn zero() -> Self {
+        Avx512(_mm512_setzero_ps())
+    }
+    #[inline(always)]
+    unsafe fn splat(x: f32) -> Self {
+        Avx512(_mm512_set1_ps(x))
+    }
+    #[inline(always)]
+    unsafe fn broadcast(p: *const f32) -> Self {
+        Avx512(_mm512_set1_ps(*p))
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> Self {
+        Avx512(_mm512_loadu_ps(p))
+    }
+    #[inline(always)]
+    unsafe fn store(self, p: *mut f32) {
+        _mm512_storeu_ps(p, self.0)
+    }
+    #[inline(always)]
+    unsafe fn mul_add(self, a: Self, b: Self) -> Self {
+        Avx512(_mm512_fmadd_ps(a.0, b.0, self.0))
+    }
+    #[inline(always)]
+    unsafe fn at_least(self, floor: Self) -> Self {
+        Avx512(_mm512_max_ps(floor.0, self.0))
+    }
+}
+
+/// Sixteen lanes as two 256-bit registers (AVX2 + FMA): a sixteen-lane layout on a CPU without
+/// AVX-512, and the tests' stand-in for [`Avx512`] there.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+pub(crate) struct Avx2Pair([Avx2; 2]);
+
+#[cfg(target_arch = "x86_64")]
+impl F32Vector for Avx2Pair {
+    const LANES: usize = 16;
+    #[inline(always)]
+    unsafe fn zero() -> Self {
+        Avx2Pair([Avx2::zero(); 2])
+    }
+    #[inline(always)]
+    unsafe fn splat(x: f32) -> Self {
+        Avx2Pair([Avx2::splat(x); 2])
+    }
+    #[inline(always)]
+    unsafe fn broadcast(p: *const f32) -> Self {
+        Avx2Pair([Avx2::broadcast(p); 2])
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> Self {
+        Avx2Pair([Avx2::load(p), Avx2::load(p.add(8))])
+    }
+    #[inline(always)]
+    unsafe fn store(self, p: *mut f32) {
+        self.0[0].store(p);
+        self.0[1].store(p.add(8));
+    }
+    #[inline(always)]
+    unsafe fn mul_add(self, a: Self, b: Self) -> Self {
+        Avx2Pair([
+            self.0[0].mul_add(a.0[0], b.0[0]),
+            self.0[1].mul_add(a.0[1], b.0[1]),
+        ])
+    }
+    #[inline(always)]
+    unsafe fn at_least(self, floor: Self) -> Self {
+        Avx2Pair([
+            self.0[0].at_least(floor.0[0]),
+            self.0[1].at_least(floor.0[1]),
+        ])
+    }
+}
+
+/// Which vectors the direct ops' loops use on this host: decided once per process, when the
+/// first plan is made, and reported beside tract's kernels (`op_profile`, the server's log).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum VectorWidth {
+    /// 512-bit AVX-512 registers, sixteen lanes.
+    Avx512,
+    /// 256-bit AVX2 + FMA registers, eight lanes.
+    Avx2,
+    /// No AVX2 + FMA: the ops are not used, tract's own lowering runs.
+    None,
+}
+
+impl VectorWidth {
+    /// The choice, apart from the machine it is made on (so it can be tested anywhere): AVX-512
+    /// where the CPU has it, unless the deployer says `DERAIN_DIRECT_AVX512=0`.
+    fn choose(avx2_fma: bool, avx512f: bool, deployer_off: bool) -> Self {
+        match (avx2_fma, avx512f && !deployer_off) {
+            (false, _) => VectorWidth::None,
+            (true, true) => VectorWidth::Avx512,
+            (true, false) => VectorWidth::Avx2,
+        }
+    }
+
+    /// This host's choice (read once).
+    pub fn host() -> Self {
+        static CHOSEN: OnceLock<VectorWidth> = OnceLock::new();
+        *CHOSEN.get_or_init(|| {
+            let off = std::env::var("DERAIN_DIRECT_AVX512").is_ok_and(|v| v == "0");
+            Self::choose(host_has("avx2,fma"), host_has("avx512f"), off)
+        })
+    }
+
+    /// The f32 lanes per vector of this width (0 where the ops are not used).
+    pub fn lanes(self) -> usize {
+        match self {
+            VectorWidth::Avx512 => 16,
+            VectorWidth::Avx2 => 8,
+            VectorWidth::None => 0,
+        }
+    }
+}
+
+impl std::fmt::Display for VectorWidth {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            VectorWidth::Avx512 => "AVX-512 (16 lanes)",
+            VectorWidth::Avx2 => "AVX2 + FMA (8 lanes)",
+            VectorWidth::None => "none (tract's lowering)",
+        })
+    }
+}
+
+/// Whether this CPU has `features`: `"avx2,fma"` or `"avx512f"`.
+fn host_has(features: &str) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        match features {
+            "avx2,fma" => is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"),
+            "avx512f" => {
+                is_x86_feature_detected!("avx512f")
+                    && is_x86_feature_detected!("avx2")
+                    && is_x86_feature_detected!("fma")
+            }
+            _ => false,
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = features;
+        false
+    }
+}
+
+/// Whether the sixteen-lane loops run as [`Avx512`] on this CPU (AVX-512F, AVX2 and FMA), rather
+/// than as [`Avx2Pair`]; asked at run time, so an op laid out for sixteen lanes runs anywhere.
+pub(crate) fn host_runs_avx512() -> bool {
+    host_has("avx512f")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn avx512_is_chosen_where_the_cpu_has_it_and_the_deployer_does_not_say_no() {
+        assert_eq!(VectorWidth::choose(true, true, false), VectorWidth::Avx512);
+        assert_eq!(VectorWidth::choose(true, true, true), VectorWidth::Avx2);
+        assert_eq!(VectorWidth::choose(true, false, false), VectorWidth::Avx2);
+        assert_eq!(VectorWidth::choose(false, false, false), VectorWidth::None);
+        assert_eq!(VectorWidth::host(), VectorWidth::host());
+        assert_eq!(VectorWidth::Avx512.lanes(), 16);
+    }
+
+    /// Every method of every vector type this CPU runs, against the same arithmetic on scalars.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn each_vector_type_computes_what_its_scalars_would() {
+        unsafe fn check<V: F32Vector>() {
+            let n = V::LANES;
+            let a: Vec<f32> = (0..n).map(|i| i as f32 * 0.5 - 3.0).collect();
+            let b: Vec<f32> = (0..n).map(|i| 1.5 - i as f32 * 0.25).collect();
+            let c: Vec<f32> = (0..n).map(|i| (i % 3) as f32 - 1.0).collect();
+            let mut got = vec![f32::NAN; n];
+            let (va, vb, vc) = (
+                V::load(a.as_ptr()),
+                V::load(b.as_ptr()),
+                V::load(c.as_ptr()),
+            );
+            vc.mul_add(va, vb).store(got.as_mut_ptr());
+            let want: Vec<f32> = (0..n).map(|i| a[i].mul_add(b[i], c[i])).collect();
+            assert_eq!(got, want, "mul_add, {n} lanes");
+            vb.at_least(V::zero()).store(got.as_mut_ptr());
+            assert_eq!(got, b.iter().map(|&x| x.max(0.0)).collect::<Vec<_>>());
+            let mut nan = b.clone();
+            nan[n - 1] = f32::NAN;
+            V::load(nan.as_ptr())
+                .at_least(V::splat(f32::NEG_INFINITY))
+                .store(got.as_mut_ptr());
+            assert!(got[n - 1].is_nan() && got[..n - 1] == b[..n - 1]);
+            V::broadcast(&a[3]).store(got.as_mut_ptr());
+            assert!(got.iter().all(|&x| x == a[3]));
+        }
+        unsafe {
+            if host_has("avx2,fma") {
+                check::<Avx2>();
+                check::<Avx2Pair>();
+            }
+            if host_has("avx512f") {
+                check::<Avx512>();
+            }
+        }
+    }
+}
