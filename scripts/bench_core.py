@@ -68,6 +68,10 @@ CRITERION_ROWS = (
 )
 
 
+# the networks with the direct ops' AVX2 loops, timed beside the default where that is AVX-512
+AVX2_ROWS = ("derain/network, AVX2 loops (8 lanes)", "steer/network, AVX2 loops (8 lanes)")
+
+
 def export_standins() -> tuple[Path, Path]:
     import torch
 
@@ -98,16 +102,27 @@ def onnxruntime_call(path: Path) -> Callable[[], object]:
 
 def tract_calls(derain: Path, steering: Path, jpeg: bytes) -> dict[str, Callable[[], object]]:
     """The Rust core through the bindings: each network on a constant input, a camera frame's
-    preparation (1280x720 RGB -> the contract's 256x256 square), and the decode of ``jpeg``."""
+    preparation (1280x720 RGB -> the contract's 256x256 square), and the decode of ``jpeg``. On a
+    CPU whose default is the AVX-512 loops, each network also with the AVX2 loops (8 lanes), so
+    the two widths are compared in the same rounds."""
     from derain import _native
 
     derainer, steerer = _native.Derainer(str(derain)), _native.Steerer(str(steering))
     d_in = np.full(derainer.info()["input_shape"], 0.5, dtype=np.float32)
     s_in = np.full(steerer.info()["input_shape"], 0.5, dtype=np.float32)
     camera = np.random.default_rng(0).integers(0, 256, size=(720, 1280, 3), dtype=np.uint8)
+    narrow: dict[str, Callable[[], object]] = {}
+    if _native.direct_vectors().startswith("AVX-512"):
+        derainer8 = _native.Derainer(str(derain), vector_lanes=8)
+        steerer8 = _native.Steerer(str(steering), vector_lanes=8)
+        narrow = {
+            AVX2_ROWS[0]: lambda: derainer8.run_tensor(d_in),
+            AVX2_ROWS[1]: lambda: steerer8.run_tensor(s_in),
+        }
     return {
         "derain/network": lambda: derainer.run_tensor(d_in),
         "steer/network": lambda: steerer.run_tensor(s_in),
+        **narrow,
         "frame/prepare_1280x720": lambda: _native.prepare_frame(camera),
         "frame/decode_jpeg": lambda: _native.decode_image(jpeg),
         "frame/decode_and_prepare_jpeg": lambda: _native.prepare_frame(_native.decode_image(jpeg)),
@@ -264,11 +279,13 @@ def main() -> int:
         core = args.core
     jpeg, jpeg_source = camera_jpeg()
     tract = tract_calls(derain, steering, jpeg)
+    ort_derain, ort_steer = onnxruntime_call(derain), onnxruntime_call(steering)
     calls = {
         ("derain/network", "tract"): tract["derain/network"],
-        ("derain/network", "ort"): onnxruntime_call(derain),
+        ("derain/network", "ort"): ort_derain,
         ("steer/network", "tract"): tract["steer/network"],
-        ("steer/network", "ort"): onnxruntime_call(steering),
+        ("steer/network", "ort"): ort_steer,
+        **{(name, "tract"): tract[name] for name in AVX2_ROWS if name in tract},
         ("frame/prepare_1280x720", "tract"): tract["frame/prepare_1280x720"],
         ("frame/decode_jpeg", "tract"): tract["frame/decode_jpeg"],
         ("frame/decode_jpeg", "ort"): pillow_decode_call(jpeg),
@@ -276,12 +293,18 @@ def main() -> int:
         ("frame/decode_and_prepare_jpeg_centre", "tract"): tract["frame/decode_and_prepare_jpeg_centre"],
     }
     times = time_interleaved(calls, args.rounds, args.runs)
+    for name, network in zip(AVX2_ROWS, ("derain/network", "steer/network"), strict=True):
+        if (name, "tract") in times:  # the same onnxruntime rounds as the default's
+            times[(name, "ort")] = times[(network, "ort")]
 
     print(f"\nCPU: {cpu_line()}")
     print(
         f"models: {derain} , {steering}; one thread, pinned to core {core if core is not None else '(unpinned)'}"
     )
+    from derain import _native
+
     print(f"{args.rounds} interleaved rounds x {args.runs} calls per engine")
+    print(f"tract's direct convolution loops: {_native.direct_vectors()}")
     print(f"JPEG rows: a 1280x720 camera JPEG ({jpeg_source}); their reference column is Pillow's decode")
     print(
         "| measurement | tract (bindings) min / median ms | onnxruntime (Pillow) min / median ms | tract / ref (min) |"
@@ -290,6 +313,7 @@ def main() -> int:
     rows = (
         "derain/network",
         "steer/network",
+        *(name for name in AVX2_ROWS if (name, "tract") in times),
         "frame/prepare_1280x720",
         "frame/decode_jpeg",
         "frame/decode_and_prepare_jpeg",

@@ -81,6 +81,11 @@ def steering_input(frame256: Frame) -> Tensor:
 def frame_tensor(frame256: Frame) -> Tensor:
     """The deraining network's input for a prepared frame: float32 (3, 256, 256), RGB / 255."""
 
+def direct_vectors() -> str:
+    """Which vectors the core's direct convolution loops use on this CPU by default: "AVX-512 (16
+    lanes)", "AVX2 + FMA (8 lanes)" or "none (tract's lowering)" (``DERAIN_DIRECT_AVX512=0`` turns
+    AVX-512 off)."""
+
 def output_to_image(output: Tensor) -> Frame:
     """A deraining output, (3, 256, 256) or (1, 3, 256, 256) float32, as (256, 256, 3) uint8:
     round(clamp(y, 0, 1) * 255)."""
@@ -116,7 +121,11 @@ class Derainer:
     """A deraining ONNX model (derain_net or PReNet) loaded with tract and checked against its
     contract. Raises ModelError/ContractError at load time; a steering model is refused."""
 
-    def __init__(self, path: StrPath, *, max_pixels: int | None = None) -> None: ...
+    def __init__(
+        self, path: StrPath, *, max_pixels: int | None = None, vector_lanes: int | None = None
+    ) -> None:
+        """``vector_lanes``: the direct convolution loops' lanes per vector, 8 (AVX2) or 16 (AVX-512);
+        None is this CPU's default (``direct_vectors()``). Raises InputError for any other value."""
     @property
     def path(self) -> Path: ...
     def derain(self, frame: Frame) -> Frame:
@@ -139,7 +148,10 @@ class Derainer:
 class Steerer:
     """A steering ONNX model (PilotNet); a deraining model is refused."""
 
-    def __init__(self, path: StrPath, *, max_pixels: int | None = None) -> None: ...
+    def __init__(
+        self, path: StrPath, *, max_pixels: int | None = None, vector_lanes: int | None = None
+    ) -> None:
+        """``vector_lanes`` as for Derainer."""
     @property
     def path(self) -> Path: ...
     def steer(self, frame: Frame) -> float:

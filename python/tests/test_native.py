@@ -157,6 +157,24 @@ def test_derainer_runs_any_frame_and_agrees_with_its_parts(models):
     np.testing.assert_array_equal(out, contract.output_to_image(network))
 
 
+def test_both_vector_widths_compute_the_same(models):
+    # the direct convolution loops laid out for AVX2's 8 lanes and AVX-512's 16 (two AVX2
+    # registers per vector on a CPU without AVX-512): the same networks within float rounding
+    assert derain.direct_vectors() in (
+        "AVX-512 (16 lanes)",
+        "AVX2 + FMA (8 lanes)",
+        "none (tract's lowering)",
+    )
+    tensor = contract.frame_tensor(random_frame((256, 256, 3), seed=9))[None]
+    yuv = contract.steering_input(random_frame((256, 256, 3), seed=10))[None]
+    for key, engine, x in (("derain_net_wide", derain.Derainer, tensor), ("pilotnet", derain.Steerer, yuv)):
+        outputs = [engine(models[key].path, vector_lanes=lanes).run_tensor(x) for lanes in (8, 16)]
+        np.testing.assert_allclose(outputs[0], outputs[1], rtol=0, atol=1e-4)
+        np.testing.assert_allclose(engine(models[key].path).run_tensor(x), outputs[0], rtol=0, atol=1e-4)
+    with pytest.raises(derain.InputError, match="vector_lanes must be 8 or 16, not 4"):
+        derain.Derainer(models["derain_net"].path, vector_lanes=4)
+
+
 def test_info_is_a_dict_with_contract_and_provenance(models):
     derainer = derain.Derainer(models["derain_net"].path)
     info = derainer.info()

@@ -9,7 +9,8 @@ use std::sync::{Mutex, PoisonError};
 use std::time::Duration;
 
 use derain_core::{
-    image::RgbImage, Derainer, FrameHistory, Limits, ModelInfo, Pipeline, PipelineOutput, Steerer,
+    image::RgbImage, Derainer, FrameHistory, Limits, LoadOptions, ModelInfo, Pipeline,
+    PipelineOutput, Steerer, VectorWidth,
 };
 use numpy::{PyArray3, PyArrayDyn};
 use pyo3::prelude::*;
@@ -26,6 +27,29 @@ pub(crate) fn limits(max_pixels: Option<u64>) -> PyResult<Limits> {
             ..Limits::default()
         }),
         None => Ok(Limits::default()),
+    }
+}
+
+/// Which vectors the direct ops' loops use on this CPU by default: "AVX-512 (16 lanes)",
+/// "AVX2 + FMA (8 lanes)" or "none (tract's lowering)".
+#[pyfunction]
+pub(crate) fn direct_vectors() -> String {
+    VectorWidth::host().to_string()
+}
+
+/// The load options for `vector_lanes`: the core's defaults, or the direct ops' loops laid out
+/// for 8 (AVX2) or 16 (AVX-512) lanes per vector, so a benchmark can time both widths in one
+/// process (`scripts/bench_core.py`).
+fn load_options(vector_lanes: Option<usize>) -> PyResult<LoadOptions> {
+    match vector_lanes {
+        None => Ok(LoadOptions::default()),
+        Some(lanes @ (8 | 16)) => Ok(LoadOptions {
+            direct_lanes: lanes,
+            ..LoadOptions::default()
+        }),
+        Some(other) => Err(invalid_input(format!(
+            "vector_lanes must be 8 or 16, not {other}"
+        ))),
     }
 }
 
@@ -78,11 +102,17 @@ pub(crate) struct PyDerainer {
 #[pymethods]
 impl PyDerainer {
     #[new]
-    #[pyo3(signature = (path, *, max_pixels = None))]
-    fn new(py: Python<'_>, path: PathBuf, max_pixels: Option<u64>) -> PyResult<Self> {
+    #[pyo3(signature = (path, *, max_pixels = None, vector_lanes = None))]
+    fn new(
+        py: Python<'_>,
+        path: PathBuf,
+        max_pixels: Option<u64>,
+        vector_lanes: Option<usize>,
+    ) -> PyResult<Self> {
         let limits = limits(max_pixels)?;
+        let options = load_options(vector_lanes)?;
         let inner = py
-            .detach(|| Derainer::load(&path, limits))
+            .detach(|| Derainer::load_with(&path, limits, &options))
             .map_err(|err| to_py_err(py, err))?;
         Ok(PyDerainer { inner })
     }
@@ -174,11 +204,17 @@ pub(crate) struct PySteerer {
 #[pymethods]
 impl PySteerer {
     #[new]
-    #[pyo3(signature = (path, *, max_pixels = None))]
-    fn new(py: Python<'_>, path: PathBuf, max_pixels: Option<u64>) -> PyResult<Self> {
+    #[pyo3(signature = (path, *, max_pixels = None, vector_lanes = None))]
+    fn new(
+        py: Python<'_>,
+        path: PathBuf,
+        max_pixels: Option<u64>,
+        vector_lanes: Option<usize>,
+    ) -> PyResult<Self> {
         let limits = limits(max_pixels)?;
+        let options = load_options(vector_lanes)?;
         let inner = py
-            .detach(|| Steerer::load(&path, limits))
+            .detach(|| Steerer::load_with(&path, limits, &options))
             .map_err(|err| to_py_err(py, err))?;
         Ok(PySteerer { inner })
     }

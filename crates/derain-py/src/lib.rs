@@ -24,6 +24,7 @@ fn _native(module: &Bound<'_, PyModule>) -> PyResult<()> {
     module.add_function(wrap_pyfunction!(contract::output_to_image, module)?)?;
     module.add_function(wrap_pyfunction!(decode::decode_image, module)?)?;
     module.add_function(wrap_pyfunction!(decode::decode_and_prepare, module)?)?;
+    module.add_function(wrap_pyfunction!(engines::direct_vectors, module)?)?;
     module.add_class::<engines::PyDerainer>()?;
     module.add_class::<engines::PySteerer>()?;
     module.add_class::<engines::PyPipeline>()?;
