@@ -33,8 +33,11 @@ use crate::direct_conv::{
     batch_one_f32_map, host_has_avx2_fma, replace_with_direct_ops, Activation, ConstantWeights,
     DirectLoop, DirectOp,
 };
+#[cfg(target_arch = "x86_64")]
+use crate::vector::{host_runs_avx512, Avx2, Avx2Pair, Avx512, F32Vector};
 
-/// Input columns computed together: eight f32, one 256-bit vector.
+/// Input columns computed together by the few-channel loop with AVX2, and the lanes of either loop
+/// where sixteen do not fit: eight f32, one 256-bit vector.
 const LANES: usize = 8;
 /// The kernel's side.
 const K: usize = 4;
@@ -42,8 +45,8 @@ const K: usize = 4;
 const MAX_OC: usize = 4;
 
 /// Input `[1, c_in, h, w]`, kernel `[oc, c_in, 4, 4]` (tract's OIHW), output `[1, oc, 2h, 2w]`;
-/// `lanes` output channels per vector in the wide loop (8, or 16 with AVX-512: its weights are
-/// laid out for it), 8 for the few-channel loop, whose lanes are pixels.
+/// `lanes` f32 per vector, 8 (AVX2) or 16 (AVX-512): output channels in the wide loop (its
+/// weights are laid out for them), input columns in the few-channel loop.
 #[derive(Debug, Clone, Copy, Hash, PartialEq, Eq)]
 pub struct TransposedShape {
     pub c_in: usize,
@@ -55,13 +58,15 @@ pub struct TransposedShape {
 
 impl TransposedShape {
     /// The shape with the lanes its loop uses when the direct ops run `lanes` per vector: sixteen
-    /// for the wide loop where they divide `oc`, else eight.
+    /// where they divide the output channels (wide loop) or the input width (few-channel loop),
+    /// else eight.
     fn new(c_in: usize, h: usize, w: usize, oc: usize, lanes: usize) -> Self {
-        let lanes = if lanes == 16 && oc % 16 != 0 {
-            LANES
+        let fits = if (1..=MAX_OC).contains(&oc) {
+            w % 16 == 0
         } else {
-            lanes
+            oc % 16 == 0
         };
+        let lanes = if lanes == 16 && !fits { LANES } else { lanes };
         TransposedShape {
             c_in,
             h,
@@ -72,7 +77,9 @@ impl TransposedShape {
     }
 
     fn supported(&self) -> bool {
-        let few = (1..=MAX_OC).contains(&self.oc) && self.w % LANES == 0 && self.lanes == LANES;
+        let few = (1..=MAX_OC).contains(&self.oc)
+            && matches!(self.lanes, 8 | 16)
+            && self.w % self.lanes == 0;
         let wide = self.is_wide() && matches!(self.lanes, 8 | 16) && self.oc % self.lanes == 0;
         self.c_in > 0 && self.h > 0 && self.w > 0 && (few || wide)
     }
@@ -281,10 +288,7 @@ fn run(
                     _ if s.is_wide() => {
                         wide::accumulate_vectors(s, &padded, weights, bias, act, out)
                     }
-                    1 => accumulate_avx2_fma::<1>(s, &padded, weights, bias, out),
-                    2 => accumulate_avx2_fma::<2>(s, &padded, weights, bias, out),
-                    3 => accumulate_avx2_fma::<3>(s, &padded, weights, bias, out),
-                    _ => accumulate_avx2_fma::<4>(s, &padded, weights, bias, out),
+                    _ => accumulate_few_vectors(s, &padded, weights, bias, out),
                 }
             }
             return;
@@ -327,20 +331,48 @@ fn accumulate_portable(
     }
 }
 
-/// The loop with AVX2 + FMA: per output row and eight input columns, two 8-lane accumulators per
-/// output channel (even and odd output columns), three loads per input row serving both.
-/// Measured and dropped (2026-12-24, node profile of the shipped model's 3-channel output layer,
-/// alternating builds on the 2-core Zen 3): two blocks of eight columns together (twelve
-/// accumulators) 0.66-0.74 ms, and four accumulators per channel to shorten the chains of
-/// dependent multiply-adds 0.79-0.83 ms, against 0.58-0.63 ms for this loop; the weights stored
-/// as vectors (what sped up `pointwise_conv.rs`) 0.64-0.80 against 0.65-0.90 ms, within the host's
-/// noise, for eight times the weights' bytes.
+/// The few-channel loop for `s.lanes` input columns per vector: AVX-512 for sixteen where the CPU
+/// has it, two AVX2 registers per vector for sixteen where it does not, AVX2 for eight.
 ///
 /// # Safety
-/// The CPU must have AVX2 and FMA, `OC == s.oc`, and the slices the sizes [`run`] checks.
+/// The CPU must have AVX2 and FMA, `1 <= s.oc <= MAX_OC`, and the slices the sizes [`run`]
+/// checks.
+#[cfg(target_arch = "x86_64")]
+unsafe fn accumulate_few_vectors(
+    s: &TransposedShape,
+    padded: &[f32],
+    weights: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) {
+    match (s.lanes, s.oc) {
+        (16, oc) if host_runs_avx512() => match oc {
+            1 => accumulate_avx512::<1>(s, padded, weights, bias, out),
+            2 => accumulate_avx512::<2>(s, padded, weights, bias, out),
+            3 => accumulate_avx512::<3>(s, padded, weights, bias, out),
+            _ => accumulate_avx512::<4>(s, padded, weights, bias, out),
+        },
+        (16, oc) => match oc {
+            1 => accumulate_avx2_pair::<1>(s, padded, weights, bias, out),
+            2 => accumulate_avx2_pair::<2>(s, padded, weights, bias, out),
+            3 => accumulate_avx2_pair::<3>(s, padded, weights, bias, out),
+            _ => accumulate_avx2_pair::<4>(s, padded, weights, bias, out),
+        },
+        (_, oc) => match oc {
+            1 => accumulate_avx2_fma::<1>(s, padded, weights, bias, out),
+            2 => accumulate_avx2_fma::<2>(s, padded, weights, bias, out),
+            3 => accumulate_avx2_fma::<3>(s, padded, weights, bias, out),
+            _ => accumulate_avx2_fma::<4>(s, padded, weights, bias, out),
+        },
+    }
+}
+
+/// Eight input columns per vector, AVX2 + FMA.
+///
+/// # Safety
+/// As [`accumulate_few`], with `s.lanes` 8.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-#[allow(clippy::needless_range_loop)] // constant-index accumulators stay in registers
 unsafe fn accumulate_avx2_fma<const OC: usize>(
     s: &TransposedShape,
     padded: &[f32],
@@ -348,7 +380,66 @@ unsafe fn accumulate_avx2_fma<const OC: usize>(
     bias: &[f32],
     out: &mut [f32],
 ) {
-    use std::arch::x86_64::*;
+    accumulate_few::<Avx2, OC>(s, padded, weights, bias, out)
+}
+
+/// Sixteen input columns per vector, AVX-512.
+///
+/// # Safety
+/// As [`accumulate_few`], with `s.lanes` 16 and AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn accumulate_avx512<const OC: usize>(
+    s: &TransposedShape,
+    padded: &[f32],
+    weights: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) {
+    accumulate_few::<Avx512, OC>(s, padded, weights, bias, out)
+}
+
+/// Sixteen input columns per vector as two AVX2 registers (the tests run it in place of
+/// [`accumulate_avx512`] on a CPU without AVX-512).
+///
+/// # Safety
+/// As [`accumulate_few`], with `s.lanes` 16.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn accumulate_avx2_pair<const OC: usize>(
+    s: &TransposedShape,
+    padded: &[f32],
+    weights: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) {
+    accumulate_few::<Avx2Pair, OC>(s, padded, weights, bias, out)
+}
+
+/// The few-channel vector loop: per output row and `V::LANES` input columns, two accumulators
+/// per output channel (even and odd output columns), three loads per input row serving both.
+/// Measured and dropped (2026-12-24, node profile of the shipped model's 3-channel output layer,
+/// alternating builds on the 2-core Zen 3, eight lanes): two blocks of eight columns together
+/// (twelve accumulators) 0.66-0.74 ms, and four accumulators per channel to shorten the chains
+/// of dependent multiply-adds 0.79-0.83 ms, against 0.58-0.63 ms for this loop; the weights
+/// stored as vectors (what sped up `pointwise_conv.rs`) 0.64-0.80 against 0.65-0.90 ms, within
+/// the host's noise, for eight times the weights' bytes.
+///
+/// # Safety
+/// The CPU must have `V`'s features, `OC == s.oc`, `s.lanes == V::LANES`, and the slices the
+/// sizes [`run`] checks.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::needless_range_loop)] // constant-index accumulators stay in registers
+unsafe fn accumulate_few<V: F32Vector, const OC: usize>(
+    s: &TransposedShape,
+    padded: &[f32],
+    weights: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+) {
+    debug_assert_eq!(s.lanes, V::LANES);
+    let lanes = V::LANES;
     let (hp, wp) = (s.h + 2, s.w + 2);
     let (ho, wo) = (2 * s.h, 2 * s.w);
     let padded = padded.as_ptr();
@@ -356,43 +447,35 @@ unsafe fn accumulate_avx2_fma<const OC: usize>(
         let (y, a) = (oy / 2, oy % 2);
         let rows = phase_rows(a, y);
         let phase_weights = weights[a * s.c_in * 2 * 4 * OC..][..s.c_in * 2 * 4 * OC].as_ptr();
-        for x0 in (0..s.w).step_by(LANES) {
-            let mut even = [_mm256_setzero_ps(); OC];
-            let mut odd = [_mm256_setzero_ps(); OC];
+        for x0 in (0..s.w).step_by(lanes) {
+            let mut even = [V::zero(); OC];
+            let mut odd = [V::zero(); OC];
             for o in 0..OC {
-                even[o] = _mm256_set1_ps(bias[o]);
+                even[o] = V::splat(bias[o]);
                 odd[o] = even[o];
             }
             let mut w = phase_weights;
             for c in 0..s.c_in {
                 for (row, _) in rows {
-                    // SAFETY: row < h + 2 and x0 + 2 + 8 <= w + 2: inside the padded input.
+                    // SAFETY: row < h + 2 and x0 + 2 + lanes <= w + 2: inside the padded input.
                     let p = padded.add((c * hp + row) * wp + x0);
-                    let (left, centre, right) = (
-                        _mm256_loadu_ps(p),
-                        _mm256_loadu_ps(p.add(1)),
-                        _mm256_loadu_ps(p.add(2)),
-                    );
+                    let (left, centre, right) = (V::load(p), V::load(p.add(1)), V::load(p.add(2)));
                     for o in 0..OC {
-                        let tap = |k: usize| _mm256_broadcast_ss(&*w.add(k * OC + o));
-                        even[o] = _mm256_fmadd_ps(centre, tap(0), even[o]);
-                        even[o] = _mm256_fmadd_ps(left, tap(1), even[o]);
-                        odd[o] = _mm256_fmadd_ps(right, tap(2), odd[o]);
-                        odd[o] = _mm256_fmadd_ps(centre, tap(3), odd[o]);
+                        let tap = |k: usize| V::broadcast(w.add(k * OC + o));
+                        even[o] = even[o].mul_add(centre, tap(0));
+                        even[o] = even[o].mul_add(left, tap(1));
+                        odd[o] = odd[o].mul_add(right, tap(2));
+                        odd[o] = odd[o].mul_add(centre, tap(3));
                     }
                     w = w.add(4 * OC);
                 }
             }
             for o in 0..OC {
-                // interleave: even[i], odd[i] are output columns 2(x0 + i) and 2(x0 + i) + 1
-                let low = _mm256_unpacklo_ps(even[o], odd[o]);
-                let high = _mm256_unpackhi_ps(even[o], odd[o]);
-                let dst = &mut out[(o * ho + oy) * wo + 2 * x0..][..2 * LANES];
-                _mm256_storeu_ps(dst.as_mut_ptr(), _mm256_permute2f128_ps(low, high, 0x20));
-                _mm256_storeu_ps(
-                    dst.as_mut_ptr().add(LANES),
-                    _mm256_permute2f128_ps(low, high, 0x31),
-                );
+                // even[i], odd[i] are output columns 2(x0 + i) and 2(x0 + i) + 1
+                let dst = &mut out[(o * ho + oy) * wo + 2 * x0..][..2 * lanes];
+                let [first, second] = even[o].interleave(odd[o]);
+                first.store(dst.as_mut_ptr());
+                second.store(dst.as_mut_ptr().add(lanes));
             }
         }
     }
@@ -494,8 +577,9 @@ mod tests {
             },
         ]
         .into_iter()
-        // sixteen lanes (AVX-512, or two AVX2 registers per vector without it): blocks of ten
-        // columns, then of five, then the remainder (widths 13, 16, 19, 20, 4, 25)
+        // sixteen lanes (AVX-512, or two AVX2 registers per vector without it): the wide loop's
+        // blocks of ten columns, then of five, then the remainder (widths 13, 16, 19, 20, 4, 25),
+        // and the few-channel loop's sixteen input columns per vector
         .chain(
             [
                 (5, 3, 13, 16),
@@ -506,6 +590,7 @@ mod tests {
             ]
             .into_iter()
             .chain([(2, 1, 25, 48)])
+            .chain([(16, 5, 16, 3), (2, 1, 16, 1), (3, 4, 32, 4), (4, 3, 48, 2)])
             .map(|(c_in, h, w, oc)| TransposedShape {
                 c_in,
                 h,
@@ -564,7 +649,7 @@ mod tests {
         // Wide: any width, output channels in eights.
         assert!(TransposedShape { oc: 16, w: 4, ..ok }.supported());
         assert!(TransposedShape { oc: 8, w: 13, ..ok }.supported());
-        // Sixteen lanes: multiples of sixteen only, and never for the few-channel loop.
+        // Sixteen lanes: the wide loop's channels in sixteens
         assert!(TransposedShape {
             oc: 32,
             lanes: 16,
@@ -577,6 +662,16 @@ mod tests {
             ..ok
         }
         .supported());
-        assert!(!TransposedShape { lanes: 16, ..ok }.supported());
+        // and the few-channel loop's input widths in sixteens
+        assert!(TransposedShape { lanes: 16, ..ok }.supported());
+        assert!(!TransposedShape {
+            lanes: 16,
+            w: 24,
+            ..ok
+        }
+        .supported());
+        assert_eq!(TransposedShape::new(16, 128, 24, 3, 16).lanes, 8);
+        assert_eq!(TransposedShape::new(16, 128, 128, 3, 16).lanes, 16);
+        assert_eq!(TransposedShape::new(16, 8, 8, 24, 16).lanes, 8);
     }
 }

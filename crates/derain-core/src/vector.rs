@@ -3,7 +3,7 @@
 //!
 //! On Intel's Xeons a core runs two 512-bit multiply-adds a cycle, twice the work of two 256-bit
 //! ones, and onnxruntime's kernels use them; AMD's Zen 4 splits 512-bit work in two, so there the
-//! width changes little. Each loop (`lane_conv.rs`, `strided_conv_transpose/wide.rs`,
+//! width changes little. Each loop (`lane_conv.rs`, `strided_conv_transpose.rs` and its `wide.rs`,
 //! `pointwise_conv.rs`) is generic over [`F32Vector`] and `#[inline(always)]`; its entry points,
 //! one per vector type, carry the `#[target_feature]` the type needs, so the intrinsics are
 //! inlined into them. The lane count travels in the op's shape, since the weights are laid out for
@@ -35,6 +35,10 @@ pub(crate) trait F32Vector: Copy {
     /// `max(floor, self)` lane by lane, `self` where either is NaN (x86's `maxps` with `self`
     /// second), as [`crate::direct_conv::Activation::apply`] does.
     unsafe fn at_least(self, floor: Self) -> Self;
+    /// `self` and `odd` lane by lane in turn, `[s0, o0, s1, o1, ...]`, as two vectors: the first
+    /// half's lanes, then the second half's (a transposed convolution's even and odd output
+    /// columns into consecutive floats).
+    unsafe fn interleave(self, odd: Self) -> [Self; 2];
 }
 
 /// Eight lanes in a 256-bit AVX register (AVX2 + FMA).
@@ -73,6 +77,16 @@ impl F32Vector for Avx2 {
     unsafe fn at_least(self, floor: Self) -> Self {
         Avx2(_mm256_max_ps(floor.0, self.0))
     }
+    #[inline(always)]
+    unsafe fn interleave(self, odd: Self) -> [Self; 2] {
+        // within each 128-bit half: [s0 o0 s1 o1 | s4 o4 s5 o5] and [s2 o2 s3 o3 | s6 o6 s7 o7]
+        let low = _mm256_unpacklo_ps(self.0, odd.0);
+        let high = _mm256_unpackhi_ps(self.0, odd.0);
+        [
+            Avx2(_mm256_permute2f128_ps(low, high, 0x20)),
+            Avx2(_mm256_permute2f128_ps(low, high, 0x31)),
+        ]
+    }
 }
 
 /// Sixteen lanes in a 512-bit AVX-512 register (AVX-512F).
@@ -110,6 +124,20 @@ impl F32Vector for Avx512 {
     #[inline(always)]
     unsafe fn at_least(self, floor: Self) -> Self {
         Avx512(_mm512_max_ps(floor.0, self.0))
+    }
+    #[inline(always)]
+    unsafe fn interleave(self, odd: Self) -> [Self; 2] {
+        // output lane j takes lane `index & 15` of `self` (bit 4 clear) or of `odd` (bit 4 set)
+        static LOW: [i32; 16] = [0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23];
+        static HIGH: [i32; 16] = [8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31];
+        let (low, high) = (
+            _mm512_loadu_epi32(LOW.as_ptr()),
+            _mm512_loadu_epi32(HIGH.as_ptr()),
+        );
+        [
+            Avx512(_mm512_permutex2var_ps(self.0, low, odd.0)),
+            Avx512(_mm512_permutex2var_ps(self.0, high, odd.0)),
+        ]
     }
 }
 
@@ -156,6 +184,14 @@ impl F32Vector for Avx2Pair {
             self.0[0].at_least(floor.0[0]),
             self.0[1].at_least(floor.0[1]),
         ])
+    }
+    #[inline(always)]
+    unsafe fn interleave(self, odd: Self) -> [Self; 2] {
+        // lanes 0-7 of both make the first sixteen floats, lanes 8-15 the next
+        [
+            Avx2Pair(self.0[0].interleave(odd.0[0])),
+            Avx2Pair(self.0[1].interleave(odd.0[1])),
+        ]
     }
 }
 
@@ -280,6 +316,12 @@ mod tests {
             assert!(got[n - 1].is_nan() && got[..n - 1] == b[..n - 1]);
             V::broadcast(&a[3]).store(got.as_mut_ptr());
             assert!(got.iter().all(|&x| x == a[3]));
+            let mut pairs = vec![f32::NAN; 2 * n];
+            let [low, high] = va.interleave(vb);
+            low.store(pairs.as_mut_ptr());
+            high.store(pairs.as_mut_ptr().add(n));
+            let want: Vec<f32> = (0..n).flat_map(|i| [a[i], b[i]]).collect();
+            assert_eq!(pairs, want, "interleave, {n} lanes");
         }
         unsafe {
             if host_has("avx2,fma") {
