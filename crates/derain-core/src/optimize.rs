@@ -196,13 +196,13 @@ struct Phase {
 /// before and `max d` after. Returns `None` unless the output is exactly `s×` the input
 /// (`k − 2p = s`) and every phase has the same number of taps (`k % s = 0`).
 fn axis_phases(k: usize, s: usize, p: usize) -> Option<Vec<Phase>> {
-    if s < 2 || k % s != 0 || k < s || k.checked_sub(2 * p)? != s {
+    if s < 2 || !k.is_multiple_of(s) || k < s || k.checked_sub(2 * p)? != s {
         return None;
     }
     let mut phases = Vec::with_capacity(s);
     for r in 0..s {
         let mut taps: Vec<(i64, usize)> = (0..k)
-            .filter(|kh| (r + p + s * k - kh) % s == 0)
+            .filter(|kh| (r + p + s * k - kh).is_multiple_of(s))
             .map(|kh| ((r as i64 + p as i64 - kh as i64) / s as i64, kh))
             .collect();
         taps.sort();
@@ -258,7 +258,7 @@ fn float_values(tensor: &pb::TensorProto) -> Option<Vec<f32>> {
         return None;
     }
     if !tensor.raw_data.is_empty() {
-        if tensor.raw_data.len() % 4 != 0 {
+        if !tensor.raw_data.len().is_multiple_of(4) {
             return None;
         }
         return Some(

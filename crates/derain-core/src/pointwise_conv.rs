@@ -358,7 +358,7 @@ unsafe fn accumulate_avx2_pair(operands: &Operands, out: &mut [f32]) {
 unsafe fn accumulate<V: F32Vector, const COPIES: usize>(operands: &Operands, out: &mut [f32]) {
     let s = operands.s;
     let lanes = V::LANES;
-    debug_assert!(s.lanes == lanes && s.copies() == COPIES && TILE % (VECTORS * lanes) == 0);
+    debug_assert!(s.lanes == lanes && s.copies() == COPIES && TILE.is_multiple_of(VECTORS * lanes));
     let full_channels = s.oc - s.oc % CHANNELS;
     let vector_end = s.pixels() - s.pixels() % lanes;
     let mut tile = vec![0.0f32; s.c_in() * TILE];

@@ -68,12 +68,12 @@ impl StridedConvShape {
     fn supported(&self) -> bool {
         self.c_in > 0
             && self.h >= 2
-            && self.h % 2 == 0
-            && self.w % 2 == 0
+            && self.h.is_multiple_of(2)
+            && self.w.is_multiple_of(2)
             && self.oc > 0
-            && self.oc % OC_BLOCK == 0
+            && self.oc.is_multiple_of(OC_BLOCK)
             && self.w_out() >= LANES
-            && self.w_out() % LANES == 0
+            && self.w_out().is_multiple_of(LANES)
     }
 }
 

@@ -62,9 +62,9 @@ impl TransposedShape {
     /// else eight.
     fn new(c_in: usize, h: usize, w: usize, oc: usize, lanes: usize) -> Self {
         let fits = if (1..=MAX_OC).contains(&oc) {
-            w % 16 == 0
+            w.is_multiple_of(16)
         } else {
-            oc % 16 == 0
+            oc.is_multiple_of(16)
         };
         let lanes = if lanes == 16 && !fits { LANES } else { lanes };
         TransposedShape {
@@ -79,14 +79,15 @@ impl TransposedShape {
     fn supported(&self) -> bool {
         let few = (1..=MAX_OC).contains(&self.oc)
             && matches!(self.lanes, 8 | 16)
-            && self.w % self.lanes == 0;
-        let wide = self.is_wide() && matches!(self.lanes, 8 | 16) && self.oc % self.lanes == 0;
+            && self.w.is_multiple_of(self.lanes);
+        let wide =
+            self.is_wide() && matches!(self.lanes, 8 | 16) && self.oc.is_multiple_of(self.lanes);
         self.c_in > 0 && self.h > 0 && self.w > 0 && (few || wide)
     }
 
     /// Eight or more output channels, in blocks of `lanes`: `wide.rs`'s loop.
     fn is_wide(&self) -> bool {
-        self.oc > 0 && self.oc % wide::OC_BLOCK == 0
+        self.oc > 0 && self.oc.is_multiple_of(wide::OC_BLOCK)
     }
 }
 
@@ -205,7 +206,7 @@ pub(crate) fn eligible(
 /// caller's checks), whatever its input size: what `optimize.rs` leaves to it rather than
 /// rewriting, on a CPU with AVX2 and FMA.
 pub(crate) fn wide_loop_takes(kernel: [usize; 2], stride: usize, pad: usize, oc: usize) -> bool {
-    kernel == [K, K] && stride == 2 && pad == 1 && oc > 0 && oc % wide::OC_BLOCK == 0
+    kernel == [K, K] && stride == 2 && pad == 1 && oc > 0 && oc.is_multiple_of(wide::OC_BLOCK)
 }
 
 /// Replaces every eligible `ConvTranspose` (tract's `Deconv`) of a decluttered `model` whose
