@@ -6,8 +6,11 @@
 //! width changes little. Each loop (`lane_conv.rs`, `strided_conv_transpose.rs` and its `wide.rs`,
 //! `pointwise_conv.rs`) is generic over [`F32Vector`] and `#[inline(always)]`; its entry points,
 //! one per vector type, carry the `#[target_feature]` the type needs, so the intrinsics are
-//! inlined into them. The lane count travels in the op's shape, since the weights are laid out for
-//! it when the plan is made.
+//! inlined into them. (One `#[target_feature]` function taking the loop as a closure would save
+//! the three small entry points per loop, but LLVM left the lane loop's 50-70 KB closures out of
+//! line, compiled without the features, so their intrinsics became calls: tried and dropped.)
+//! The lane count travels in the op's shape, since the weights are laid out for it when the plan
+//! is made.
 //!
 //! [`Avx2Pair`] is sixteen lanes as two 256-bit registers: what a sixteen-lane layout runs on a
 //! CPU with AVX2 but no AVX-512, so the sixteen-lane loops (their blocking, layouts and
