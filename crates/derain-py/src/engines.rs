@@ -53,6 +53,20 @@ fn load_options(vector_lanes: Option<usize>) -> PyResult<LoadOptions> {
     }
 }
 
+/// An engine loaded off the GIL, with the pixel limit and load options its keyword arguments ask
+/// for (`max_pixels`, `vector_lanes`); `Derainer` and `Steerer` differ only in `load`.
+fn load_engine<T: Send>(
+    py: Python<'_>,
+    max_pixels: Option<u64>,
+    vector_lanes: Option<usize>,
+    load: impl FnOnce(Limits, &LoadOptions) -> derain_core::Result<T> + Send,
+) -> PyResult<T> {
+    let limits = limits(max_pixels)?;
+    let options = load_options(vector_lanes)?;
+    py.detach(|| load(limits, &options))
+        .map_err(|err| to_py_err(py, err))
+}
+
 /// The core's `ModelInfo` (it is `Serialize`) as a plain dict, via Python's own JSON parser so
 /// nested contract and provenance objects arrive as dicts and lists.
 fn info_dict<'py>(py: Python<'py>, info: &ModelInfo) -> PyResult<Bound<'py, PyAny>> {
@@ -109,11 +123,9 @@ impl PyDerainer {
         max_pixels: Option<u64>,
         vector_lanes: Option<usize>,
     ) -> PyResult<Self> {
-        let limits = limits(max_pixels)?;
-        let options = load_options(vector_lanes)?;
-        let inner = py
-            .detach(|| Derainer::load_with(&path, limits, &options))
-            .map_err(|err| to_py_err(py, err))?;
+        let inner = load_engine(py, max_pixels, vector_lanes, |limits, options| {
+            Derainer::load_with(&path, limits, options)
+        })?;
         Ok(PyDerainer { inner })
     }
 
@@ -211,11 +223,9 @@ impl PySteerer {
         max_pixels: Option<u64>,
         vector_lanes: Option<usize>,
     ) -> PyResult<Self> {
-        let limits = limits(max_pixels)?;
-        let options = load_options(vector_lanes)?;
-        let inner = py
-            .detach(|| Steerer::load_with(&path, limits, &options))
-            .map_err(|err| to_py_err(py, err))?;
+        let inner = load_engine(py, max_pixels, vector_lanes, |limits, options| {
+            Steerer::load_with(&path, limits, options)
+        })?;
         Ok(PySteerer { inner })
     }
 
