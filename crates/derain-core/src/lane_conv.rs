@@ -10,7 +10,8 @@
 //! and kernel column, two weight vectors and one broadcast per pixel feed two multiply-adds per
 //! pixel (an odd block of eight channels alone: one weight vector, twelve pixels, as PilotNet's
 //! 24- and 36-channel layers have). Output channels are padded to a multiple of eight with zero weights (never
-//! written out).
+//! written out). With AVX-512 (`vector.rs`) the vectors have sixteen lanes and a pair of blocks
+//! is twelve pixels wide (24 of its 32 registers), the channels padded to sixteens.
 //! Exact fp32 apart from the order of the sums.
 //!
 //! It replaces a `Conv` where it fits ([`eligible`]): f32, NCHW, one group, OIHW kernel, no
@@ -382,7 +383,7 @@ unsafe fn accumulate<V: F32Vector, const PAIR: usize>(
     debug_assert_eq!(s.lanes, V::LANES);
     let mut ob = 0;
     while ob < s.blocks() {
-        // Pairs of channel blocks six pixels wide, an odd block alone twelve wide. Three blocks
+        // Pairs of channel blocks `PAIR` pixels wide, an odd block alone twelve wide. Three blocks
         // four pixels wide (what 24 and 40 lanes used before) took 20-35% longer on PilotNet's
         // first two layers (Zen 4 node profile: 0.36 → 0.27 ms and 0.74 → 0.63 ms this way).
         let group = if (s.blocks() - ob) % 2 == 1 { 1 } else { 2 };

@@ -8,7 +8,8 @@
 //! the shipped model: 0.46 ms packing + 0.46 ms product for 17 MFLOP). In NCHW a channel's pixels
 //! are already contiguous: here blocks of three 8-pixel vectors × four output channels (twelve
 //! accumulators in registers) take, per input channel, three loads and four broadcast weights,
-//! over tiles of 96 pixels copied out of the input planes first ([`TILE`]).
+//! over tiles of 96 pixels copied out of the input planes first ([`TILE`]). With AVX-512
+//! (`vector.rs`) the vectors hold sixteen pixels and each weight is broadcast from memory.
 //! Exact fp32 apart from the order of the sums.
 //!
 //! It replaces, before tract's declutter turns it into an `EinSum`, a `Conv` where it fits

@@ -14,7 +14,9 @@
 //! zero-padded input row (at `x - 1`, `x`, `x + 1`) serve both column phases of eight output pixel
 //! pairs, which are then interleaved into sixteen consecutive output floats. Every output channel
 //! keeps its two 8-lane accumulators in registers over the `C_in × 2` input rows of its row phase;
-//! nothing is scattered. Exact fp32 apart from the order of the sums.
+//! nothing is scattered. With AVX-512 (`vector.rs`) both loops run sixteen lanes where they fit:
+//! sixteen input columns here, sixteen output channels in `wide.rs`. Exact fp32 apart from the
+//! order of the sums.
 //!
 //! It replaces a `ConvTranspose` only where it fits ([`eligible`]): f32, NCHW, one group, an ONNX
 //! kernel `[C_in, C_out, 4, 4]` (which tract holds as OIHW `[C_out, C_in, 4, 4]`), stride 2, no
