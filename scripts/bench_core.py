@@ -279,12 +279,11 @@ def main() -> int:
         core = args.core
     jpeg, jpeg_source = camera_jpeg()
     tract = tract_calls(derain, steering, jpeg)
-    ort_derain, ort_steer = onnxruntime_call(derain), onnxruntime_call(steering)
     calls = {
         ("derain/network", "tract"): tract["derain/network"],
-        ("derain/network", "ort"): ort_derain,
+        ("derain/network", "ort"): onnxruntime_call(derain),
         ("steer/network", "tract"): tract["steer/network"],
-        ("steer/network", "ort"): ort_steer,
+        ("steer/network", "ort"): onnxruntime_call(steering),
         **{(name, "tract"): tract[name] for name in AVX2_ROWS if name in tract},
         ("frame/prepare_1280x720", "tract"): tract["frame/prepare_1280x720"],
         ("frame/decode_jpeg", "tract"): tract["frame/decode_jpeg"],

@@ -82,10 +82,7 @@ impl Default for LoadOptions {
             direct_strided_conv: std::env::var_os("DERAIN_NO_DIRECT_CONV").is_none(),
             narrow_axis_ops: std::env::var_os("DERAIN_NO_NARROW_AXIS_OPS").is_none(),
             exported_patterns: std::env::var_os("DERAIN_NO_EXPORTED_PATTERNS").is_none(),
-            direct_lanes: match crate::VectorWidth::host() {
-                crate::VectorWidth::Avx512 => 16,
-                _ => 8,
-            },
+            direct_lanes: crate::VectorWidth::host().lanes(),
         }
     }
 }

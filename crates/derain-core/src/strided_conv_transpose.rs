@@ -287,11 +287,10 @@ fn run(
         if host_has_avx2_fma() {
             // SAFETY: the CPU has AVX2 and FMA; the sizes are checked above.
             unsafe {
-                match s.oc {
-                    _ if s.is_wide() => {
-                        wide::accumulate_vectors(s, &padded, weights, bias, act, out)
-                    }
-                    _ => accumulate_few_vectors(s, &padded, weights, bias, out),
+                if s.is_wide() {
+                    wide::accumulate_vectors(s, &padded, weights, bias, act, out)
+                } else {
+                    accumulate_few_vectors(s, &padded, weights, bias, out)
                 }
             }
             return;

@@ -20,6 +20,8 @@
 use std::arch::x86_64::*;
 use std::sync::OnceLock;
 
+use crate::direct_conv::host_has_avx2_fma;
+
 /// One vector of f32 lanes. Every method is a single instruction (two for [`Avx2Pair`]).
 ///
 /// # Safety
@@ -226,16 +228,17 @@ impl VectorWidth {
         static CHOSEN: OnceLock<VectorWidth> = OnceLock::new();
         *CHOSEN.get_or_init(|| {
             let off = std::env::var("DERAIN_DIRECT_AVX512").is_ok_and(|v| v == "0");
-            Self::choose(host_has("avx2,fma"), host_has("avx512f"), off)
+            Self::choose(host_has_avx2_fma(), host_runs_avx512(), off)
         })
     }
 
-    /// The f32 lanes per vector of this width (0 where the ops are not used).
+    /// The f32 lanes per vector a plan lays the direct ops' weights out for with this width
+    /// (`LoadOptions::direct_lanes`' default): 16 for AVX-512, else 8 (without AVX2 + FMA no
+    /// op that reads them is put in).
     pub fn lanes(self) -> usize {
         match self {
             VectorWidth::Avx512 => 16,
-            VectorWidth::Avx2 => 8,
-            VectorWidth::None => 0,
+            VectorWidth::Avx2 | VectorWidth::None => 8,
         }
     }
 }
@@ -250,31 +253,17 @@ impl std::fmt::Display for VectorWidth {
     }
 }
 
-/// Whether this CPU has `features`: `"avx2,fma"` or `"avx512f"`.
-fn host_has(features: &str) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        match features {
-            "avx2,fma" => is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"),
-            "avx512f" => {
-                is_x86_feature_detected!("avx512f")
-                    && is_x86_feature_detected!("avx2")
-                    && is_x86_feature_detected!("fma")
-            }
-            _ => false,
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = features;
-        false
-    }
-}
-
 /// Whether the sixteen-lane loops run as [`Avx512`] on this CPU (AVX-512F, AVX2 and FMA), rather
 /// than as [`Avx2Pair`]; asked at run time, so an op laid out for sixteen lanes runs anywhere.
 pub(crate) fn host_runs_avx512() -> bool {
-    host_has("avx512f")
+    #[cfg(target_arch = "x86_64")]
+    {
+        is_x86_feature_detected!("avx512f") && host_has_avx2_fma()
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 #[cfg(test)]
@@ -287,8 +276,9 @@ mod tests {
         assert_eq!(VectorWidth::choose(true, true, true), VectorWidth::Avx2);
         assert_eq!(VectorWidth::choose(true, false, false), VectorWidth::Avx2);
         assert_eq!(VectorWidth::choose(false, false, false), VectorWidth::None);
-        assert_eq!(VectorWidth::host(), VectorWidth::host());
         assert_eq!(VectorWidth::Avx512.lanes(), 16);
+        assert_eq!(VectorWidth::Avx2.lanes(), 8);
+        assert_eq!(VectorWidth::None.lanes(), 8);
     }
 
     /// Every method of every vector type this CPU runs, against the same arithmetic on scalars.
@@ -327,11 +317,11 @@ mod tests {
             assert_eq!(pairs, want, "interleave, {n} lanes");
         }
         unsafe {
-            if host_has("avx2,fma") {
+            if host_has_avx2_fma() {
                 check::<Avx2>();
                 check::<Avx2Pair>();
             }
-            if host_has("avx512f") {
+            if host_runs_avx512() {
                 check::<Avx512>();
             }
         }
