@@ -58,7 +58,12 @@ pub(crate) fn decode_jpeg(
             Some(handle) => handle,
             None => slot.insert(Handle::new()?),
         };
-        decode_with(handle, bytes, limits, wanted)
+        let decoded = decode_with(handle, bytes, limits, wanted);
+        if decoded.is_err() {
+            // A decoder that failed part-way may keep state that points into freed memory.
+            *slot = None;
+        }
+        decoded
     })
 }
 
