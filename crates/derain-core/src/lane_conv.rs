@@ -28,6 +28,14 @@ use crate::direct_conv::{
 #[cfg(target_arch = "x86_64")]
 use crate::vector::{host_runs_avx512, Avx2, Avx2Pair, Avx512, F32Vector};
 
+mod pixel_tail;
+
+thread_local! {
+    /// [`pixel_tail::split`]'s input, kept between frames so that a call does not allocate and
+    /// zero it again (300 KB for PilotNet's 36-channel layer).
+    static SPLIT_INPUT: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
+}
+
 /// Output pixels per register block of two 8-lane channel blocks: `6 × 2` accumulators, two
 /// weight vectors, one broadcast (of AVX2's sixteen registers); the narrowest remainder block
 /// below the wide ones.
@@ -114,8 +122,12 @@ impl DirectLoop for LaneConvShape {
 
     fn describe(&self) -> String {
         let s = self;
+        let tail = match pixel_tail::channels(s) {
+            0 => String::new(),
+            r => format!(", the last {r} channels in pixel lanes"),
+        };
         format!(
-            "{}×{}×{} → {}×{}×{} ({}×{}, stride {}, pad {:?}, {} lanes)",
+            "{}×{}×{} → {}×{}×{} ({}×{}, stride {}, pad {:?}, {} lanes{tail})",
             s.c_in,
             s.h,
             s.w,
@@ -381,12 +393,15 @@ unsafe fn accumulate<V: F32Vector, const PAIR: usize>(
     out: &mut [f32],
 ) {
     debug_assert_eq!(s.lanes, V::LANES);
+    // A last block that would be half zeros or more goes to the pixel-lane loop.
+    let tail = pixel_tail::channels(s);
+    let blocks = (s.oc - tail).div_ceil(s.lanes);
     let mut ob = 0;
-    while ob < s.blocks() {
+    while ob < blocks {
         // Pairs of channel blocks `PAIR` pixels wide, an odd block alone twelve wide. Three blocks
         // four pixels wide (what 24 and 40 lanes used before) took 20-35% longer on PilotNet's
         // first two layers (Zen 4 node profile: 0.36 → 0.27 ms and 0.74 → 0.63 ms this way).
-        let group = if (s.blocks() - ob) % 2 == 1 { 1 } else { 2 };
+        let group = if (blocks - ob) % 2 == 1 { 1 } else { 2 };
         for oy in 0..s.h_out() {
             let at = Row {
                 s,
@@ -404,6 +419,14 @@ unsafe fn accumulate<V: F32Vector, const PAIR: usize>(
             }
         }
         ob += group;
+    }
+    if tail > 0 {
+        // Taken out of the thread's cell (not used in a closure, which would leave the vector
+        // loop compiled without the CPU features).
+        let mut split = SPLIT_INPUT.take();
+        pixel_tail::split::<V>(s, padded, &mut split);
+        pixel_tail::rows::<V>(s, &split, weights, bias, act.floor(), out);
+        SPLIT_INPUT.set(split);
     }
 }
 
@@ -596,6 +619,22 @@ mod tests {
                 shape(2, 3, w, 20, 3, 1, [0; 4]),
             ]
         }))
+        // the last channels in pixel lanes: 1-4 of them past whole blocks of eight (1-12 past
+        // sixteen: several passes of four), strides 1-3, padding, 1 to 5 pixel vectors per row
+        .chain(
+            [1, 2, 3, 4, 12, 13, 16 + 4, 16 + 7]
+                .into_iter()
+                .flat_map(|oc| {
+                    [
+                        shape(3, 7, 61, oc, 5, 2, [0; 4]),
+                        shape(2, 5, 23, oc, 3, 1, [1; 4]),
+                        shape(2, 6, 40, oc, 4, 3, [1, 2, 0, 1]),
+                        shape(2, 3, 84, oc + 32, 3, 1, [0; 4]),
+                        // a column past the last window: one more even value than the phase row holds
+                        shape(2, 5, 19, oc, 4, 2, [0; 4]),
+                    ]
+                }),
+        )
         // every shape in both layouts: eight lanes (AVX2) and sixteen (AVX-512, or its stand-in
         // of two AVX2 registers per vector on a CPU without it)
         .flat_map(|s| [s, LaneConvShape { lanes: 16, ..s }])
@@ -630,6 +669,42 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn half_empty_last_blocks_go_to_pixel_lanes() {
+        let pilotnet = |c_in, h, w, oc, lanes| LaneConvShape {
+            c_in,
+            h,
+            w,
+            oc,
+            kh: 5,
+            kw: 5,
+            stride: 2,
+            pad: [0; 4],
+            lanes,
+        };
+        // 36 channels: four blocks of eight (two of sixteen) and four channels in pixel lanes
+        assert_eq!(pixel_tail::channels(&pilotnet(24, 31, 98, 36, 8)), 4);
+        assert_eq!(pixel_tail::channels(&pilotnet(24, 31, 98, 36, 16)), 4);
+        // 24 channels: three whole blocks of eight; one of sixteen and eight left
+        assert_eq!(pixel_tail::channels(&pilotnet(3, 66, 200, 24, 8)), 0);
+        assert_eq!(pixel_tail::channels(&pilotnet(3, 66, 200, 24, 16)), 8);
+        // a last block more than half full stays in channel lanes
+        assert_eq!(pixel_tail::channels(&pilotnet(3, 66, 200, 30, 8)), 0);
+        // derain_net's code layer: 100 channels of one pixel stay in channel lanes
+        let code = LaneConvShape {
+            c_in: 128,
+            h: 4,
+            w: 4,
+            oc: 100,
+            kh: 4,
+            kw: 4,
+            stride: 1,
+            pad: [0; 4],
+            lanes: 8,
+        };
+        assert_eq!(pixel_tail::channels(&code), 0);
     }
 
     #[test]

@@ -44,6 +44,10 @@ pub(crate) trait F32Vector: Copy {
     /// half's lanes, then the second half's (a transposed convolution's even and odd output
     /// columns into consecutive floats).
     unsafe fn interleave(self, odd: Self) -> [Self; 2];
+    /// The inverse of [`F32Vector::interleave`]: `self` then `next` as consecutive floats
+    /// `[x0, x1, x2, ...]`, split into the even ones `[x0, x2, ...]` and the odd ones (a stride-2
+    /// convolution's input columns by phase).
+    unsafe fn deinterleave(self, next: Self) -> [Self; 2];
 }
 
 /// Eight lanes in a 256-bit AVX register (AVX2 + FMA).
@@ -91,6 +95,17 @@ impl F32Vector for Avx2 {
             Avx2(_mm256_permute2f128_ps(low, high, 0x20)),
             Avx2(_mm256_permute2f128_ps(low, high, 0x31)),
         ]
+    }
+    #[inline(always)]
+    unsafe fn deinterleave(self, next: Self) -> [Self; 2] {
+        // within each 128-bit half: [x0 x2 x8 x10 | x4 x6 x12 x14], then the 64-bit quarters
+        // put in order 0, 2, 1, 3
+        let even = _mm256_shuffle_ps::<0b10_00_10_00>(self.0, next.0);
+        let odd = _mm256_shuffle_ps::<0b11_01_11_01>(self.0, next.0);
+        let order = |v: __m256| {
+            _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(v)))
+        };
+        [Avx2(order(even)), Avx2(order(odd))]
     }
 }
 
@@ -142,6 +157,19 @@ impl F32Vector for Avx512 {
         [
             Avx512(_mm512_permutex2var_ps(self.0, low, odd.0)),
             Avx512(_mm512_permutex2var_ps(self.0, high, odd.0)),
+        ]
+    }
+    #[inline(always)]
+    unsafe fn deinterleave(self, next: Self) -> [Self; 2] {
+        static EVEN: [i32; 16] = [0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30];
+        static ODD: [i32; 16] = [1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31];
+        let (even, odd) = (
+            _mm512_loadu_epi32(EVEN.as_ptr()),
+            _mm512_loadu_epi32(ODD.as_ptr()),
+        );
+        [
+            Avx512(_mm512_permutex2var_ps(self.0, even, next.0)),
+            Avx512(_mm512_permutex2var_ps(self.0, odd, next.0)),
         ]
     }
 }
@@ -196,6 +224,16 @@ impl F32Vector for Avx2Pair {
         [
             Avx2Pair(self.0[0].interleave(odd.0[0])),
             Avx2Pair(self.0[1].interleave(odd.0[1])),
+        ]
+    }
+    #[inline(always)]
+    unsafe fn deinterleave(self, next: Self) -> [Self; 2] {
+        // the first sixteen floats make lanes 0-7 of both, the next sixteen lanes 8-15
+        let [even_low, odd_low] = self.0[0].deinterleave(self.0[1]);
+        let [even_high, odd_high] = next.0[0].deinterleave(next.0[1]);
+        [
+            Avx2Pair([even_low, even_high]),
+            Avx2Pair([odd_low, odd_high]),
         ]
     }
 }
@@ -315,6 +353,15 @@ mod tests {
             high.store(pairs.as_mut_ptr().add(n));
             let want: Vec<f32> = (0..n).flat_map(|i| [a[i], b[i]]).collect();
             assert_eq!(pairs, want, "interleave, {n} lanes");
+            let [even, odd] = V::load(pairs.as_ptr()).deinterleave(V::load(pairs.as_ptr().add(n)));
+            let mut split = vec![0.0f32; 2 * n];
+            even.store(split.as_mut_ptr());
+            odd.store(split.as_mut_ptr().add(n));
+            assert_eq!(
+                split,
+                [a.clone(), b.clone()].concat(),
+                "deinterleave, {n} lanes"
+            );
         }
         unsafe {
             if host_has_avx2_fma() {

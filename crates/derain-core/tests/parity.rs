@@ -364,24 +364,30 @@ fn sixteen_lanes_lay_out_the_same_direct_ops() {
     let count = |op: &str, lanes: &str| {
         derain
             .iter()
-            .filter(|(o, d)| o == op && d.ends_with(lanes))
+            .filter(|(o, d)| o == op && d.contains(lanes))
             .count()
     };
-    assert!(count("LaneConv", "16 lanes)") >= 2, "{derain:?}");
-    assert!(count("PointwiseConv", "16 lanes)") >= 1, "{derain:?}");
+    assert!(count("LaneConv", "16 lanes") >= 2, "{derain:?}");
+    assert!(count("PointwiseConv", "16 lanes") >= 1, "{derain:?}");
     let op = "DirectStridedConvTranspose4x4";
-    assert!(count(op, "16 lanes)") >= 1, "{derain:?}");
+    assert!(count(op, "16 lanes") >= 1, "{derain:?}");
     assert_eq!(
-        count(op, "16 lanes)") + count(op, " 8 lanes)"),
+        count(op, "16 lanes") + count(op, " 8 lanes"),
         derain.iter().filter(|(o, _)| o == op).count()
     );
-    assert_eq!(count("LaneConv", " 8 lanes)"), 0);
+    assert_eq!(count("LaneConv", " 8 lanes"), 0);
     let steering = direct("pilotnet.onnx", derain_core::ContractKind::Steering);
     assert_eq!(steering.len(), 5, "{steering:?}");
     assert!(
-        steering.iter().all(|(_, d)| d.ends_with("16 lanes)")),
+        steering.iter().all(|(_, d)| d.contains("16 lanes")),
         "{steering:?}"
     );
+    // 24 and 36 channels: one and two blocks of sixteen, the rest in pixel lanes
+    let tails: Vec<bool> = steering
+        .iter()
+        .map(|(_, d)| d.contains("channels in pixel lanes"))
+        .collect();
+    assert_eq!(tails, [true, true, false, false, false], "{steering:?}");
 }
 
 /// The fast guided output's running sums along the rows, its 2×2 block means and its bilinear
