@@ -126,6 +126,40 @@ def test_unreadable_image_is_refused_with_the_file_named(rec_root):
     assert any(str(bad) in d for d in rec.validate())
 
 
+def _png_header(width: int, height: int) -> bytes:
+    """A PNG claiming ``width`` x ``height`` RGB pixels, with an empty IDAT: no pixels."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", b"") + chunk(b"IEND", b"")
+
+
+def test_a_decompression_bomb_is_refused_with_the_file_named(rec_root):
+    bomb = rec_root / "town01" / "clear" / "000001.png"
+    bomb.write_bytes(_png_header(20_000, 20_000))  # 400 M pixels: past Pillow's limit
+    rec = Recording.open(rec_root)
+    with pytest.raises(RecordingError, match=f"{bomb}: image too large"):
+        rec.load_image("town01", "clear", 1)
+
+
+@pytest.mark.parametrize(
+    "camera",
+    [5, "48x32", {"width": "wide", "height": H}, {"width": W, "height": 0}, {"width": True, "height": H}],
+)
+def test_a_malformed_camera_in_meta_is_refused_with_the_file_named(rec_root, camera):
+    meta_path = rec_root / META_FILE
+    meta = json.loads(meta_path.read_text())
+    meta["camera"] = camera
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(RecordingError, match=f"{meta_path}: .*camera"):
+        Recording.open(rec_root)
+    assert derain_main(["data", "inspect", str(rec_root)]) != 0
+
+
 @pytest.mark.parametrize(
     ("edit", "problem"),
     [

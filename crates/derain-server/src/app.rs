@@ -65,6 +65,12 @@ impl AppState {
         models: serde_json::Value,
         settings: Settings,
     ) -> anyhow::Result<AppState> {
+        // Every deadline is `now + timeout`: bounded here, it can never overflow an `Instant`.
+        anyhow::ensure!(
+            !settings.timeout.is_zero() && settings.timeout <= crate::seconds::MAX,
+            "the request timeout must be above 0 and at most a day, got {:?}",
+            settings.timeout
+        );
         let metrics = Arc::new(Metrics::new()?);
         let pool = Pool::start(
             engine,

@@ -13,6 +13,7 @@ pub mod metrics;
 pub mod negotiate;
 pub mod pool;
 pub mod routes;
+pub mod seconds;
 
 pub use app::{app, serve, AppState, Settings};
 pub use error::ApiError;

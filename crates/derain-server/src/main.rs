@@ -37,9 +37,10 @@ struct Args {
     /// Largest image in pixels (width × height), checked before decoding.
     #[arg(long, default_value_t = Limits::DEFAULT_MAX_PIXELS)]
     max_pixels: u64,
-    /// Seconds a request may take (reading its body: 408 past it; processing: 503).
-    #[arg(long, default_value_t = 30.0)]
-    timeout: f64,
+    /// Seconds a request may take (reading its body: 408 past it; processing: 503); at most a
+    /// day.
+    #[arg(long, default_value = "30", value_parser = derain_server::seconds::parse)]
+    timeout: Duration,
     /// Do not serve the live page at / and /demo (API only).
     #[arg(long)]
     no_page: bool,
@@ -57,9 +58,8 @@ async fn main() -> anyhow::Result<()> {
         .init();
     let args = Args::parse();
     anyhow::ensure!(
-        args.timeout.is_finite() && args.timeout > 0.0,
-        "--timeout must be a positive number of seconds, got {}",
-        args.timeout
+        !args.timeout.is_zero(),
+        "--timeout must be a positive number of seconds, got 0"
     );
 
     let limits = Limits {
@@ -85,7 +85,7 @@ async fn main() -> anyhow::Result<()> {
         queue: usize::from(args.queue),
         max_body: args.max_body,
         limits,
-        timeout: Duration::from_secs_f64(args.timeout),
+        timeout: args.timeout,
         page: !args.no_page,
     };
     let state = AppState::new(Arc::new(pipeline), models, settings)?;

@@ -137,3 +137,25 @@ fn serves_until_sigterm_then_exits_cleanly() {
     };
     assert_eq!(code, Some(0));
 }
+
+#[test]
+fn a_timeout_that_is_not_a_day_or_less_of_seconds_is_refused_at_start() {
+    let port = free_port();
+    for bad in ["1e19", "1e300", "inf", "-1", "0", "soon"] {
+        let (code, stderr) = run_to_exit(
+            server()
+                .arg("--model")
+                .arg(fixture("derain_net.onnx"))
+                .arg("--steering-model")
+                .arg(fixture("pilotnet.onnx"))
+                .arg(format!("--timeout={bad}"))
+                .arg("--addr")
+                .arg(format!("127.0.0.1:{port}")),
+        );
+        // clap's usage error (2) for what does not parse, the server's own (1) for zero
+        assert!(matches!(code, Some(1 | 2)), "{bad}: {code:?} {stderr}");
+        assert!(stderr.contains("timeout"), "{bad}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{bad}: {stderr}");
+        assert!(!stderr.contains("listening"), "{bad}: {stderr}");
+    }
+}

@@ -426,6 +426,20 @@ async fn multipart_refusals() {
     assert_error(response, StatusCode::BAD_REQUEST, "bad_multipart").await;
 }
 
+#[test]
+fn a_timeout_of_zero_or_past_a_day_is_refused_when_the_state_is_made() {
+    for timeout in [Duration::ZERO, Duration::from_secs(86_401), Duration::MAX] {
+        let settings = Settings {
+            timeout,
+            ..settings()
+        };
+        let error = derain_server::AppState::new(pipeline(), models_json(), settings)
+            .err()
+            .unwrap_or_else(|| panic!("{timeout:?} was taken"));
+        assert!(error.to_string().contains("timeout"), "{error}");
+    }
+}
+
 #[tokio::test]
 async fn a_body_that_stalls_gets_408() {
     let server = TestServer::start(

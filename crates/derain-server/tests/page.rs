@@ -65,10 +65,18 @@ async fn the_sample_clip_is_listed_and_every_frame_decodes() {
             "the contract's smallest frame"
         );
     }
-    let (status, _, body) = get(&state, "/demo/sample/24.jpg").await;
-    assert_eq!(status, StatusCode::NOT_FOUND);
-    let error: serde_json::Value = serde_json::from_slice(&body).unwrap();
-    assert_eq!(error["error"]["code"], "not_found");
+    // past the clip, not a number, and a name that is not UTF-8: the same JSON 404
+    for uri in [
+        "/demo/sample/24.jpg",
+        "/demo/sample/x.jpg",
+        "/demo/sample/%FF.jpg",
+    ] {
+        let (status, content_type, body) = get(&state, uri).await;
+        assert_eq!(status, StatusCode::NOT_FOUND, "{uri}");
+        assert!(content_type.starts_with("application/json"), "{uri}");
+        let error: serde_json::Value = serde_json::from_slice(&body).unwrap();
+        assert_eq!(error["error"]["code"], "not_found", "{uri}");
+    }
 }
 
 #[tokio::test]

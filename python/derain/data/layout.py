@@ -169,6 +169,18 @@ def _parse_frames(path: Path) -> list[FrameRecord]:
     return records
 
 
+def _check_camera(meta_path: Path, camera: object) -> None:
+    """meta.json's ``camera``: an object whose width and height, where given, are pixel counts."""
+    if not isinstance(camera, dict):
+        raise RecordingError(f"{meta_path}: 'camera' must be an object with width and height, got {camera!r}")
+    for key in ("width", "height"):
+        value = camera.get(key)
+        if key in camera and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            raise RecordingError(
+                f"{meta_path}: camera {key} must be a whole number of pixels above 0, got {value!r}"
+            )
+
+
 @dataclass
 class Recording:
     """A recording on disk, validated on open. Images are read lazily."""
@@ -196,6 +208,7 @@ class Recording:
         splits = meta.get("splits")
         if not isinstance(splits, dict) or any(not isinstance(splits.get(s, []), list) for s in SPLIT_NAMES):
             raise RecordingError(f"{meta_path}: 'splits' must map train/val/test to lists of towns")
+        _check_camera(meta_path, meta.get("camera", {}))
         towns = sorted(towns_meta)
         frames = {town: _parse_frames(root / town / FRAMES_FILE) for town in towns}
         return cls(root=root, meta=meta, towns=towns, _frames=frames)
@@ -322,6 +335,9 @@ def read_image(path: Path, expected_size: tuple[int, int] | None = None) -> np.n
             rgb = np.asarray(im.convert("RGB"))
     except FileNotFoundError:
         raise RecordingError(f"{path}: missing") from None
+    except Image.DecompressionBombError as exc:
+        # Pillow refuses images past twice its pixel limit before decoding them
+        raise RecordingError(f"{path}: image too large to decode ({exc})") from exc
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
         raise RecordingError(f"{path}: unreadable image ({exc})") from exc
     if expected_size is not None and (rgb.shape[1], rgb.shape[0]) != tuple(expected_size):

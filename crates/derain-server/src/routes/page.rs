@@ -5,6 +5,7 @@
 //! rainy input beside the derained output with both steering angles, frames/s, latency and the
 //! frames the `latest` policy dropped. `--no-page` leaves these routes out (they answer 404).
 
+use axum::extract::rejection::PathRejection;
 use axum::extract::Path;
 use axum::http::header;
 use axum::response::{Html, IntoResponse, Response};
@@ -60,7 +61,15 @@ pub async fn sample_manifest() -> Json<serde_json::Value> {
 }
 
 /// `GET /demo/sample/{n}.jpg`: one JPEG frame of the sample.
-pub async fn sample_frame(Path(name): Path<String>) -> Response {
+pub async fn sample_frame(name: Result<Path<String>, PathRejection>) -> Response {
+    // A name axum cannot decode (not UTF-8 once percent-decoded) names no frame either: the
+    // same JSON 404 instead of axum's plain-text 400.
+    let Ok(Path(name)) = name else {
+        return ApiError::NotFound {
+            path: "/demo/sample/ (a name that is not UTF-8)".to_string(),
+        }
+        .into_response();
+    };
     let frame = name
         .strip_suffix(".jpg")
         .and_then(|n| n.parse::<usize>().ok())

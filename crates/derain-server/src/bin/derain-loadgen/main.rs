@@ -40,9 +40,9 @@ struct Args {
     /// Frames per client per stage.
     #[arg(long, default_value_t = 64)]
     frames: usize,
-    /// Upper bound on each stage's wall time.
-    #[arg(long, default_value_t = 60.0)]
-    stage_secs: f64,
+    /// Upper bound on each stage's wall time, in seconds (at most a day).
+    #[arg(long, default_value = "60", value_parser = derain_server::seconds::parse)]
+    stage_secs: Duration,
     /// Concurrent WebSocket streams to test, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,2,8")]
     streams: Vec<usize>,
@@ -64,8 +64,8 @@ struct Args {
     #[arg(long, default_value_t = 16)]
     queue: usize,
     /// After the stages, keep streams busy this long, printing memory every 10 s (0: no soak).
-    #[arg(long, default_value_t = 0.0)]
-    soak_secs: f64,
+    #[arg(long, default_value = "0", value_parser = derain_server::seconds::parse)]
+    soak_secs: Duration,
     #[arg(long, default_value_t = 8)]
     soak_streams: usize,
     /// After the stages, this many rounds in which the core (one thread) and one sequential HTTP
@@ -243,13 +243,13 @@ async fn run(args: Args) -> anyhow::Result<()> {
         (frames, described)
     };
     let frames = Arc::new(frames);
-    let stage_cap = Duration::from_secs_f64(args.stage_secs);
+    let stage_cap = args.stage_secs;
     println!(
         "derain-loadgen: model {}, {described}, {workers} workers, queue {}, {} frames per client, stages capped at {:.0} s, {window} frames in flight per stream",
         args.model.display(),
         args.queue,
         args.frames,
-        args.stage_secs
+        args.stage_secs.as_secs_f64()
     );
 
     let mut stages = vec![
@@ -295,15 +295,8 @@ async fn run(args: Args) -> anyhow::Result<()> {
         .await?;
     }
 
-    if args.soak_secs > 0.0 {
-        soak(
-            addr,
-            &frames,
-            args.soak_streams,
-            window,
-            Duration::from_secs_f64(args.soak_secs),
-        )
-        .await?;
+    if !args.soak_secs.is_zero() {
+        soak(addr, &frames, args.soak_streams, window, args.soak_secs).await?;
     }
     let _ = stop.send(());
     server.await??;
