@@ -33,8 +33,9 @@ def evaluate(
     import numpy as np
     from tqdm import tqdm
 
-    from derain import contract
+    from derain import DerainError, contract
     from derain.data.datasets import open_recording, rain_weathers
+    from derain.data.layout import RecordingError
     from derain.experiments.engines import load
 
     recording = open_recording(data)
@@ -56,11 +57,17 @@ def evaluate(
     # Python threads on top of it would only contend.
     workers = 1 if backend == "torch" else (workers or (os.cpu_count() or 1))
 
+    def prepared(town: str, weather: str, frame: int) -> np.ndarray:
+        image = recording.load_image(town, weather, frame)
+        try:
+            return contract.prepare_frame(image)
+        except DerainError as exc:  # the contract's refusal (too small, too large), with the file
+            raise RecordingError(f"{recording.image_path(town, weather, frame)}: {exc}") from exc
+
     def score(job: tuple[str, str, int]) -> tuple[str, str, np.ndarray]:
         town, weather, frame = job
-        rainy_raw = recording.load_image(town, weather, frame)
-        clear = contract.prepare_frame(recording.load_image(town, "clear", frame))
-        rainy = contract.prepare_frame(rainy_raw)
+        rainy = prepared(town, weather, frame)
+        clear = prepared(town, "clear", frame)
         derained = engine.run(rainy)
         return town, weather, _metrics(np.stack([derained, rainy]), np.stack([clear, clear]))
 
@@ -169,7 +176,7 @@ def _main(args: argparse.Namespace) -> int:
             workers=args.workers,
             progress=not args.no_progress,
         )
-    except DerainError as exc:  # the engine's message already names the file and the problem
+    except DerainError as exc:  # the engine's message names the model file and the problem
         raise ValueError(str(exc)) from exc
     print(format_report(report))
     if args.json is not None:

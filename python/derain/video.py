@@ -77,6 +77,12 @@ class FrameSource:
             yield index, index / self.fps, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
             index += 1
 
+    def describe(self, index: int) -> str:
+        """Frame ``index`` as a person finds it: the image file, or the video and frame number."""
+        if self._images is not None and index < len(self._images):
+            return str(self._images[index])
+        return f"{self.name}, frame {index}"
+
     def close(self) -> None:
         if self._capture is not None:
             self._capture.release()
@@ -329,7 +335,7 @@ def derain_video(
     import numpy as np
     from tqdm import tqdm
 
-    from derain import _native
+    from derain import DerainError, _native
 
     if layout not in LAYOUTS:
         raise VideoError(f"unknown layout {layout!r}; choose one of {', '.join(LAYOUTS)}")
@@ -374,7 +380,13 @@ def derain_video(
 
         def write_oldest() -> None:
             index, timestamp, rgb, future = pending.popleft()
-            result, latency = future.result()
+            try:
+                result, latency = future.result()
+            except DerainError as exc:
+                # The file keeps every frame before this one (closed properly below).
+                raise VideoError(
+                    f"{source.describe(index)}: {exc} (the {sink.written} frames before it are in {output})"
+                ) from exc
             sink.write(composer.compose(rgb, result))
             writer.writerow(
                 [

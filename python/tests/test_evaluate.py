@@ -117,3 +117,22 @@ def test_cli_errors_name_the_problem(tiny_recording, tiny, tmp_path, capsys, arg
     argv = ["eval", "--no-progress"] + [x for kv in base.items() for x in kv]
     assert main(argv) == 1
     assert message in capsys.readouterr().err
+
+
+def test_a_frame_the_contract_refuses_is_named(tiny_recording, tiny, tmp_path, capsys):
+    import shutil
+
+    import cv2
+
+    data = shutil.copytree(tiny_recording, tmp_path / "rec")
+    meta = json.loads((data / "meta.json").read_text())
+    del meta["camera"]  # no size to check against: the contract is what refuses the frame
+    (data / "meta.json").write_text(json.dumps(meta))
+    town = Recording.open(data).split_towns("test")[0]
+    small = Recording.open(data).image_path(town, "heavy_rain", 1)
+    for weather in ("heavy_rain", "clear"):  # a pair of one size, below the contract's
+        cv2.imwrite(str(Recording.open(data).image_path(town, weather, 1)), np.zeros((100, 100, 3), np.uint8))
+    onnx_path, _ = tiny
+    assert main(["eval", "--no-progress", "--model", str(onnx_path), "--data", str(data)]) == 1
+    err = capsys.readouterr().err
+    assert f"{small}:" in err and "too small" in err

@@ -251,6 +251,18 @@ def test_input_errors_from_engines(models):
         derain.Derainer(models["derain_net"].path, max_pixels=0)
 
 
+def test_a_huge_broadcast_view_is_refused_before_its_pixels_are_copied(models):
+    # 30 GB as numpy claims it, a few bytes in memory: copied first, it aborted the process
+    huge = np.broadcast_to(np.zeros((1, 1, 3), np.uint8), (100_000, 100_000, 3))
+    derainer = derain.Derainer(models["derain_net"].path)
+    steerer = derain.Steerer(models["pilotnet"].path)
+    pipeline = derain.Pipeline(derainer, steerer)
+    for call in (derainer.derain, derainer.prepare, steerer.steer, pipeline.run, derain.prepare_frame):
+        with pytest.raises(derain.ImageError, match="100000x100000 .* exceeds the limit") as info:
+            call(huge)
+        assert info.value.kind == "image_too_large"
+
+
 # --- threads and forks -----------------------------------------------------------------------
 
 

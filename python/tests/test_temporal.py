@@ -3,6 +3,7 @@ engine's windows and per-stream history against PyTorch, and `derain experiment 
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import numpy as np
@@ -72,6 +73,9 @@ def test_the_export_carries_the_window_and_the_rust_engine_matches_torch(tempora
         derainer.derain_window(window[:2])
     with pytest.raises(derain.InputError, match="list of frames"):
         derainer.derain_window(5)
+    # a window is read no further than one frame past its length: an endless one is refused too
+    with pytest.raises(derain.InputError, match="windows of 3 consecutive frames, got more than 3"):
+        derainer.derain_window(itertools.repeat(window[0]))
     with pytest.raises(derain.InputError, match="only a derain model"):
         derain.default_contract_json("steering", 2)
 

@@ -142,6 +142,23 @@ def test_image_folders_and_globs_are_videos_too(models, rainy_frames, tmp_path):
         assert gif.n_frames == 2
 
 
+def test_a_frame_refused_mid_run_is_named_and_the_frames_before_it_are_kept(
+    models, rainy_frames, tmp_path, capsys
+):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, frame in enumerate(rainy_frames[:4]):
+        cv2.imwrite(str(folder / f"{i:06d}.png"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    small = folder / "000002.png"
+    cv2.imwrite(str(small), np.zeros((100, 100, 3), np.uint8))
+    out = tmp_path / "cut.mkv"
+    assert cli(models, folder, "--out", out, "--workers", "1") == 1
+    err = capsys.readouterr().err
+    assert f"{small}:" in err and "too small" in err and "the 2 frames before it" in err
+    frames, _ = read_video(out)  # the container was closed properly: it plays
+    assert len(frames) == 2 == len(read_csv(out.with_suffix(".csv")))
+
+
 def test_crop_regions_are_the_contract_crop():
     frame = np.random.default_rng(0).integers(0, 256, size=(301, 517, 3), dtype=np.uint8)
     regions = crop_regions(517, 301, contract.default_contract("derain")["frame"],

@@ -43,7 +43,9 @@ impl Limits {
     /// A losslessly compressed 8K frame fits.
     pub const DEFAULT_MAX_BYTES: usize = 64 * 1024 * 1024;
 
-    pub(crate) fn check_pixels(&self, width: u32, height: u32) -> Result<()> {
+    /// A frame of `width × height` pixels, refused over the pixel limit: for callers that hold
+    /// pixels from elsewhere (the bindings' numpy arrays) and must ask before copying them.
+    pub fn check_pixels(&self, width: u32, height: u32) -> Result<()> {
         if u64::from(width) * u64::from(height) > self.max_pixels {
             return Err(Error::ImageTooLarge {
                 width,

@@ -9,13 +9,20 @@ use numpy::ndarray::{Array3, ArrayD, IxDyn};
 use numpy::{PyArray3, PyArrayDyn, PyArrayMethods, PyUntypedArray, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 
-use crate::errors::invalid_input;
+use derain_core::Limits;
 
-/// Reads a uint8 frame array into an image the core accepts (grey, RGB or RGBA).
+use crate::errors::{invalid_input, to_py_err};
+
+/// Reads a uint8 frame array into an image the core accepts (grey, RGB or RGBA), refused over
+/// `limits`' pixel count before a byte is copied (a broadcast view can claim gigabytes that
+/// numpy never allocated).
 ///
 /// The pixels are copied here, while the GIL is held, so that inference can then run detached
 /// without another Python thread mutating the buffer under it.
-pub(crate) fn image_from_array(frame: &Bound<'_, PyAny>) -> PyResult<DynamicImage> {
+pub(crate) fn image_from_array(
+    frame: &Bound<'_, PyAny>,
+    limits: &Limits,
+) -> PyResult<DynamicImage> {
     let array = checked_array(frame, "frame")?;
     let shape = array.shape().to_vec();
     let (height, width, channels) = match shape.as_slice() {
@@ -30,6 +37,9 @@ pub(crate) fn image_from_array(frame: &Bound<'_, PyAny>) -> PyResult<DynamicImag
     let too_big = || invalid_input(format!("frame of shape {shape:?} is too large"));
     let width = u32::try_from(width).map_err(|_| too_big())?;
     let height = u32::try_from(height).map_err(|_| too_big())?;
+    limits
+        .check_pixels(width, height)
+        .map_err(|err| to_py_err(frame.py(), err))?;
     let pixels = contiguous_bytes(&array.cast::<PyArrayDyn<u8>>()?.readonly());
     let wrong_size = || {
         invalid_input(format!(

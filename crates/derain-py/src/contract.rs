@@ -4,7 +4,7 @@
 //! out of numpy while attached, runs the core detached (other threads keep going), and keeps no
 //! state between calls: nothing to break across a fork.
 
-use derain_core::Contract;
+use derain_core::{Contract, Limits};
 use numpy::{PyArray3, PyArrayDyn};
 use pyo3::prelude::*;
 
@@ -45,7 +45,7 @@ pub(crate) fn prepare_frame<'py>(
     py: Python<'py>,
     frame: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyArray3<u8>>> {
-    let image = image_from_array(frame)?;
+    let image = image_from_array(frame, &Limits::default())?;
     let contract = Contract::default_derain();
     let prepared = py
         .detach(|| contract.prepare_frame(&image))
@@ -107,7 +107,7 @@ fn default_contract(kind: &str) -> PyResult<Contract> {
 
 /// A prepared frame must already be RGB: the contract's later steps take the square frame only.
 fn prepared_rgb(frame: &Bound<'_, PyAny>) -> PyResult<image::RgbImage> {
-    match image_from_array(frame)? {
+    match image_from_array(frame, &Limits::default())? {
         image::DynamicImage::ImageRgb8(rgb) => Ok(rgb),
         other => Err(invalid_input(format!(
             "a prepared frame must be (256, 256, 3) uint8 RGB (use prepare_frame first); got {}x{} with {} channel(s)",

@@ -86,16 +86,22 @@ fn prepared_window(
     derainer: &Derainer,
     frames: &Bound<'_, PyAny>,
 ) -> PyResult<Vec<RgbImage>> {
+    // One frame past the window is enough to refuse it: an endless iterator is never drained.
     let images = frames
         .try_iter()
         .map_err(|_| invalid_input("a window is a list of frames, oldest first".to_owned()))?
-        .map(|frame| image_from_array(&frame?))
+        .take(derainer.frames() + 1)
+        .map(|frame| image_from_array(&frame?, derainer.limits()))
         .collect::<PyResult<Vec<_>>>()?;
-    if images.len() != derainer.frames() {
+    let frames = derainer.frames();
+    if images.len() != frames {
+        let got = if images.len() > frames {
+            format!("more than {frames}")
+        } else {
+            images.len().to_string()
+        };
         return Err(invalid_input(format!(
-            "this model reads windows of {} consecutive frames, got {}",
-            derainer.frames(),
-            images.len()
+            "this model reads windows of {frames} consecutive frames, got {got}"
         )));
     }
     py.detach(|| {
@@ -135,7 +141,7 @@ impl PyDerainer {
         py: Python<'py>,
         frame: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArray3<u8>>> {
-        let image = image_from_array(frame)?;
+        let image = image_from_array(frame, self.inner.limits())?;
         let derained = py
             .detach(|| self.inner.derain(&image))
             .map_err(|err| to_py_err(py, err))?;
@@ -168,7 +174,7 @@ impl PyDerainer {
         py: Python<'py>,
         frame: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArray3<u8>>> {
-        let image = image_from_array(frame)?;
+        let image = image_from_array(frame, self.inner.limits())?;
         let prepared = py
             .detach(|| self.inner.prepare(&image))
             .map_err(|err| to_py_err(py, err))?;
@@ -231,7 +237,7 @@ impl PySteerer {
 
     /// The steering-wheel angle in degrees (positive = right) for any uint8 frame.
     fn steer(&self, py: Python<'_>, frame: &Bound<'_, PyAny>) -> PyResult<f32> {
-        let image = image_from_array(frame)?;
+        let image = image_from_array(frame, self.inner.limits())?;
         py.detach(|| self.inner.steer(&image))
             .map_err(|err| to_py_err(py, err))
     }
@@ -324,7 +330,7 @@ impl PyPipeline {
     /// One frame through both models: a dict with `derained` ((256, 256, 3) uint8),
     /// `steering_derained_deg`, `steering_raw_deg` and `timings` (seconds per stage and total).
     fn run<'py>(&self, py: Python<'py>, frame: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyDict>> {
-        let image = image_from_array(frame)?;
+        let image = image_from_array(frame, self.inner.derainer().limits())?;
         let output = py
             .detach(|| self.inner.run(&image))
             .map_err(|err| to_py_err(py, err))?;
@@ -339,7 +345,7 @@ impl PyPipeline {
         py: Python<'py>,
         frame: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let image = image_from_array(frame)?;
+        let image = image_from_array(frame, self.inner.derainer().limits())?;
         let output = py
             .detach(|| {
                 let mut history = self.history.lock().unwrap_or_else(PoisonError::into_inner);
