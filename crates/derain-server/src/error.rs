@@ -57,6 +57,9 @@ pub enum ApiError {
     #[error("all {workers} inference workers are busy and the queue of {queue} frames is full; retry later")]
     Overloaded { workers: usize, queue: usize },
 
+    #[error("{limit} request bodies are already being received or processed; retry later")]
+    TooManyUploads { limit: usize },
+
     #[error("the server is shutting down")]
     ShuttingDown,
 
@@ -90,7 +93,9 @@ impl ApiError {
             ApiError::ProcessingTimeout { .. } => {
                 (StatusCode::SERVICE_UNAVAILABLE, "processing_timeout")
             }
-            ApiError::Overloaded { .. } => (StatusCode::SERVICE_UNAVAILABLE, "overloaded"),
+            ApiError::Overloaded { .. } | ApiError::TooManyUploads { .. } => {
+                (StatusCode::SERVICE_UNAVAILABLE, "overloaded")
+            }
             ApiError::ShuttingDown => (StatusCode::SERVICE_UNAVAILABLE, "shutting_down"),
             ApiError::NotFound { .. } => (StatusCode::NOT_FOUND, "not_found"),
             ApiError::MethodNotAllowed => (StatusCode::METHOD_NOT_ALLOWED, "method_not_allowed"),
@@ -114,6 +119,7 @@ impl ApiError {
         matches!(
             self,
             ApiError::Overloaded { .. }
+                | ApiError::TooManyUploads { .. }
                 | ApiError::ProcessingTimeout { .. }
                 | ApiError::ShuttingDown
         )

@@ -4,8 +4,12 @@
 //! every connection on that thread. So each frame becomes a job for one of `workers` plain OS
 //! threads. One bounded queue holds the jobs no worker is free for: a full queue is answered at
 //! once (503) by [`Pool::try_submit`], or waited on by [`Pool::submit`] for streams that apply
-//! their own back-pressure. Memory therefore stays bounded by `queue × max-body` however many
-//! connections arrive, because the limit lives in one shared queue rather than per connection.
+//! their own back-pressure. An HTTP request is admitted before its body is read
+//! ([`Pool::admit_upload`]): at most [`Pool::upload_capacity`] bodies (twice the workers and the
+//! queue, room to receive the next frames while these run) are held at once, and the next is
+//! answered 503 without reading it. Memory for HTTP frames therefore stays bounded by
+//! `upload capacity × max-body` however many connections arrive; a WebSocket stream holds at
+//! most its window of frames (`2 × workers`).
 //!
 //! A job goes straight to the worker that became idle last (a stack, not a line). Below full
 //! load, as with one camera or one sequential client, the same worker then takes every frame and
@@ -102,6 +106,8 @@ struct Dispatch {
     /// One permit per free place in the queue: `try_submit` takes one or refuses, `submit`
     /// waits for one; a job handed straight to a worker gives its permit back at once.
     room: Arc<Semaphore>,
+    /// One permit per HTTP request body the server may hold ([`Pool::admit_upload`]).
+    uploads: Arc<Semaphore>,
 }
 
 #[derive(Default)]
@@ -159,6 +165,7 @@ impl Pool {
         let dispatch = Arc::new(Dispatch {
             state: Mutex::new(DispatchState::default()),
             room: Arc::new(Semaphore::new(queue)),
+            uploads: Arc::new(Semaphore::new(upload_capacity(workers, queue))),
         });
         let limits = Arc::new(limits);
         for index in 0..workers {
@@ -194,6 +201,26 @@ impl Pool {
 
     pub fn queue_capacity(&self) -> usize {
         self.queue
+    }
+
+    /// How many HTTP request bodies may be received, queued or processed at once.
+    pub fn upload_capacity(&self) -> usize {
+        upload_capacity(self.workers, self.queue)
+    }
+
+    /// A place for one HTTP request's body, taken before a byte of it is read and held until
+    /// its response is complete; refused at once (503) when every place is taken.
+    pub fn admit_upload(&self) -> Result<OwnedSemaphorePermit, ApiError> {
+        match Arc::clone(&self.dispatch.uploads).try_acquire_owned() {
+            Ok(permit) => Ok(permit),
+            Err(TryAcquireError::NoPermits) => {
+                self.metrics.queue_rejected.inc();
+                Err(ApiError::TooManyUploads {
+                    limit: self.upload_capacity(),
+                })
+            }
+            Err(TryAcquireError::Closed) => Err(ApiError::ShuttingDown),
+        }
     }
 
     /// How many consecutive frames the deraining model reads (K > 1: a temporal model).
@@ -289,6 +316,11 @@ impl Pool {
     }
 }
 
+/// Twice what the workers and the queue hold: while those frames run, as many more can arrive.
+fn upload_capacity(workers: usize, queue: usize) -> usize {
+    2 * (workers + queue)
+}
+
 impl Drop for Pool {
     fn drop(&mut self) {
         let mut state = self.dispatch.state();
@@ -296,6 +328,7 @@ impl Drop for Pool {
         // Idle workers wake to an empty inbox and exit; busy ones finish the queue first.
         state.idle.clear();
         self.dispatch.room.close();
+        self.dispatch.uploads.close();
     }
 }
 

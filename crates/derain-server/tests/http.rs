@@ -472,6 +472,49 @@ async fn a_body_that_stalls_gets_408() {
 }
 
 #[tokio::test]
+async fn bodies_past_the_upload_capacity_are_refused_before_they_are_read() {
+    let server = TestServer::start(
+        pipeline(),
+        Settings {
+            workers: 1,
+            queue: 1,
+            ..settings()
+        },
+    )
+    .await;
+    // Room for 2 × (1 worker + 1 queued) = 4 bodies: four uploads send their headers and stall.
+    let mut stalled = Vec::new();
+    for _ in 0..4 {
+        let mut socket = tokio::net::TcpStream::connect(server.addr).await.unwrap();
+        socket
+            .write_all(b"POST /derain HTTP/1.1\r\nHost: test\r\nContent-Type: image/png\r\nContent-Length: 100000\r\n\r\n\x89PNG")
+            .await
+            .unwrap();
+        stalled.push(socket);
+    }
+    // Once the four are admitted, a fifth request is answered 503 at once, its body unread.
+    eventually(|| async {
+        let response = post_frame(&server, png(300, 300, 1), "image/png").await;
+        if response.status() != StatusCode::SERVICE_UNAVAILABLE {
+            return false;
+        }
+        let message = assert_error(response, StatusCode::SERVICE_UNAVAILABLE, "overloaded").await;
+        assert!(message.contains("4 request bodies"), "{message}");
+        true
+    })
+    .await;
+    // The stalled clients hang up: their places are free again.
+    drop(stalled);
+    eventually(|| async {
+        post_frame(&server, png(300, 300, 1), "image/png")
+            .await
+            .status()
+            == StatusCode::OK
+    })
+    .await;
+}
+
+#[tokio::test]
 async fn processing_past_the_timeout_gets_503() {
     let gate = Gate::closed();
     let server = TestServer::start(

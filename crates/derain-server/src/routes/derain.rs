@@ -22,6 +22,7 @@ use crate::frame::{FrameResult, FrameSummary, ImageFormat};
 use crate::history::SharedHistory;
 use crate::negotiate::{negotiate, Representation};
 use crate::pool::Ticket;
+use tokio::sync::OwnedSemaphorePermit;
 
 pub const STEERING_DERAINED_HEADER: HeaderName = HeaderName::from_static("x-steering-derained-deg");
 pub const STEERING_RAW_HEADER: HeaderName = HeaderName::from_static("x-steering-raw-deg");
@@ -51,6 +52,8 @@ async fn handle(state: AppState, request: Request) -> Result<Response, ApiError>
         accept: accept.clone().unwrap_or_default(),
     })?;
     let content_type = essence(request.headers());
+    // Admitted before its body is read; the place is held until the response is complete.
+    let upload = state.pool.admit_upload()?;
 
     let frames = if content_type == "multipart/form-data" {
         let multipart = Multipart::from_request(request, &state)
@@ -93,6 +96,7 @@ async fn handle(state: AppState, request: Request) -> Result<Response, ApiError>
         // A frame alone: a temporal model sees it repeated (and `x-window: repeated` says so).
         let ticket = state.pool.try_submit(first, format, None)?;
         let result = finish(ticket, deadline, &state).await?;
+        drop(upload);
         return Ok(single_response(&result, representation));
     }
     // The frames of one request are consecutive frames of one stream.
@@ -106,6 +110,7 @@ async fn handle(state: AppState, request: Request) -> Result<Response, ApiError>
         history,
         representation,
         format,
+        upload,
     ))
 }
 
@@ -287,6 +292,7 @@ fn streamed_response(
     history: Option<Arc<SharedHistory>>,
     representation: Representation,
     format: ImageFormat,
+    upload: OwnedSemaphorePermit,
 ) -> Response {
     let timeout = state.timeout;
     let window = state.pool.stream_window();
@@ -303,10 +309,15 @@ fn streamed_response(
         })
     });
     // `buffered` runs up to `window` frames at once and yields them in request order.
+    // The request's frames stay in `rest` until the last is sent: so does its upload place.
     let results = stream::iter([first])
         .chain(rest)
         .buffered(window)
-        .enumerate();
+        .enumerate()
+        .map(move |item| {
+            let _held = &upload;
+            item
+        });
 
     match representation {
         Representation::Json => {
