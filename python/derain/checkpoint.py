@@ -50,13 +50,17 @@ def write_json(path: Path, value: Any) -> None:
     _atomic_write(path, write)
 
 
-def read_json(path: Path) -> Any:
+def read_json(path: Path) -> dict[str, Any]:
+    """A run's JSON file, which is always an object (a config, a summary, scores)."""
     try:
-        return json.loads(path.read_text())
+        value = json.loads(path.read_text())
     except FileNotFoundError as exc:
         raise RunError(f"{path} is missing") from exc
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise RunError(f"cannot read {path}: {exc}") from exc
+    if not isinstance(value, dict):
+        raise RunError(f"{path}: expected a JSON object, got {type(value).__name__}")
+    return value
 
 
 def save_checkpoint(run_dir: Path, state: dict[str, Any]) -> None:

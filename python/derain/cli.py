@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except (FileNotFoundError, ValueError, RuntimeError, OSError) as exc:
+    except (FileNotFoundError, ValueError, RuntimeError, OSError, ArithmeticError) as exc:
         print(f"derain {args.command}: error: {exc}", file=sys.stderr)
         return 1
 

@@ -11,6 +11,7 @@ metadata), so a run folder records what actually ran.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -209,8 +210,8 @@ class TrainSettings:
             low, high = getattr(self, name)
             if not 0 < low <= high:
                 raise ValueError(f"--{name} must be a range 0 < LOW <= HIGH, got {low} {high}")
-        if not self.lr > 0:
-            raise ValueError(f"--lr must be positive, got {self.lr}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"--lr must be a positive number, got {self.lr}")
         if self.time_budget_min is not None and not self.time_budget_min > 0:
             raise ValueError(f"--time-budget must be positive (minutes), got {self.time_budget_min}")
         if self.road_weight is not None:
@@ -281,7 +282,11 @@ def resolve(
         if conflicts:
             raise ValueError(f"cannot change a resumed run's settings: {', '.join(conflicts)}")
         merged = dict(saved)
-        merged.update({k: v for k, v in args.items() if k in MACHINE_SETTINGS | {"epochs"} and v is not None})
+        # The run continues where it is now: a copied or moved run folder trains in place, not in
+        # the folder its config was first written to.
+        merged.update(
+            {k: v for k, v in args.items() if k in MACHINE_SETTINGS | {"epochs", "out"} and v is not None}
+        )
         if args.get("epochs") is not None:
             merged["epochs_requested"] = None  # a new ask replaces what a time budget had shortened
     else:

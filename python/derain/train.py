@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import itertools
+import json
 import math
 import os
 import time
@@ -560,6 +561,24 @@ def fit(
     folded_norms: list[str] = []
     if resume:
         state = run_files.load_checkpoint(run_dir, map_location=device)
+        checkpoint_path = run_dir / run_files.CHECKPOINT
+        as_saved = lambda arch: json.loads(json.dumps(arch))  # noqa: E731 - config.json's lists, not tuples
+        if state["model"] != settings.model or not same_weights(
+            as_saved(state["arch"]), as_saved(settings.arch)
+        ):
+            raise run_files.RunError(
+                f"{checkpoint_path} holds {state['model']} {state['arch']}, but {run_dir / run_files.CONFIG} "
+                f"says {settings.model} {settings.arch}: the checkpoint is not this run's"
+            )
+        if "optimizer" not in state:
+            raise run_files.RunError(
+                f"{checkpoint_path} has no optimiser state (weights only, such as a best.pt): it cannot be resumed"
+            )
+        if settings.epochs < int(state["epoch"]):
+            raise ValueError(
+                f"--epochs {settings.epochs}: {run_dir} has trained {state['epoch']} epochs already; "
+                "ask for at least that many (more extends the run)"
+            )
         # with --ema the checkpoint's state_dict is the average; the optimiser's own weights beside it
         model.load_state_dict(state.get("live_state_dict") or state["state_dict"])
         optimizer.load_state_dict(state["optimizer"])
@@ -803,7 +822,10 @@ def train_epoch(
             else:
                 loss = task.loss(y, target)
             if not torch.isfinite(loss):
-                raise FloatingPointError(f"loss became {loss.item()} at epoch {epoch + 1}, step {steps + 1}")
+                raise FloatingPointError(
+                    f"loss became {loss.item()} at epoch {epoch + 1}, step {steps + 1}: training diverged "
+                    "(a lower --lr, or fp32 with --precision fp32, usually helps)"
+                )
             scaler.scale(loss).backward()
             scaler.step(optimizer)
             scaler.update()
@@ -1184,8 +1206,18 @@ def saved_config(args: argparse.Namespace) -> dict[str, Any] | None:
         if not has_checkpoint:
             raise FileNotFoundError(f"--resume: {out / run_files.CHECKPOINT} does not exist")
         return run_files.read_json(out / run_files.CONFIG)
-    if has_checkpoint:
-        raise ValueError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    # A folder with any trained epoch in it is a run, also without its checkpoint (a --keep-best run
+    # whose checkpoint.pt was deleted is still exportable); a config alone is a run that never
+    # finished an epoch, and a new run may take its place.
+    trained = [
+        name for name in (run_files.CHECKPOINT, run_files.BEST, run_files.SUMMARY) if (out / name).exists()
+    ] + [run_files.METRICS_JSONL] * (
+        (out / run_files.METRICS_JSONL).is_file() and (out / run_files.METRICS_JSONL).stat().st_size > 0
+    )
+    if trained:
+        raise ValueError(
+            f"{out} already holds a run ({', '.join(trained)}); pass --resume to continue it or choose another --out"
+        )
     if args.data is None:
         raise ValueError("--data is required for a new run")
     return None

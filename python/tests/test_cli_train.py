@@ -56,7 +56,10 @@ def test_resume_extends_a_run_and_refuses_changes(tiny_recording, tmp_path, caps
     base += ["--max-eval-frames-per-town", "1"]
     assert main([*base, *FAST]) == 0
     assert main([*base, *FAST]) == 1
-    assert "already holds a run; pass --resume" in capsys.readouterr().err
+    assert (
+        "already holds a run (checkpoint.pt, summary.json, metrics.jsonl); pass --resume"
+        in capsys.readouterr().err
+    )
     assert main(["train", "--out", str(run), "--resume", "--scheme", "rtrb", "--epochs", "2"]) == 1
     assert "cannot change a resumed run's settings: --scheme rtrb" in capsys.readouterr().err
     assert (
@@ -65,6 +68,44 @@ def test_resume_extends_a_run_and_refuses_changes(tiny_recording, tmp_path, caps
     )
     rows = (run / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(r)["epoch"] for r in rows] == [1, 2]
+
+
+def test_a_resumed_run_trains_where_it_is_and_guards_what_it_holds(tiny_recording, tmp_path, capsys):
+    base = ["--data", str(tiny_recording), "--width", "4", "--max-frames-per-town", "2"]
+    base += ["--max-eval-frames-per-town", "1", *FAST]
+    first, copy = tmp_path / "first", tmp_path / "copy"
+    assert main(["train", "--out", str(first), *base]) == 0
+    shutil.copytree(first, copy)
+    resume = ["train", "--out", str(copy), "--resume", "--no-progress", "--workers", "0"]
+    # a copied run continues in the copy; the run it was copied from is left as it was
+    assert main([*resume, "--epochs", "2"]) == 0
+    epochs = lambda run: [json.loads(r)["epoch"] for r in (run / "metrics.jsonl").read_text().splitlines()]  # noqa: E731
+    assert (epochs(first), epochs(copy)) == ([1], [1, 2])
+    # fewer epochs than it holds
+    assert main([*resume, "--epochs", "1"]) == 1
+    assert "has trained 2 epochs already" in capsys.readouterr().err
+    # a checkpoint that is not this run's: another width, or weights without the optimiser
+    other = tmp_path / "other"
+    assert main(["train", "--out", str(other), *base, "--width", "2"]) == 0
+    saved = (copy / "checkpoint.pt").read_bytes()
+    shutil.copy(other / "checkpoint.pt", copy / "checkpoint.pt")
+    assert main([*resume, "--epochs", "3"]) == 1
+    assert f"{copy / 'checkpoint.pt'} holds derain_net" in capsys.readouterr().err
+    (copy / "checkpoint.pt").write_bytes(saved)
+    state = torch.load(copy / "checkpoint.pt", weights_only=False)
+    del state["optimizer"]
+    torch.save(state, copy / "checkpoint.pt")
+    assert main([*resume, "--epochs", "3"]) == 1
+    assert "has no optimiser state" in capsys.readouterr().err
+    # a config that is JSON but not an object
+    (copy / "config.json").write_text("[1]")
+    assert main([*resume, "--epochs", "3"]) == 1
+    assert f"{copy / 'config.json'}: expected a JSON object" in capsys.readouterr().err
+    # a finished run without its checkpoint is still a run: a new one does not take its place
+    (first / "checkpoint.pt").unlink()
+    assert main(["train", "--out", str(first), *base]) == 1
+    assert "already holds a run (summary.json, metrics.jsonl)" in capsys.readouterr().err
+    assert epochs(first) == [1]
 
 
 def test_train_steering_then_export(tiny_recording, tmp_path, contracts):
@@ -196,7 +237,14 @@ def test_validate_extra_adds_the_extra_recordings_val_towns(tiny_recording, tmp_
             ["train", "--data", "{tmp}", "--out", "{tmp}/r", "--residual", "--guided-scale", "2"],
             "--guided-scale applies with --guided-radius only",
         ),
-        (["train-steering", "--data", "{tmp}", "--out", "{tmp}/r", "--lr", "0"], "--lr must be positive"),
+        (
+            ["train-steering", "--data", "{tmp}", "--out", "{tmp}/r", "--lr", "0"],
+            "--lr must be a positive number",
+        ),
+        (
+            ["train", "--data", "{tmp}", "--out", "{tmp}/r", "--lr", "inf"],
+            "--lr must be a positive number, got inf",
+        ),
         (
             ["train-steering", "--data", "{tmp}", "--out", "{tmp}/r", "--contrast", "1.4", "0.6"],
             "--contrast must be a range 0 < LOW <= HIGH, got 1.4 0.6",

@@ -23,3 +23,6 @@ def test_fps_sets_the_camera_step_and_bad_rates_are_refused(tmp_path, capsys):
     assert main([*args, "--fps", "0", "--out", str(tmp_path / "bad")]) == 2
     assert "--fps must be between 0.5 and 120" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+    for ratio in ("nan", "inf", "0"):
+        assert main([*args, "--steering-ratio", ratio, "--out", str(tmp_path / "bad")]) == 1
+        assert "steering ratio must be a positive number" in capsys.readouterr().err

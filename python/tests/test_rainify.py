@@ -144,6 +144,15 @@ def test_bad_inputs_are_clear_errors(tmp_path, capsys):
     assert "1.jpg" in capsys.readouterr().err
     with pytest.raises(RainifyError, match="no such folder or video"):
         rainify([tmp_path / "missing.mp4"], tmp_path / "out", log=lambda *_: None)
+    for fps in (float("nan"), float("inf"), 0.0):
+        with pytest.raises(RainifyError, match="--fps a positive number"):
+            rainify([tmp_path / "bad"], tmp_path / "out", fps=fps, log=lambda *_: None)
+    # an existing recording whose meta.json is broken, or JSON but not an object
+    for text, problem in (("{not json", "unreadable JSON"), ("[]", "expected a JSON object")):
+        (tmp_path / "old").mkdir(exist_ok=True)
+        (tmp_path / "old" / "meta.json").write_text(text)
+        with pytest.raises(RainifyError, match=f"{tmp_path / 'old' / 'meta.json'}: {problem}"):
+            rainify([tmp_path / "bad"], tmp_path / "old", log=lambda *_: None)
 
 
 def test_randomised_generator_weather_is_per_segment_and_reproducible():

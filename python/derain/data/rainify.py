@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import re
 import zlib
 from collections.abc import Iterator
@@ -147,15 +148,22 @@ def rainify(
 
     if split not in layout.SPLIT_NAMES:
         raise RainifyError(f"unknown split {split!r}; choose one of {list(layout.SPLIT_NAMES)}")
-    if every < 1 or (max_frames is not None and max_frames < 1) or fps <= 0:
-        raise RainifyError("--every and --max-frames must be at least 1, --fps positive")
+    if every < 1 or (max_frames is not None and max_frames < 1) or not (math.isfinite(fps) and fps > 0):
+        raise RainifyError(
+            f"--every and --max-frames must be at least 1, --fps a positive number (got {fps})"
+        )
     if width is not None and width < 16:
         raise RainifyError(f"--width must be at least 16 pixels, got {width}")
     names = [town_name(s) for s in sources]
     if len(set(names)) != len(names):
         raise RainifyError(f"inputs share a town name ({names}); rename a folder or video")
     meta_path = out / layout.META_FILE
-    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else None
+    try:
+        meta = json.loads(meta_path.read_text()) if meta_path.is_file() else None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise RainifyError(f"{meta_path}: unreadable JSON ({exc}); choose another --out") from exc
+    if meta is not None and not isinstance(meta, dict):
+        raise RainifyError(f"{meta_path}: expected a JSON object; choose another --out")
     if meta is not None and meta.get("generator") != GENERATOR:
         raise RainifyError(
             f"{meta_path}: is not a rainify recording ({meta.get('generator')}); choose another --out"

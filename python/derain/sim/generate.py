@@ -8,6 +8,7 @@ finished frames are skipped, so an interrupted run resumes where it stopped.
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from dataclasses import dataclass, replace
@@ -320,8 +321,8 @@ def generate(
         if frames < 1:
             raise ValueError(f"frames must be at least 1, not {frames}")
         counts = {t: frames for t in counts}
-    if steering_ratio <= 0:
-        raise ValueError(f"steering ratio must be positive, not {steering_ratio}")
+    if not (math.isfinite(steering_ratio) and steering_ratio > 0):
+        raise ValueError(f"steering ratio must be a positive number, not {steering_ratio}")
     root.mkdir(parents=True, exist_ok=True)
     meta = _meta(seed, dt, steering_ratio, counts, preset)
     meta["random_weather"] = bool(random_weather)
