@@ -101,29 +101,68 @@ def append_metrics(run_dir: Path, row: dict[str, Any]) -> None:
     write_metrics_csv(run_dir)
 
 
-def read_metrics(run_dir: Path) -> list[dict[str, Any]]:
+def read_metrics(run_dir: Path, torn_tail_ok: bool = False) -> list[dict[str, Any]]:
+    """The run's metric rows; with ``torn_tail_ok`` a last line that is not JSON (a run killed while
+    writing it) is left out instead of refused."""
     path = run_dir / METRICS_JSONL
     if not path.exists():
         return []
     rows = []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        if line.strip():
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError as exc:
-                raise RunError(f"{path}:{n} is not JSON: {exc}") from exc
+    lines = [(n, line) for n, line in enumerate(path.read_text().splitlines(), 1) if line.strip()]
+    for n, line in lines:
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError as exc:
+            if torn_tail_ok and n == lines[-1][0]:
+                break
+            raise RunError(f"{path}:{n} is not JSON: {exc}") from exc
     return rows
 
 
 def truncate_metrics(run_dir: Path, last_epoch: int) -> None:
-    """Drop rows after ``last_epoch`` (written after the last checkpoint by a run that then died)."""
-    rows = [r for r in read_metrics(run_dir) if int(r.get("epoch", 0)) <= last_epoch]
+    """Drop rows after ``last_epoch`` (written after the last checkpoint by a run that then died),
+    and a torn last line."""
+    rows = [r for r in read_metrics(run_dir, torn_tail_ok=True) if int(r.get("epoch", 0)) <= last_epoch]
 
     def write(tmp: str) -> None:
         Path(tmp).write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
 
     _atomic_write(run_dir / METRICS_JSONL, write)
     write_metrics_csv(run_dir)
+
+
+def settle_for_resume(run_dir: Path, state: dict[str, Any], keep_best: bool) -> None:
+    """Makes the run folder agree with its checkpoint before training goes on from it.
+
+    An epoch ends by writing its checkpoint (with the epoch's metric row inside), then its row,
+    then, with ``keep_best`` and a new lowest validation loss, ``best.pt``; a run killed between
+    them left a checkpoint whose row or best weights are missing. Rows past the checkpoint go, its
+    own row is put back where it is missing, and where its epoch is the best one ``best.pt`` is
+    written from it."""
+    epoch = int(state["epoch"])
+    truncate_metrics(run_dir, epoch)
+    rows = read_metrics(run_dir)
+    row = state.get("metrics_row")
+    if row is not None and not any(int(r.get("epoch", 0)) == epoch for r in rows):
+        append_metrics(run_dir, row)
+        rows.append(row)
+    scored = [r for r in rows if r.get("val_loss") is not None]
+    if not keep_best or not scored:
+        return
+    best = min(scored, key=lambda r: float(r["val_loss"]))  # the first of equals, as the loop keeps
+    if int(best.get("epoch", 0)) != epoch:
+        return
+    held = load_checkpoint(run_dir, name=BEST)["epoch"] if (run_dir / BEST).is_file() else None
+    if held != epoch:
+        save_best(
+            run_dir,
+            {
+                "model": state["model"],
+                "arch": state["arch"],
+                "state_dict": state["state_dict"],
+                "epoch": epoch,
+            },
+        )
 
 
 def write_metrics_csv(run_dir: Path) -> None:

@@ -586,14 +586,19 @@ def fit(
             scaler.load_state_dict(state["scaler"])
         start_epoch = int(state["epoch"])
         if is_main():
-            run_files.truncate_metrics(run_dir, start_epoch)
+            run_files.settle_for_resume(run_dir, state, keep_best=bool(settings.keep_best))
     else:
         if settings.init_from and Path(settings.init_from).suffix == ".onnx":
             # fine-tuning an exported model (e.g. the shipped one): its provenance names the network
             folded_norms, settings = init_from_onnx(model, settings)
         elif settings.init_from:
             # fine-tuning: start from another run's weights (same architecture), fresh optimiser
-            source = run_files.load_checkpoint(Path(settings.init_from), map_location=device)
+            # a run folder gives the weights it is used with (best.pt with --keep-best, as export
+            # takes); a .pt file is taken as it is
+            origin = Path(settings.init_from)
+            folder, name = (origin.parent, origin.name) if origin.is_file() else (origin, None)
+            name = name or run_files.kept_weights(folder)
+            source = run_files.load_checkpoint(folder, map_location=device, name=name)
             if source.get("model") != settings.model or not same_weights(source.get("arch"), settings.arch):
                 raise ValueError(
                     f"--init-from {settings.init_from}: it holds {source.get('model')} {source.get('arch')}, "
@@ -601,10 +606,9 @@ def fit(
                 )
             model.load_state_dict(source["state_dict"])
             # the parent's cost travels with this run, so the model card can state the whole budget
-            parent = Path(settings.init_from)
-            parent_config = run_files.read_json(parent / run_files.CONFIG)
+            parent_config = run_files.read_json(folder / run_files.CONFIG)
             settings = settings.replace(
-                init_budget=run_files.training_budget(parent_config, run_files.read_metrics(parent))
+                init_budget=run_files.training_budget(parent_config, run_files.read_metrics(folder))
             )
         if is_main():
             run_dir.mkdir(parents=True, exist_ok=True)
@@ -705,6 +709,8 @@ def fit(
                     "scaler": scaler.state_dict() if use_scaler else None,
                     "epoch": epoch,
                     "settings": settings,
+                    # the epoch's row, for a resume after a run killed before it reached metrics.jsonl
+                    "metrics_row": row,
                     **(
                         {"live_state_dict": model.state_dict(), "ema_updates": int(averaged.n_averaged)}
                         if averaged is not None

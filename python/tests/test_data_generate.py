@@ -26,3 +26,6 @@ def test_fps_sets_the_camera_step_and_bad_rates_are_refused(tmp_path, capsys):
     for ratio in ("nan", "inf", "0"):
         assert main([*args, "--steering-ratio", ratio, "--out", str(tmp_path / "bad")]) == 1
         assert "steering ratio must be a positive number" in capsys.readouterr().err
+    assert main([*args, "--seed=-1", "--out", str(tmp_path / "bad")]) == 1
+    assert "--seed must be 0 or more, not -1" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()

@@ -50,6 +50,19 @@ def test_rainify_writes_a_valid_recording_and_keeps_the_clean_frames(tmp_path):
         SteeringFrames(tmp_path / "out", ["drive"])
 
 
+def test_a_town_written_again_keeps_its_own_seed_and_only_its_new_frames(tmp_path):
+    clean_folder(tmp_path / "drive")
+    rainify([tmp_path / "drive"], tmp_path / "out", seed=3, log=lambda *_: None)
+    meta = rainify([tmp_path / "drive"], tmp_path / "out", seed=7, max_frames=2, log=lambda *_: None)
+    assert meta["sequences"]["drive"]["seed"] == 7 and meta["towns"] == {"drive": 2}
+    for weather in layout.WEATHERS:
+        assert sorted(p.name for p in (tmp_path / "out" / "drive" / weather).glob("*.png")) == [
+            layout.image_name(0),
+            layout.image_name(1),
+        ]
+    assert layout.Recording.open(tmp_path / "out").validate() == []
+
+
 def test_rainify_is_deterministic_per_seed(tmp_path):
     clean_folder(tmp_path / "drive")
     for name, seed in (("a", 1), ("b", 1), ("c", 2)):

@@ -354,6 +354,17 @@ def test_fine_tuning_starts_from_the_parent_and_carries_its_budget(tmp_path):
     budget = run_files.training_budget(config, run_files.read_metrics(child))
     assert budget["total_frames_seen"] == parent_frames + budget["frames_seen"]
     assert budget["total_epoch_seconds"] >= budget["epoch_seconds"]
+    # the parent's checkpoint file itself works as well as its folder, and starts from the same weights
+    direct = tmp_path / "direct"
+    fit(
+        streak_config(direct, epochs=1, lr=1e-4, init_from=str(parent / run_files.CHECKPOINT)),
+        streak_task,
+        resume=False,
+    )
+    assert json.loads((direct / "config.json").read_text())["init_budget"]["frames_seen"] == parent_frames
+    a, b = run_files.load_checkpoint(child), run_files.load_checkpoint(direct)
+    for key, value in a["state_dict"].items():
+        assert torch.equal(value, b["state_dict"][key]), key
 
 
 def test_keep_best_tests_and_loads_the_lowest_validation_epoch_and_survives_resume(tmp_path):
@@ -379,6 +390,27 @@ def test_keep_best_tests_and_loads_the_lowest_validation_epoch_and_survives_resu
     fit(streak_config(tmp_path / "last", epochs=2), streak_task, resume=False)
     assert run_files.load_model(tmp_path / "last")[1]["epoch"] == 2
     assert not (tmp_path / "last" / run_files.BEST).exists()
+
+
+def test_a_resume_repairs_what_a_run_killed_between_its_end_of_epoch_writes_left(tmp_path):
+    run = tmp_path / "run"
+    settings = {"keep_best": True, "precision": "fp32"}
+    fit(streak_config(run, epochs=1, **settings), streak_task, resume=False)
+    # killed after the checkpoint, before its metric row and best.pt
+    row = run_files.read_metrics(run)[0]
+    (run / run_files.METRICS_JSONL).write_text("")
+    (run / run_files.BEST).unlink()
+    run_files.settle_for_resume(run, run_files.load_checkpoint(run), keep_best=True)
+    assert run_files.read_metrics(run) == [row]
+    assert run_files.load_checkpoint(run, name=run_files.BEST)["epoch"] == 1
+    # killed while writing a later row: the torn line goes, and the run resumes
+    with open(run / run_files.METRICS_JSONL, "a") as f:
+        f.write('{"epoch": 2, "train_lo')
+    summary = fit(streak_config(run, epochs=2, **settings), streak_task, resume=True)
+    rows = run_files.read_metrics(run)
+    assert [r["epoch"] for r in rows] == [1, 2] and rows[0] == row
+    best = min(rows, key=lambda r: r["val_loss"])["epoch"]
+    assert summary["kept_epoch"] == best == run_files.load_checkpoint(run, name=run_files.BEST)["epoch"]
 
 
 def test_weight_decay_selects_adamw_and_shrinks_weights_the_plain_adam_keeps():

@@ -209,6 +209,11 @@ def rainify(
         if camera is None:
             raise RainifyError(f"{source}: no frames")
         layout.write_frames(out, town, records)
+        # a town written again with fewer frames: the earlier run's later images go too
+        for folder in ("clear", *weathers):
+            for path in (out / town / folder).glob("*.png"):
+                if path.stem.isdigit() and int(path.stem) >= len(records):
+                    path.unlink()
         meta["towns"][town] = len(records)
         for s in layout.SPLIT_NAMES:
             meta["splits"][s] = [t for t in meta["splits"].get(s, []) if t != town]
@@ -221,6 +226,7 @@ def rainify(
             "lens_drops": lens_drops,
             "atmosphere": with_atmosphere,
             "every": every,
+            "seed": seed,  # the recording's "seed" is its first town's; each town keeps its own
         }
         # the weathers present: the presets' parameters where used, else the draws (per sequence)
         meta["weathers"] = {

@@ -323,6 +323,8 @@ def generate(
         counts = {t: frames for t in counts}
     if not (math.isfinite(steering_ratio) and steering_ratio > 0):
         raise ValueError(f"steering ratio must be a positive number, not {steering_ratio}")
+    if seed < 0:  # numpy's seeds are non-negative; refused before the folder is made
+        raise ValueError(f"--seed must be 0 or more, not {seed}")
     root.mkdir(parents=True, exist_ok=True)
     meta = _meta(seed, dt, steering_ratio, counts, preset)
     meta["random_weather"] = bool(random_weather)
