@@ -12,7 +12,7 @@ use axum::serve::ListenerExt;
 use axum::Router;
 use derain_core::Limits;
 use tokio::net::TcpListener;
-use tokio::sync::watch;
+use tokio::sync::{watch, Semaphore};
 use tower_http::trace::TraceLayer;
 
 use crate::error::ApiError;
@@ -31,6 +31,8 @@ pub struct Settings {
     pub max_body: usize,
     pub limits: Limits,
     pub timeout: Duration,
+    /// WebSocket streams open at once; the next upgrade is answered 503 (`--max-streams`).
+    pub max_streams: usize,
     /// Serve the live page at `/` and `/demo` (off with `--no-page`).
     pub page: bool,
 }
@@ -47,6 +49,9 @@ pub struct Shared {
     pub max_body: usize,
     pub timeout: Duration,
     pub page: bool,
+    pub max_streams: usize,
+    /// One permit per stream that may open (`max_streams`), held for its lifetime.
+    pub stream_slots: Arc<Semaphore>,
     draining: watch::Sender<bool>,
     open_streams: watch::Sender<usize>,
 }
@@ -71,6 +76,10 @@ impl AppState {
             "the request timeout must be above 0 and at most a day, got {:?}",
             settings.timeout
         );
+        anyhow::ensure!(
+            settings.max_streams > 0,
+            "at least one stream must be allowed (max_streams is 0)"
+        );
         let metrics = Arc::new(Metrics::new()?);
         let pool = Pool::start(
             engine,
@@ -86,6 +95,8 @@ impl AppState {
             max_body: settings.max_body,
             timeout: settings.timeout,
             page: settings.page,
+            max_streams: settings.max_streams,
+            stream_slots: Arc::new(Semaphore::new(settings.max_streams)),
             draining: watch::channel(false).0,
             open_streams: watch::channel(0).0,
         })))

@@ -60,6 +60,11 @@ pub enum ApiError {
     #[error("{limit} request bodies are already being received or processed; retry later")]
     TooManyUploads { limit: usize },
 
+    #[error(
+        "all {limit} streams the server takes are open; retry later (the deployer's --max-streams)"
+    )]
+    TooManyStreams { limit: usize },
+
     #[error("the server is shutting down")]
     ShuttingDown,
 
@@ -93,9 +98,9 @@ impl ApiError {
             ApiError::ProcessingTimeout { .. } => {
                 (StatusCode::SERVICE_UNAVAILABLE, "processing_timeout")
             }
-            ApiError::Overloaded { .. } | ApiError::TooManyUploads { .. } => {
-                (StatusCode::SERVICE_UNAVAILABLE, "overloaded")
-            }
+            ApiError::Overloaded { .. }
+            | ApiError::TooManyUploads { .. }
+            | ApiError::TooManyStreams { .. } => (StatusCode::SERVICE_UNAVAILABLE, "overloaded"),
             ApiError::ShuttingDown => (StatusCode::SERVICE_UNAVAILABLE, "shutting_down"),
             ApiError::NotFound { .. } => (StatusCode::NOT_FOUND, "not_found"),
             ApiError::MethodNotAllowed => (StatusCode::METHOD_NOT_ALLOWED, "method_not_allowed"),
@@ -120,6 +125,7 @@ impl ApiError {
             self,
             ApiError::Overloaded { .. }
                 | ApiError::TooManyUploads { .. }
+                | ApiError::TooManyStreams { .. }
                 | ApiError::ProcessingTimeout { .. }
                 | ApiError::ShuttingDown
         )

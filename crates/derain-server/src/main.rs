@@ -41,6 +41,10 @@ struct Args {
     /// day.
     #[arg(long, default_value = "30", value_parser = derain_server::seconds::parse)]
     timeout: Duration,
+    /// WebSocket streams open at once; the next gets 503 before its upgrade. Each may hold its
+    /// window (2 per worker) of frames of up to --max-body bytes.
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u16).range(1..))]
+    max_streams: u16,
     /// Do not serve the live page at / and /demo (API only).
     #[arg(long)]
     no_page: bool,
@@ -86,6 +90,7 @@ async fn main() -> anyhow::Result<()> {
         max_body: args.max_body,
         limits,
         timeout: args.timeout,
+        max_streams: usize::from(args.max_streams),
         page: !args.no_page,
     };
     let state = AppState::new(Arc::new(pipeline), models, settings)?;

@@ -104,6 +104,32 @@ async fn policy_latest_drops_stale_frames_and_says_so() {
 }
 
 #[tokio::test]
+async fn streams_past_the_limit_are_refused_before_the_upgrade() {
+    let server = TestServer::start(
+        pipeline(),
+        Settings {
+            max_streams: 2,
+            ..settings()
+        },
+    )
+    .await;
+    let first = connect(&server, "?policy=all").await;
+    let _second = connect(&server, "?policy=all").await;
+    let url = format!("ws://{}/stream", server.addr);
+    match tokio_tungstenite::connect_async(url.as_str()).await {
+        Err(tokio_tungstenite::tungstenite::Error::Http(response)) => {
+            assert_eq!(response.status(), 503);
+            let body: Value = serde_json::from_slice(response.body().as_deref().unwrap()).unwrap();
+            assert_eq!(body["error"]["code"], "overloaded", "{body}");
+        }
+        other => panic!("a third stream was not refused: {:?}", other.map(|_| ())),
+    }
+    // one closes: its place is free for the next
+    drop(first);
+    eventually(|| async { tokio_tungstenite::connect_async(url.as_str()).await.is_ok() }).await;
+}
+
+#[tokio::test]
 async fn bad_queries_and_plain_gets_are_refused() {
     let server = TestServer::plain().await;
     let response = reqwest::get(server.url("/stream?policy=sometimes"))

@@ -17,6 +17,7 @@
 //! slows the sender down and no frame is lost.
 
 use std::collections::VecDeque;
+use std::sync::Arc;
 use std::time::Instant;
 
 use axum::body::Bytes;
@@ -90,6 +91,15 @@ pub async fn stream(
     if state.is_draining() {
         return ApiError::ShuttingDown.into_response();
     }
+    // A place among the streams, taken before the upgrade and held until the stream ends: each
+    // open stream may hold its window of frames, so their number bounds the memory streams take.
+    let Ok(slot) = Arc::clone(&state.stream_slots).try_acquire_owned() else {
+        state.metrics.queue_rejected.inc();
+        return ApiError::TooManyStreams {
+            limit: state.max_streams,
+        }
+        .into_response();
+    };
     let format = match query.format {
         StreamFormat::Png => ImageFormat::Png,
         StreamFormat::Jpeg => ImageFormat::Jpeg,
@@ -97,7 +107,10 @@ pub async fn stream(
     upgrade
         .max_message_size(state.max_body)
         .max_frame_size(state.max_body)
-        .on_upgrade(move |socket| run(socket, state, query.policy, format))
+        .on_upgrade(move |socket| async move {
+            run(socket, state, query.policy, format).await;
+            drop(slot);
+        })
 }
 
 /// The text message sent before each derained image.

@@ -61,6 +61,7 @@ pub fn settings() -> Settings {
         max_body: 4 * 1024 * 1024,
         limits: Limits::default(),
         timeout: Duration::from_secs(30),
+        max_streams: 16,
         page: true,
     }
 }

@@ -264,6 +264,15 @@ async fn run(args: Args) -> anyhow::Result<()> {
         max_body: 16 * 1024 * 1024,
         limits,
         timeout: Duration::from_secs(30),
+        // every stage's streams (and the soak's) open at once
+        max_streams: args
+            .streams
+            .iter()
+            .copied()
+            .chain([args.soak_streams])
+            .max()
+            .unwrap_or(1)
+            .max(1),
         page: false,
     };
     let state = AppState::new(pipeline.clone(), models, settings)?;
