@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
+
+from derain.files import atomic_write
 
 CHECKPOINT = "checkpoint.pt"
 BEST = "best.pt"  # the weights of the lowest validation loss, for runs with keep_best
@@ -31,23 +31,11 @@ class RunError(RuntimeError):
     """A run folder is missing, incomplete or inconsistent."""
 
 
-def _atomic_write(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_json(path: Path, value: Any) -> None:
     def write(tmp: str) -> None:
         Path(tmp).write_text(json.dumps(value, indent=2, sort_keys=True) + "\n")
 
-    _atomic_write(path, write)
+    atomic_write(path, write)
 
 
 def read_json(path: Path) -> dict[str, Any]:
@@ -64,11 +52,11 @@ def read_json(path: Path) -> dict[str, Any]:
 
 
 def save_checkpoint(run_dir: Path, state: dict[str, Any]) -> None:
-    _atomic_write(run_dir / CHECKPOINT, lambda tmp: torch.save(state, tmp))
+    atomic_write(run_dir / CHECKPOINT, lambda tmp: torch.save(state, tmp))
 
 
 def save_best(run_dir: Path, state: dict[str, Any]) -> None:
-    _atomic_write(run_dir / BEST, lambda tmp: torch.save(state, tmp))
+    atomic_write(run_dir / BEST, lambda tmp: torch.save(state, tmp))
 
 
 def kept_weights(run_dir: Path) -> str:
@@ -127,7 +115,7 @@ def truncate_metrics(run_dir: Path, last_epoch: int) -> None:
     def write(tmp: str) -> None:
         Path(tmp).write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
 
-    _atomic_write(run_dir / METRICS_JSONL, write)
+    atomic_write(run_dir / METRICS_JSONL, write)
     write_metrics_csv(run_dir)
 
 
@@ -175,7 +163,7 @@ def write_metrics_csv(run_dir: Path) -> None:
             writer.writeheader()
             writer.writerows(rows)
 
-    _atomic_write(run_dir / METRICS_CSV, write)
+    atomic_write(run_dir / METRICS_CSV, write)
 
 
 def load_model(run_dir: Path) -> tuple[nn.Module, dict[str, Any]]:

@@ -11,7 +11,6 @@ import argparse
 import io
 import json
 import os
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Any
@@ -21,6 +20,7 @@ import torch
 from torch import nn
 
 from derain.contract import CONTRACT_KEY, PROVENANCE_KEY
+from derain.files import atomic_write_bytes
 from derain.models import model_config, model_frames, model_kind, model_name
 from derain.provenance import git_commit, utc_now
 
@@ -141,7 +141,7 @@ def export_onnx(
                 f"onnxruntime disagrees with PyTorch by {max_diff:.3g} (limit {PARITY_ATOL}); "
                 f"{os.fspath(path)} was not written"
             )
-    _write_atomic(Path(path), data)
+    atomic_write_bytes(Path(path), data)
     return {"path": os.fspath(path), "max_abs_diff": max_diff, "provenance": provenance, "contract": contract}
 
 
@@ -172,21 +172,6 @@ def _parity(
         (got,) = session.run(None, {input_name: x.numpy()})
         worst = max(worst, float(np.max(np.abs(got - expected.numpy()))))
     return worst
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes files private; an exported model is not
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def read_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:

@@ -52,7 +52,7 @@ def test_run_folder_holds_config_metrics_checkpoint_and_summary(tmp_path):
     header = (run / "metrics.csv").read_text().splitlines()[0].split(",")
     assert header[0] == "epoch" and {"train_loss", "val_loss", "val_psnr", "val_ssim"} <= set(header)
     assert json.loads((run / "summary.json").read_text())["complete"] is True
-    assert not list(run.glob(".*.tmp")), "atomic writes leave no temporary files"
+    assert not list(run.glob(".*.tmp*")), "atomic writes leave no temporary files"
 
 
 @pytest.mark.parametrize("scheme", ["stsb", "rtrb"])

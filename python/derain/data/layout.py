@@ -15,11 +15,12 @@ import io
 import json
 import math
 import os
-import tempfile
 from dataclasses import astuple, dataclass, fields
 from pathlib import Path
 
 import numpy as np
+
+from derain.files import atomic_write_bytes  # noqa: F401 - the recording's writers use it from here
 
 WEATHERS = ("clear", "light_rain", "heavy_rain")
 RAIN_WEATHERS = ("light_rain", "heavy_rain")
@@ -60,20 +61,6 @@ def image_name(frame: int) -> str:
 
 
 # ----------------------------------------------------------------------------------------------- writing
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write via a temporary file and a rename, so that a file that exists is always complete."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def frames_csv_bytes(records: list[FrameRecord]) -> bytes:

@@ -5,12 +5,12 @@ matplotlib runs on its non-interactive Agg backend, so figures render on a headl
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+
+from derain.files import atomic_write, atomic_write_text
 
 
 def pyplot():
@@ -24,37 +24,16 @@ def pyplot():
 
 
 def write_text(path: Path, text: str) -> Path:
-    """Write a report file via a temporary file and a rename, so a reader never sees half a table."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    """Write a report file whole (:mod:`derain.files`), so a reader never sees half a table."""
+    return atomic_write_text(path, text)
 
 
 def save_figure(fig, path: Path, dpi: int = 110) -> Path:
     """Write a figure as PNG via a temporary file and a rename, then close it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, bbox_inches="tight"))
     finally:
         pyplot().close(fig)
-    return path
 
 
 def image_grid(

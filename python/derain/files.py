@@ -1,0 +1,50 @@
+"""Files written whole or not at all: through a temporary file beside the target and a rename.
+
+A reader (a resumed run, `derain data inspect`, the server loading a model) never sees half a
+checkpoint, frame or report, whatever interrupts the writer. Every writer of the package goes
+through :func:`atomic_write`, so each file also gets the permissions a plain ``open`` would give
+(``mkstemp``'s own are private to the writer, which made shared recordings and runs unreadable to
+the rest of a team).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+
+def atomic_write(path: str | os.PathLike[str], write: Callable[[str], None]) -> Path:
+    """Writes ``path`` by ``write(tmp)`` into a temporary file in the same folder, then renames it
+    over ``path``; on any error the temporary file is removed and ``path`` is left as it was.
+
+    The temporary name keeps the target's suffix (``.x.png`` → ``.x.png.<random>.tmp.png``) for
+    writers that choose the format by it (matplotlib)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=f".tmp{path.suffix}")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
+    return atomic_write(path, lambda tmp: Path(tmp).write_bytes(data))
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
+    return atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+
+
+def _umask() -> int:
+    # the process's umask can only be read by setting it; set it straight back
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
