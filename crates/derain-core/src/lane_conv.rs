@@ -9,9 +9,11 @@
 //! 8-lane vectors per pixel, twelve accumulators in registers): for every input channel, kernel row
 //! and kernel column, two weight vectors and one broadcast per pixel feed two multiply-adds per
 //! pixel (an odd block of eight channels alone: one weight vector, twelve pixels, as PilotNet's
-//! 24- and 36-channel layers have). Output channels are padded to a multiple of eight with zero weights (never
-//! written out). With AVX-512 (`vector.rs`) the vectors have sixteen lanes and a pair of blocks
-//! is twelve pixels wide (24 of its 32 registers), the channels padded to sixteens.
+//! 24-channel layer has). Output channels are padded to a multiple of eight with zero weights
+//! (never written out); a last block that would be half zeros or more (PilotNet's 36 channels:
+//! four blocks and four channels) runs with the pixels in the lanes instead (`pixel_tail.rs`).
+//! With AVX-512 (`vector.rs`) the vectors have sixteen lanes and a pair of blocks is twelve
+//! pixels wide (24 of its 32 registers), the channels padded to sixteens.
 //! Exact fp32 apart from the order of the sums.
 //!
 //! It replaces a `Conv` where it fits ([`eligible`]): f32, NCHW, one group, OIHW kernel, no
