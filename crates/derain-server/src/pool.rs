@@ -213,12 +213,10 @@ impl Pool {
     pub fn admit_upload(&self) -> Result<OwnedSemaphorePermit, ApiError> {
         match Arc::clone(&self.dispatch.uploads).try_acquire_owned() {
             Ok(permit) => Ok(permit),
-            Err(TryAcquireError::NoPermits) => {
-                self.metrics.queue_rejected.inc();
-                Err(ApiError::TooManyUploads {
-                    limit: self.upload_capacity(),
-                })
-            }
+            // Counted with the route's 503s (`http_requests_total`), not as a full queue.
+            Err(TryAcquireError::NoPermits) => Err(ApiError::TooManyUploads {
+                limit: self.upload_capacity(),
+            }),
             Err(TryAcquireError::Closed) => Err(ApiError::ShuttingDown),
         }
     }

@@ -578,11 +578,14 @@ async fn a_full_queue_answers_503_across_many_connections() {
     let running = send(body.clone());
     gate.wait_entered(1).await;
     // ...then many connections at once: exactly QUEUE fit, the rest are refused.
+    // (Past the upload admission's 2 × (WORKERS + QUEUE) places a request is refused before its
+    // body is read, the others when they find the queue full: both are 503 `overloaded`.)
     let others: Vec<_> = (0..CLIENTS).map(|_| send(body.clone())).collect();
     eventually(|| async {
-        server.metric("derain_queue_rejected_total").await >= (CLIENTS - QUEUE) as f64
+        others.iter().filter(|task| task.is_finished()).count() >= CLIENTS - QUEUE
     })
     .await;
+    assert!(server.metric("derain_queue_rejected_total").await >= 1.0);
     assert_eq!(server.metric("derain_queue_depth").await, QUEUE as f64);
     gate.open();
 

@@ -14,6 +14,7 @@ use futures_util::future::BoxFuture;
 use futures_util::{stream, StreamExt};
 use http_body_util::LengthLimitError;
 use serde::Serialize;
+use tokio::sync::OwnedSemaphorePermit;
 use tokio::time::{timeout_at, Instant};
 
 use crate::app::AppState;
@@ -22,7 +23,6 @@ use crate::frame::{FrameResult, FrameSummary, ImageFormat};
 use crate::history::SharedHistory;
 use crate::negotiate::{negotiate, Representation};
 use crate::pool::Ticket;
-use tokio::sync::OwnedSemaphorePermit;
 
 pub const STEERING_DERAINED_HEADER: HeaderName = HeaderName::from_static("x-steering-derained-deg");
 pub const STEERING_RAW_HEADER: HeaderName = HeaderName::from_static("x-steering-raw-deg");

@@ -94,7 +94,6 @@ pub async fn stream(
     // A place among the streams, taken before the upgrade and held until the stream ends: each
     // open stream may hold its window of frames, so their number bounds the memory streams take.
     let Ok(slot) = Arc::clone(&state.stream_slots).try_acquire_owned() else {
-        state.metrics.queue_rejected.inc();
         return ApiError::TooManyStreams {
             limit: state.max_streams,
         }
