@@ -10,7 +10,7 @@ the rest of a team).
 from __future__ import annotations
 
 import os
-import tempfile
+import secrets
 from collections.abc import Callable
 from pathlib import Path
 
@@ -23,11 +23,11 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[str], None]) -> 
     writers that choose the format by it (matplotlib)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=f".tmp{path.suffix}")
-    os.close(fd)
+    tmp = os.fspath(path.parent / f".{path.name}.{secrets.token_hex(8)}.tmp{path.suffix}")
+    # created as open() creates files (0o666 less the umask), never over an existing one
+    os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
     try:
         write(tmp)
-        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -41,10 +41,3 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
 
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
     return atomic_write(path, lambda tmp: Path(tmp).write_text(text))
-
-
-def _umask() -> int:
-    # the process's umask can only be read by setting it; set it straight back
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask

@@ -562,10 +562,7 @@ def fit(
     if resume:
         state = run_files.load_checkpoint(run_dir, map_location=device)
         checkpoint_path = run_dir / run_files.CHECKPOINT
-        as_saved = lambda arch: json.loads(json.dumps(arch))  # noqa: E731 - config.json's lists, not tuples
-        if state["model"] != settings.model or not same_weights(
-            as_saved(state["arch"]), as_saved(settings.arch)
-        ):
+        if state["model"] != settings.model or not same_weights(state["arch"], settings.arch):
             raise run_files.RunError(
                 f"{checkpoint_path} holds {state['model']} {state['arch']}, but {run_dir / run_files.CONFIG} "
                 f"says {settings.model} {settings.arch}: the checkpoint is not this run's"
@@ -865,6 +862,8 @@ WEIGHTLESS_ARCH = ("guided_radius", "guided_eps", "guided_scale")
 
 def same_weights(arch: Any, other: Any) -> bool:
     """Whether two architectures have the same weights (they differ at most in ``WEIGHTLESS_ARCH``)."""
+    # as config.json holds them: a checkpoint's tuples equal the config's lists
+    arch, other = json.loads(json.dumps(arch)), json.loads(json.dumps(other))
     if not isinstance(arch, dict) or not isinstance(other, dict):
         return arch == other
     strip = lambda a: {k: v for k, v in a.items() if k not in WEIGHTLESS_ARCH}  # noqa: E731
@@ -1215,11 +1214,10 @@ def saved_config(args: argparse.Namespace) -> dict[str, Any] | None:
     # A folder with any trained epoch in it is a run, also without its checkpoint (a --keep-best run
     # whose checkpoint.pt was deleted is still exportable); a config alone is a run that never
     # finished an epoch, and a new run may take its place.
+    metrics = out / run_files.METRICS_JSONL
     trained = [
         name for name in (run_files.CHECKPOINT, run_files.BEST, run_files.SUMMARY) if (out / name).exists()
-    ] + [run_files.METRICS_JSONL] * (
-        (out / run_files.METRICS_JSONL).is_file() and (out / run_files.METRICS_JSONL).stat().st_size > 0
-    )
+    ] + [run_files.METRICS_JSONL] * (metrics.is_file() and metrics.stat().st_size > 0)
     if trained:
         raise ValueError(
             f"{out} already holds a run ({', '.join(trained)}); pass --resume to continue it or choose another --out"

@@ -60,11 +60,8 @@ async fn main() -> anyhow::Result<()> {
             EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info")),
         )
         .init();
+    // (A zero --timeout is refused with the state, by `AppState::new`.)
     let args = Args::parse();
-    anyhow::ensure!(
-        !args.timeout.is_zero(),
-        "--timeout must be a positive number of seconds, got 0"
-    );
 
     let limits = Limits {
         max_pixels: args.max_pixels,

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from derain.files import atomic_write_bytes  # noqa: F401 - the recording's writers use it from here
+from derain.files import atomic_write_bytes
 
 WEATHERS = ("clear", "light_rain", "heavy_rain")
 RAIN_WEATHERS = ("light_rain", "heavy_rain")

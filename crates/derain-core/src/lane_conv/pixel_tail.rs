@@ -19,7 +19,7 @@ use crate::vector::F32Vector;
 /// Vectors of output pixels per register block: `4 × 2` accumulators, two input vectors and a
 /// broadcast weight of AVX2's sixteen registers (eight accumulators keep both FMA units busy).
 /// Three vectors (`4 × 3` accumulators, sixteen registers with the inputs and the weight) made
-/// the compiler spill and shuffle registers: 74 µs for PilotNet's tail instead of about 35.
+/// the compiler spill and shuffle registers: 74 µs for PilotNet's tail instead of 48.
 #[cfg(target_arch = "x86_64")]
 const VECTORS: usize = 2;
 /// Output channels per register block; more are done in several passes over the row.
@@ -187,10 +187,9 @@ unsafe fn block<V: F32Vector, const C: usize, const N: usize>(
                 .split
                 .add((ci * s.padded_h() + oy * s.stride + ky) * s.stride * pw + v0 * lanes);
             // Phase by phase, so that no tap divides by the stride (a division per tap took
-            // longer than its twelve multiply-adds).
+            // longer than its multiply-adds).
             for phase in 0..s.stride.min(s.kw) {
-                let phase_row = row.add(phase * pw);
-                let (mut kx, mut pixels) = (phase, phase_row);
+                let (mut kx, mut pixels) = (phase, row.add(phase * pw));
                 while kx < s.kw {
                     let x: [V; N] = std::array::from_fn(|v| V::load(pixels.add(v * lanes)));
                     let weights = at.weights.add((tap + kx) * lanes + lane);

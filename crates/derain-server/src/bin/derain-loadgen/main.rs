@@ -268,10 +268,7 @@ async fn run(args: Args) -> anyhow::Result<()> {
         max_streams: args
             .streams
             .iter()
-            .copied()
-            .chain([args.soak_streams])
-            .max()
-            .unwrap_or(1)
+            .fold(args.soak_streams, |most, &n| most.max(n))
             .max(1),
         page: false,
     };
