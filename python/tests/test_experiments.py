@@ -333,7 +333,7 @@ def test_readme_shows_the_steering_ceiling_under_table_2_when_it_has_one():
     }
     without = report.readme_markdown(None, fixed_steering_results(), None)
     text = report.readme_markdown(None, fixed_steering_results(), None, None, ceiling)
-    assert "steering-ceiling" not in without
+    assert "How low PilotNet's error can go" not in without
     assert "| curvature: the road's curvature 0-30 m ahead | 1.26 |" in text
     assert text.index("## Table 2") < text.index("| constant (training median) | 4.17 |")
 

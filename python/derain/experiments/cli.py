@@ -194,7 +194,8 @@ def register(subparsers: argparse._SubParsersAction, name: str = "experiment", h
 
     r = commands.add_parser(
         "report",
-        help="assemble reports/README.md from batching.json, steering.json and speed.json",
+        help="assemble reports/README.md from batching.json, steering.json, speed.json, "
+        "steering_ceiling.json and real.json",
         description="Write README.md in the report folder from the experiments' results files.",
     )
     r.add_argument("--out", type=Path, default=Path("reports"), help="report folder (default reports/)")
