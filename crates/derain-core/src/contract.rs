@@ -65,6 +65,14 @@ pub struct Contract {
 /// The largest window a contract may ask for.
 pub const MAX_FRAMES: u32 = 16;
 
+/// The most values one tensor of a model may hold: 2^26 floats, 256 MiB. Every frame allocates
+/// the contract's input and output tensors (and tract copies them), so a deployer's model that
+/// declares a larger one would abort the process on its first frame, or at every frame take
+/// gigabytes per worker; it is refused at load instead ([`Contract::validate`] for the contract's
+/// tensors, the model loader for every tensor of the planned graph). A 4096×4096 RGB frame (50 M
+/// values), a 16-frame window at 1024×1024 and a 64-channel map at 1024×1024 all fit.
+pub const MAX_TENSOR_VALUES: usize = 1 << 26;
+
 fn one_frame() -> u32 {
     1
 }
@@ -365,16 +373,17 @@ impl Contract {
             ));
         }
         let input_hw = window_hw(&self.input.shape, self.frames, "input.shape")?;
-        let [lo, hi] = self.input.range;
-        if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+        check_tensor_size(&self.input.shape, "input.shape")?;
+        check_tensor_size(&self.output.shape, "output.shape")?;
+        if !is_usable_range(self.input.range) {
             return Err(Error::malformed(format!(
-                "input.range {:?} must be two finite numbers, low < high",
+                "input.range {:?} must be two finite numbers, low < high, a finite span apart",
                 self.input.range
             )));
         }
         match self.kind {
             ContractKind::Derain => self.validate_derain(input_hw),
-            ContractKind::Steering => self.validate_steering(input_hw),
+            ContractKind::Steering => self.validate_steering(),
         }
     }
 
@@ -411,9 +420,10 @@ impl Contract {
         let Some([lo, hi]) = self.output.range else {
             return Err(Error::malformed("a derain model needs output.range"));
         };
-        if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+        if !is_usable_range([lo, hi]) {
             return Err(Error::malformed(format!(
-                "output.range [{lo}, {hi}] must be two finite numbers, low < high"
+                "output.range [{lo}, {hi}] must be two finite numbers, low < high, a finite span \
+                 apart"
             )));
         }
         if self.output.to_u8.is_none() {
@@ -422,7 +432,7 @@ impl Contract {
         Ok(())
     }
 
-    fn validate_steering(&self, input_hw: (usize, usize)) -> Result<()> {
+    fn validate_steering(&self) -> Result<()> {
         let size = self.frame.size;
         let Some(crop) = self.road_crop else {
             return Err(Error::malformed("a steering model needs road_crop"));
@@ -432,12 +442,6 @@ impl Contract {
         if !fits(crop.top, crop.height) || !fits(crop.left, crop.width) {
             return Err(Error::malformed(format!(
                 "road_crop {crop:?} must be non-empty and lie inside the {size}x{size} frame"
-            )));
-        }
-        if input_hw.0 > 16_384 || input_hw.1 > 16_384 {
-            return Err(Error::malformed(format!(
-                "input.shape {:?} is implausibly large",
-                self.input.shape
             )));
         }
         if self.input.color != ColorSpace::YuvBt601 {
@@ -451,8 +455,7 @@ impl Contract {
                 self.input.range
             )));
         }
-        let values: usize = self.output.shape.iter().product();
-        if values != 1 || self.output.shape.is_empty() {
+        if self.output.shape.is_empty() || self.output.shape.iter().any(|&d| d != 1) {
             return Err(Error::malformed(format!(
                 "a steering model's output.shape must hold one value, not {:?}",
                 self.output.shape
@@ -637,6 +640,30 @@ fn window_hw(shape: &[usize], frames: u32, field: &str) -> Result<(usize, usize)
     }
 }
 
+/// Whether a tensor of `shape` holds at most [`MAX_TENSOR_VALUES`] values (counted without
+/// overflowing).
+pub(crate) fn fits_in_a_tensor(shape: &[usize]) -> bool {
+    let values = shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
+    values.is_some_and(|n| n <= MAX_TENSOR_VALUES)
+}
+
+fn check_tensor_size(shape: &[usize], field: &str) -> Result<()> {
+    if fits_in_a_tensor(shape) {
+        return Ok(());
+    }
+    Err(Error::malformed(format!(
+        "{field} {shape:?} holds more than {MAX_TENSOR_VALUES} values (256 MiB of float32), the \
+         most one tensor may"
+    )))
+}
+
+/// Whether `[low, high]` can scale values: both finite, in order, and `high - low` finite too
+/// (`[-3e38, 3e38]` is two finite numbers whose span is infinite, which would make every input
+/// NaN and every output black).
+fn is_usable_range([lo, hi]: [f32; 2]) -> bool {
+    lo.is_finite() && hi.is_finite() && lo < hi && (hi - lo).is_finite()
+}
+
 /// The (height, width) of a `[1, 3, H, W]` shape.
 fn nchw_hw(shape: &[usize], field: &str) -> Result<(usize, usize)> {
     match shape {
@@ -749,6 +776,53 @@ mod tests {
         let mut crop_on_derain = Contract::default_derain();
         crop_on_derain.road_crop = Contract::default_steering().road_crop;
         assert!(malformed_reason(&crop_on_derain.to_json()).contains("road_crop"));
+    }
+
+    /// A deployer's model declares its tensors; one past what a frame can afford to allocate
+    /// (or whose value count overflows) is refused when the model loads, not on its first frame.
+    #[test]
+    fn refuses_tensors_too_large_to_allocate_per_frame() {
+        let mut huge_output = Contract::default_derain();
+        huge_output.output.shape = vec![1, 3, 256_000, 256_000];
+        assert!(malformed_reason(&huge_output.to_json()).contains("256 MiB"));
+        let mut huge_steering_input = Contract::default_steering();
+        huge_steering_input.input.shape = vec![1, 3, 16_384, 16_384];
+        assert!(malformed_reason(&huge_steering_input.to_json()).contains("input.shape"));
+        // A 16-frame window of the largest frames a pixel limit of 36 M lets through: 6.9 GB.
+        let mut huge_window = Contract::default_derain();
+        huge_window.frame.size = 6000;
+        huge_window.frames = 16;
+        huge_window.input.shape = vec![1, 48, 6000, 6000];
+        huge_window.output.shape = vec![1, 3, 6000, 6000];
+        assert!(malformed_reason(&huge_window.to_json()).contains("input.shape"));
+        // A value count past usize wraps to 1 in a plain product.
+        let mut wrapping = Contract::default_steering();
+        wrapping.output.shape = vec![3, 12_297_829_382_473_034_411];
+        assert!(malformed_reason(&wrapping.to_json()).contains("output.shape"));
+        let mut ones = Contract::default_steering();
+        ones.output.shape = vec![1, 1, 1];
+        assert!(ones.validate().is_ok());
+        // The largest the limit allows still loads: a 4096x4096 frame.
+        let mut large = Contract::default_derain();
+        large.frame.size = 4096;
+        large.input.shape = vec![1, 3, 4096, 4096];
+        large.output.shape = vec![1, 3, 4096, 4096];
+        assert!(large.validate().is_ok());
+    }
+
+    /// Two finite ends whose difference is not finite would scale every input to NaN and every
+    /// output to black.
+    #[test]
+    fn refuses_ranges_whose_span_overflows() {
+        let mut input = Contract::default_derain();
+        input.input.range = [-3e38, 3e38];
+        assert!(malformed_reason(&input.to_json()).contains("input.range"));
+        let mut output = Contract::default_derain();
+        output.output.range = Some([-3e38, 3e38]);
+        assert!(malformed_reason(&output.to_json()).contains("output.range"));
+        let mut wide = Contract::default_derain();
+        wide.input.range = [-1e38, 1e38];
+        assert!(wide.validate().is_ok());
     }
 
     #[test]

@@ -154,18 +154,18 @@ impl LoadedModel {
                 .unwrap_or_else(|_| serde_json::Value::String(raw.to_string())),
         };
 
-        if options.subpixel_conv_transpose {
-            let direct_wide =
-                options.direct_strided_conv && crate::direct_conv::host_has_avx2_fma();
-            crate::optimize::rewrite_conv_transposes(
-                &mut proto,
-                options.subpixel_min_phase_channels,
-                direct_wide,
-            );
-        }
         // tract has a few `unimplemented!`s for exotic tensor types; a hostile file must not take
-        // the process down, so a panic while building the plan becomes a refusal.
+        // the process down, so a panic while rewriting or planning the graph becomes a refusal.
         let plan = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            if options.subpixel_conv_transpose {
+                let direct_wide =
+                    options.direct_strided_conv && crate::direct_conv::host_has_avx2_fma();
+                crate::optimize::rewrite_conv_transposes(
+                    &mut proto,
+                    options.subpixel_min_phase_channels,
+                    direct_wide,
+                );
+            }
             let model_dir = path.parent().and_then(|p| p.to_str());
             let parsed = framework
                 .parse(&proto, model_dir)
@@ -179,12 +179,10 @@ impl LoadedModel {
             build_plan(path, parsed.model, &contract, options)
         }))
         .unwrap_or_else(|panic| {
-            let what = panic
-                .downcast_ref::<String>()
-                .cloned()
-                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
-                .unwrap_or_else(|| "unknown panic".into());
-            Err(not_onnx(path, format!("tract failed on the graph: {what}")))
+            Err(not_onnx(
+                path,
+                format!("tract failed on the graph: {}", panic_message(&*panic)),
+            ))
         })?;
 
         let info = ModelInfo {
@@ -233,7 +231,16 @@ impl LoadedModel {
             reason: format!("{e:#}"),
         };
         let tensor = Tensor::from_shape(&contract.input.shape, input).map_err(failed)?;
-        let outputs = self.plan.run(tvec!(tensor.into_tvalue())).map_err(failed)?;
+        // tract panics where an allocation's layout is impossible or an op meets a case it does
+        // not implement; one frame's failure must not unwind through the caller's thread.
+        let outputs = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            self.plan.run(tvec!(tensor.into_tvalue()))
+        }))
+        .map_err(|panic| Error::Inference {
+            model: self.info.name.clone(),
+            reason: format!("tract failed on this input: {}", panic_message(&*panic)),
+        })?
+        .map_err(failed)?;
         let output = outputs.first().ok_or_else(|| Error::Inference {
             model: self.info.name.clone(),
             reason: "the network returned no output".into(),
@@ -257,6 +264,17 @@ impl LoadedModel {
 }
 
 fn read_model_file(path: &Path) -> Result<Vec<u8>> {
+    // A FIFO or a device would block or never end; only a regular file (or a link to one) is a
+    // model file.
+    if std::fs::metadata(path).is_ok_and(|meta| !meta.is_file()) {
+        return Err(Error::ModelUnreadable {
+            path: path.to_path_buf(),
+            source: std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                "not a regular file (a folder, pipe or device)",
+            ),
+        });
+    }
     std::fs::read(path).map_err(|source| match source.kind() {
         std::io::ErrorKind::NotFound => Error::ModelNotFound {
             path: path.to_path_buf(),
@@ -266,6 +284,15 @@ fn read_model_file(path: &Path) -> Result<Vec<u8>> {
             source,
         },
     })
+}
+
+/// The text a panic carried, for an error that replaces it.
+fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
+    panic
+        .downcast_ref::<String>()
+        .cloned()
+        .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+        .unwrap_or_else(|| "unknown panic".into())
 }
 
 fn not_onnx(path: &Path, reason: String) -> Error {
@@ -416,6 +443,30 @@ fn check_value(
 
 /// Fixes the input to the contract's concrete shape, checks the inferred output shape, and
 /// optimises.
+/// Refuses a graph in which some tensor, for the contract's input shape, holds more than
+/// [`crate::contract::MAX_TENSOR_VALUES`] values: each would be allocated on every frame.
+fn check_tensor_sizes(path: &Path, typed: &TypedModel) -> Result<()> {
+    for node in typed.nodes() {
+        for output in &node.outputs {
+            let Some(shape) = output.fact.shape.as_concrete() else {
+                continue;
+            };
+            if !crate::contract::fits_in_a_tensor(shape) {
+                return Err(mismatch(
+                    path,
+                    format!(
+                        "node `{}` makes a tensor of shape {shape:?}, more than {} values (256 \
+                         MiB of float32), the most one tensor may hold",
+                        node.name,
+                        crate::contract::MAX_TENSOR_VALUES
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
 fn build_plan(
     path: &Path,
     model: InferenceModel,
@@ -432,6 +483,7 @@ fn build_plan(
     let typed = model
         .into_typed()
         .map_err(|e| tract_failed("shape inference failed", e))?;
+    check_tensor_sizes(path, &typed)?;
     let fact = typed
         .output_fact(0)
         .map_err(|e| tract_failed("no output", e))?;

@@ -302,9 +302,15 @@ fn subpixel_nodes(
     let &[cin, cout, kh, kw] = weight.dims.as_slice() else {
         return None;
     };
-    let (cin, cout, kh, kw) = (cin as usize, cout as usize, kh as usize, kw as usize);
+    // The dims come from the file: negative ones, or a product past usize, leave the node to
+    // tract, which refuses it.
+    let dim = |d: i64| usize::try_from(d).ok().filter(|&d| d > 0);
+    let (cin, cout, kh, kw) = (dim(cin)?, dim(cout)?, dim(kh)?, dim(kw)?);
+    let count = [cout, kh, kw]
+        .iter()
+        .try_fold(cin, |n, &d| n.checked_mul(d))?;
     let values = float_values(weight)?;
-    if values.len() != cin * cout * kh * kw || values.is_empty() {
+    if values.len() != count {
         return None;
     }
     // Only the attributes whose defaults we can honour.

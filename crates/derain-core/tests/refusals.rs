@@ -3,7 +3,10 @@
 
 mod common;
 
-use common::{contract_of, fixture, load_proto, temp_path, with_contract, write_proto};
+use common::{
+    contract_of, fixture, floats, graph_model, ints, load_proto, node, temp_path, with_contract,
+    write_proto,
+};
 use derain_core::image::{DynamicImage, RgbImage};
 use derain_core::{decode_image, Contract, Derainer, Error, ErrorKind, Limits, Pipeline, Steerer};
 
@@ -143,6 +146,72 @@ fn a_contract_that_disagrees_with_the_graph() {
         });
     let err = derainer_error(&write_proto(&proto, "untyped.onnx"));
     assert_eq!(err.kind(), ErrorKind::ContractMismatch, "{err}");
+}
+
+/// A transposed convolution whose weight claims negative dims: the loader's own rewrite of such
+/// nodes read past the weights (and panicked, outside the guard around tract) before.
+#[test]
+fn a_transposed_convolution_whose_weight_dims_are_negative() {
+    let contract = Contract::default_derain();
+    let path = graph_model(
+        "negative_dims.onnx",
+        vec![node(
+            "ConvTranspose",
+            &["rainy", "w"],
+            "derained",
+            vec![ints("strides", &[2, 2]), ints("pads", &[1, 1, 1, 1])],
+        )],
+        vec![floats("w", &[-1, -1, 4, 4], &[1.0; 16])],
+        &contract,
+    );
+    let err = derainer_error(&path);
+    assert!(
+        matches!(err.kind(), ErrorKind::NotOnnx | ErrorKind::ContractMismatch),
+        "{err}"
+    );
+    assert!(err.to_string().contains("negative_dims.onnx"), "{err}");
+}
+
+/// A graph that, for the contract's small input, makes a tensor of 805 M values inside (a 64x
+/// upscale and back): every frame would allocate 3.2 GB of it, so the load refuses it.
+#[test]
+fn a_graph_with_a_tensor_too_large_to_allocate_per_frame() {
+    let contract = Contract::default_derain();
+    let path = graph_model(
+        "balloon.onnx",
+        vec![
+            node("Resize", &["rainy", "", "up"], "big", vec![]),
+            node("Resize", &["big", "", "down"], "derained", vec![]),
+        ],
+        vec![
+            floats("up", &[4], &[1.0, 1.0, 64.0, 64.0]),
+            floats("down", &[4], &[1.0, 1.0, 1.0 / 64.0, 1.0 / 64.0]),
+        ],
+        &contract,
+    );
+    let err = derainer_error(&path);
+    assert_eq!(err.kind(), ErrorKind::ContractMismatch, "{err}");
+    let message = err.to_string();
+    assert!(
+        message.contains("balloon.onnx") && message.contains("[1, 3, 16384, 16384]"),
+        "{message}"
+    );
+}
+
+/// A named pipe where the model should be: reading it would wait for a writer forever.
+#[cfg(unix)]
+#[test]
+fn a_pipe_instead_of_a_model_file() {
+    let path = temp_path("pipe.onnx");
+    let made = std::process::Command::new("mkfifo").arg(&path).status();
+    assert!(made.is_ok_and(|s| s.success()), "mkfifo");
+    let (sender, receiver) = std::sync::mpsc::channel();
+    let loading = path.clone();
+    std::thread::spawn(move || sender.send(derainer_error(&loading).kind()));
+    let kind = receiver
+        .recv_timeout(std::time::Duration::from_secs(60))
+        .expect("the load returned instead of waiting for a writer");
+    assert_eq!(kind, ErrorKind::ModelUnreadable);
 }
 
 #[test]

@@ -111,3 +111,95 @@ pub fn contract_of(model: &str) -> String {
         .map(|e| e.value.clone())
         .expect("fixture has a contract")
 }
+
+/// A model file of `nodes` from the contract's input (declared with its shape) to its output
+/// (undeclared: shape inference fills it in), for refusals no exported model shows.
+pub fn graph_model(
+    name: &str,
+    nodes: Vec<pb::NodeProto>,
+    initializer: Vec<pb::TensorProto>,
+    contract: &derain_core::Contract,
+) -> PathBuf {
+    use pb::tensor_shape_proto::{dimension::Value as Dim, Dimension};
+    let dims = contract.input.shape.iter().map(|&d| Dimension {
+        value: Some(Dim::DimValue(d as i64)),
+        ..Default::default()
+    });
+    let input = pb::ValueInfoProto {
+        name: contract.input.name.clone(),
+        r#type: Some(pb::TypeProto {
+            value: Some(pb::type_proto::Value::TensorType(pb::type_proto::Tensor {
+                elem_type: 1,
+                shape: Some(pb::TensorShapeProto {
+                    dim: dims.collect(),
+                }),
+            })),
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    let output = pb::ValueInfoProto {
+        name: contract.output.name.clone(),
+        ..Default::default()
+    };
+    let graph = pb::GraphProto {
+        name: name.into(),
+        node: nodes,
+        initializer,
+        input: vec![input],
+        output: vec![output],
+        ..Default::default()
+    };
+    let proto = pb::ModelProto {
+        ir_version: 8,
+        opset_import: vec![pb::OperatorSetIdProto {
+            domain: String::new(),
+            version: 13,
+        }],
+        graph: Some(graph),
+        metadata_props: vec![pb::StringStringEntryProto {
+            key: "derain.contract".into(),
+            value: contract.to_json(),
+        }],
+        ..Default::default()
+    };
+    write_proto(&proto, name)
+}
+
+/// A graph node of the default ONNX domain.
+pub fn node(
+    op_type: &str,
+    inputs: &[&str],
+    output: &str,
+    attribute: Vec<pb::AttributeProto>,
+) -> pb::NodeProto {
+    pb::NodeProto {
+        op_type: op_type.into(),
+        name: format!("{op_type} to {output}"),
+        input: inputs.iter().map(|&i| i.into()).collect(),
+        output: vec![output.into()],
+        attribute,
+        ..Default::default()
+    }
+}
+
+/// An integer-list attribute (`strides`, `pads`, ...).
+pub fn ints(name: &str, values: &[i64]) -> pb::AttributeProto {
+    pb::AttributeProto {
+        name: name.into(),
+        r#type: pb::attribute_proto::AttributeType::Ints as i32,
+        ints: values.to_vec(),
+        ..Default::default()
+    }
+}
+
+/// A float32 initializer with the given (possibly nonsensical) dims.
+pub fn floats(name: &str, dims: &[i64], values: &[f32]) -> pb::TensorProto {
+    pb::TensorProto {
+        name: name.into(),
+        data_type: 1,
+        dims: dims.to_vec(),
+        float_data: values.to_vec(),
+        ..Default::default()
+    }
+}
