@@ -27,6 +27,14 @@ pub enum ApiError {
     #[error("unsupported content type {content_type:?}: send image/png, image/jpeg or multipart/form-data with `frame` fields")]
     UnsupportedMediaType { content_type: String },
 
+    /// A text message on `/stream`, where every frame is one binary message.
+    #[error("a text message is not a frame: send each frame as one binary message holding a PNG or JPEG")]
+    TextMessage,
+
+    /// A `/stream` message over `--max-body`; the stream closes after saying so (code 1009).
+    #[error("stream message exceeds the limit of {limit} bytes")]
+    MessageTooLarge { limit: usize },
+
     #[error("none of the types in Accept ({accept:?}) can be produced: image/png, image/jpeg, application/json, application/x-ndjson and multipart/mixed are offered")]
     NotAcceptable { accept: String },
 
@@ -83,8 +91,10 @@ impl ApiError {
     pub fn status_and_code(&self) -> (StatusCode, &'static str) {
         match self {
             ApiError::Core(err) => core_status_and_code(err.kind()),
-            ApiError::BodyTooLarge { .. } => (StatusCode::PAYLOAD_TOO_LARGE, "body_too_large"),
-            ApiError::UnsupportedMediaType { .. } => {
+            ApiError::BodyTooLarge { .. } | ApiError::MessageTooLarge { .. } => {
+                (StatusCode::PAYLOAD_TOO_LARGE, "body_too_large")
+            }
+            ApiError::UnsupportedMediaType { .. } | ApiError::TextMessage => {
                 (StatusCode::UNSUPPORTED_MEDIA_TYPE, "unsupported_media_type")
             }
             ApiError::NotAcceptable { .. } => (StatusCode::NOT_ACCEPTABLE, "not_acceptable"),

@@ -7,7 +7,7 @@ mod common;
 use common::socket::*;
 use common::*;
 use derain_server::Settings;
-use futures_util::SinkExt;
+use futures_util::{SinkExt, StreamExt};
 use serde_json::Value;
 use tokio_tungstenite::tungstenite::Message;
 
@@ -50,6 +50,8 @@ async fn bad_frames_get_an_error_message_and_the_stream_goes_on() {
     let text_refused = next_json(&mut socket).await;
     assert!(text_refused.get("frame").is_none());
     assert_eq!(text_refused["error"]["code"], "unsupported_media_type");
+    let says = text_refused["error"]["message"].as_str().unwrap();
+    assert!(says.contains("one binary message"), "{says}");
 
     socket
         .send(Message::binary(png(256, 256, 1)))
@@ -127,6 +129,86 @@ async fn streams_past_the_limit_are_refused_before_the_upgrade() {
     // one closes: its place is free for the next
     drop(first);
     eventually(|| async { tokio_tungstenite::connect_async(url.as_str()).await.is_ok() }).await;
+}
+
+#[tokio::test]
+async fn a_message_over_the_body_limit_is_answered_then_the_stream_closes() {
+    let server = TestServer::start(
+        pipeline(),
+        Settings {
+            max_body: 100_000,
+            ..settings()
+        },
+    )
+    .await;
+    let mut socket = connect(&server, "?policy=all").await;
+    socket
+        .send(Message::binary(vec![0u8; 150_000]))
+        .await
+        .unwrap();
+    let failure = next_json(&mut socket).await;
+    assert_eq!(failure["status"], 413, "{failure}");
+    assert_eq!(failure["error"]["code"], "body_too_large");
+    assert!(
+        failure.get("frame").is_none(),
+        "not a numbered frame: {failure}"
+    );
+    match next_message(&mut socket).await {
+        Message::Close(Some(close)) => assert_eq!(u16::from(close.code), 1009),
+        other => panic!("expected a close frame with 1009, got {other:?}"),
+    }
+}
+
+#[tokio::test]
+async fn a_client_closing_the_stream_gets_the_closing_handshake_back() {
+    let server = TestServer::plain().await;
+    let mut socket = connect(&server, "?policy=all").await;
+    socket.close(None).await.unwrap();
+    // The server's answer to the close, not a connection dropped without one.
+    let reply = tokio::time::timeout(PATIENCE, socket.next())
+        .await
+        .expect("no reply to the close");
+    assert!(
+        matches!(reply, Some(Ok(Message::Close(_))) | None),
+        "{reply:?}"
+    );
+    assert!(socket.next().await.is_none());
+}
+
+/// A client that sends nothing, not even an answer to a ping, loses its place after the
+/// timeout; one that answers the server's pings keeps its stream however long it is idle.
+#[tokio::test]
+async fn a_silent_client_loses_its_place_and_an_idle_one_keeps_it() {
+    let server = TestServer::start(
+        pipeline(),
+        Settings {
+            max_streams: 2,
+            timeout: std::time::Duration::from_millis(400),
+            ..settings()
+        },
+    )
+    .await;
+    // Never polled: it answers no ping.
+    let _silent = connect(&server, "?policy=all").await;
+    // Polled (it answers the pings) but sending no frame for several timeouts.
+    let mut idle = connect(&server, "?policy=all").await;
+    let url = format!("ws://{}/stream", server.addr);
+    let idle_reader = tokio::spawn(async move {
+        let mut pings = 0;
+        while pings < 6 {
+            match idle.next().await {
+                Some(Ok(Message::Ping(_))) => pings += 1,
+                other => panic!("the idle stream ended or sent {other:?}"),
+            }
+        }
+        idle
+    });
+    // the silent one's place comes free
+    eventually(|| async { tokio_tungstenite::connect_async(url.as_str()).await.is_ok() }).await;
+    let mut idle = idle_reader.await.unwrap();
+    idle.send(Message::binary(png(256, 256, 3))).await.unwrap();
+    let result = next_json(&mut idle).await;
+    assert_eq!(result["frame"], 0, "{result}");
 }
 
 #[tokio::test]

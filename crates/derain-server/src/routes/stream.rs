@@ -10,6 +10,12 @@
 //! derained; frames the `latest` policy drops never enter it, so its order holds. The text
 //! message then says what the window held (`window`).
 //!
+//! A stream holds one of `--max-streams` places, so a client that stops talking must not keep
+//! it: the server pings a client it is waiting on, and closes the stream (1008) when nothing,
+//! not even a pong, has come from it for `--timeout`; a result the client does not take within
+//! `--timeout` closes it too. A message over `--max-body` is answered with a 413
+//! `body_too_large` failure and the stream closes (1009).
+//!
 //! Up to [`Pool::stream_window`](crate::pool::Pool::stream_window) frames of one stream are in
 //! the workers at once, so one stream uses every core. Beyond that, the policy decides:
 //! `latest` keeps only the newest waiting frame and drops (counts and reports) older ones, so a
@@ -36,6 +42,10 @@ use crate::frame::{FrameResult, ImageFormat, TimingsMs, WindowUse};
 
 /// WebSocket close code 1001: the server is going away.
 const CLOSE_GOING_AWAY: u16 = 1001;
+/// 1008: the client broke the stream's rules (here: silent past the timeout).
+const CLOSE_POLICY_VIOLATION: u16 = 1008;
+/// 1009: a message too big to process.
+const CLOSE_MESSAGE_TOO_BIG: u16 = 1009;
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -152,7 +162,7 @@ struct Done {
 
 async fn run(socket: WebSocket, state: AppState, policy: Policy, format: ImageFormat) {
     let _open = state.open_stream();
-    let (mut sink, mut source) = socket.split();
+    let (mut socket_sink, mut source) = socket.split();
     let window = state.pool.stream_window();
     let history = state.pool.new_history();
     let mut waiting: VecDeque<Waiting> = VecDeque::new();
@@ -163,6 +173,15 @@ async fn run(socket: WebSocket, state: AppState, policy: Policy, format: ImageFo
     let mut draining = false;
     let shutdown = state.drained();
     tokio::pin!(shutdown);
+    // When the client was last heard from, counting only the time the server waits on it.
+    let mut heard = Instant::now();
+    let ping_every = state.timeout / 2;
+    let mut pings = tokio::time::interval_at(tokio::time::Instant::now() + ping_every, ping_every);
+    pings.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let sink = &mut Peer {
+        sink: &mut socket_sink,
+        timeout: state.timeout,
+    };
 
     loop {
         if !reading && waiting.is_empty() && in_flight.is_empty() {
@@ -191,7 +210,7 @@ async fn run(socket: WebSocket, state: AppState, policy: Policy, format: ImageFo
             // Finished frames first: delivering results is what keeps latency down.
             biased;
             Some(done) = in_flight.next(), if !in_flight.is_empty() => {
-                if send_result(&mut sink, done, dropped).await.is_err() {
+                if send_result(sink, done, dropped).await.is_err() {
                     return;
                 }
             }
@@ -203,13 +222,13 @@ async fn run(socket: WebSocket, state: AppState, policy: Policy, format: ImageFo
                     }),
                     Err(err) => {
                         let done = Done { number: frame.number, arrived: frame.arrived, result: Err(err) };
-                        if send_result(&mut sink, done, dropped).await.is_err() {
+                        if send_result(sink, done, dropped).await.is_err() {
                             return;
                         }
                     }
                 }
             }
-            message = source.next(), if can_read => match message {
+            message = source.next(), if can_read => match message.inspect(|_| heard = Instant::now()) {
                 Some(Ok(Message::Binary(bytes))) => {
                     state.metrics.stream_frames.inc();
                     if policy == Policy::Latest && !waiting.is_empty() {
@@ -222,18 +241,39 @@ async fn run(socket: WebSocket, state: AppState, policy: Policy, format: ImageFo
                     next_number += 1;
                 }
                 Some(Ok(Message::Text(_))) => {
-                    let err = ApiError::UnsupportedMediaType {
-                        content_type: "text message".to_owned(),
-                    };
-                    if send_failure(&mut sink, None, &err, dropped).await.is_err() {
+                    if send_failure(sink, None, &ApiError::TextMessage, dropped).await.is_err() {
                         return;
                     }
                 }
                 // Pings are answered by the WebSocket layer itself.
                 Some(Ok(Message::Ping(_) | Message::Pong(_))) => {}
-                // The client closed or vanished: nobody is left to receive results.
-                Some(Ok(Message::Close(_)) | Err(_)) | None => return,
+                // The client closed: the layer has queued the reply, which closing sends.
+                Some(Ok(Message::Close(_))) => {
+                    sink.close().await;
+                    return;
+                }
+                Some(Err(err)) if is_message_too_long(&err) => {
+                    let err = ApiError::MessageTooLarge { limit: state.max_body };
+                    let _ = send_failure(sink, None, &err, dropped).await;
+                    sink.close_with(CLOSE_MESSAGE_TOO_BIG, "message too big").await;
+                    return;
+                }
+                // The client vanished or broke the protocol: nobody is left to receive results.
+                Some(Err(_)) | None => return,
             },
+            _ = pings.tick() => {
+                if !can_read {
+                    // The server, not the client, is what the stream waits on.
+                    heard = Instant::now();
+                } else if heard.elapsed() >= state.timeout {
+                    let reason = format!("nothing received for {:?}", state.timeout);
+                    sink.close_with(CLOSE_POLICY_VIOLATION, &reason).await;
+                    return;
+                }
+                if sink.send(Message::Ping(Bytes::new())).await.is_err() {
+                    return;
+                }
+            }
             () = &mut shutdown, if !draining => {
                 // Stop taking frames, finish the ones already received, then say goodbye.
                 draining = true;
@@ -242,18 +282,60 @@ async fn run(socket: WebSocket, state: AppState, policy: Policy, format: ImageFo
         }
     }
     if draining {
-        let _ = sink
-            .send(Message::Close(Some(CloseFrame {
-                code: CLOSE_GOING_AWAY,
-                reason: "server shutting down".into(),
-            })))
+        sink.close_with(CLOSE_GOING_AWAY, "server shutting down")
             .await;
     }
 }
 
-type Sink = futures_util::stream::SplitSink<WebSocket, Message>;
+/// The sending half of a stream, where every send gives up after the timeout: a client that
+/// takes no results must not hold its place (and its finished frames) forever.
+struct Peer<'a> {
+    sink: &'a mut futures_util::stream::SplitSink<WebSocket, Message>,
+    timeout: std::time::Duration,
+}
 
-async fn send_result(sink: &mut Sink, done: Done, dropped: u64) -> Result<(), axum::Error> {
+impl Peer<'_> {
+    async fn send(&mut self, message: Message) -> Result<(), axum::Error> {
+        match tokio::time::timeout(self.timeout, self.sink.send(message)).await {
+            Ok(sent) => sent,
+            Err(_) => Err(axum::Error::new(
+                "the client took no message within the timeout",
+            )),
+        }
+    }
+
+    /// Sends the close frame (best effort: the stream ends either way).
+    async fn close_with(&mut self, code: u16, reason: &str) {
+        let close = Message::Close(Some(CloseFrame {
+            code,
+            reason: reason.into(),
+        }));
+        let _ = self.send(close).await;
+    }
+
+    /// Flushes what the WebSocket layer queued (the reply to the client's close) and closes.
+    async fn close(&mut self) {
+        let _ = tokio::time::timeout(self.timeout, self.sink.close()).await;
+    }
+}
+
+/// Whether a read failed because the message is over `--max-body` (the WebSocket layer's
+/// capacity limit), which the client is told about, unlike a vanished peer.
+fn is_message_too_long(err: &axum::Error) -> bool {
+    use tokio_tungstenite::tungstenite::error::{CapacityError, Error as WsError};
+    let mut source: Option<&(dyn std::error::Error + 'static)> = Some(err);
+    while let Some(e) = source {
+        if let Some(WsError::Capacity(CapacityError::MessageTooLong { .. })) =
+            e.downcast_ref::<WsError>()
+        {
+            return true;
+        }
+        source = e.source();
+    }
+    false
+}
+
+async fn send_result(sink: &mut Peer<'_>, done: Done, dropped: u64) -> Result<(), axum::Error> {
     match done.result {
         Ok(result) => {
             let message = FrameMessage {
@@ -274,7 +356,7 @@ async fn send_result(sink: &mut Sink, done: Done, dropped: u64) -> Result<(), ax
 }
 
 async fn send_failure(
-    sink: &mut Sink,
+    sink: &mut Peer<'_>,
     frame: Option<u64>,
     err: &ApiError,
     dropped: u64,

@@ -19,12 +19,19 @@ pub async fn connect(server: &TestServer, query: &str) -> Socket {
     socket
 }
 
+/// The next data message (text, binary or close); the server's pings, which the client answers
+/// by itself, are skipped.
 pub async fn next_message(socket: &mut Socket) -> Message {
-    tokio::time::timeout(PATIENCE, socket.next())
-        .await
-        .expect("no message from the server")
-        .expect("stream ended")
-        .unwrap()
+    loop {
+        let message = tokio::time::timeout(PATIENCE, socket.next())
+            .await
+            .expect("no message from the server")
+            .expect("stream ended")
+            .unwrap();
+        if !matches!(message, Message::Ping(_) | Message::Pong(_)) {
+            return message;
+        }
+    }
 }
 
 pub async fn next_json(socket: &mut Socket) -> Value {
