@@ -219,3 +219,39 @@ def test_the_page_says_when_the_server_is_gone(chromium, tmp_path):
                 "'server gone'",
             )
             assert "server gone" in text
+
+
+def test_the_page_says_when_the_server_is_full_and_keeps_few_frames_unanswered(chromium):
+    """With every stream taken the page says the server is busy (a browser cannot read the 503);
+    under `policy=all` on a one-worker server slower than the sample's frame rate, the page waits
+    for answers instead of queueing frames without end."""
+    args = ["--model", str(REPO / "models" / "derain.onnx"), "--workers", "1", "--max-streams", "1"]
+    with running_server(args) as (url, _):
+        stream_url = url.replace("http://", "ws://") + "/stream"
+        with websockets_sync.connect(stream_url, open_timeout=30):  # the only place
+            with open_page(chromium, f"{url}/demo") as page:
+                text = page.wait_for(
+                    "(t => t.includes('could not open') && t)(document.getElementById('errors').textContent)",
+                    "'could not open the stream'",
+                )
+                assert "busy" in text
+        with open_page(chromium, f"{url}/demo") as page:
+            page.wait_for(
+                "document.getElementById('conn').textContent.startsWith('connected')", "a connection"
+            )
+            page.eval(
+                "(s => { s.value = 'all'; s.dispatchEvent(new Event('change')); })(document.getElementById('policy'))"
+            )
+            page.wait_for("document.getElementById('conn').textContent.includes('policy all')", "policy all")
+            page.eval("document.getElementById('src-sample').click()")
+            page.wait_for("window.derainDemo.shown >= 1", "a derained frame")
+            # a camera far faster than one worker derains: 200 frames/s
+            page.eval("window.derainDemo.sampleFps = 200; start()")
+            page.wait_for("window.derainDemo.shown >= 4", "more derained frames")
+            most = 0
+            for _ in range(20):
+                most = max(most, page.eval("window.derainDemo.sentCount - window.derainDemo.nextUnanswered"))
+                time.sleep(0.1)
+            sent, shown = page.eval("[window.derainDemo.sentCount, window.derainDemo.shown]")
+            assert most <= 4, f"{most} frames waited for an answer at once"
+            assert sent - shown <= 4, (sent, shown)

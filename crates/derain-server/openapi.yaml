@@ -153,6 +153,14 @@ paths:
         decode neither), the first frames repeating the connection's first, and a change of frame
         size starting it over. The text message's `window` says what each window held.
 
+        A message over `--max-body` gets a StreamFailure (413 `body_too_large`, without
+        `frame`) and the stream closes with code 1009. The server pings a client it is waiting
+        on every half `--timeout`; a client from which nothing, not even a pong, has come for
+        `--timeout` is closed with code 1008, and the connection of one that takes no message
+        for `--timeout` is dropped, so a stalled client does not keep its place among
+        `--max-streams`. A
+        client's own close is answered with the closing handshake.
+
         On graceful shutdown the server stops reading, sends the results of frames already
         received and closes with code 1001.
       parameters:

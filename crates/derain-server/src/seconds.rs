@@ -24,6 +24,14 @@ pub fn parse(text: &str) -> Result<Duration, String> {
     Duration::try_from_secs_f64(seconds).map_err(|error| format!("{text:?}: {error}"))
 }
 
+/// [`parse`], refusing zero: a length of time something must run for.
+pub fn parse_positive(text: &str) -> Result<Duration, String> {
+    match parse(text)? {
+        Duration::ZERO => Err(format!("{text:?} seconds: it must be above 0")),
+        duration => Ok(duration),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -37,5 +45,8 @@ mod tests {
             let error = parse(bad).expect_err(bad);
             assert!(error.contains(&format!("{bad:?}")), "{bad}: {error}");
         }
+        assert_eq!(parse_positive("0.5"), Ok(Duration::from_millis(500)));
+        assert!(parse_positive("0").unwrap_err().contains("above 0"));
+        assert!(parse_positive("inf").is_err());
     }
 }

@@ -159,3 +159,43 @@ fn a_timeout_that_is_not_a_day_or_less_of_seconds_is_refused_at_start() {
         assert!(!stderr.contains("listening"), "{bad}: {stderr}");
     }
 }
+
+/// `derain-loadgen`'s counts and durations: zero, a huge number or a frame file the server would
+/// refuse is a usage error naming the flag, before any stage runs (zero printed NaN tables or
+/// spun the soak in a tight loop; huge counts panicked creating channels and threads).
+#[test]
+fn the_load_generator_refuses_counts_it_cannot_run() {
+    let huge = u64::MAX.to_string();
+    let oversized = std::env::temp_dir().join(format!("loadgen-big-{}.png", std::process::id()));
+    let mut png = vec![0x89, b'P', b'N', b'G', 0x0d, 0x0a, 0x1a, 0x0a];
+    png.resize(17 * 1024 * 1024, 0);
+    std::fs::write(&oversized, &png).unwrap();
+    let oversized = oversized.to_string_lossy().into_owned();
+    for (flag, value, exit) in [
+        ("--frames", "0", 2),
+        ("--stage-secs", "0", 2),
+        ("--http-clients", "0", 2),
+        ("--workers", "0", 2),
+        ("--queue", "0", 2),
+        ("--soak-streams", "0", 2),
+        ("--window", huge.as_str(), 2),
+        ("--streams", huge.as_str(), 2),
+        ("--queue", huge.as_str(), 2),
+        ("--workers", huge.as_str(), 2),
+        ("--frame", oversized.as_str(), 1),
+    ] {
+        let (code, stderr) = run_to_exit(
+            Command::new(env!("CARGO_BIN_EXE_derain-loadgen"))
+                .arg("--model")
+                .arg(fixture("derain_net.onnx"))
+                .arg("--steering-model")
+                .arg(fixture("pilotnet.onnx"))
+                .arg(flag)
+                .arg(value),
+        );
+        assert_eq!(code, Some(exit), "{flag} {value}: {stderr}");
+        assert!(stderr.contains(flag), "{flag} {value}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{flag} {value}: {stderr}");
+    }
+    let _ = std::fs::remove_file(&oversized);
+}

@@ -38,16 +38,16 @@ struct Args {
     #[arg(long)]
     steering_model: Option<PathBuf>,
     /// Frames per client per stage.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = 64, value_parser = count_up_to(10_000_000))]
     frames: usize,
     /// Upper bound on each stage's wall time, in seconds (at most a day).
-    #[arg(long, default_value = "60", value_parser = derain_server::seconds::parse)]
+    #[arg(long, default_value = "60", value_parser = derain_server::seconds::parse_positive)]
     stage_secs: Duration,
     /// Concurrent WebSocket streams to test, comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "1,2,8")]
+    #[arg(long, value_delimiter = ',', default_value = "1,2,8", value_parser = count_up_to(MAX_CLIENTS))]
     streams: Vec<usize>,
     /// Concurrent HTTP clients to test, comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "1,2,8")]
+    #[arg(long, value_delimiter = ',', default_value = "1,2,8", value_parser = count_up_to(MAX_CLIENTS))]
     http_clients: Vec<usize>,
     /// Size of the synthetic frames: a side (`256`, a square) or `WIDTHxHEIGHT` (`1280x720`).
     #[arg(long, default_value = "256", value_parser = parse_size)]
@@ -59,14 +59,15 @@ struct Args {
     #[arg(long = "frame", value_name = "FILE")]
     frame_files: Vec<PathBuf>,
     /// Server workers [default: the number of cores].
-    #[arg(long)]
+    #[arg(long, value_parser = count_up_to(MAX_CLIENTS))]
     workers: Option<usize>,
-    #[arg(long, default_value_t = 16)]
+    /// Frames that may wait for a worker (the server's `--queue`).
+    #[arg(long, default_value_t = 16, value_parser = count_up_to(usize::from(u16::MAX)))]
     queue: usize,
     /// After the stages, keep streams busy this long, printing memory every 10 s (0: no soak).
     #[arg(long, default_value = "0", value_parser = derain_server::seconds::parse)]
     soak_secs: Duration,
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 8, value_parser = count_up_to(MAX_CLIENTS))]
     soak_streams: usize,
     /// After the stages, this many rounds in which the core (one thread) and one sequential HTTP
     /// client take turns, `--frames` frames each: the sequential overhead from stages seconds
@@ -76,8 +77,26 @@ struct Args {
     /// Frames each WebSocket client keeps in flight (sent, result not yet read) [default: 2 per
     /// worker, the server's own per-stream window]. A camera sends at its frame rate and never
     /// far ahead, so latency is measured from a bounded window, not from a TCP backlog.
-    #[arg(long)]
+    #[arg(long, value_parser = count_up_to(MAX_CLIENTS))]
     window: Option<usize>,
+}
+
+/// The most streams, clients, worker threads or in-flight frames a flag asks for: far past what a
+/// load test on one machine runs, and far inside what the channels and threads they become allow.
+const MAX_CLIENTS: usize = 1024;
+
+/// The in-process server's `--max-body`: a `--frame` file must fit in one request.
+const MAX_BODY: usize = 16 * 1024 * 1024;
+
+/// A count flag of 1 to `max`. Zero made stages print NaN rows (or the soak spin in a tight
+/// loop), and a huge one panicked creating a channel or the server's threads; clap now says why.
+fn count_up_to(
+    max: usize,
+) -> impl Fn(&str) -> Result<usize, String> + Clone + Send + Sync + 'static {
+    move |text| match text.trim().parse::<usize>() {
+        Ok(n) if (1..=max).contains(&n) => Ok(n),
+        _ => Err(format!("{text:?} is not a count from 1 to {max}")),
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -229,7 +248,7 @@ async fn run(args: Args) -> anyhow::Result<()> {
     let workers = args
         .workers
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    let window = args.window.unwrap_or(2 * workers).max(1);
+    let window = args.window.unwrap_or(2 * workers);
     let (frames, described) = if args.frame_files.is_empty() {
         let (width, height) = args.size;
         let frames = synthetic_frames(width, height, 16, args.format)?;
@@ -261,15 +280,14 @@ async fn run(args: Args) -> anyhow::Result<()> {
     let settings = Settings {
         workers,
         queue: args.queue,
-        max_body: 16 * 1024 * 1024,
+        max_body: MAX_BODY,
         limits,
         timeout: Duration::from_secs(30),
         // every stage's streams (and the soak's) open at once
         max_streams: args
             .streams
             .iter()
-            .fold(args.soak_streams, |most, &n| most.max(n))
-            .max(1),
+            .fold(args.soak_streams, |most, &n| most.max(n)),
         page: false,
     };
     let state = AppState::new(pipeline.clone(), models, settings)?;
@@ -350,6 +368,13 @@ fn file_frames(paths: &[PathBuf]) -> anyhow::Result<Vec<Frame>> {
         .map(|path| {
             let bytes = std::fs::read(path)
                 .with_context(|| format!("--frame {}: cannot read it", path.display()))?;
+            if bytes.len() > MAX_BODY {
+                bail!(
+                    "--frame {}: {} bytes, over the {MAX_BODY} bytes a request to the server may hold",
+                    path.display(),
+                    bytes.len()
+                );
+            }
             let content_type = match derain_core::image::guess_format(&bytes) {
                 Ok(ImageFormat::Png) => "image/png",
                 Ok(ImageFormat::Jpeg) => "image/jpeg",
