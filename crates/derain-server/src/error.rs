@@ -182,6 +182,12 @@ impl IntoResponse for ApiError {
                 .headers_mut()
                 .insert(header::RETRY_AFTER, HeaderValue::from(RETRY_AFTER_SECS));
         }
+        if matches!(self, ApiError::UpgradeRequired { .. }) {
+            // RFC 9110: a 426 names the protocol to upgrade to.
+            response
+                .headers_mut()
+                .insert(header::UPGRADE, HeaderValue::from_static("websocket"));
+        }
         response
     }
 }
