@@ -601,6 +601,7 @@ def fit(
                     f"--init-from {settings.init_from}: it holds {source.get('model')} {source.get('arch')}, "
                     f"this run trains {settings.model} {settings.arch}"
                 )
+            note_weightless_changes(settings.init_from, source.get("arch"), settings.arch)
             model.load_state_dict(source["state_dict"])
             # the parent's cost travels with this run, so the model card can state the whole budget
             parent_config = run_files.read_json(folder / run_files.CONFIG)
@@ -870,6 +871,31 @@ def same_weights(arch: Any, other: Any) -> bool:
     return strip(arch) == strip(other)
 
 
+def weightless_changes(source: Any, arch: Any) -> str | None:
+    """How a run's guided output (the ``WEIGHTLESS_ARCH`` settings) differs from that of the model it
+    starts from, in words (``None`` when it is the same): allowed, since it holds no weights, but easy
+    to do by mistake, such as fine-tuning the guided shipped model without its guided output."""
+
+    def guided(a: Any) -> str:
+        if not isinstance(a, dict) or not a.get("guided_radius"):
+            return "none"
+        eps = a.get("guided_eps", DerainNetConfig.guided_eps)
+        return f"radius {a['guided_radius']}, eps {eps:g}, scale {a.get('guided_scale', 1)}"
+
+    before, after = guided(source), guided(arch)
+    return None if before == after else f"guided output {before} -> {after}"
+
+
+def note_weightless_changes(init_from: str, source: Any, arch: Any) -> None:
+    changed = weightless_changes(source, arch)
+    if changed and is_main():
+        print(
+            f"note: --init-from {init_from} differs in settings without weights ({changed}); pass the "
+            "same --guided-* flags to keep its architecture",
+            flush=True,
+        )
+
+
 @torch.no_grad()
 def init_from_onnx(model: nn.Module, settings: TrainSettings) -> tuple[list[str], TrainSettings]:
     """Loads an exported model's weights into ``model`` (``--init-from FILE.onnx``); returns the
@@ -884,6 +910,7 @@ def init_from_onnx(model: nn.Module, settings: TrainSettings) -> tuple[list[str]
             f"--init-from {path}: it holds {provenance.get('model')} {provenance.get('arch')}, "
             f"this run trains {settings.model} {settings.arch}"
         )
+    note_weightless_changes(str(path), provenance.get("arch"), settings.arch)
     folded = load_onnx_weights(model, path)
     return folded, settings.replace(init_budget=provenance.get("training"))
 

@@ -13,7 +13,7 @@ from derain import checkpoint as run_files
 from derain.export import export_onnx, export_run
 from derain.models import build_model
 from derain.models.from_onnx import OnnxWeightsError, calibrate_folded_batch_norms, load_onnx_weights
-from derain.train import fit, same_weights
+from derain.train import fit, same_weights, weightless_changes
 
 ARCH = {"width": 4, "residual": True}
 
@@ -131,7 +131,23 @@ def test_the_trainer_fine_tunes_an_exported_model_and_carries_its_budget(tmp_pat
         )
 
 
-def test_an_exported_residual_model_is_fine_tuned_with_a_guided_output(tmp_path):
+def test_a_fine_tune_that_changes_the_guided_output_says_so():
+    # e.g. the shipped guided model fine-tuned without --guided-radius/--guided-scale
+    shipped = {"width": 16, "residual": True, "guided_radius": 1, "guided_eps": 3e-5, "guided_scale": 2}
+    assert weightless_changes(shipped, {"width": 16, "residual": True}) == (
+        "guided output radius 1, eps 3e-05, scale 2 -> none"
+    )
+    assert weightless_changes(shipped, {**shipped, "guided_scale": 1}).endswith("scale 1")
+    # the same guided output, with the defaults written out or left out
+    assert weightless_changes(shipped, json.loads(json.dumps(shipped))) is None
+    assert (
+        weightless_changes({"guided_radius": 1}, {"guided_radius": 1, "guided_eps": 3e-5, "guided_scale": 1})
+        is None
+    )
+    assert weightless_changes({"width": 4}, {"width": 4}) is None
+
+
+def test_an_exported_residual_model_is_fine_tuned_with_a_guided_output(tmp_path, capsys):
     parent, child = tmp_path / "parent", tmp_path / "child"
     residual = {"width": 4, "residual": True}
     fit(streak_config(parent, arch=residual, epochs=1, precision="fp32"), streak_task, resume=False)
@@ -144,5 +160,6 @@ def test_an_exported_residual_model_is_fine_tuned_with_a_guided_output(tmp_path)
         resume=False,
     )
     assert json.loads((child / "config.json").read_text())["arch"] == guided
+    assert "guided output none -> radius 2" in capsys.readouterr().out
     # the filter holds no weights; the network's own architecture must still match
     assert same_weights(residual, guided) and not same_weights(residual, {**guided, "width": 8})
