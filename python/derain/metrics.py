@@ -51,6 +51,23 @@ def psnr(a: ArrayLike, b: ArrayLike, data_range: float = 1.0, eps: float = 1e-12
     return 10.0 * torch.log10(data_range**2 / mse(a, b).clamp_min(eps))
 
 
+#: What :func:`psnr` gives two identical images in [0, 1] (its MSE floor): a cap, not a measurement.
+#: Two 8-bit frames that differ in one value of one pixel already score below 102 dB at 256x256.
+IDENTICAL_PSNR = 120.0
+
+
+def psnr_text(value: float, digits: int = 2) -> str:
+    """A PSNR for a report's table: "identical" where :func:`psnr` met its cap."""
+    return "identical" if value >= IDENTICAL_PSNR - 1e-6 else f"{value:.{digits}f}"
+
+
+#: How the reports' PSNR and SSIM are defined, said once for every report that prints them.
+SCORES_DEFINED = (
+    "the mean over the frames of each frame's PSNR (dB, data range 1) and SSIM (Wang et al. 2004: an "
+    "11×11 Gaussian window, σ 1.5, valid positions, each RGB channel, averaged)"
+)
+
+
 def _gaussian_taps(size: int, sigma: float, like: torch.Tensor) -> torch.Tensor:
     """The normalised 1-D Gaussian whose outer product with itself is SSIM's 2-D window."""
     coords = torch.arange(size, dtype=like.dtype, device=like.device) - (size - 1) / 2

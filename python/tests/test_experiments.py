@@ -739,6 +739,19 @@ def test_steering_compare_pairs_frames(tmp_path):
     text = sc.compare_markdown(result, "base", "cand")
     assert "| PilotNet absolute error (deg): Derained heavy rain (ours) | 1.000 | 0.200 | -0.800 [" in text
     assert "better | 4 of 5 |" in text
+    # which deraining model each folder was measured with, from its steering.json
+    derain = {
+        "path": "models/derain.onnx",
+        "provenance": {"run": "product-w16r", "created": "2026-12-15T14:32Z"},
+    }
+    (tmp_path / "base" / "steering.json").write_text(json.dumps({"models": {"derain": derain}}))
+    assert (
+        sc.measured_model(tmp_path / "base") == "`models/derain.onnx` (run product-w16r, 2026-12-15T14:32Z)"
+    )
+    assert sc.measured_model(tmp_path / "cand") is None
+    text = sc.compare_markdown(result, "base", "cand", sc.measured_model(tmp_path / "base"), None)
+    assert "- base: deraining model `models/derain.onnx` (run product-w16r" in text
+    assert "- candidate: deraining model not recorded" in text
 
 
 def test_steering_compare_r2_rows_and_town_by_town(tmp_path):

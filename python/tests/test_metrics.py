@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from derain.metrics import linear_regression, mae, mse, psnr, r2_score, ssim
+from derain.metrics import IDENTICAL_PSNR, linear_regression, mae, mse, psnr, psnr_text, r2_score, ssim
 
 
 def test_mse_and_psnr_by_hand():
@@ -17,6 +17,18 @@ def test_mse_and_psnr_by_hand():
     assert mse(x, y).item() == pytest.approx(0.125)
     assert psnr(x, y).item() == pytest.approx(10 * math.log10(8))
     assert mse(np.zeros((3, 4, 4), np.float32), np.ones((3, 4, 4), np.float32)).tolist() == [1.0]
+
+
+def test_identical_frames_meet_the_cap_and_reports_say_identical():
+    frame = torch.rand(1, 3, 256, 256)
+    assert psnr(frame, frame).item() == pytest.approx(IDENTICAL_PSNR)
+    assert psnr_text(psnr(frame, frame).item()) == "identical"
+    # the smallest difference two 8-bit frames can have stays far below the cap, and prints as a number
+    other = (frame * 255).round() / 255
+    nudged = other.clone()
+    nudged[0, 0, 0, 0] += 1 / 255 if nudged[0, 0, 0, 0] < 1 else -1 / 255
+    closest = psnr(other, nudged).item()
+    assert closest < 102 and psnr_text(closest) == f"{closest:.2f}"
 
 
 def test_per_image_values_in_a_batch():

@@ -267,12 +267,18 @@ def _real(args: argparse.Namespace) -> int:
 
 
 def _steering_compare(args: argparse.Namespace) -> int:
-    from derain.experiments.steering_compare import compare, compare_markdown, read_frames
+    from derain.experiments.steering_compare import compare, compare_markdown, measured_model, read_frames
 
     if args.draws < 1:
         raise ValueError(f"--draws must be at least 1, got {args.draws}")
     result = compare(read_frames(args.base), read_frames(args.candidate), draws=args.draws, seed=args.seed)
-    text = compare_markdown(result, str(args.base), str(args.candidate))
+    text = compare_markdown(
+        result,
+        str(args.base),
+        str(args.candidate),
+        measured_model(args.base),
+        measured_model(args.candidate),
+    )
     print(text, end="")
     if args.out is not None:
         args.out.write_text(text)

@@ -132,6 +132,8 @@ RAIN_LABELS = {
 
 
 def real_markdown(results: dict[str, Any]) -> str:
+    from derain.metrics import SCORES_DEFINED, psnr_text
+
     names = list(results["models"])
     lines = [
         "# Real camera frames: does deraining help or harm?",
@@ -141,20 +143,21 @@ def real_markdown(results: dict[str, Any]) -> str:
         f"- Clip: `{results['data']}` towns {', '.join(results['towns'])} ({results['frames']} frames, one in "
         f"every {results['every']}), real footage held out of all training, rain added by `derain data rainify` "
         f"(seed {results['data_seed']}) and, as a check on rain we did not model, by a 2-D streak filter.",
-        "- Scores: PSNR (dB) / SSIM against the clean frame, at the contract's 256×256 frame, through the Rust "
-        "engine (`derain.Pipeline`'s derainer).",
+        f"- Scores: PSNR / SSIM against the clean frame, {SCORES_DEFINED}, at the contract's 256×256 frame, "
+        "through the Rust engine (`derain.Pipeline`'s derainer); `identical`: the frame is the clean one, bit "
+        "for bit (its PSNR has no bound).",
         "- Models:",
     ]
     for name, info in results["models"].items():
         lines.append(f"  - **{name}**: `{info['path']}` — {info['summary']}")
     lines += ["", "| Rain | Input | " + " | ".join(names) + " |", "|---|---:|" + "---:|" * len(names)]
     for rain, row in results["scores"].items():
-        cells = [f"{row['input']['psnr']:.2f} / {row['input']['ssim']:.3f}"]
+        cells = [f"{psnr_text(row['input']['psnr'])} / {row['input']['ssim']:.3f}"]
         for name in names:
             sc = row[name]
             better = sc["psnr"] > row["input"]["psnr"] and sc["ssim"] > row["input"]["ssim"]
             mark = "" if rain == "clear" else (" ✓" if better else " ✗")
-            cells.append(f"{sc['psnr']:.2f} / {sc['ssim']:.3f}{mark}")
+            cells.append(f"{psnr_text(sc['psnr'])} / {sc['ssim']:.3f}{mark}")
         lines.append(f"| {RAIN_LABELS.get(rain, rain)} | " + " | ".join(cells) + " |")
     lines += [
         "",

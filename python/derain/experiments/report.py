@@ -236,20 +236,21 @@ def _table2(s: dict[str, Any]) -> list[str]:
 def _real_section(r: dict | None) -> list[str]:
     """The real-frame table (``real.json`` from ``derain experiment real``), if it was run."""
     from derain.experiments import real
+    from derain.metrics import SCORES_DEFINED, psnr_text
 
     lines = ["## Real camera frames (held-out real clip, rain added; `derain experiment real`)", ""]
     if r is None:
         return lines + ["Not run yet: `derain experiment real --data data/real-test --out reports/`.", ""]
     names = list(r["models"])
     lines += [
-        f"{r['frames']} frames of {', '.join(r['towns'])}; PSNR (dB) / SSIM against the clean frame. "
-        f"Details: [real.md](real.md).",
+        f"{r['frames']} frames of {', '.join(r['towns'])}; PSNR (dB) / SSIM against the clean frame "
+        f"({SCORES_DEFINED}; `identical`: the clean frame itself). Details: [real.md](real.md).",
         "",
         "| Rain | Input | " + " | ".join(names) + " |",
         "|---|---:|" + "---:|" * len(names),
     ]
     for rain, row in r["scores"].items():
-        cells = [f"{row[k]['psnr']:.2f} / {row[k]['ssim']:.3f}" for k in ("input", *names)]
+        cells = [f"{psnr_text(row[k]['psnr'])} / {row[k]['ssim']:.3f}" for k in ("input", *names)]
         lines.append(f"| {real.RAIN_LABELS.get(rain, rain)} | " + " | ".join(cells) + " |")
     return [*lines, ""]
 

@@ -536,6 +536,8 @@ def _r2_text(value: float | None) -> str:
 
 
 def steering_markdown(results: dict[str, Any]) -> str:
+    from derain.metrics import SCORES_DEFINED
+
     s = results["summary"]
     excluded = results["excluded_by_segment"]
     lines = [
@@ -604,6 +606,7 @@ def steering_markdown(results: dict[str, Any]) -> str:
         "",
         "## How close the derained frames are to the clear ones (mean over the evaluated frames)",
         "",
+        f"PSNR and SSIM: {SCORES_DEFINED}. "
         "PSNR of the regions: the road PilotNet reads (its road crop) and everything above it (sky and far "
         "scenery; the simulator's clear weather has a sunny blue sky there, its rain an overcast grey one).",
         "",

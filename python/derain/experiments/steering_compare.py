@@ -17,6 +17,7 @@ interval is narrower than the truth; draws that disagree in sign say more than a
 from __future__ import annotations
 
 import csv
+import json
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +51,22 @@ def r_squared_difference(
         seed=seed,
     )
     return diff, interval
+
+
+def measured_model(path: str | Path) -> str | None:
+    """Which deraining model a report folder's frames were measured with, from the ``steering.json``
+    beside them (``None`` without one): a comparison names it, since a folder such as ``reports/``
+    is measured again whenever another model ships."""
+    path = Path(path)
+    results = (path if path.is_dir() else path.parent) / "steering.json"
+    try:
+        derain = json.loads(results.read_text())["models"]["derain"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    provenance = derain.get("provenance") or {}
+    facts = [f"run {provenance['run']}" if provenance.get("run") else None, provenance.get("created")]
+    described = ", ".join(f for f in facts if f)
+    return f"`{derain.get('path')}`" + (f" ({described})" if described else "")
 
 
 def read_frames(path: str | Path) -> list[dict[str, str]]:
@@ -192,12 +209,26 @@ def _verdict(row: dict[str, Any]) -> str:
     return " better" if better else " worse" if worse else ""
 
 
-def compare_markdown(result: dict[str, Any], base_name: str, candidate_name: str) -> str:
+def compare_markdown(
+    result: dict[str, Any],
+    base_name: str,
+    candidate_name: str,
+    base_model: str | None = None,
+    candidate_model: str | None = None,
+) -> str:
     lines = [
         f"Paired over {result['frames']} frames, candidate `{candidate_name}` minus base `{base_name}`; "
         f"95% percentile bootstrap interval of the mean difference ({result['draws']:,} draws, seed "
         f"{result['seed']}).",
         "",
+    ]
+    if base_model or candidate_model:
+        lines += [
+            f"- base: deraining model {base_model or 'not recorded'}",
+            f"- candidate: deraining model {candidate_model or 'not recorded'}",
+            "",
+        ]
+    lines += [
         "| | base | candidate | difference [95% interval] | frames where the candidate is better |",
         "|---|---:|---:|---:|---:|",
     ]
