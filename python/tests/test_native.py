@@ -72,6 +72,32 @@ def test_strided_views_give_the_same_result_as_copies():
         np.testing.assert_array_equal(contract.prepare_frame(view), contract.prepare_frame(view.copy()))
 
 
+def test_fortran_ordered_frames_and_tensors_are_read_in_row_major_order(models):
+    # a transposed frame's buffer is contiguous column by column: read as rows it was another image
+    grey = random_frame((400, 300), seed=11)
+    for view in (grey.T, np.asfortranarray(random_frame((300, 400, 3), seed=12))):
+        assert view.flags["F_CONTIGUOUS"] and not view.flags["C_CONTIGUOUS"]
+        np.testing.assert_array_equal(
+            contract.prepare_frame(view), contract.prepare_frame(view.copy(order="C"))
+        )
+    tensor = contract.frame_tensor(random_frame((256, 256, 3), seed=13))
+    np.testing.assert_array_equal(
+        contract.output_to_image(np.asfortranarray(tensor)), contract.output_to_image(tensor)
+    )
+    steerer = derain.Steerer(models["pilotnet"].path)
+    yuv = contract.steering_input(random_frame((256, 256, 3), seed=14))[None]
+    assert steerer.run_tensor(np.asfortranarray(yuv)) == pytest.approx(steerer.run_tensor(yuv), abs=1e-4)
+
+
+def test_a_float_tensor_at_an_odd_byte_offset_is_copied_not_a_panic():
+    tensor = contract.frame_tensor(random_frame((256, 256, 3), seed=15))
+    buffer = np.zeros(tensor.nbytes + 1, np.uint8)
+    buffer[1:] = tensor.view(np.uint8).ravel()
+    unaligned = np.frombuffer(buffer.data, np.float32, count=tensor.size, offset=1).reshape(tensor.shape)
+    assert not unaligned.flags["ALIGNED"]
+    np.testing.assert_array_equal(contract.output_to_image(unaligned), contract.output_to_image(tensor))
+
+
 def test_steering_input_is_yuv_of_the_road_crop():
     grey = np.full((256, 256, 3), 100, dtype=np.uint8)
     yuv = contract.steering_input(grey)
@@ -105,6 +131,15 @@ def test_default_contracts_are_the_documented_ones():
     assert steering["input"]["shape"] == [1, 3, 66, 200]
     with pytest.raises(derain.InputError, match="unknown contract kind"):
         contract.default_contract("banana")
+    # each bad argument named for what it is (the frames were checked before the kind)
+    with pytest.raises(derain.InputError, match="unknown contract kind"):
+        derain.default_contract_json("banana", 3)
+    with pytest.raises(derain.InputError, match="at least 1"):
+        derain.default_contract_json("steering", 0)
+    with pytest.raises(derain.InputError, match="frames 17"):
+        derain.default_contract_json("derain", 17)
+    with pytest.raises(derain.InputError, match="only a derain model"):
+        derain.default_contract_json("steering", 3)
 
 
 @pytest.mark.parametrize(
@@ -173,6 +208,10 @@ def test_both_vector_widths_compute_the_same(models):
         np.testing.assert_allclose(engine(models[key].path).run_tensor(x), outputs[0], rtol=0, atol=1e-4)
     with pytest.raises(derain.InputError, match="vector_lanes must be 8 or 16, not 4"):
         derain.Derainer(models["derain_net"].path, vector_lanes=4)
+    # the documented InputError, not pyo3's OverflowError or TypeError
+    for bad in (-1, 2**70, 8.0, "8"):
+        with pytest.raises(derain.InputError, match="vector_lanes"):
+            derain.Steerer(models["pilotnet"].path, vector_lanes=bad)
 
 
 def test_info_is_a_dict_with_contract_and_provenance(models):
@@ -249,6 +288,11 @@ def test_input_errors_from_engines(models):
         derainer.run_tensor(np.zeros((1, 3, 66, 200), np.float32))
     with pytest.raises(derain.InputError, match="max_pixels"):
         derain.Derainer(models["derain_net"].path, max_pixels=0)
+    for bad in (-1, 2**70, 1.5):
+        with pytest.raises(derain.InputError, match="max_pixels must be a positive whole number"):
+            derain.Derainer(models["derain_net"].path, max_pixels=bad)
+        with pytest.raises(derain.InputError, match="max_pixels"):
+            derain.decode_image(b"", max_pixels=bad)
 
 
 def test_a_huge_broadcast_view_is_refused_before_its_pixels_are_copied(models):

@@ -40,7 +40,7 @@ pub(crate) fn image_from_array(
     limits
         .check_pixels(width, height)
         .map_err(|err| to_py_err(frame.py(), err))?;
-    let pixels = contiguous_bytes(&array.cast::<PyArrayDyn<u8>>()?.readonly());
+    let pixels = row_major(&array.cast::<PyArrayDyn<u8>>()?.readonly());
     let wrong_size = || {
         invalid_input(format!(
             "frame of shape {shape:?} has an inconsistent buffer"
@@ -84,11 +84,16 @@ pub(crate) fn tensor_from_array(
             untyped.dtype()
         ))
     })?;
+    // A float32 view at an odd byte offset (np.frombuffer(..., offset=1)) cannot be read in place:
+    // numpy copies it into a fresh, aligned buffer first.
+    let aligned: bool = typed.getattr("flags")?.getattr("aligned")?.extract()?;
+    let typed = if aligned {
+        typed.clone()
+    } else {
+        typed.call_method0("copy")?.cast_into::<PyArrayDyn<f32>>()?
+    };
     let readonly = typed.readonly();
-    Ok(match readonly.as_slice() {
-        Ok(values) => values.to_vec(),
-        Err(_) => readonly.as_array().iter().copied().collect(),
-    })
+    Ok(row_major(&readonly))
 }
 
 /// An RGB image as an HxWx3 uint8 array that takes over the image's buffer.
@@ -135,11 +140,13 @@ fn checked_array<'a, 'py>(
     Ok(array)
 }
 
-fn contiguous_bytes(array: &numpy::PyReadonlyArrayDyn<'_, u8>) -> Vec<u8> {
+/// The values of an aligned array in row-major (C) order: at once from a C-ordered buffer, else
+/// gathered element by element (a crop, a BGR->RGB flip, a transposed or Fortran-ordered array,
+/// whose buffer numpy also calls contiguous but holds column by column).
+fn row_major<T: numpy::Element + Copy>(array: &numpy::PyReadonlyArrayDyn<'_, T>) -> Vec<T> {
     match array.as_slice() {
-        Ok(bytes) => bytes.to_vec(),
-        // A strided view (a crop, a BGR->RGB flip): gathered in row-major order.
-        Err(_) => array.as_array().iter().copied().collect(),
+        Ok(values) if array.is_c_contiguous() => values.to_vec(),
+        _ => array.as_array().iter().copied().collect(),
     }
 }
 

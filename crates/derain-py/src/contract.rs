@@ -4,7 +4,7 @@
 //! out of numpy while attached, runs the core detached (other threads keep going), and keeps no
 //! state between calls: nothing to break across a fork.
 
-use derain_core::{Contract, Limits};
+use derain_core::{Contract, ContractKind, Limits};
 use numpy::{PyArray3, PyArrayDyn};
 use pyo3::prelude::*;
 
@@ -15,13 +15,19 @@ use crate::errors::{invalid_input, to_py_err};
 /// `frames` > 1 makes a temporal derain model's (a window of that many frames).
 #[pyfunction]
 #[pyo3(signature = (kind, frames = 1))]
-pub(crate) fn default_contract_json(py: Python<'_>, kind: &str, frames: u32) -> PyResult<String> {
-    let contract = match (kind, frames) {
-        (_, 1) => default_contract(kind)?,
-        ("derain", _) => {
-            Contract::default_derain_window(frames).map_err(|err| to_py_err(py, err))?
+pub(crate) fn default_contract_json(kind: &str, frames: u32) -> PyResult<String> {
+    let single = default_contract(kind)?;
+    let contract = match (single.kind, frames) {
+        (_, 1) => single,
+        (_, 0) => {
+            return Err(invalid_input(
+                "frames must be at least 1 (the current frame)".to_owned(),
+            ))
         }
-        _ => {
+        // an argument out of range (frames past the largest window), not a model's bad contract
+        (ContractKind::Derain, _) => Contract::default_derain_window(frames)
+            .map_err(|err| invalid_input(format!("frames {frames}: {err}")))?,
+        (ContractKind::Steering, _) => {
             return Err(invalid_input(format!(
                 "frames {frames}: only a derain model reads a window of frames"
             )))

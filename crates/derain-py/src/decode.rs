@@ -17,9 +17,9 @@ use crate::errors::to_py_err;
 pub(crate) fn decode_image<'py>(
     py: Python<'py>,
     data: &[u8],
-    max_pixels: Option<u64>,
+    max_pixels: Option<Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyArray3<u8>>> {
-    let limits = limits(max_pixels)?;
+    let limits = limits(max_pixels.as_ref())?;
     let rgb = py
         .detach(|| core_decode_image(data, &limits).map(|image| image.into_rgb8()))
         .map_err(|err| to_py_err(py, err))?;
@@ -34,9 +34,9 @@ pub(crate) fn decode_image<'py>(
 pub(crate) fn decode_and_prepare<'py>(
     py: Python<'py>,
     data: &[u8],
-    max_pixels: Option<u64>,
+    max_pixels: Option<Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyArray3<u8>>> {
-    let limits = limits(max_pixels)?;
+    let limits = limits(max_pixels.as_ref())?;
     let contract = Contract::default_derain();
     let prepared = py
         .detach(|| {

@@ -19,8 +19,27 @@ use pyo3::types::PyDict;
 use crate::arrays::{image_from_array, rgb_to_array, tensor_from_array, tensor_to_array};
 use crate::errors::{invalid_input, to_py_err};
 
-pub(crate) fn limits(max_pixels: Option<u64>) -> PyResult<Limits> {
-    match max_pixels {
+/// A keyword argument that must be a whole number of `0..=u64::MAX`, read so that anything else
+/// (a negative or huge int, a float, a string) is the `InputError` the stubs promise rather than
+/// pyo3's `OverflowError` or `TypeError`.
+fn whole_number(value: Option<&Bound<'_, PyAny>>, name: &str) -> PyResult<Option<u64>> {
+    value
+        .map(|value| {
+            value.extract::<u64>().map_err(|_| {
+                let shown = value
+                    .repr()
+                    .map_or_else(|_| "?".to_owned(), |r| r.to_string());
+                invalid_input(format!(
+                    "{name} must be a positive whole number, not {shown}"
+                ))
+            })
+        })
+        .transpose()
+}
+
+/// The engine's limits for a `max_pixels` keyword (the core's default without one).
+pub(crate) fn limits(max_pixels: Option<&Bound<'_, PyAny>>) -> PyResult<Limits> {
+    match whole_number(max_pixels, "max_pixels")? {
         Some(0) => Err(invalid_input("max_pixels must be positive".to_owned())),
         Some(max_pixels) => Ok(Limits {
             max_pixels,
@@ -40,11 +59,11 @@ pub(crate) fn direct_vectors() -> String {
 /// The load options for `vector_lanes`: the core's defaults, or the direct ops' loops laid out
 /// for 8 (AVX2) or 16 (AVX-512) lanes per vector, so a benchmark can time both widths in one
 /// process (`scripts/bench_core.py`).
-fn load_options(vector_lanes: Option<usize>) -> PyResult<LoadOptions> {
-    match vector_lanes {
+fn load_options(vector_lanes: Option<&Bound<'_, PyAny>>) -> PyResult<LoadOptions> {
+    match whole_number(vector_lanes, "vector_lanes")? {
         None => Ok(LoadOptions::default()),
         Some(lanes @ (8 | 16)) => Ok(LoadOptions {
-            direct_lanes: lanes,
+            direct_lanes: lanes as usize,
             ..LoadOptions::default()
         }),
         Some(other) => Err(invalid_input(format!(
@@ -57,8 +76,8 @@ fn load_options(vector_lanes: Option<usize>) -> PyResult<LoadOptions> {
 /// for (`max_pixels`, `vector_lanes`); `Derainer` and `Steerer` differ only in `load`.
 fn load_engine<T: Send>(
     py: Python<'_>,
-    max_pixels: Option<u64>,
-    vector_lanes: Option<usize>,
+    max_pixels: Option<&Bound<'_, PyAny>>,
+    vector_lanes: Option<&Bound<'_, PyAny>>,
     load: impl FnOnce(Limits, &LoadOptions) -> derain_core::Result<T> + Send,
 ) -> PyResult<T> {
     let limits = limits(max_pixels)?;
@@ -126,9 +145,10 @@ impl PyDerainer {
     fn new(
         py: Python<'_>,
         path: PathBuf,
-        max_pixels: Option<u64>,
-        vector_lanes: Option<usize>,
+        max_pixels: Option<Bound<'_, PyAny>>,
+        vector_lanes: Option<Bound<'_, PyAny>>,
     ) -> PyResult<Self> {
+        let (max_pixels, vector_lanes) = (max_pixels.as_ref(), vector_lanes.as_ref());
         let inner = load_engine(py, max_pixels, vector_lanes, |limits, options| {
             Derainer::load_with(&path, limits, options)
         })?;
@@ -226,9 +246,10 @@ impl PySteerer {
     fn new(
         py: Python<'_>,
         path: PathBuf,
-        max_pixels: Option<u64>,
-        vector_lanes: Option<usize>,
+        max_pixels: Option<Bound<'_, PyAny>>,
+        vector_lanes: Option<Bound<'_, PyAny>>,
     ) -> PyResult<Self> {
+        let (max_pixels, vector_lanes) = (max_pixels.as_ref(), vector_lanes.as_ref());
         let inner = load_engine(py, max_pixels, vector_lanes, |limits, options| {
             Steerer::load_with(&path, limits, options)
         })?;
@@ -313,9 +334,9 @@ impl PyPipeline {
         py: Python<'_>,
         model: PathBuf,
         steering_model: PathBuf,
-        max_pixels: Option<u64>,
+        max_pixels: Option<Bound<'_, PyAny>>,
     ) -> PyResult<Self> {
-        let limits = limits(max_pixels)?;
+        let limits = limits(max_pixels.as_ref())?;
         let inner = py
             .detach(|| {
                 Pipeline::new(
@@ -369,12 +390,15 @@ impl PyPipeline {
         output_dict(py, output)
     }
 
-    /// Forgets the stream `run_stream` has seen: its next frame starts a new one.
-    fn reset(&self) {
-        self.history
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .reset();
+    /// Forgets the stream `run_stream` has seen: its next frame starts a new one. Waits, without
+    /// the GIL, for a `run_stream` in another thread to finish with the history.
+    fn reset(&self, py: Python<'_>) {
+        py.detach(|| {
+            self.history
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner)
+                .reset()
+        });
     }
 
     /// How many consecutive frames the deraining model reads (1, or K for a temporal model).
