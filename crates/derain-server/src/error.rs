@@ -183,10 +183,11 @@ impl IntoResponse for ApiError {
                 .insert(header::RETRY_AFTER, HeaderValue::from(RETRY_AFTER_SECS));
         }
         if matches!(self, ApiError::UpgradeRequired { .. }) {
-            // RFC 9110: a 426 names the protocol to upgrade to.
-            response
-                .headers_mut()
-                .insert(header::UPGRADE, HeaderValue::from_static("websocket"));
+            // RFC 9110: a 426 names the protocol to upgrade to; RFC 6455: and the WebSocket
+            // version the server speaks (a client sending another one learns it here).
+            let headers = response.headers_mut();
+            headers.insert(header::UPGRADE, HeaderValue::from_static("websocket"));
+            headers.insert(header::SEC_WEBSOCKET_VERSION, HeaderValue::from_static("13"));
         }
         response
     }

@@ -224,6 +224,7 @@ async fn bad_queries_and_plain_gets_are_refused() {
     let response = reqwest::get(server.url("/stream")).await.unwrap();
     assert_eq!(response.status(), 426);
     assert_eq!(response.headers()["upgrade"], "websocket");
+    assert_eq!(response.headers()["sec-websocket-version"], "13");
     let body: Value = response.json().await.unwrap();
     assert_eq!(body["error"]["code"], "upgrade_required");
 }
