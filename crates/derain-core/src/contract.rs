@@ -73,6 +73,10 @@ pub const MAX_FRAMES: u32 = 16;
 /// values), a 16-frame window at 1024×1024 and a 64-channel map at 1024×1024 all fit.
 pub const MAX_TENSOR_VALUES: usize = 1 << 26;
 
+/// What [`MAX_TENSOR_VALUES`] is, in the words every refusal of a tensor over it uses.
+pub(crate) const TENSOR_LIMIT_TEXT: &str =
+    "more than 2^26 values (256 MiB of float32), the most one tensor may hold";
+
 fn one_frame() -> u32 {
     1
 }
@@ -652,8 +656,7 @@ fn check_tensor_size(shape: &[usize], field: &str) -> Result<()> {
         return Ok(());
     }
     Err(Error::malformed(format!(
-        "{field} {shape:?} holds more than {MAX_TENSOR_VALUES} values (256 MiB of float32), the \
-         most one tensor may"
+        "{field} {shape:?} holds {TENSOR_LIMIT_TEXT}"
     )))
 }
 
@@ -784,7 +787,7 @@ mod tests {
     fn refuses_tensors_too_large_to_allocate_per_frame() {
         let mut huge_output = Contract::default_derain();
         huge_output.output.shape = vec![1, 3, 256_000, 256_000];
-        assert!(malformed_reason(&huge_output.to_json()).contains("256 MiB"));
+        assert!(malformed_reason(&huge_output.to_json()).contains(TENSOR_LIMIT_TEXT));
         let mut huge_steering_input = Contract::default_steering();
         huge_steering_input.input.shape = vec![1, 3, 16_384, 16_384];
         assert!(malformed_reason(&huge_steering_input.to_json()).contains("input.shape"));
@@ -808,6 +811,13 @@ mod tests {
         large.input.shape = vec![1, 3, 4096, 4096];
         large.output.shape = vec![1, 3, 4096, 4096];
         assert!(large.validate().is_ok());
+    }
+
+    #[test]
+    fn the_tensor_limit_is_the_one_its_refusals_name() {
+        assert_eq!(MAX_TENSOR_VALUES, 1 << 26);
+        assert_eq!(MAX_TENSOR_VALUES * std::mem::size_of::<f32>(), 256 << 20);
+        assert!(TENSOR_LIMIT_TEXT.contains("2^26") && TENSOR_LIMIT_TEXT.contains("256 MiB"));
     }
 
     /// Two finite ends whose difference is not finite would scale every input to NaN and every

@@ -441,32 +441,38 @@ fn check_value(
     Ok(())
 }
 
-/// Fixes the input to the contract's concrete shape, checks the inferred output shape, and
-/// optimises.
-/// Refuses a graph in which some tensor, for the contract's input shape, holds more than
-/// [`crate::contract::MAX_TENSOR_VALUES`] values: each would be allocated on every frame.
+/// Refuses a typed graph (its input fixed to the contract's shape) in which some tensor holds
+/// more than [`crate::contract::MAX_TENSOR_VALUES`] values, each allocated on every frame, or
+/// whose size is still unknown: with the input fixed, only a shape computed from the data (a
+/// `NonZero`, a `Range` or `Tile` fed from values) stays symbolic, and it could be any size
+/// when the first frame arrives, past what a failed allocation's abort would let us refuse.
 fn check_tensor_sizes(path: &Path, typed: &TypedModel) -> Result<()> {
     for node in typed.nodes() {
         for output in &node.outputs {
-            let Some(shape) = output.fact.shape.as_concrete() else {
+            let shape = output.fact.shape.as_concrete();
+            if shape.is_some_and(crate::contract::fits_in_a_tensor) {
                 continue;
-            };
-            if !crate::contract::fits_in_a_tensor(shape) {
-                return Err(mismatch(
-                    path,
-                    format!(
-                        "node `{}` makes a tensor of shape {shape:?}, more than {} values (256 \
-                         MiB of float32), the most one tensor may hold",
-                        node.name,
-                        crate::contract::MAX_TENSOR_VALUES
-                    ),
-                ));
             }
+            let reason = match shape {
+                Some(shape) => format!(
+                    "node `{}` makes a tensor of shape {shape:?}: {}",
+                    node.name,
+                    crate::contract::TENSOR_LIMIT_TEXT
+                ),
+                None => format!(
+                    "node `{}` makes a tensor whose shape {:?} depends on the frame's values, so \
+                     its size is unknown until it runs",
+                    node.name, output.fact.shape
+                ),
+            };
+            return Err(mismatch(path, reason));
         }
     }
     Ok(())
 }
 
+/// Fixes the input to the contract's concrete shape, checks the inferred output shape and the
+/// size of every tensor, and optimises.
 fn build_plan(
     path: &Path,
     model: InferenceModel,

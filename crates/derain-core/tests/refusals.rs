@@ -9,6 +9,7 @@ use common::{
 };
 use derain_core::image::{DynamicImage, RgbImage};
 use derain_core::{decode_image, Contract, Derainer, Error, ErrorKind, Limits, Pipeline, Steerer};
+use tract_onnx::pb;
 
 fn derainer_error(path: &std::path::Path) -> Error {
     Derainer::load(path, Limits::default()).expect_err("the model must be refused")
@@ -169,7 +170,10 @@ fn a_transposed_convolution_whose_weight_dims_are_negative() {
         matches!(err.kind(), ErrorKind::NotOnnx | ErrorKind::ContractMismatch),
         "{err}"
     );
-    assert!(err.to_string().contains("negative_dims.onnx"), "{err}");
+    let message = err.to_string();
+    assert!(message.contains("negative_dims.onnx"), "{message}");
+    // refused by the dims check and tract, not by the panic guard catching an out-of-bounds read
+    assert!(!message.contains("tract failed on the graph"), "{message}");
 }
 
 /// A graph that, for the contract's small input, makes a tensor of 805 M values inside (a 64x
@@ -195,6 +199,37 @@ fn a_graph_with_a_tensor_too_large_to_allocate_per_frame() {
     assert!(
         message.contains("balloon.onnx") && message.contains("[1, 3, 16384, 16384]"),
         "{message}"
+    );
+}
+
+/// A tensor whose size only the frame's values decide (the positions of its non-zero values):
+/// it could be any size when the first frame arrives, so the load refuses it.
+#[test]
+fn a_graph_with_a_tensor_whose_size_depends_on_the_frame() {
+    let contract = Contract::default_derain();
+    let int = |name: &str, value: i64| pb::AttributeProto {
+        name: name.into(),
+        r#type: pb::attribute_proto::AttributeType::Int as i32,
+        i: value,
+        ..Default::default()
+    };
+    let path = graph_model(
+        "data_dependent.onnx",
+        vec![
+            node("NonZero", &["rainy"], "positions", vec![]),
+            node("Size", &["positions"], "count", vec![]),
+            node("Cast", &["count"], "count_f", vec![int("to", 1)]),
+            node("Mul", &["count_f", "zero"], "nothing", vec![]),
+            node("Add", &["rainy", "nothing"], "derained", vec![]),
+        ],
+        vec![floats("zero", &[], &[0.0])],
+        &contract,
+    );
+    let err = derainer_error(&path);
+    assert_eq!(err.kind(), ErrorKind::ContractMismatch, "{err}");
+    assert!(
+        err.to_string().contains("depends on the frame's values"),
+        "{err}"
     );
 }
 
