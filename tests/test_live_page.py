@@ -253,5 +253,6 @@ def test_the_page_says_when_the_server_is_full_and_keeps_few_frames_unanswered(c
                 most = max(most, page.eval("window.derainDemo.sentCount - window.derainDemo.nextUnanswered"))
                 time.sleep(0.1)
             sent, shown = page.eval("[window.derainDemo.sentCount, window.derainDemo.shown]")
-            assert most <= 4, f"{most} frames waited for an answer at once"
-            assert sent - shown <= 4, (sent, shown)
+            # one worker: the server's window of a stream is 2 frames
+            assert most <= 2, f"{most} frames waited for an answer at once"
+            assert sent - shown <= 2, (sent, shown)

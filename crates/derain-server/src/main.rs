@@ -32,13 +32,14 @@ struct Args {
     #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u16).range(1..))]
     queue: u16,
     /// Largest request body in bytes (and largest WebSocket message).
-    #[arg(long, default_value_t = 16 * 1024 * 1024)]
+    #[arg(long, default_value_t = derain_server::DEFAULT_MAX_BODY)]
     max_body: usize,
     /// Largest image in pixels (width × height), checked before decoding.
     #[arg(long, default_value_t = Limits::DEFAULT_MAX_PIXELS)]
     max_pixels: u64,
     /// Seconds a request may take (reading its body: 408 past it; processing: 503); at most a
-    /// day.
+    /// day. On /stream: a message must arrive, and a result be taken, within it; pings go every
+    /// half of it, and a client silent for it is closed (1008).
     #[arg(long, default_value = "30", value_parser = derain_server::seconds::parse)]
     timeout: Duration,
     /// WebSocket streams open at once; the next gets 503 before its upgrade. Each may hold its

@@ -183,7 +183,8 @@ async fn a_silent_client_loses_its_place_and_an_idle_one_keeps_it() {
         pipeline(),
         Settings {
             max_streams: 2,
-            timeout: std::time::Duration::from_millis(400),
+            // short, but ten times what a polled client needs to answer a ping on a busy host
+            timeout: std::time::Duration::from_secs(1),
             ..settings()
         },
     )
@@ -195,7 +196,7 @@ async fn a_silent_client_loses_its_place_and_an_idle_one_keeps_it() {
     let url = format!("ws://{}/stream", server.addr);
     let idle_reader = tokio::spawn(async move {
         let mut pings = 0;
-        while pings < 6 {
+        while pings < 4 {
             match idle.next().await {
                 Some(Ok(Message::Ping(_))) => pings += 1,
                 other => panic!("the idle stream ended or sent {other:?}"),

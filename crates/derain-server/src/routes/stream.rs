@@ -11,10 +11,12 @@
 //! message then says what the window held (`window`).
 //!
 //! A stream holds one of `--max-streams` places, so a client that stops talking must not keep
-//! it: the server pings a client it is waiting on, and closes the stream (1008) when nothing,
-//! not even a pong, has come from it for `--timeout`; a result the client does not take within
-//! `--timeout` closes it too. A message over `--max-body` is answered with a 413
-//! `body_too_large` failure and the stream closes (1009).
+//! it. The server pings every half `--timeout`; at a ping, a stream whose client it is waiting on
+//! and from which nothing, not even a pong, has come for `--timeout` is closed (1008), so a
+//! silent client goes within one and a half timeouts. Like a POST's body, each message must so
+//! arrive within `--timeout` (a browser cannot answer a ping in the middle of one). A result
+//! the client does not take within `--timeout` drops the connection. A message over
+//! `--max-body` is answered with a 413 `body_too_large` failure and the stream closes (1009).
 //!
 //! Up to [`Pool::stream_window`](crate::pool::Pool::stream_window) frames of one stream are in
 //! the workers at once, so one stream uses every core. Beyond that, the policy decides:
@@ -175,10 +177,11 @@ async fn run(socket: WebSocket, state: AppState, policy: Policy, format: ImageFo
     tokio::pin!(shutdown);
     // When the client was last heard from, counting only the time the server waits on it.
     let mut heard = Instant::now();
-    let ping_every = state.timeout / 2;
+    // never a zero period (`interval_at` panics on one), whatever `--timeout` is
+    let ping_every = (state.timeout / 2).max(std::time::Duration::from_millis(1));
     let mut pings = tokio::time::interval_at(tokio::time::Instant::now() + ping_every, ping_every);
     pings.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let sink = &mut Peer {
+    let sink = &mut TimedSink {
         sink: &mut socket_sink,
         timeout: state.timeout,
     };
@@ -289,12 +292,12 @@ async fn run(socket: WebSocket, state: AppState, policy: Policy, format: ImageFo
 
 /// The sending half of a stream, where every send gives up after the timeout: a client that
 /// takes no results must not hold its place (and its finished frames) forever.
-struct Peer<'a> {
+struct TimedSink<'a> {
     sink: &'a mut futures_util::stream::SplitSink<WebSocket, Message>,
     timeout: std::time::Duration,
 }
 
-impl Peer<'_> {
+impl TimedSink<'_> {
     async fn send(&mut self, message: Message) -> Result<(), axum::Error> {
         match tokio::time::timeout(self.timeout, self.sink.send(message)).await {
             Ok(sent) => sent,
@@ -335,7 +338,11 @@ fn is_message_too_long(err: &axum::Error) -> bool {
     false
 }
 
-async fn send_result(sink: &mut Peer<'_>, done: Done, dropped: u64) -> Result<(), axum::Error> {
+async fn send_result(
+    sink: &mut TimedSink<'_>,
+    done: Done,
+    dropped: u64,
+) -> Result<(), axum::Error> {
     match done.result {
         Ok(result) => {
             let message = FrameMessage {
@@ -356,7 +363,7 @@ async fn send_result(sink: &mut Peer<'_>, done: Done, dropped: u64) -> Result<()
 }
 
 async fn send_failure(
-    sink: &mut Peer<'_>,
+    sink: &mut TimedSink<'_>,
     frame: Option<u64>,
     err: &ApiError,
     dropped: u64,

@@ -85,8 +85,9 @@ struct Args {
 /// load test on one machine runs, and far inside what the channels and threads they become allow.
 const MAX_CLIENTS: usize = 1024;
 
-/// The in-process server's `--max-body`: a `--frame` file must fit in one request.
-const MAX_BODY: usize = 16 * 1024 * 1024;
+/// The in-process server's `--max-body` (the server's default): a `--frame` file must fit in one
+/// request.
+const MAX_BODY: usize = derain_server::DEFAULT_MAX_BODY;
 
 /// A count flag of 1 to `max`. Zero made stages print NaN rows (or the soak spin in a tight
 /// loop), and a huge one panicked creating a channel or the server's threads; clap now says why.
