@@ -81,7 +81,7 @@ def decode_image(data: bytes, max_pixels: int | None = None) -> _Frame:
     the library Pillow uses) to an (H, W, 3) uint8 RGB array; grey and RGBA are converted.
 
     Raises ImageError for corrupt, unsupported or empty data, or more than ``max_pixels`` pixels
-    (default: the engine's limit, an 8K frame), InputError for ``max_pixels`` = 0."""
+    (default: the engine's limit, an 8K frame), InputError for a ``max_pixels`` that is not a positive whole number."""
 
 def decode_and_prepare(data: bytes, max_pixels: int | None = None) -> _Frame:
     """PNG or JPEG bytes to the prepared (256, 256, 3) uint8 frame the way the service takes a frame
@@ -89,7 +89,7 @@ def decode_and_prepare(data: bytes, max_pixels: int | None = None) -> _Frame:
     ``prepare_frame(decode_image(data))``.
 
     Raises ImageError as ``decode_image`` and ``prepare_frame`` do (corrupt or unsupported data,
-    too many pixels, a short side below 256), InputError for ``max_pixels`` = 0."""
+    too many pixels, a short side below 256), InputError for a ``max_pixels`` that is not a positive whole number."""
 
 def prepare_frame(frame: _Frame) -> _Frame:
     """Centre crop to a square and triangle resize to (256, 256, 3) uint8 RGB.
@@ -149,7 +149,9 @@ class Derainer:
         self, path: _StrPath, *, max_pixels: int | None = None, vector_lanes: int | None = None
     ) -> None:
         """``vector_lanes``: the direct convolution loops' lanes per vector, 8 (AVX2) or 16 (AVX-512);
-        None is this CPU's default (``direct_vectors()``). Raises InputError for any other value."""
+        None is this CPU's default (``direct_vectors()``). ``max_pixels``: the largest frame taken,
+        in pixels (default: the engine's limit). Raises InputError for any other ``vector_lanes`` or a
+        ``max_pixels`` that is not a positive whole number."""
     @property
     def path(self) -> Path: ...
     def derain(self, frame: _Frame) -> _Frame:

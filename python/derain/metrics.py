@@ -46,14 +46,17 @@ def mse(a: ArrayLike, b: ArrayLike) -> torch.Tensor:
     return ((x - y) ** 2).flatten(1).mean(dim=1)
 
 
-def psnr(a: ArrayLike, b: ArrayLike, data_range: float = 1.0, eps: float = 1e-12) -> torch.Tensor:
-    """Peak signal-to-noise ratio in dB per image (identical images are capped by ``eps``)."""
-    return 10.0 * torch.log10(data_range**2 / mse(a, b).clamp_min(eps))
-
+#: The smallest MSE :func:`psnr` divides by, so that identical images get a finite number.
+PSNR_MSE_FLOOR = 1e-12
 
 #: What :func:`psnr` gives two identical images in [0, 1] (its MSE floor): a cap, not a measurement.
 #: Two 8-bit frames that differ in one value of one pixel already score below 102 dB at 256x256.
-IDENTICAL_PSNR = 120.0
+IDENTICAL_PSNR = -10.0 * math.log10(PSNR_MSE_FLOOR)
+
+
+def psnr(a: ArrayLike, b: ArrayLike, data_range: float = 1.0, eps: float = PSNR_MSE_FLOOR) -> torch.Tensor:
+    """Peak signal-to-noise ratio in dB per image (identical images are capped by ``eps``)."""
+    return 10.0 * torch.log10(data_range**2 / mse(a, b).clamp_min(eps))
 
 
 def psnr_text(value: float, digits: int = 2) -> str:
@@ -64,8 +67,12 @@ def psnr_text(value: float, digits: int = 2) -> str:
 #: How the reports' PSNR and SSIM are defined, said once for every report that prints them.
 SCORES_DEFINED = (
     "the mean over the frames of each frame's PSNR (dB, data range 1) and SSIM (Wang et al. 2004: an "
-    "11×11 Gaussian window, σ 1.5, valid positions, each RGB channel, averaged)"
+    f"{SSIM_WINDOW}×{SSIM_WINDOW} Gaussian window, σ {SSIM_SIGMA}, valid positions, each RGB channel, "
+    "averaged)"
 )
+
+#: What a report's `identical` (:func:`psnr_text`) means.
+IDENTICAL_DEFINED = "`identical`: the frame is the clean one, bit for bit (its PSNR has no bound)"
 
 
 def _gaussian_taps(size: int, sigma: float, like: torch.Tensor) -> torch.Tensor:

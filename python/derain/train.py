@@ -872,26 +872,30 @@ def same_weights(arch: Any, other: Any) -> bool:
 
 
 def weightless_changes(source: Any, arch: Any) -> str | None:
-    """How a run's guided output (the ``WEIGHTLESS_ARCH`` settings) differs from that of the model it
-    starts from, in words (``None`` when it is the same): allowed, since it holds no weights, but easy
-    to do by mistake, such as fine-tuning the guided shipped model without its guided output."""
+    """How a run's guided output (the ``WEIGHTLESS_ARCH`` settings, defaults filled in) differs from
+    that of the model it starts from, in words (``None`` when it is the same): allowed, since it holds
+    no weights, but easy to do by mistake, such as fine-tuning the guided shipped model without its
+    guided output."""
+    defaults = {key: getattr(DerainNetConfig, key) for key in WEIGHTLESS_ARCH}
 
-    def guided(a: Any) -> str:
+    def guided(a: Any) -> dict[str, Any] | None:
         if not isinstance(a, dict) or not a.get("guided_radius"):
-            return "none"
-        eps = a.get("guided_eps", DerainNetConfig.guided_eps)
-        return f"radius {a['guided_radius']}, eps {eps:g}, scale {a.get('guided_scale', 1)}"
+            return None  # no guided output: the other settings mean nothing
+        return {key: a.get(key, defaults[key]) for key in WEIGHTLESS_ARCH}
+
+    def words(g: dict[str, Any] | None) -> str:
+        return "none" if g is None else ", ".join(f"{k.removeprefix('guided_')} {v:g}" for k, v in g.items())
 
     before, after = guided(source), guided(arch)
-    return None if before == after else f"guided output {before} -> {after}"
+    return None if before == after else f"guided output {words(before)} -> {words(after)}"
 
 
 def note_weightless_changes(init_from: str, source: Any, arch: Any) -> None:
     changed = weightless_changes(source, arch)
     if changed and is_main():
         print(
-            f"note: --init-from {init_from} differs in settings without weights ({changed}); pass the "
-            "same --guided-* flags to keep its architecture",
+            f"note: --init-from {init_from} and this run differ in what holds no weights ({changed}), so the "
+            "fine-tune goes on; to keep the source's architecture, pass its --guided-* flags",
             flush=True,
         )
 

@@ -749,6 +749,10 @@ def test_steering_compare_pairs_frames(tmp_path):
         sc.measured_model(tmp_path / "base") == "`models/derain.onnx` (run product-w16r, 2026-12-15T14:32Z)"
     )
     assert sc.measured_model(tmp_path / "cand") is None
+    for odd in ({"models": {"derain": "models/derain.onnx"}}, {"models": {"derain": {"provenance": 3}}}):
+        (tmp_path / "cand" / "steering.json").write_text(json.dumps(odd))
+        assert sc.measured_model(tmp_path / "cand") is None
+    (tmp_path / "cand" / "steering.json").unlink()
     text = sc.compare_markdown(result, "base", "cand", sc.measured_model(tmp_path / "base"), None)
     assert "- base: deraining model `models/derain.onnx` (run product-w16r" in text
     assert "- candidate: deraining model not recorded" in text

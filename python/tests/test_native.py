@@ -131,7 +131,7 @@ def test_default_contracts_are_the_documented_ones():
     assert steering["input"]["shape"] == [1, 3, 66, 200]
     with pytest.raises(derain.InputError, match="unknown contract kind"):
         contract.default_contract("banana")
-    # each bad argument named for what it is (the frames were checked before the kind)
+    # each bad argument named for what it is (the frames used to be checked before the kind)
     with pytest.raises(derain.InputError, match="unknown contract kind"):
         derain.default_contract_json("banana", 3)
     with pytest.raises(derain.InputError, match="at least 1"):

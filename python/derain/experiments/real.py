@@ -132,7 +132,7 @@ RAIN_LABELS = {
 
 
 def real_markdown(results: dict[str, Any]) -> str:
-    from derain.metrics import SCORES_DEFINED, psnr_text
+    from derain.metrics import IDENTICAL_DEFINED, SCORES_DEFINED, psnr_text
 
     names = list(results["models"])
     lines = [
@@ -144,8 +144,7 @@ def real_markdown(results: dict[str, Any]) -> str:
         f"every {results['every']}), real footage held out of all training, rain added by `derain data rainify` "
         f"(seed {results['data_seed']}) and, as a check on rain we did not model, by a 2-D streak filter.",
         f"- Scores: PSNR / SSIM against the clean frame, {SCORES_DEFINED}, at the contract's 256×256 frame, "
-        "through the Rust engine (`derain.Pipeline`'s derainer); `identical`: the frame is the clean one, bit "
-        "for bit (its PSNR has no bound).",
+        f"through the Rust engine (`derain.Pipeline`'s derainer); {IDENTICAL_DEFINED}.",
         "- Models:",
     ]
     for name, info in results["models"].items():

@@ -236,7 +236,7 @@ def _table2(s: dict[str, Any]) -> list[str]:
 def _real_section(r: dict | None) -> list[str]:
     """The real-frame table (``real.json`` from ``derain experiment real``), if it was run."""
     from derain.experiments import real
-    from derain.metrics import SCORES_DEFINED, psnr_text
+    from derain.metrics import IDENTICAL_DEFINED, SCORES_DEFINED, psnr_text
 
     lines = ["## Real camera frames (held-out real clip, rain added; `derain experiment real`)", ""]
     if r is None:
@@ -244,7 +244,7 @@ def _real_section(r: dict | None) -> list[str]:
     names = list(r["models"])
     lines += [
         f"{r['frames']} frames of {', '.join(r['towns'])}; PSNR (dB) / SSIM against the clean frame "
-        f"({SCORES_DEFINED}; `identical`: the clean frame itself). Details: [real.md](real.md).",
+        f"({SCORES_DEFINED}; {IDENTICAL_DEFINED}). Details: [real.md](real.md).",
         "",
         "| Rain | Input | " + " | ".join(names) + " |",
         "|---|---:|" + "---:|" * len(names),

@@ -63,7 +63,10 @@ def measured_model(path: str | Path) -> str | None:
         derain = json.loads(results.read_text())["models"]["derain"]
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    provenance = derain.get("provenance") or {}
+    if not isinstance(derain, dict) or not derain.get("path"):
+        return None
+    provenance = derain.get("provenance")
+    provenance = provenance if isinstance(provenance, dict) else {}
     facts = [f"run {provenance['run']}" if provenance.get("run") else None, provenance.get("created")]
     described = ", ".join(f for f in facts if f)
     return f"`{derain.get('path')}`" + (f" ({described})" if described else "")
