@@ -20,7 +20,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 DEADLINE_MIN=${DEADLINE_MIN:-8.5}
 TRAIN_ENV=${TRAIN_ENV-PRESET=cpu}
-PYTHON=${PYTHON:-.venv/bin/python}
+# absolute (the build runs in python/), the venv's own path kept (not resolved to the system's)
+PYTHON=$(realpath -s "${PYTHON:-.venv/bin/python}")
 LIMIT_MIB=64
 say() { echo "[gpu_carry] $*" >&2; }
 
@@ -29,7 +30,7 @@ rm -rf .gpu && mkdir -p .gpu/whl .gpu/gl
 
 say "building the bindings in release (maturin, stripped)"
 wheels=$(mktemp -d)
-(cd python && "../$PYTHON" -m maturin build --release --strip --quiet --out "$wheels") >&2
+(cd python && "$PYTHON" -m maturin build --release --strip --quiet --out "$wheels") >&2
 unzip -q -o -j "$wheels"/derain-*.whl 'derain/_native.abi3.so' -d "$wheels"
 # xz: 23 MiB of machine code travel as about 6 (the machine's python3 unpacks it with lzma)
 "$PYTHON" -c 'import lzma, shutil, sys; shutil.copyfileobj(open(sys.argv[1], "rb"), lzma.open(sys.argv[2], "wb"))' \
@@ -62,6 +63,8 @@ if awk -v t="$tree" -v l="$LIMIT_MIB" 'BEGIN {exit !(t >= l)}'; then
   exit 1
 fi
 
+say "run the command below with carry [\".gpu\"] and timeout_s 600; DEADLINE_MIN=$DEADLINE_MIN must stay"
+say "  at most (status's budget_left_s - about 240 s to start the machine) / 60 - 1.5, else set it lower here"
 cat <<EOF
 for f in .gpu/gl/*.deb; do dpkg -x \$f /; done; ldconfig; f=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json; [ -f \$f ] && export __EGL_VENDOR_LIBRARY_FILENAMES=\$f; python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .gpu/whl/*.whl && python3 -c "import lzma, shutil; shutil.copyfileobj(lzma.open('.gpu/_native.abi3.so.xz'), open('python/derain/_native.abi3.so', 'wb'))" && export PYTHONPATH=/tmp/site:\$PWD/python PYTHONUNBUFFERED=1 && env $TRAIN_ENV DERAIN="python3 -m derain.cli" RESULTS=\$OUT DEADLINE_MIN=$DEADLINE_MIN bash scripts/train_gpu.sh /tmp/gpu
 EOF

@@ -44,6 +44,7 @@ def test_a_spent_deadline_skips_every_run_and_still_writes_the_results(tiny_reco
     done = train_gpu(out, 600, PRESET="tiny", DATA=str(data), DEVICE="cpu", DEADLINE_MIN="0.01")
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     log = (out / "logs" / "train_gpu.log").read_text()
+    assert "planned: product 0.00, PilotNet 0.00, each of 3 scheme runs 0.00, PReNet what is left" in log
     for name in RUNS:
         assert f"{name}: skipped, 0.0 minutes left before DEADLINE_MIN=0.01" in log, log
     assert not list((out / "runs").iterdir()), "no run was started"
@@ -79,3 +80,7 @@ def test_asked_for_a_gpu_on_a_machine_without_one_it_stops_before_the_data(tmp_p
     assert done.returncode == 1
     assert "DEVICE=cuda, but this machine has no nvidia-smi" in done.stdout
     assert not (out / "data").exists(), "no frame was rendered"
+    # a run that stops early still leaves what a device call brings back: the log says why
+    results = out / "results"
+    assert "no nvidia-smi" in (results / "train_gpu.log").read_text()
+    assert (results / "results.tar.gz").is_file()
