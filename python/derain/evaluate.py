@@ -33,9 +33,7 @@ def evaluate(
     import numpy as np
     from tqdm import tqdm
 
-    from derain import DerainError, contract
     from derain.data.datasets import open_recording, rain_weathers
-    from derain.data.layout import RecordingError
     from derain.experiments.engines import load
 
     recording = open_recording(data)
@@ -57,12 +55,7 @@ def evaluate(
     # Python threads on top of it would only contend.
     workers = 1 if backend == "torch" else (workers or (os.cpu_count() or 1))
 
-    def prepared(town: str, weather: str, frame: int) -> np.ndarray:
-        image = recording.load_image(town, weather, frame)
-        try:
-            return contract.prepare_frame(image)
-        except DerainError as exc:  # the contract's refusal (too small, too large), with the file
-            raise RecordingError(f"{recording.image_path(town, weather, frame)}: {exc}") from exc
+    prepared = recording.load_prepared  # the contract's refusals (too small, too large) name the file
 
     def score(job: tuple[str, str, int]) -> tuple[str, str, np.ndarray]:
         town, weather, frame = job

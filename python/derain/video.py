@@ -93,13 +93,19 @@ def open_source(input: str | os.PathLike[str], fps: float | None = None) -> Fram
     input fails here with its name rather than after the models have loaded."""
     import cv2
 
+    from derain.data.layout import natural_key
+
     text = os.fspath(input)
     path = Path(text)
     if path.is_dir() or (not path.exists() and glob.has_magic(text)):
+        # in number order (frame 2 before frame 10), as the frames were taken
         if path.is_dir():
-            images = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+            images = sorted(
+                (p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=natural_key
+            )
         else:
-            images = sorted(Path(p) for p in glob.glob(text) if Path(p).suffix.lower() in IMAGE_SUFFIXES)
+            found = (Path(p) for p in glob.glob(text) if Path(p).suffix.lower() in IMAGE_SUFFIXES)
+            images = sorted(found, key=natural_key)
         if not images:
             raise VideoError(f"{text} has no frames (no {'/'.join(IMAGE_SUFFIXES)} images)")
         rate = fps or 10.0
@@ -350,7 +356,10 @@ def derain_video(
         if pipeline is None:
             pipeline = _native.Pipeline.load(model, steering_model)
         # A frame the contract refuses (too small, too many pixels) fails here, not mid-file.
-        pipeline.derainer.prepare(source.first)
+        try:
+            pipeline.derainer.prepare(source.first)
+        except DerainError as exc:
+            raise VideoError(f"{source.describe(0)}: {exc}") from exc
         composer = Composer(layout, source.first, overlay, gauge_deg)
         workers = workers or (os.cpu_count() or 1)
         sink = FrameSink(output, source.fps, composer.size)

@@ -19,6 +19,7 @@ from derain.data.layout import (
     RecordingError,
     atomic_write_bytes,
     encode_png,
+    natural_key,
     write_frames,
     write_meta,
 )
@@ -185,6 +186,40 @@ def test_missing_or_broken_meta_is_refused(tmp_path, rec_root):
     (rec_root / META_FILE).write_text("{not json")
     with pytest.raises(RecordingError, match=f"{rec_root / META_FILE}: unreadable JSON"):
         Recording.open(rec_root)
+
+
+def test_a_split_town_the_towns_do_not_list_is_refused(rec_root):
+    meta = json.loads((rec_root / META_FILE).read_text())
+    meta["splits"]["test"] = ["town99"]
+    write_meta(rec_root, meta)
+    with pytest.raises(RecordingError, match=f"{rec_root / META_FILE}.*town99"):
+        Recording.open(rec_root)
+
+
+def test_frames_csv_with_a_byte_order_mark_reads_as_without(rec_root):
+    # what a spreadsheet's "CSV UTF-8" export writes
+    path = rec_root / "town01" / FRAMES_FILE
+    plain = Recording.open(rec_root).frames("town01")
+    path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    assert Recording.open(rec_root).frames("town01") == plain
+
+
+def test_a_frame_too_small_for_the_contract_is_refused_with_the_file_named(tmp_path):
+    # the contract takes frames whose short side is at least 256; this recording's are 48x32
+    rec = Recording.open(make_recording(tmp_path / "small"))
+    with pytest.raises(RecordingError, match=f"{rec.image_path('town01', 'clear', 0)}: .*too small"):
+        rec.load_prepared("town01", "clear", 0)
+
+
+def test_natural_key_orders_numbered_frames_as_they_were_taken():
+    names = ["10.png", "2.png", "1.png", "frame_11.png", "frame_9.png"]
+    assert [p.name for p in sorted(map(Path, names), key=natural_key)] == [
+        "1.png",
+        "2.png",
+        "10.png",
+        "frame_9.png",
+        "frame_11.png",
+    ]
 
 
 def test_missing_frames_csv_is_refused(rec_root):

@@ -213,6 +213,25 @@ def test_preloaded_steering_frames_equal_the_lazy_ones(tiny_recording):
         assert torch.equal(lazy[i]["yuv"], cached[i]["yuv"])
 
 
+def test_a_frame_the_caching_workers_cannot_load_is_named_without_their_traceback(tiny_recording, tmp_path):
+    import shutil
+
+    from derain.data.datasets import CachedPairs
+    from derain.data.layout import RecordingError, atomic_write_bytes, encode_png
+
+    root = tmp_path / "recording"
+    shutil.copytree(tiny_recording, root)
+    odd = root / "town02" / "clear" / "000001.png"  # another size than meta.json's camera
+    atomic_write_bytes(odd, encode_png(np.zeros((300, 400, 3), np.uint8)))
+    for load in (
+        lambda: CachedPairs(PairedFrames(root, ["town02"], rain="heavy_rain")),
+        lambda: SteeringFrames(root, ["town02"]).preload(),
+    ):
+        with pytest.raises(RecordingError, match=str(odd)) as info:
+            load()
+        assert "Traceback" not in str(info.value) and "worker" not in str(info.value)
+
+
 def test_shift_horizontally_repeats_the_edge():
     image = np.arange(12, dtype=np.uint8).reshape(1, 4, 3).repeat(2, axis=0)
     right = shift_horizontally(image, 1)

@@ -508,6 +508,32 @@ def tiny_models(tmp_path_factory, contracts):
     return paths
 
 
+def test_steering_refuses_a_test_town_without_recorded_angles_before_evaluating(
+    tiny_recording, tiny_models, tmp_path, capsys
+):
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_recording, data)
+    town = json.loads((data / "meta.json").read_text())["splits"]["test"][0]
+    csv_path = data / town / "frames.csv"
+    lines = csv_path.read_text().splitlines()
+    header = lines[0].split(",")
+    column = header.index("steering_wheel_deg")
+    cells = lines[1].split(",")
+    cells[column] = ""  # "no angle", as rainify writes for real footage
+    csv_path.write_text("\n".join([lines[0], ",".join(cells), *lines[2:]]) + "\n")
+    argv = [
+        "experiment", "steering", "--data", str(data), "--derain", str(tiny_models["derain"]),
+        "--pilotnet", str(tiny_models["pilotnet"]), "--skip-prenet", "--out", str(tmp_path / "out"),
+        "--no-progress", "--speed-seconds", "0",
+    ]  # fmt: skip
+    assert main(argv) != 0
+    err = capsys.readouterr().err
+    assert f"{csv_path}: no steering angle" in err, err
+    assert not (tmp_path / "out" / steering.RESULTS_FILE).exists()
+
+
 @pytest.mark.parametrize("backend", ["rust", "onnxruntime"])
 def test_steering_smoke_writes_table_figures_and_speed(tiny_recording, tiny_models, tmp_path, backend):
     out = tmp_path / "reports"

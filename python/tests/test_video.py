@@ -142,6 +142,23 @@ def test_image_folders_and_globs_are_videos_too(models, rainy_frames, tmp_path):
         assert gif.n_frames == 2
 
 
+def test_an_image_folder_plays_in_number_order_and_a_refused_first_frame_is_named(models, tmp_path):
+    from derain.video import VideoError, open_source
+
+    folder = tmp_path / "numbered"
+    folder.mkdir()
+    for i in (1, 2, 10):
+        cv2.imwrite(str(folder / f"{i}.png"), np.full((300, 400, 3), i, np.uint8))
+    source = open_source(folder)
+    assert [source.describe(i) for i in range(3)] == [str(folder / f"{i}.png") for i in (1, 2, 10)]
+    source.close()
+    small = tmp_path / "small"
+    small.mkdir()
+    cv2.imwrite(str(small / "0.png"), np.zeros((120, 160, 3), np.uint8))
+    with pytest.raises(VideoError, match=f"{small / '0.png'}: .*too small"):
+        run(models, small, tmp_path / "out.mp4")
+
+
 def test_a_frame_refused_mid_run_is_named_and_the_frames_before_it_are_kept(
     models, rainy_frames, tmp_path, capsys
 ):

@@ -23,6 +23,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from derain.data.layout import RecordingError
+
 if TYPE_CHECKING:
     from derain.data.layout import FrameRecord
 
@@ -168,12 +170,11 @@ class PairedFrames(Dataset):
     def load(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """The prepared (256, 256, 3) uint8 rainy and clear frames of one item, uncropped."""
         ref = self.refs[index]
-        prepare = self._contract.prepare_frame
         recording = self.recordings[ref.source]
-        clear = prepare(recording.load_image(ref.town, "clear", ref.frame))
+        clear = recording.load_prepared(ref.town, "clear", ref.frame)
         if ref.weather == "clear":  # an identity pair
             return clear, clear
-        rainy = prepare(recording.load_image(ref.town, ref.weather, ref.frame))
+        rainy = recording.load_prepared(ref.town, ref.weather, ref.frame)
         return rainy, clear
 
     def crop_origin(self, index: int) -> tuple[int, int] | None:
@@ -221,7 +222,9 @@ class CachedPairs(Dataset):
             from tqdm import tqdm
 
             loader = tqdm(loader, desc="caching frames", unit="batch", leave=False)
-        for indices, rainy, clear in loader:
+        for batch in loader:
+            _raise_refused(batch)
+            indices, rainy, clear = batch
             self.rainy[indices] = rainy
             self.clear[indices] = clear
         self.rainy = self.rainy.to(device)
@@ -261,6 +264,19 @@ class CachedPairs(Dataset):
         return crop_item(item, self.source.crop_origin(index), self.source.patch_size)
 
 
+@dataclass(frozen=True)
+class _Refused:
+    """A frame a caching worker could not load: its message travels back instead of the error, which
+    torch would re-raise wrapped in the worker's whole traceback."""
+
+    message: str
+
+
+def _raise_refused(item: Any) -> None:
+    if isinstance(item, _Refused):
+        raise RecordingError(item.message)
+
+
 class _Uncropped(Dataset):
     def __init__(self, source: PairedFrames) -> None:
         self.source = source
@@ -269,11 +285,17 @@ class _Uncropped(Dataset):
         return len(self.source)
 
     def __getitem__(self, index: int):
-        rainy, clear = self.source.load(index)
+        try:
+            rainy, clear = self.source.load(index)
+        except RecordingError as exc:
+            return _Refused(str(exc))
         return index, _chw(rainy), _chw(clear)
 
 
 def _stack_uncropped(items):
+    refused = next((item for item in items if isinstance(item, _Refused)), None)
+    if refused is not None:
+        return refused
     indices = torch.tensor([i for i, _, _ in items], dtype=torch.long)
     return indices, torch.stack([r for _, r, _ in items]), torch.stack([c for _, _, c in items])
 
@@ -395,7 +417,10 @@ class SteeringFrames(Dataset):
             from tqdm import tqdm
 
             loader = tqdm(loader, total=len(self), desc="caching frames", unit="frame", leave=False)
-        self._frames = list(loader)
+        frames = list(loader)
+        for frame in frames:
+            _raise_refused(frame)
+        self._frames = frames
         return self
 
     def frame(self, index: int) -> np.ndarray:
@@ -403,8 +428,7 @@ class SteeringFrames(Dataset):
         if self._frames is not None:
             return self._frames[index]
         ref = self.refs[index]
-        recording = self.recordings[ref.source]
-        return self._contract.prepare_frame(recording.load_image(ref.town, ref.weather, ref.frame))
+        return self.recordings[ref.source].load_prepared(ref.town, ref.weather, ref.frame)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -455,8 +479,11 @@ class _Prepared(Dataset):
     def __len__(self) -> int:
         return len(self.source)
 
-    def __getitem__(self, index: int) -> np.ndarray:
-        return self.source.frame(index)
+    def __getitem__(self, index: int) -> np.ndarray | _Refused:
+        try:
+            return self.source.frame(index)
+        except RecordingError as exc:
+            return _Refused(str(exc))
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ import io
 import json
 import math
 import os
+import re
 from dataclasses import astuple, dataclass, fields
 from pathlib import Path
 
@@ -54,6 +55,12 @@ class FrameRecord:
 FRAME_COLUMNS = tuple(f.name for f in fields(FrameRecord))
 #: Columns a recording may leave empty (read as NaN): real footage without odometry or steering.
 OPTIONAL_COLUMNS = ("x", "y", "yaw_deg", "road_wheel_deg", "steering_wheel_deg", "curvature")
+
+
+def natural_key(path: Path) -> list:
+    """Sorts file names as numbers where they hold digits (``2.png`` before ``10.png``): the order a
+    camera's numbered frames were taken in, which a plain text sort breaks past the first digit."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", path.name)]
 
 
 def image_name(frame: int) -> str:
@@ -107,7 +114,7 @@ def encode_png(image: np.ndarray) -> bytes:
 
 def _parse_frames(path: Path) -> list[FrameRecord]:
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")  # a spreadsheet's "CSV UTF-8" starts with a BOM
     except FileNotFoundError:
         raise RecordingError(f"{path}: missing (every town needs its {FRAMES_FILE})") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -195,6 +202,12 @@ class Recording:
         splits = meta.get("splits")
         if not isinstance(splits, dict) or any(not isinstance(splits.get(s, []), list) for s in SPLIT_NAMES):
             raise RecordingError(f"{meta_path}: 'splits' must map train/val/test to lists of towns")
+        # a split town that 'towns' does not list would be dropped from its split without a word
+        unlisted = sorted({t for s in SPLIT_NAMES for t in splits.get(s, []) if t not in towns_meta})
+        if unlisted:
+            raise RecordingError(
+                f"{meta_path}: the splits name town(s) {', '.join(map(str, unlisted))} that 'towns' does not list"
+            )
         _check_camera(meta_path, meta.get("camera", {}))
         towns = sorted(towns_meta)
         frames = {town: _parse_frames(root / town / FRAMES_FILE) for town in towns}
@@ -241,6 +254,18 @@ class Recording:
     def load_image(self, town: str, weather: str, frame: int) -> np.ndarray:
         """(H, W, 3) uint8 RGB; a RecordingError naming the file if it is missing or unreadable."""
         return read_image(self.image_path(town, weather, frame), self.image_size)
+
+    def load_prepared(self, town: str, weather: str, frame: int) -> np.ndarray:
+        """The contract's prepared (256, 256, 3) frame of an image (``derain.contract.prepare_frame``);
+        a RecordingError naming the file if it is missing, unreadable or refused by the contract (a
+        short side below 256, too many pixels)."""
+        from derain import DerainError, contract
+
+        image = self.load_image(town, weather, frame)
+        try:
+            return contract.prepare_frame(image)
+        except DerainError as exc:
+            raise RecordingError(f"{self.image_path(town, weather, frame)}: {exc}") from exc
 
     def pairs(self, town: str, rainy: str = "heavy_rain") -> list[tuple[FrameRecord, Path, Path]]:
         """(record, rainy path, clear path) for every frame; refuses a frame without its partner."""

@@ -40,12 +40,10 @@ class RainifyError(ValueError):
     """An input that cannot be rainified; the message names it."""
 
 
-def _natural_key(path: Path) -> list:
-    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", path.name)]
-
-
 def image_files(folder: Path) -> list[Path]:
-    files = sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_natural_key)
+    files = sorted(
+        (p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=layout.natural_key
+    )
     if not files:
         raise RainifyError(f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)})")
     return files

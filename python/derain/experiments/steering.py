@@ -94,12 +94,11 @@ def evaluated_keys(frames: Sequence[FrameResult], table: Iterable[str]) -> list[
 def clear_lane_following(recording, town: str, every: int = 1) -> tuple[list[np.ndarray], list]:
     """The prepared (256x256) clear frames of every ``every``-th lane-following frame of a town, and
     their records: what the steering scripts score a PilotNet on."""
-    from derain import contract
 
     records = lane_following(recording.frames(town))[::every]
     if not records:
         raise ValueError(f"{recording.root / town} has no lane-following frames")
-    frames = [contract.prepare_frame(recording.load_image(town, "clear", r.frame)) for r in records]
+    frames = [recording.load_prepared(town, "clear", r.frame) for r in records]
     return frames, records
 
 
@@ -137,11 +136,9 @@ def evaluate_frame(
     """Every condition of one frame: derain, steer, and score the derained images. ``label`` names
     the town in the results (default ``town``; a second recording's towns carry its folder name);
     ``prenet`` None leaves PReNet's condition out."""
-    from derain import contract
 
     frames = {
-        w: contract.prepare_frame(recording.load_image(town, w, record.frame))
-        for w in ("clear", "light_rain", "heavy_rain")
+        w: recording.load_prepared(town, w, record.frame) for w in ("clear", "light_rain", "heavy_rain")
     }
     frames["derained_heavy"] = derainer.run(frames["heavy_rain"])
     frames["derained_light"] = derainer.run(frames["light_rain"])
@@ -705,6 +702,13 @@ def run_steering(
         kept = kept[:max_frames]
     if not kept:
         raise ValueError(f"{data}: the test town(s) {', '.join(towns)} have no lane-following frames")
+    unknown = [(t, r) for t, r in kept if math.isnan(r.steering_wheel_deg)]
+    if unknown:
+        town, record = unknown[0]
+        raise ValueError(
+            f"{town.recording.root / town.town / 'frames.csv'}: no steering angle for {len(unknown)} evaluated "
+            f"frame(s) (first: frame {record.frame}); the steering test needs recorded angles"
+        )
     jobs = jobs or os.cpu_count() or 1
     import torch
 
