@@ -241,10 +241,7 @@ def derain_task(settings: TrainSettings, device: torch.device) -> Task:
     from derain.data.datasets import CachedPairs, PairedFrames, open_recording
 
     recording = open_recording(settings.data)
-    splits = {s: recording.split_towns(s) for s in ("train", "val", "test")}
-    for split, towns in splits.items():
-        if not towns:
-            raise ValueError(f"{settings.data}/meta.json names no {split} towns")
+    splits = {s: recording.require_split(s) for s in ("train", "val", "test")}
 
     more = extra_train_towns(settings)
 

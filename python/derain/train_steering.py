@@ -111,10 +111,7 @@ def steering_task(settings: TrainSettings, device: torch.device) -> Task:
     from derain.train import is_main
 
     recording = open_recording(settings.data)
-    towns = {s: recording.split_towns(s) for s in ("train", "val", "test")}
-    for split, names in towns.items():
-        if not names:
-            raise ValueError(f"{settings.data}/meta.json names no {split} towns")
+    towns = {s: recording.require_split(s) for s in ("train", "val", "test")}
     common = {"root": settings.data, "weather": settings.weather, "seed": settings.seed}
     more = extra_train_towns(settings)
     train = SteeringFrames(
@@ -183,10 +180,8 @@ def steering_config(args: dict[str, Any], saved: dict[str, Any] | None) -> Train
     if settings.shift_correction is None:
         settings = settings.replace(shift_correction=shift_correction_from_meta(meta))
     # PilotNet's output scale: the spread of the training labels, read once from frames.csv
-    towns = open_recording(settings.data).split_towns("train")
+    towns = open_recording(settings.data).require_split("train")
     more = extra_train_towns(settings)
-    if not towns:
-        raise ValueError(f"{settings.data}/meta.json names no train towns")
     labels = SteeringFrames(
         settings.data,
         towns,

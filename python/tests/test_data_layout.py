@@ -188,12 +188,18 @@ def test_missing_or_broken_meta_is_refused(tmp_path, rec_root):
         Recording.open(rec_root)
 
 
-def test_a_split_town_the_towns_do_not_list_is_refused(rec_root):
+def test_a_split_with_no_recorded_town_is_refused_naming_both_lists(rec_root):
+    # a recording of some towns keeps the whole split table: the towns it did not record are skipped
     meta = json.loads((rec_root / META_FILE).read_text())
     meta["splits"]["test"] = ["town99"]
+    meta["splits"]["train"] = ["town01", "town98"]
     write_meta(rec_root, meta)
-    with pytest.raises(RecordingError, match=f"{rec_root / META_FILE}.*town99"):
-        Recording.open(rec_root)
+    rec = Recording.open(rec_root)
+    assert rec.require_split("train") == ["town01"]
+    with pytest.raises(
+        RecordingError, match=r"no test town was recorded \(splits.test: town99; towns: town01"
+    ):
+        rec.require_split("test")
 
 
 def test_frames_csv_with_a_byte_order_mark_reads_as_without(rec_root):

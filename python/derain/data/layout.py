@@ -202,12 +202,6 @@ class Recording:
         splits = meta.get("splits")
         if not isinstance(splits, dict) or any(not isinstance(splits.get(s, []), list) for s in SPLIT_NAMES):
             raise RecordingError(f"{meta_path}: 'splits' must map train/val/test to lists of towns")
-        # a split town that 'towns' does not list would be dropped from its split without a word
-        unlisted = sorted({t for s in SPLIT_NAMES for t in splits.get(s, []) if t not in towns_meta})
-        if unlisted:
-            raise RecordingError(
-                f"{meta_path}: the splits name town(s) {', '.join(map(str, unlisted))} that 'towns' does not list"
-            )
         _check_camera(meta_path, meta.get("camera", {}))
         towns = sorted(towns_meta)
         frames = {town: _parse_frames(root / town / FRAMES_FILE) for town in towns}
@@ -215,10 +209,22 @@ class Recording:
 
     # -- metadata
     def split_towns(self, split: str) -> list[str]:
-        """Towns of ``split`` present in this recording."""
+        """Towns of ``split`` present in this recording (the splits may name towns a recording of
+        some towns did not record)."""
         if split not in SPLIT_NAMES:
             raise ValueError(f"unknown split {split!r}; choose one of {', '.join(SPLIT_NAMES)}")
         return [t for t in self.meta["splits"].get(split, []) if t in self._frames]
+
+    def require_split(self, split: str) -> list[str]:
+        """:meth:`split_towns`, refused with both lists named when no town of ``split`` was recorded."""
+        towns = self.split_towns(split)
+        if not towns:
+            listed = ", ".join(map(str, self.meta["splits"].get(split, []))) or "none"
+            raise RecordingError(
+                f"{self.root / META_FILE}: no {split} town was recorded (splits.{split}: {listed}; "
+                f"towns: {', '.join(self.towns)})"
+            )
+        return towns
 
     def frames(self, town: str) -> list[FrameRecord]:
         if town not in self._frames:
