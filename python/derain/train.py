@@ -209,12 +209,14 @@ def _prepare_images(
 def extra_train_towns(settings: TrainSettings) -> list[tuple[str, list[str]]]:
     """--extra-data: more recordings (e.g. rainified real footage) whose train towns join training."""
     from derain.data.datasets import open_recording
+    from derain.data.layout import RecordingError
 
     more = []
     for root in settings.extra_data:
-        towns = open_recording(root).split_towns("train")
-        if not towns:
-            raise ValueError(f"--extra-data {root}: its meta.json names no train towns")
+        try:
+            towns = open_recording(root).require_split("train")
+        except RecordingError as exc:
+            raise ValueError(f"--extra-data {root}: {exc}") from exc
         more.append((root, towns))
     return more
 

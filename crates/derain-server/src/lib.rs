@@ -16,8 +16,8 @@ pub mod routes;
 pub mod seconds;
 
 pub use app::{app, serve, AppState, Settings};
+pub use error::ApiError;
+pub use pool::Engine;
 
 /// The largest request body (and WebSocket message) by default (`--max-body`), 16 MiB.
 pub const DEFAULT_MAX_BODY: usize = 16 * 1024 * 1024;
-pub use error::ApiError;
-pub use pool::Engine;

@@ -115,11 +115,8 @@ class PairedFrames(Dataset):
         more: Sequence[tuple[str | Path, Sequence[str]]] = (),
         frames: int = 1,
     ) -> None:
-        from derain import contract
-
         if frames < 1:
             raise ValueError(f"frames must be at least 1, got {frames}")
-        self._contract = contract
         self.frames = frames
         self.root = Path(root)
         self.recording = open_recording(self.root)
@@ -417,9 +414,10 @@ class SteeringFrames(Dataset):
             from tqdm import tqdm
 
             loader = tqdm(loader, total=len(self), desc="caching frames", unit="frame", leave=False)
-        frames = list(loader)
-        for frame in frames:
+        frames = []
+        for frame in loader:  # the first refused frame stops the loading
             _raise_refused(frame)
+            frames.append(frame)
         self._frames = frames
         return self
 

@@ -62,7 +62,7 @@ struct Args {
     #[arg(long, value_parser = count_up_to(MAX_CLIENTS))]
     workers: Option<usize>,
     /// Frames that may wait for a worker (the server's `--queue`).
-    #[arg(long, default_value_t = 16, value_parser = count_up_to(usize::from(u16::MAX)))]
+    #[arg(long, default_value_t = 16, value_parser = count_up_to(u64::from(u16::MAX)))]
     queue: usize,
     /// After the stages, keep streams busy this long, printing memory every 10 s (0: no soak).
     #[arg(long, default_value = "0", value_parser = derain_server::seconds::parse)]
@@ -83,21 +83,17 @@ struct Args {
 
 /// The most streams, clients, worker threads or in-flight frames a flag asks for: far past what a
 /// load test on one machine runs, and far inside what the channels and threads they become allow.
-const MAX_CLIENTS: usize = 1024;
+const MAX_CLIENTS: u64 = 1024;
 
 /// The in-process server's `--max-body` (the server's default): a `--frame` file must fit in one
 /// request.
 const MAX_BODY: usize = derain_server::DEFAULT_MAX_BODY;
 
-/// A count flag of 1 to `max`. Zero made stages print NaN rows (or the soak spin in a tight
-/// loop), and a huge one panicked creating a channel or the server's threads; clap now says why.
-fn count_up_to(
-    max: usize,
-) -> impl Fn(&str) -> Result<usize, String> + Clone + Send + Sync + 'static {
-    move |text| match text.trim().parse::<usize>() {
-        Ok(n) if (1..=max).contains(&n) => Ok(n),
-        _ => Err(format!("{text:?} is not a count from 1 to {max}")),
-    }
+/// A count flag of 1 to `max` (clap's ranged parser, as derain-server's flags use). Zero made
+/// stages print NaN rows (or the soak spin in a tight loop), and a huge one panicked creating a
+/// channel or the server's threads; clap now says why.
+fn count_up_to(max: u64) -> clap::builder::RangedU64ValueParser<usize> {
+    clap::builder::RangedU64ValueParser::new().range(1..=max)
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
