@@ -120,7 +120,9 @@ class TrainSettings:
 
     # -- the machine (may change on --resume)
     device: str | None = None  # cpu | cuda | cuda:N; None = cuda when present
-    workers: int | None = None  # data-loader processes; None = resolved from the CPU count
+    #: data-loader processes of every loader (epochs, evaluation, the frame cache); None = each
+    #: resolved from the CPU count (the epochs' beside the training step, the cache's on every core)
+    workers: int | None = None
     threads: int | None = None  # torch CPU threads; None = torch's default
     cache: str = "auto"  # decode the train frames once: auto (= cpu) | none | cpu | device
     precision: str = "auto"  # auto | bf16 | fp32
@@ -132,6 +134,7 @@ class TrainSettings:
     precision_used: str | None = None
     cpu: Mapping[str, Any] | None = None
     torch_threads: int | None = None
+    loader_workers: int | None = None  # the epoch and evaluation loaders' processes (--workers, or resolved)
     world_size: int | None = None
     parameters: int | None = None
     flops_per_frame: int | None = None

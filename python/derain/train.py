@@ -268,8 +268,8 @@ def derain_task(settings: TrainSettings, device: torch.device) -> Task:
     if settings.cache != "none":
         cache_device = device if settings.cache == "device" else torch.device("cpu")
         progress = is_main() and settings.progress is not False
-        train = CachedPairs(train, cache_device, progress=progress)
-        val = CachedPairs(val, "cpu", progress=progress)  # evaluated every epoch
+        train = CachedPairs(train, cache_device, progress=progress, workers=settings.workers)
+        val = CachedPairs(val, "cpu", progress=progress, workers=settings.workers)  # evaluated every epoch
     augment = None
     if settings.augment:
         from derain.data.augment import PhotometricAugment, augment_pair
@@ -496,7 +496,7 @@ def evaluate(
     names: list[str] = []
     sums: list[float] = []
     count = 0
-    for batch in eval_batches(dataset, settings.batch_size, settings.workers, device):
+    for batch in eval_batches(dataset, settings.batch_size, settings.loader_workers or 0, device):
         x, target = task.prepare(batch, device)
         with autocast(device, eval_precision(settings, device)):
             y = model(to_layout(x, settings))
@@ -545,7 +545,7 @@ def fit(
         channels_last=bool(settings.channels_last) and device.type == "cpu",
         cpu=cpu_capability(),
         torch_threads=torch.get_num_threads(),
-        workers=workers,
+        loader_workers=workers,
     )
 
     task = make_task(settings, device)
@@ -801,7 +801,7 @@ def train_epoch(
     )
     # Ranks may hold one batch more than others; Join lets the finished ones shadow the all-reduce.
     with Join([model]) if distributed else contextlib.nullcontext():
-        batches = train_batches(task, sampler, settings.workers, device)
+        batches = train_batches(task, sampler, settings.loader_workers or 0, device)
         while True:
             t0 = time.perf_counter()
             batch = next(batches, None)
@@ -920,7 +920,7 @@ def init_from_onnx(model: nn.Module, settings: TrainSettings) -> tuple[list[str]
 
 def _prepared_batches(task: Task, sampler, settings: TrainSettings, device: torch.device, limit: int):
     """The first ``limit`` training batches' inputs, as the model reads them."""
-    batches = train_batches(task, sampler, settings.workers, device)
+    batches = train_batches(task, sampler, settings.loader_workers or 0, device)
     try:
         for batch in itertools.islice(batches, limit):  # no batch loaded past the last one used
             x, _ = task.prepare(batch, device)
@@ -1061,7 +1061,7 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
         "--max-eval-frames-per-town", type=int, help="validate and test on the first N frames"
     )
     parser.add_argument("--device", help="cpu, cuda, cuda:N (default: cuda when present)")
-    parser.add_argument("--workers", type=int, help="data-loader worker processes")
+    parser.add_argument("--workers", type=int, help="data-loader worker processes of every loader, the frame cache included (0 = load in this process; default: from the CPU count)")
     parser.add_argument("--threads", type=int, help="torch CPU threads")
     parser.add_argument(
         "--bn-batches",

@@ -130,14 +130,14 @@ def steering_task(settings: TrainSettings, device: torch.device) -> Task:
         **common,
     )
     if settings.cache != "none":
-        train.preload(progress=is_main() and settings.progress is not False)
+        train.preload(progress=is_main() and settings.progress is not False, workers=settings.workers)
     if "output_scale" not in settings.arch:
         raise ValueError("PilotNet's arch needs its output_scale (steering_config sets it from the labels)")
     held_out = {"max_frames_per_town": settings.max_eval_frames_per_town, "segments": settings.eval_segments}
     val = SteeringFrames(towns=towns["val"], more=extra_val_towns(settings), **held_out, **common)
     if settings.cache != "none":
         # validated every epoch: decoding its PNGs again each time took twice the epoch's training
-        val.preload()
+        val.preload(workers=settings.workers)
     test = SteeringFrames(towns=towns["test"], **held_out, **common)
     return Task(
         train=train,

@@ -232,6 +232,37 @@ def test_a_frame_the_caching_workers_cannot_load_is_named_without_their_tracebac
         assert "Traceback" not in str(info.value) and "worker" not in str(info.value)
 
 
+@pytest.mark.parametrize("kind", ["pairs", "steering"])
+def test_the_frame_cache_decodes_in_this_process_under_workers_0(tiny_recording, monkeypatch, kind):
+    # --workers 0 is asked for where worker processes cannot run; the cache used its own count
+    import os
+
+    from derain.data import datasets
+
+    wrapper = datasets._Uncropped if kind == "pairs" else datasets._Prepared
+    decoded_in: list[int] = []  # a worker's appends stay in the worker
+    original = wrapper.__getitem__
+
+    def recording_getitem(self, index):
+        decoded_in.append(os.getpid())
+        return original(self, index)
+
+    monkeypatch.setattr(wrapper, "__getitem__", recording_getitem)
+
+    def fill(workers):
+        if kind == "pairs":
+            return datasets.CachedPairs(
+                PairedFrames(tiny_recording, ["town02"], rain="heavy_rain"), workers=workers
+            )
+        return SteeringFrames(tiny_recording, ["town02"], max_frames_per_town=4).preload(workers=workers)
+
+    n = len(fill(0))
+    assert decoded_in == [os.getpid()] * n
+    decoded_in.clear()
+    fill(None)  # the default: worker processes
+    assert decoded_in == []
+
+
 def test_shift_horizontally_repeats_the_edge():
     image = np.arange(12, dtype=np.uint8).reshape(1, 4, 3).repeat(2, axis=0)
     right = shift_horizontally(image, 1)

@@ -49,6 +49,8 @@ def test_run_folder_holds_config_metrics_checkpoint_and_summary(tmp_path):
     run = tmp_path / "run"
     config = json.loads((run / "config.json").read_text())
     assert config["scheme"] == "strb" and config["parameters"] > 0
+    # --workers as given (0 here), and what the epoch loaders ran with
+    assert config["workers"] == 0 and config["loader_workers"] == 0
     header = (run / "metrics.csv").read_text().splitlines()[0].split(",")
     assert header[0] == "epoch" and {"train_loss", "val_loss", "val_psnr", "val_ssim"} <= set(header)
     assert json.loads((run / "summary.json").read_text())["complete"] is True

@@ -204,7 +204,13 @@ class CachedPairs(Dataset):
     """A ``PairedFrames`` decoded once into two uint8 tensors (optionally on the GPU), so that epochs
     after the first cost no PNG decoding; 196 KiB per image (cpu preset: ~0.8 GB, paper: ~6.3 GB)."""
 
-    def __init__(self, source: PairedFrames, device: torch.device | str = "cpu", progress: bool = False):
+    def __init__(
+        self,
+        source: PairedFrames,
+        device: torch.device | str = "cpu",
+        progress: bool = False,
+        workers: int | None = None,
+    ):
         from torch.utils.data import DataLoader
 
         self.source = source
@@ -214,7 +220,9 @@ class CachedPairs(Dataset):
         self.rainy = torch.empty((n, 3, 256, 256), dtype=torch.uint8)
         self.clear = torch.empty((n, 3, 256, 256), dtype=torch.uint8)
         whole = _Uncropped(source)
-        loader = DataLoader(whole, batch_size=32, num_workers=_default_workers(), collate_fn=_stack_uncropped)
+        loader = DataLoader(
+            whole, batch_size=32, num_workers=_cache_workers(workers), collate_fn=_stack_uncropped
+        )
         if progress:
             from tqdm import tqdm
 
@@ -297,9 +305,13 @@ def _stack_uncropped(items):
     return indices, torch.stack([r for _, r, _ in items]), torch.stack([c for _, _, c in items])
 
 
-def _default_workers() -> int:
+def _cache_workers(requested: int | None) -> int:
+    """The frame cache's loader processes: the ``--workers`` asked for (0 = decode in this process),
+    else one per core up to 8 (nothing else runs while the cache fills)."""
     import os
 
+    if requested is not None:
+        return requested
     return min(8, len(os.sched_getaffinity(0)))
 
 
@@ -403,12 +415,12 @@ class SteeringFrames(Dataset):
 
         self._frames: list[np.ndarray] | None = None
 
-    def preload(self, progress: bool = False) -> SteeringFrames:
+    def preload(self, progress: bool = False, workers: int | None = None) -> SteeringFrames:
         """Decode and prepare every frame once (196 KiB each), so epochs cost no PNG decoding."""
         from torch.utils.data import DataLoader
 
         loader = DataLoader(
-            _Prepared(self), batch_size=None, num_workers=_default_workers(), collate_fn=lambda x: x
+            _Prepared(self), batch_size=None, num_workers=_cache_workers(workers), collate_fn=lambda x: x
         )
         if progress:
             from tqdm import tqdm
