@@ -1061,7 +1061,11 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
         "--max-eval-frames-per-town", type=int, help="validate and test on the first N frames"
     )
     parser.add_argument("--device", help="cpu, cuda, cuda:N (default: cuda when present)")
-    parser.add_argument("--workers", type=int, help="data-loader worker processes of every loader, the frame cache included (0 = load in this process; default: from the CPU count)")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        help="data-loader worker processes of every loader, the frame cache included (0 = load in this process; default: from the CPU count)",
+    )
     parser.add_argument("--threads", type=int, help="torch CPU threads")
     parser.add_argument(
         "--bn-batches",
