@@ -384,6 +384,22 @@ def test_batching_smoke_trains_each_scheme_and_writes_report_and_figures(batchin
     for name in (batching.FIG_SINGLE, batching.FIG_CONSECUTIVE, batching.FIG_CURVES):
         png = (reports / name).read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000, name
+    assert results["figures"]["seeds"] == {"stsb": 0, "strb": 0, "rtrb": 0}
+    assert "STSB (seed 0), STRB (seed 0), RTRB (seed 0)" in text
+
+
+def test_frame_figures_are_redrawn_only_from_more_schemes_or_earlier_seeds():
+    on_disk = {"stsb": (3, None), "strb": (3, None), "rtrb": (3, None)}
+    drawn = {"schemes": ["stsb", "strb", "rtrb"], "seeds": {"stsb": 0, "strb": 0, "rtrb": 0}}
+    # a fresh machine that trained seed 3 keeps the committed seed-0 figures the caption names
+    assert batching.keeps_earlier_figures(drawn, on_disk)
+    assert batching.keeps_earlier_figures(
+        {"schemes": drawn["schemes"]}, on_disk
+    )  # drawn before seeds were kept
+    assert not batching.keeps_earlier_figures({**drawn, "seeds": {"stsb": 4, "strb": 0, "rtrb": 0}}, on_disk)
+    assert not batching.keeps_earlier_figures({"schemes": ["strb"], "seeds": {"strb": 0}}, on_disk)
+    assert batching.keeps_earlier_figures(drawn, {})
+    assert batching.figure_seeds_text(drawn) == "STSB (seed 0), STRB (seed 0), RTRB (seed 0)"
 
 
 def test_batching_rerun_skips_finished_runs(batching_run):
@@ -413,11 +429,19 @@ def test_batching_results_alone_rebuild_the_report_without_training(batching_run
         assert sorted(p.name for p in (tmp_path / "results" / run).iterdir()) == [
             "config.json", "metrics.jsonl", "scores.json", "summary.json"
         ]  # fmt: skip
+        config_path = tmp_path / "results" / run / "config.json"
+        config = json.loads(config_path.read_text())
+        config["cpu"] = {"name": "Another CPU", "isa": "AVX512", "bf16": True}  # trained elsewhere
+        config_path.write_text(json.dumps(config))
     moved = [*argv]
     moved[moved.index("--runs") + 1] = str(tmp_path / "no-runs")  # a machine without the run folders
     moved[moved.index("--results") + 1] = str(tmp_path / "results")
     moved[moved.index("--out") + 1] = str(tmp_path / "reports")
     assert main(moved) == 0
+    readme = report.write_readme(tmp_path / "reports").read_text()
+    assert "on Another CPU (AVX512, bf16 yes)" in readme  # the runs' machine, not this one
+    assert batching.FIG_SINGLE not in readme and "Figures 8-9 were not drawn" in readme
+    assert batching.FIG_CURVES in readme
     results = json.loads((tmp_path / "reports" / batching.RESULTS_FILE).read_text())
     assert set(results["actions"].values()) == {"done"} and results["missing"] == []
     assert not (tmp_path / "no-runs").exists()
@@ -426,6 +450,67 @@ def test_batching_results_alone_rebuild_the_report_without_training(batching_run
     assert (
         "Figures 8-9 need the runs' checkpoints" in (tmp_path / "reports" / batching.REPORT_FILE).read_text()
     )
+
+
+def test_results_scored_on_other_train_frames_are_scored_again_or_refused(batching_run, tmp_path, capsys):
+    import shutil
+
+    root, argv = batching_run
+    shutil.copytree(root / "results", tmp_path / "results")
+    other = [*argv]
+    other[other.index("--train-eval-frames-per-town") + 1] = "3"
+    other[other.index("--results") + 1] = str(tmp_path / "results")
+    other[other.index("--out") + 1] = str(tmp_path / "reports")
+    without_runs = [*other]
+    without_runs[without_runs.index("--runs") + 1] = str(tmp_path / "no-runs")
+    assert main(without_runs) == 1
+    err = capsys.readouterr().err
+    assert (
+        "scored on the first 2 frames of each train town, not 3" in err
+        and "--train-eval-frames-per-town 2" in err
+    )
+    assert main(other) == 0  # the checkpoints are there: scored again, not trained again
+    results = json.loads((tmp_path / "reports" / batching.RESULTS_FILE).read_text())
+    assert set(results["actions"].values()) == {"done"}
+    for run in ("stsb-s0", "strb-s0", "rtrb-s0"):
+        assert json.loads((tmp_path / "results" / run / "scores.json").read_text())["frames_per_town"] == 3
+
+
+def test_folder_options_that_name_a_file_are_refused_before_any_work(
+    batching_run, tiny_models, tmp_path, capsys
+):
+    root, argv = batching_run
+    a_file = tmp_path / "a-file"
+    a_file.write_text("")
+    for flag in ("--out", "--runs", "--results"):
+        changed = [*argv]
+        changed[changed.index(flag) + 1] = str(a_file)
+        assert main(changed) == 1
+        assert f"{flag} {a_file}: a file, not a folder" in capsys.readouterr().err
+    steering_argv = [
+        "experiment", "steering", "--data", str(root), "--derain", str(tiny_models["derain"]),
+        "--pilotnet", str(tiny_models["pilotnet"]), "--skip-prenet", "--no-progress",
+    ]  # fmt: skip
+    assert main([*steering_argv, "--out", str(a_file)]) == 1
+    assert f"--out {a_file}: a file, not a folder" in capsys.readouterr().err
+    assert main([*steering_argv, "--out", str(tmp_path / "out"), "--jobs", "-3"]) == 1
+    assert "--jobs must be at least 1, got -3" in capsys.readouterr().err
+    assert main(["experiment", "report", "--out", str(a_file)]) == 1
+    assert f"--out {a_file}: a file, not a report folder" in capsys.readouterr().err
+
+
+def test_real_refuses_a_model_named_after_its_own_columns_or_named_twice(tiny_models, tmp_path, capsys):
+    model = tiny_models["derain"]
+    for specs, words in (
+        ([f"input={model}"], "'input' names the report's own column"),
+        ([f"clean={model}"], "'clean' names the report's own column"),
+        ([f"a={model}", f"a={model}"], "the name 'a' is given twice"),
+    ):
+        argv = ["experiment", "real", "--data", str(tmp_path), "--out", str(tmp_path / "out")]
+        for spec in specs:
+            argv += ["--model", spec]
+        assert main(argv) == 1
+        assert words in capsys.readouterr().err
 
 
 def test_batching_report_from_a_partial_set_names_the_missing_runs(batching_run, tmp_path):

@@ -194,3 +194,52 @@ def test_the_drops_error_budget():
     assert drop_share(30.0, 20.0) == pytest.approx(0.1)  # 1e-3 of 1e-2
     assert drop_bound_db(30.0, 20.0) == pytest.approx(-10 * np.log10(0.9))
     assert drop_bound_db(20.0, 20.0) == float("inf")  # the drops are all of the error
+
+
+def test_the_temporal_experiment_pools_each_mae_over_the_lane_following_frames():
+    from derain.experiments.temporal import pool_town_scores
+
+    # town a: 10 frames, 1 lane-following at 10 deg; town b: 10 frames, 9 at 0 deg; town c: none
+    chunks = [
+        (10, 1, {"frames_per_window": 3, "psnr_heavy": 20.0, "mae_heavy_deg": 10.0}),
+        (10, 9, {"frames_per_window": 3, "psnr_heavy": 30.0, "mae_heavy_deg": 0.0}),
+        (20, 0, {"frames_per_window": 3, "psnr_heavy": 40.0, "mae_heavy_deg": float("nan")}),
+    ]
+    pooled = pool_town_scores(chunks)
+    assert pooled["mae_heavy_deg"] == pytest.approx(1.0)  # 10 deg on 1 of the 10 lane frames
+    assert pooled["psnr_heavy"] == pytest.approx((10 * 20 + 10 * 30 + 20 * 40) / 40)
+    assert pooled["frames_per_window"] == 3
+
+
+def test_the_temporal_experiment_refuses_a_test_town_without_angles_before_evaluating(
+    tiny_recording, temporal_onnx, pilotnet_onnx, tmp_path
+):
+    import shutil
+
+    from derain.experiments.temporal import run_temporal
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_recording, data)
+    town = json.loads((data / "meta.json").read_text())["splits"]["test"][0]
+    csv_path = data / town / "frames.csv"
+    lines = csv_path.read_text().splitlines()
+    column = lines[0].split(",").index("steering_wheel_deg")
+    rows = [line.split(",") for line in lines[1:]]
+    for cells in rows:
+        cells[column] = ""  # footage without angles, as rainify writes it
+    csv_path.write_text("\n".join([lines[0], *(",".join(c) for c in rows)]) + "\n")
+    single = tmp_path / "single.onnx"
+    export_onnx(build_model("derain_net", {"width": 4, "residual": True}).eval(), "derain", single, {})
+    with pytest.raises(ValueError, match=f"{csv_path}: no steering angle"):
+        run_temporal(
+            data, single, temporal_onnx[1], pilotnet_onnx, tmp_path / "out", "test", log=lambda *_: None
+        )
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("backend", ["rust", "onnxruntime"])
+def test_the_one_frame_engines_refuse_a_temporal_model_on_every_backend(temporal_onnx, backend):
+    from derain.experiments.engines import EngineError, load
+
+    with pytest.raises(EngineError, match="a temporal model \\(it reads 3 consecutive frames\\)"):
+        load(temporal_onnx[1], "derain", backend)

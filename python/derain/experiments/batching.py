@@ -195,10 +195,17 @@ def recording_identity(meta: dict[str, Any]) -> dict[str, Any]:
     return {**{k: meta.get(k) for k in keys}, "random_weather": bool(meta.get("random_weather", False))}
 
 
-def published_state(result_dir: Path, wanted: dict[str, Any], identity: dict[str, Any], epochs: int) -> str:
+def published_state(
+    result_dir: Path,
+    wanted: dict[str, Any],
+    identity: dict[str, Any],
+    epochs: int,
+    train_eval_frames: int | None = None,
+) -> str:
     """A results folder's state: ``"missing"`` (no complete results), ``"short"`` (complete, fewer
-    epochs than asked: to be extended) or ``"done"``. Refuses results made with other settings or on
-    other data, and results of more epochs than asked."""
+    epochs than asked: to be extended), ``"rescore"`` (complete, its train split scored on another
+    number of frames per town than ``train_eval_frames``) or ``"done"``. Refuses results made with
+    other settings or on other data, and results of more epochs than asked."""
     from derain import checkpoint
 
     files = [result_dir / checkpoint.CONFIG, result_dir / checkpoint.SUMMARY, result_dir / SCORES_FILE]
@@ -230,7 +237,12 @@ def published_state(result_dir: Path, wanted: dict[str, Any], identity: dict[str
             f"{result_dir} holds a run of {trained} epochs, more than --epochs {epochs}; "
             "choose another --results folder or ask for at least as many epochs"
         )
-    return "done" if trained == epochs else "short"
+    if trained != epochs:
+        return "short"
+    scored_on = checkpoint.read_json(result_dir / SCORES_FILE).get("frames_per_town")
+    if train_eval_frames is not None and scored_on != train_eval_frames:
+        return "rescore"
+    return "done"
 
 
 def publish_run(
@@ -263,6 +275,7 @@ def train_all(
     Returns {run name: what was done}: ``done`` (results already there, or a finished run folder
     only scored and published), ``train``, ``resume``, or ``left`` (not started: ``max_new_runs``
     runs were trained or resumed in this invocation already)."""
+    from derain import checkpoint
     from derain.data.datasets import recording_meta
 
     results = Path(results) if results is not None else runs
@@ -272,8 +285,20 @@ def train_all(
         for seed in budget.seeds:
             name = run_name(scheme, seed)
             wanted = wanted_settings(data, scheme, seed, budget)
-            if published_state(results / name, wanted, identity, budget.epochs) == "done":
+            state = published_state(results / name, wanted, identity, budget.epochs, train_eval_limit(budget))
+            if state == "done":
                 plans[name] = (scheme, seed, runs / name, "published")
+            elif state == "rescore":
+                # the report states one number of train frames for every run: score this one again
+                if plan_run(runs / name, wanted, budget.epochs) != "done":
+                    scored_on = checkpoint.read_json(results / name / SCORES_FILE).get("frames_per_town")
+                    raise ValueError(
+                        f"{results / name}: its train split was scored on the first {scored_on} frames "
+                        f"of each train town, not {train_eval_limit(budget)} (--train-eval-frames-per-town), "
+                        f"and its checkpoint is not in {runs / name} to score it again; "
+                        f"ask for --train-eval-frames-per-town {scored_on}"
+                    )
+                plans[name] = (scheme, seed, runs / name, "done")
             else:
                 plans[name] = (scheme, seed, runs / name, plan_run(runs / name, wanted, budget.epochs))
     actions: dict[str, str] = {}
@@ -608,9 +633,11 @@ def machine_description() -> str:
     return f"{cpu_name()} ({os.cpu_count()} logical CPUs)"
 
 
-def first_checkpoints(runs_root: Path, results: Path, budget: Budget, complete: list[str]) -> dict[str, Path]:
-    """{scheme: run folder} of the first complete seed per scheme whose checkpoint is still on disk and
-    is the published model (same epochs), for Figures 8-9."""
+def first_checkpoints(
+    runs_root: Path, results: Path, budget: Budget, complete: list[str]
+) -> dict[str, tuple[int, Path]]:
+    """{scheme: (seed, run folder)} of the first complete seed per scheme whose checkpoint is still on
+    disk and is the published model (same epochs), for Figures 8-9."""
     from derain import checkpoint
 
     found = {}
@@ -621,9 +648,30 @@ def first_checkpoints(runs_root: Path, results: Path, budget: Budget, complete: 
             if name not in complete or not (run_dir / checkpoint.CHECKPOINT).is_file():
                 continue
             if len(checkpoint.read_metrics(run_dir)) == len(checkpoint.read_metrics(results / name)):
-                found[scheme] = run_dir
+                found[scheme] = (seed, run_dir)
                 break
     return found
+
+
+def keeps_earlier_figures(earlier: dict[str, Any], with_checkpoints: dict[str, tuple[int, Path]]) -> bool:
+    """Whether the frame figures an earlier invocation drew stay: they show at least as many schemes
+    as the checkpoints on disk could, each from a seed no later than the one on disk (figures drawn
+    before their seeds were recorded came from the first seed whose checkpoint was there, so they
+    are kept unless more schemes can be drawn now)."""
+    if len(earlier.get("schemes") or []) < len(with_checkpoints):
+        return False
+    seeds = earlier.get("seeds")
+    if seeds is None:
+        return True
+    return all(scheme in seeds and seeds[scheme] <= seed for scheme, (seed, _) in with_checkpoints.items())
+
+
+def figure_seeds_text(figures: dict[str, Any]) -> str:
+    """``STSB (seed 0), STRB (seed 0)``: which seed's model of each scheme the frame figures show."""
+    seeds = figures.get("seeds") or {}
+    return ", ".join(
+        f"{s.upper()} (seed {seeds[s]})" if s in seeds else s.upper() for s in figures.get("schemes") or []
+    )
 
 
 def earlier_frame_figures(out: Path, budget: Budget) -> dict[str, Any] | None:
@@ -693,13 +741,19 @@ def run_batching(
     figures: dict[str, Any] = {}
     with_checkpoints = first_checkpoints(runs_root, results_root, budget, complete)
     earlier = earlier_frame_figures(out, budget)
-    if earlier and len(earlier["schemes"]) > len(with_checkpoints):
+    if earlier and keeps_earlier_figures(earlier, with_checkpoints):
         # checkpoints stay out of git and off a fresh machine: the frame figures an earlier invocation
-        # drew from more schemes are kept rather than redrawn from fewer
-        log(f"keeping the frame figures of {', '.join(earlier['schemes'])} (fewer checkpoints on disk now)")
+        # drew from as many schemes and seeds no later are kept rather than redrawn from later seeds
+        log(
+            f"keeping the frame figures of {figure_seeds_text(earlier)} (no earlier seed's checkpoints on disk)"
+        )
         figures = earlier
     elif with_checkpoints:
-        figures = {**figure_frames(with_checkpoints, data, budget, out), "schemes": list(with_checkpoints)}
+        figures = {
+            **figure_frames({s: run_dir for s, (_, run_dir) in with_checkpoints.items()}, data, budget, out),
+            "schemes": list(with_checkpoints),
+            "seeds": {s: seed for s, (seed, _) in with_checkpoints.items()},
+        }
     figure_curves(collected, out / FIG_CURVES)
     results = {
         "data": str(data),

@@ -18,6 +18,7 @@ from derain.experiments.batching import (
     METRICS,
     PAIRS,
     SPLITS,
+    figure_seeds_text,
     ranking,
 )
 
@@ -268,9 +269,9 @@ def batching_markdown(results: dict[str, Any]) -> str:
     figs = results.get("figures") or {}
     if figs.get("single_frame") is not None:
         lines += [
-            f"Fig. 8 analogue: test frame {figs['single_frame']} of {figs['town']}, derained by the "
-            f"first complete seed's model of each scheme ({', '.join(figs.get('schemes', []))}; PSNR "
-            "against the clear frame under each).",
+            f"Fig. 8 analogue: test frame {figs['single_frame']} of {figs['town']}, derained by one "
+            f"seed's model of each scheme ({figure_seeds_text(figs)}; PSNR against the clear frame "
+            "under each).",
             "",
             f"![one test frame per scheme]({FIG_SINGLE})",
             "",

@@ -202,6 +202,13 @@ def register(subparsers: argparse._SubParsersAction, name: str = "experiment", h
     r.set_defaults(func=_report)
 
 
+def _folder_option(path: Path | None, flag: str) -> None:
+    """Refuse, before any work, a folder option that names an existing file (it failed only when
+    the results were written, after every frame or run)."""
+    if path is not None and path.exists() and not path.is_dir():
+        raise ValueError(f"{flag} {path}: a file, not a folder")
+
+
 def _batching(args: argparse.Namespace) -> int:
     from derain.experiments.batching import Budget, run_batching
 
@@ -220,6 +227,8 @@ def _batching(args: argparse.Namespace) -> int:
         workers=args.workers,
         cache=args.cache,
     )
+    for path, flag in ((args.out, "--out"), (args.runs, "--runs"), (args.results, "--results")):
+        _folder_option(path, flag)
     run_batching(
         args.data, args.out, args.runs, budget, results_root=args.results, max_new_runs=args.max_new_runs
     )
@@ -230,6 +239,9 @@ def _steering(args: argparse.Namespace) -> int:
     from derain.experiments.steering import run_steering
 
     # EngineError and RecordingError are RuntimeError / ValueError: `derain` prints them and exits 1.
+    _folder_option(args.out, "--out")
+    if args.jobs is not None and args.jobs < 1:
+        raise ValueError(f"--jobs must be at least 1, got {args.jobs}")
     run_steering(
         args.data,
         args.derain,
@@ -253,11 +265,14 @@ def _real(args: argparse.Namespace) -> int:
 
     from derain.experiments.real import run_real
 
+    _folder_option(args.out, "--out")
     models = {}
     for spec in args.models or ["shipped=models/derain.onnx"]:
         name, sep, path = spec.partition("=")
         if not sep or not name or not path:
             raise ValueError(f"--model {spec!r}: expected NAME=FILE")
+        if name in models:
+            raise ValueError(f"--model {spec!r}: the name {name!r} is given twice")
         models[name] = Path(path)
     command = (
         "derain experiment real " + " ".join(sys.argv[3:]) if len(sys.argv) > 3 else "derain experiment real"
@@ -297,6 +312,7 @@ def _temporal(args: argparse.Namespace) -> int:
 
     from derain.experiments.temporal import run_temporal
 
+    _folder_option(args.out, "--out")
     command = "derain experiment temporal " + " ".join(sys.argv[3:])
     run_temporal(
         args.data,

@@ -51,8 +51,9 @@ def _check_file(path: Path, backend: str) -> None:
         raise EngineError(f"{path}: no such model file")
 
 
-def read_provenance(path: Path, kind: str) -> dict[str, Any]:
-    """The ONNX file's provenance, after checking its contract is of ``kind``."""
+def read_provenance(path: Path, kind: str, single_frame: bool = False) -> dict[str, Any]:
+    """The ONNX file's provenance, after checking its contract is of ``kind`` (and, with
+    ``single_frame``, that it reads one frame)."""
     from derain.export import ExportError, read_metadata
 
     try:
@@ -64,7 +65,20 @@ def read_provenance(path: Path, kind: str) -> dict[str, Any]:
     found = meta["contract"].get("kind")
     if found != kind:
         raise EngineError(f"{path}: its contract is for a {found!r} model, but a {kind!r} model is needed")
+    if single_frame:
+        _require_single_frame(path, int(meta["contract"].get("frames", 1)))
     return meta["provenance"]
+
+
+def _require_single_frame(source: Path, frames: int) -> None:
+    """An engine here maps one frame to one frame: a temporal model (a window of K frames) is
+    refused on every backend alike (the Rust engine would run it on the frame repeated K times, and
+    the report would not say so); ``derain experiment temporal`` evaluates it on its windows."""
+    if frames != 1:
+        raise EngineError(
+            f"{source}: a temporal model (it reads {frames} consecutive frames); these engines derain "
+            "one frame at a time: evaluate it with `derain experiment temporal --temporal`"
+        )
 
 
 # ---------------------------------------------------------------------------------------------- loaders
@@ -83,7 +97,7 @@ def load(path: str | os.PathLike, kind: str, backend: str, threads: int | None =
 
 def _load_rust(path: Path, kind: str, threads: int | None) -> Engine:
     _check_file(path, "rust")
-    provenance = read_provenance(path, kind)
+    provenance = read_provenance(path, kind, single_frame=True)
     try:
         from derain import _native
     except ImportError as exc:
@@ -121,7 +135,7 @@ def onnxruntime_session(path: Path, threads: int = 1):
 
 def _load_onnxruntime(path: Path, kind: str, threads: int | None) -> Engine:
     _check_file(path, "onnxruntime")
-    provenance = read_provenance(path, kind)
+    provenance = read_provenance(path, kind, single_frame=True)
     try:
         session = onnxruntime_session(path, int(threads or 1))
     except Exception as exc:
@@ -165,6 +179,8 @@ def _load_torch(path: Path, kind: str, threads: int | None) -> Engine:
         raise EngineError(
             f"{path}: holds a {found!r} model ({state['model']}), but a {kind!r} model is needed"
         )
+    if kind == "derain":
+        _require_single_frame(path, int(state["arch"].get("frames", 1)))
     provenance = {"model": state["model"], "arch": state["arch"], "epochs": state["epoch"], "run": str(path)}
     contract = _contract()
     if kind == "derain":

@@ -29,6 +29,8 @@ RESULTS_FILE = "real.json"
 REPORT_FILE = "real.md"
 FIG_GRID = "real_grid.png"
 OTHER_RAIN = "streak_filter"
+#: the report's own columns: a model named so would add its scores into the input's
+RESERVED_COLUMNS = frozenset({"input", "clean"})
 
 
 def streak_filter_rain(clean: np.ndarray, rng: np.random.Generator, amount: float = 0.5) -> np.ndarray:
@@ -190,6 +192,11 @@ def run_real(
         raise ValueError(f"--every must be at least 1, not {every}")
     if not models:
         raise ValueError("name at least one model (--model NAME=FILE)")
+    for name in models:
+        if name in RESERVED_COLUMNS:
+            raise ValueError(
+                f"--model {name}=...: {name!r} names the report's own column; choose another name"
+            )
     started = time.perf_counter()
     recording = open_recording(data)
     towns = recording.split_towns("test") or recording.towns

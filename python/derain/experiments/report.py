@@ -45,7 +45,7 @@ def batching_differences(b: dict[str, Any]) -> list[str]:
         f"at width {budget['width']} ({frame_epochs:,} frame updates, {share:.1%} of the paper's "
         f"{paper_frame_epochs:,}: {paper.SETUP['epochs']} epochs on {paper.SETUP['train_pairs']:,} pairs "
         f"at width {paper.SETUP['width']}) "
-        f"on {b['machine']}; the paper used {paper.SETUP['hardware']}."
+        f"on {', '.join(b.get('machines') or [b['machine']])}; the paper used {paper.SETUP['hardware']}."
         + (
             " Networks trained this much less have not converged as far, so our absolute losses are not the "
             "paper's converged values."
@@ -289,10 +289,16 @@ def readme_markdown(
             "",
             *_table1(b),
             "",
-            f"![one test frame per scheme]({b['figures']['single']})",
-            "",
-            f"![three consecutive test frames per scheme]({b['figures']['consecutive']})",
-            "",
+            *(
+                [
+                    f"![one test frame per scheme]({b['figures']['single']})",
+                    "",
+                    f"![three consecutive test frames per scheme]({b['figures']['consecutive']})",
+                    "",
+                ]
+                if b["figures"].get("single_frame") is not None
+                else ["Figures 8-9 were not drawn (no run's checkpoint was on disk; see batching.md).", ""]
+            ),
             f"![validation loss per epoch]({b['figures']['curves']})",
             "",
         ]
@@ -363,6 +369,8 @@ def write_readme(out: Path) -> Path:
     from derain.experiments.figures import write_text
 
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: a file, not a report folder")
     if not out.is_dir():
         raise FileNotFoundError(
             f"report folder {out} does not exist (run `derain experiment batching` first)"

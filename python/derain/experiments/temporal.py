@@ -17,6 +17,7 @@ the clear frames, so 0 means the output changes exactly as much as the scene doe
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -50,6 +51,40 @@ def windows(frames: Sequence[np.ndarray], size: int) -> list[list[np.ndarray]]:
 
 def _mae(predictions: Sequence[float], recorded: Sequence[float]) -> float:
     return float(np.mean(np.abs(np.asarray(predictions) - np.asarray(recorded))))
+
+
+def pool_town_scores(chunks: Sequence[tuple[int, int, dict[str, Any]]]) -> dict[str, Any]:
+    """One model's scores over the test towns from each town's (frames, lane-following frames,
+    scores): image scores and flicker weighted by the town's frames, the steering MAEs (``mae_*``,
+    over the lane-following frames only) by its lane-following frames, so that both are the means
+    over the pooled frames they were measured on."""
+    pooled: dict[str, Any] = {}
+    for key, value in chunks[0][2].items():
+        if key == "frames_per_window":
+            pooled[key] = value
+            continue
+        weights = [lane if key.startswith("mae_") else n for n, lane, _ in chunks]
+        total = sum(weights)
+        pooled[key] = sum(w * s[key] for w, (_, _, s) in zip(weights, chunks, strict=True) if w) / total
+    return pooled
+
+
+def _require_lane_angles(recording, towns: Sequence[str], lane_following) -> None:
+    """Refuse, before any frame is derained, test towns whose lane-following frames PilotNet is
+    scored on are missing or have no recorded angle (a rainify recording of footage without angles
+    wrote NaN into the report and invalid JSON)."""
+    lane = [(town, r) for town in towns for r in lane_following(recording.frames(town))]
+    if not lane:
+        raise ValueError(
+            f"{recording.root}: the test town(s) {', '.join(towns)} have no lane-following frames"
+        )
+    unknown = [(town, r) for town, r in lane if math.isnan(r.steering_wheel_deg)]
+    if unknown:
+        town, record = unknown[0]
+        raise ValueError(
+            f"{recording.root / town / 'frames.csv'}: no steering angle for {len(unknown)} lane-following "
+            f"frame(s) (first: frame {record.frame}); the temporal test scores PilotNet on recorded angles"
+        )
 
 
 def evaluate_model(
@@ -362,6 +397,7 @@ def run_temporal(
             f"{temporal_model}: reads one frame; --temporal needs a temporal model (derain train --frames K)"
         )
     steerer = _native.Steerer(str(pilotnet))
+    _require_lane_angles(recording, towns, lane_following)
 
     results: dict[str, Any] = {"single": {}, "temporal": {}}
     per_model: dict[str, dict[str, list]] = {"single": {}, "temporal": {}}
@@ -384,7 +420,7 @@ def run_temporal(
         log(f"temporal: {town}, {len(records)} frames, {int(lane.sum())} lane-following")
         for name, model in (("single", single), ("temporal", temporal)):
             scores, outputs = evaluate_model(model, steerer, sequences, clear, lane, recorded)
-            per_model[name].setdefault("scores", []).append((len(records), scores))
+            per_model[name].setdefault("scores", []).append((len(records), int(lane.sum()), scores))
             # only the GIF's frames are kept (the first of the heavy-rain sequence), not every output
             shown = per_model[name].setdefault("heavy_rain", [])
             shown.extend(outputs["heavy_rain"][: max(GIF_FRAMES - len(shown), 0)])
@@ -399,13 +435,7 @@ def run_temporal(
         lane_all += list(lane)
         recorded_all += list(recorded)
     for name in ("single", "temporal"):
-        chunks = per_model[name]["scores"]
-        total = sum(n for n, _ in chunks)
-        keys = chunks[0][1].keys()
-        results[name] = {
-            k: (sum(n * s[k] for n, s in chunks) / total if k != "frames_per_window" else chunks[0][1][k])
-            for k in keys
-        }
+        results[name] = pool_town_scores(per_model[name]["scores"])
         results[name]["gflops"] = _gflops(provenance[name])
     lane_mask = np.array(lane_all)
     recorded_arr = np.array(recorded_all)
