@@ -98,10 +98,16 @@ def open_source(input: str | os.PathLike[str], fps: float | None = None) -> Fram
     text = os.fspath(input)
     path = Path(text)
     if path.is_dir() or (not path.exists() and glob.has_magic(text)):
-        # in number order (frame 2 before frame 10), as the frames were taken
+        # in number order (frame 2 before frame 10), as the frames were taken; hidden files are no
+        # frames (macOS writes a ``._1.jpg`` sidecar beside each copied ``1.jpg``), as a glob skips them
         if path.is_dir():
             images = sorted(
-                (p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=natural_key
+                (
+                    p
+                    for p in path.iterdir()
+                    if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")
+                ),
+                key=natural_key,
             )
         else:
             found = (Path(p) for p in glob.glob(text) if Path(p).suffix.lower() in IMAGE_SUFFIXES)

@@ -94,3 +94,45 @@ def test_collect_without_carla_exits_with_a_clear_message(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "carla" in err and "not installed" in err
     assert not any(tmp_path.iterdir())
+
+
+def test_towns_collected_one_per_call_are_all_kept(tmp_path):
+    """collect-carla takes one --town per call: each call adds its town to meta.json."""
+    h, w = cc.CAMERA["height"], cc.CAMERA["width"]
+    for town, n in (("town05", 3), ("town02", 2)):
+        records = cc.records_from_drive(_circle_drive(n, True), 0.1, 14.0)
+        images = {wth: [np.full((h, w, 3), 7, np.uint8)] * n for wth in WEATHERS}
+        cc.write_recording(tmp_path, town, records, images, cc.collector_meta(town, n, 14.0, 0, "0.9.15"))
+    rec = Recording.open(tmp_path)
+    assert rec.meta["towns"] == {"town02": 2, "town05": 3}
+    assert rec.split_towns("test") == ["town05"] and rec.split_towns("val") == ["town02"]
+    assert rec.validate() == []
+
+
+@pytest.mark.parametrize(
+    ("existing", "problem"),
+    [
+        ({"generator": "derain.sim", "towns": {"town01": 4}}, "is a recording of 'derain.sim'"),
+        ("steering_ratio", "was written with a different steering_ratio"),
+        ([], "expected a JSON object"),
+        ("{not json", "unreadable JSON"),
+    ],
+)
+def test_a_recording_of_another_generator_or_settings_is_refused(tmp_path, existing, problem):
+    import json
+
+    meta_path = tmp_path / "meta.json"
+    if existing == "steering_ratio":
+        existing = cc.collector_meta("town05", 1, 16.0, 0, "0.9.15")
+    meta_path.write_text(existing if isinstance(existing, str) else json.dumps(existing))
+    before = meta_path.read_bytes()
+    records = cc.records_from_drive(_circle_drive(1, True), 0.1, 14.0)
+    images = {wth: [np.zeros((cc.CAMERA["height"], cc.CAMERA["width"], 3), np.uint8)] for wth in WEATHERS}
+    with pytest.raises(ValueError, match=f"{meta_path}: {problem}"):
+        cc.write_recording(tmp_path, "town02", records, images, cc.collector_meta("town02", 1, 14.0, 0, "x"))
+    assert meta_path.read_bytes() == before and not (tmp_path / "town02").exists()
+    if importlib.util.find_spec("carla") is None:  # refused before the server is asked
+        code = derain_main(
+            ["data", "collect-carla", "--town", "town02", "--frames", "1", "--out", str(tmp_path)]
+        )
+        assert code == 1

@@ -270,3 +270,68 @@ def test_preview_writes_a_contact_sheet(rec_root, tmp_path):
 def test_meta_round_trips(rec_root):
     meta = json.loads((rec_root / META_FILE).read_text())
     assert Recording.open(rec_root).meta == meta
+
+
+def _png_of_mode(path: Path, mode: str) -> None:
+    """A 64x48 gradient PNG in a Pillow mode (16-bit ones through OpenCV, which writes them)."""
+    import cv2
+    from PIL import Image
+
+    ramp = np.linspace(0, 1, 64 * 48).reshape(48, 64)
+    if mode == "I;16":
+        cv2.imwrite(str(path), (ramp * 65535).astype(np.uint16))
+    elif mode == "RGB16":
+        cv2.imwrite(str(path), (np.dstack([ramp, ramp**2, 1 - ramp]) * 65535).astype(np.uint16))
+    else:
+        rgba = (np.dstack([ramp, ramp**2, 1 - ramp, 0.5 + 0 * ramp]) * 255).astype(np.uint8)
+        image = Image.fromarray(rgba, "RGBA")
+        image = image.convert(mode) if mode != "P" else image.convert("RGB").quantize(16)
+        image.save(path)
+
+
+@pytest.mark.parametrize("mode", ["I;16", "RGB16", "L", "RGBA", "P", "RGB"])
+def test_images_read_as_opencv_reads_them(tmp_path, mode):
+    """16-bit grey (Pillow's I;16) is scaled to 8 bits as OpenCV's IMREAD_COLOR does: it read all white."""
+    import cv2
+    from PIL import Image
+
+    from derain.data.layout import read_image
+
+    path = tmp_path / "frame.png"
+    _png_of_mode(path, mode)
+    if mode == "I;16":
+        with Image.open(path) as im:
+            assert im.mode == "I;16"
+    expected = cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    image = read_image(path)
+    assert image.dtype == np.uint8 and image.shape == (48, 64, 3)
+    assert np.array_equal(image, expected)
+
+
+def test_a_jpeg_is_turned_upright_by_its_exif_orientation(tmp_path):
+    """A phone's portrait frame is stored sideways with orientation 6; OpenCV (derain video) turns it."""
+    import cv2
+    from PIL import Image
+
+    from derain.data.layout import read_image
+
+    stored = np.zeros((48, 64, 3), np.uint8)
+    stored[:, :8] = 255  # a white band on the stored image's left edge: the top once turned
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    Image.fromarray(stored).save(tmp_path / "phone.jpg", exif=exif, quality=95)
+    image = read_image(tmp_path / "phone.jpg")
+    assert image.shape == (64, 48, 3)
+    assert image[:8].mean() > 200 and image[16:].mean() < 30
+    expected = cv2.cvtColor(cv2.imread(str(tmp_path / "phone.jpg"), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    assert np.abs(image.astype(int) - expected).max() <= 2
+
+
+def test_inspect_counts_only_frame_images(rec_root, capsys):
+    # an interrupted writer's temporary file and a macOS sidecar are not frames
+    clear = rec_root / "town01" / "clear"
+    (clear / ".000001.png.0123456789abcdef.tmp.png").write_bytes(b"half a png")
+    (clear / "._000001.png").write_bytes(b"sidecar")
+    assert derain_main(["data", "inspect", str(rec_root)]) == 0
+    out = capsys.readouterr().out
+    assert "images: clear 8, light_rain 8, heavy_rain 8" in out and "all three weathers" in out

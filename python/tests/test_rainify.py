@@ -14,8 +14,9 @@ from derain.sim import rain
 from derain.sim.rainify import CameraModel, rainify_frame, streak_layer
 
 
-def clean_folder(path, frames: int = 3, size=(96, 64)) -> list[np.ndarray]:
-    """A few smooth 'road scene' JPEG frames named 1.jpg .. N.jpg (natural order matters: 10 after 9)."""
+def clean_folder(path, frames: int = 3, size=(320, 256)) -> list[np.ndarray]:
+    """A few smooth 'road scene' JPEG frames named 1.jpg .. N.jpg (natural order matters: 10 after 9),
+    of the smallest height the model contract takes."""
     path.mkdir(parents=True)
     w, h = size
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
@@ -53,7 +54,9 @@ def test_rainify_writes_a_valid_recording_and_keeps_the_clean_frames(tmp_path):
 def test_a_town_written_again_keeps_its_own_seed_and_only_its_new_frames(tmp_path):
     clean_folder(tmp_path / "drive")
     rainify([tmp_path / "drive"], tmp_path / "out", seed=3, log=lambda *_: None)
-    meta = rainify([tmp_path / "drive"], tmp_path / "out", seed=7, max_frames=2, log=lambda *_: None)
+    meta = rainify(
+        [tmp_path / "drive"], tmp_path / "out", seed=7, max_frames=2, overwrite=True, log=lambda *_: None
+    )
     assert meta["sequences"]["drive"]["seed"] == 7 and meta["towns"] == {"drive": 2}
     for weather in layout.WEATHERS:
         assert sorted(p.name for p in (tmp_path / "out" / "drive" / weather).glob("*.png")) == [
@@ -183,3 +186,139 @@ def test_randomised_generator_weather_is_per_segment_and_reproducible():
     assert rain.weather_within_ranges(a) and a.name == "random_heavy"
     light = segment_weather(7, "town01", 3, "light_rain")
     assert light.drops < a.drops or light.fog_density < a.fog_density
+
+
+def _images(root) -> dict[str, bytes]:
+    """Every file under ``root`` by its relative path, with its bytes."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_a_town_of_the_same_name_from_another_input_is_refused_without_overwrite(tmp_path, capsys):
+    # camera folders are often all called frames/: both inputs are town "frames"
+    clean_folder(tmp_path / "a" / "frames", frames=2)
+    clean_folder(tmp_path / "b" / "frames", frames=2, size=(320, 288))
+    out = tmp_path / "out"
+    rainify([tmp_path / "a" / "frames"], out, seed=3, log=lambda *_: None)
+    before = _images(out)
+    with pytest.raises(
+        RainifyError, match=f"{out / 'frames'}: .*from {tmp_path / 'a' / 'frames'}.*--overwrite"
+    ):
+        rainify([tmp_path / "b" / "frames"], out, seed=3, log=lambda *_: None)
+    with pytest.raises(RainifyError, match="with other seed.*--overwrite"):
+        rainify([tmp_path / "a" / "frames"], out, seed=4, log=lambda *_: None)
+    assert _images(out) == before
+    # the same command again is allowed (it writes the same bytes)
+    rainify([tmp_path / "a" / "frames"], out, seed=3, log=lambda *_: None)
+    assert _images(out) == before
+    argv = ["data", "rainify", "--in", str(tmp_path / "b" / "frames"), "--out", str(out), "--seed", "3"]
+    assert cli_main(argv) == 1
+    assert "error:" in capsys.readouterr().err and _images(out) == before
+    assert cli_main([*argv, "--overwrite"]) == 0
+    recording = layout.Recording.open(out)
+    assert recording.meta["sequences"]["frames"]["source"] == str(tmp_path / "b" / "frames")
+    assert recording.image_size == (320, 288) and recording.validate() == []
+    assert sorted(p.name for p in out.iterdir()) == ["frames", "meta.json"]  # no hidden folder left
+    # a folder that is no town of the recording is never replaced
+    (out / "other").mkdir()
+    clean_folder(tmp_path / "other", frames=1)
+    with pytest.raises(RainifyError, match=f"{out / 'other'}: exists but is no town"):
+        rainify([tmp_path / "other"], out, overwrite=True, log=lambda *_: None)
+
+
+def test_an_interrupted_rewrite_leaves_the_town_as_it_was(tmp_path, monkeypatch):
+    import derain.sim.rainify as sim_rainify
+
+    clean_folder(tmp_path / "drive", frames=3)
+    out = tmp_path / "out"
+    rainify([tmp_path / "drive"], out, log=lambda *_: None)
+    before = _images(out)
+    # the same command again, on footage replaced since, interrupted at the second frame's rain
+    for i, path in enumerate(sorted((tmp_path / "drive").iterdir())):
+        Image.fromarray(np.full((256, 320, 3), 40 * i, np.uint8)).save(path, quality=95)
+    real, calls = sim_rainify.rainify_frame, []
+
+    def interrupted(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(sim_rainify, "rainify_frame", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        rainify([tmp_path / "drive"], out, log=lambda *_: None)
+    assert _images(out) == before, "the old town is whole: no new frame mixed in, no partial folder left"
+    monkeypatch.setattr(sim_rainify, "rainify_frame", real)
+    # a run killed outright leaves its hidden folder: the next run clears it
+    (out / ".drive.partial" / "clear").mkdir(parents=True)
+    rainify([tmp_path / "drive"], out, log=lambda *_: None)
+    assert sorted(p.name for p in out.iterdir()) == ["drive", "meta.json"]
+    recording = layout.Recording.open(out)
+    assert recording.validate() == []
+    assert recording.load_image("drive", "clear", 2).mean() == pytest.approx(80, abs=1)
+
+
+def test_towns_of_different_intensities_share_one_recording(tmp_path, capsys):
+    for name in ("light", "heavy", "mixed"):
+        clean_folder(tmp_path / name, frames=2)
+    out = tmp_path / "out"
+    rainify([tmp_path / "light"], out, intensity="light", log=lambda *_: None)
+    # one light-only town: inspect says which weathers it has, preview shows them
+    assert cli_main(["data", "inspect", str(out)]) == 0
+    report = capsys.readouterr().out
+    assert "all three weathers" not in report and "light: clear, light_rain" in report
+    assert "pairs per rain weather: light_rain 2, heavy_rain 0" in report
+    assert (
+        cli_main(["data", "preview", str(out), "--out", str(tmp_path / "light.png"), "--scale", "0.25"]) == 0
+    )
+    with Image.open(tmp_path / "light.png") as sheet:
+        assert sheet.size == (2 * 80, 2 * 64)
+    rainify([tmp_path / "heavy"], out, intensity="heavy", log=lambda *_: None)
+    meta = rainify([tmp_path / "mixed"], out, intensity="random", log=lambda *_: None)
+    assert (
+        meta["weathers"]["light_rain"] == "per sequence" and meta["weathers"]["heavy_rain"] == "per sequence"
+    )
+    recording = layout.Recording.open(out)
+    assert recording.validate() == []
+    assert recording.town_weathers("light") == ("clear", "light_rain")
+    assert recording.town_weathers("heavy") == ("clear", "heavy_rain")
+    assert recording.town_weathers("mixed") == layout.WEATHERS
+    assert cli_main(["data", "inspect", str(out)]) == 0
+    assert "pairs per rain weather: light_rain 4, heavy_rain 4" in capsys.readouterr().out
+    assert cli_main(["data", "preview", str(out), "--out", str(tmp_path / "all.png"), "--frames", "1"]) == 0
+    # a town's missing rain frame is still a defect
+    (out / "heavy" / "heavy_rain" / "000001.png").unlink()
+    assert any("heavy_rain/000001.png: missing" in d for d in layout.Recording.open(out).validate())
+
+
+def test_frames_the_model_contract_refuses_are_refused_before_writing(tmp_path, capsys):
+    clean_folder(tmp_path / "small", frames=1, size=(200, 112))
+    with pytest.raises(RainifyError, match=r"1.jpg: a 200x112 frame is refused by the model contract.*256"):
+        rainify([tmp_path / "small"], tmp_path / "out", log=lambda *_: None)
+    assert not (tmp_path / "out").exists()
+    # an upscale that fits is fine; a huge --width is refused before a pixel is resized
+    meta = rainify([tmp_path / "small"], tmp_path / "out", width=480, log=lambda *_: None)
+    assert meta["camera"] == {"width": 480, "height": 269}
+    argv = ["data", "rainify", "--in", str(tmp_path / "small"), "--out", str(tmp_path / "big")]
+    assert cli_main([*argv, "--width", "100000"]) == 1
+    err = capsys.readouterr().err
+    assert "after --width 100000" in err and "exceeds the limit" in err and "Traceback" not in err
+    assert not (tmp_path / "big").exists()
+    # every frame must have the first one's size
+    clean_folder(tmp_path / "mixed", frames=2)
+    Image.fromarray(np.zeros((288, 320, 3), np.uint8)).save(tmp_path / "mixed" / "2.jpg")
+    with pytest.raises(RainifyError, match=r"2.jpg: frame is 320x288, the first was 320x256"):
+        rainify([tmp_path / "mixed"], tmp_path / "out2", log=lambda *_: None)
+
+
+def test_hidden_files_are_skipped_and_bad_options_named(tmp_path, capsys):
+    inputs = clean_folder(tmp_path / "drive", frames=2)
+    (tmp_path / "drive" / "._1.jpg").write_bytes(b"\x00\x05\x16\x07 macOS resource fork")
+    meta = rainify([tmp_path / "drive"], tmp_path / "out", log=lambda *_: None)
+    assert meta["towns"] == {"drive": 2}
+    assert np.array_equal(layout.Recording.open(tmp_path / "out").load_image("drive", "clear", 1), inputs[1])
+    with pytest.raises(RainifyError, match="--lens-drops must be 0 or more, got -2"):
+        rainify([tmp_path / "drive"], tmp_path / "o", lens_drops=-2, log=lambda *_: None)
+    (tmp_path / "file").write_text("not a folder")
+    argv = ["data", "rainify", "--in", str(tmp_path / "drive"), "--out", str(tmp_path / "file")]
+    assert cli_main(argv) == 1
+    assert f"--out {tmp_path / 'file'}: is a file, not a folder" in capsys.readouterr().err

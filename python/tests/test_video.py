@@ -159,6 +159,18 @@ def test_an_image_folder_plays_in_number_order_and_a_refused_first_frame_is_name
         run(models, small, tmp_path / "out.mp4")
 
 
+def test_hidden_files_in_an_image_folder_are_not_frames(tmp_path):
+    from derain.video import open_source
+
+    folder = tmp_path / "copied"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "1.png"), np.full((300, 400, 3), 9, np.uint8))
+    (folder / "._1.png").write_bytes(b"\x00\x05\x16\x07 macOS resource fork")
+    source = open_source(folder)
+    assert source.count == 1 and len(list(source.frames())) == 1
+    source.close()
+
+
 def test_a_frame_refused_mid_run_is_named_and_the_frames_before_it_are_kept(
     models, rainy_frames, tmp_path, capsys
 ):

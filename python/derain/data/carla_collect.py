@@ -10,6 +10,7 @@ records, writing the layout) is pure and unit-tested without the package.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from dataclasses import dataclass
@@ -152,15 +153,51 @@ def collector_meta(town: str, frames: int, steering_ratio: float, seed: int, ser
     }
 
 
+#: what must agree between a recording and a town added to it (as ``derain.sim.generate`` resumes)
+_COMPARED = ("generator", "generator_version", "seed", "dt_s", "steering_ratio", "camera", "weathers")
+
+
+def merged_meta(out: Path, meta: dict) -> dict:
+    """``meta`` with the towns ``out``'s meta.json already holds: towns are collected one ``--town``
+    per call, and writing only the last call's meta.json lost the others. Refuses a recording of
+    another generator or made with other settings, naming the file."""
+    path = Path(out) / layout.META_FILE
+    meta = json.loads(json.dumps(meta))  # compare as JSON: tuples read back as lists
+    if not path.exists():
+        return meta
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise layout.RecordingError(f"{path}: unreadable JSON ({exc}); use another --out") from exc
+    if not isinstance(old, dict):
+        raise layout.RecordingError(f"{path}: expected a JSON object; use another --out")
+    if old.get("generator") != meta.get("generator"):
+        raise layout.RecordingError(
+            f"{path}: is a recording of {old.get('generator')!r}, not of {meta.get('generator')!r}; "
+            "use another --out"
+        )
+    for key in _COMPARED:
+        if old.get(key) != meta.get(key):
+            raise layout.RecordingError(
+                f"{path}: was written with a different {key} ({old.get(key)!r} vs {meta.get(key)!r}); "
+                "use another --out"
+            )
+    old_towns = old.get("towns") if isinstance(old.get("towns"), dict) else {}
+    return {**meta, "towns": dict(sorted({**old_towns, **meta["towns"]}.items()))}
+
+
 def write_recording(
     out: Path, town: str, records: list[layout.FrameRecord], images: dict[str, list[np.ndarray]], meta: dict
 ) -> Path:
-    """Write frames.csv, the images of every weather, and meta.json (last, once all is there)."""
+    """Write frames.csv, the images of every weather, and meta.json (last, once all is there),
+    adding ``town`` to the towns ``out`` already holds."""
     out = Path(out)
     for weather in layout.WEATHERS:
         frames = images.get(weather, [])
         if len(frames) != len(records):
             raise ValueError(f"{weather}: {len(frames)} images for {len(records)} frames")
+    layout.check_out_folder(out)
+    meta = merged_meta(out, meta)
     layout.write_frames(out, town, records)
     for weather in layout.WEATHERS:
         for rec, image in zip(records, images[weather], strict=True):
@@ -196,6 +233,8 @@ def collect(
         raise ValueError(f"frames must be at least 1, not {frames}")
     ratio = DEFAULT_STEERING_RATIO if steering_ratio is None else steering_ratio
     map_name = carla_map_name(town)
+    layout.check_out_folder(Path(out))
+    merged_meta(Path(out), collector_meta(town, frames, ratio, seed, "?"))  # refused before the drive
     carla = _import_carla()
     try:
         client = carla.Client(host, port)

@@ -19,7 +19,7 @@ def register(subparsers, name: str = "data", help: str = "generate, inspect and 
     gen.add_argument("--frames", type=int, help="frames per town, overriding the preset")
     gen.add_argument("--seed", type=int, default=None)
     gen.add_argument("--steering-ratio", type=float, default=None, help="steering wheel / road wheel angle")
-    gen.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    gen.add_argument("--workers", type=int, default=None, help="processes (default or 0: all cores)")
     gen.add_argument(
         "--fps",
         type=float,
@@ -88,7 +88,7 @@ def _generate(args: argparse.Namespace) -> int:
 
 
 def _inspect(args: argparse.Namespace) -> int:
-    from derain.data.layout import RAIN_WEATHERS, WEATHERS, Recording, RecordingError
+    from derain.data.layout import RAIN_WEATHERS, WEATHERS, Recording, RecordingError, frame_images
 
     try:
         rec = Recording.open(args.root)
@@ -108,13 +108,18 @@ def _inspect(args: argparse.Namespace) -> int:
             continue
         n = sum(len(rec.frames(t)) for t in towns)
         print(f"  {split:5s} {n:6d} frames ({', '.join(f'{t}: {len(rec.frames(t))}' for t in towns)})")
+    # per town, the weathers it holds (a rainify town of one --intensity has one rain folder)
+    held = {town: rec.town_weathers(town) for town in rec.towns}
     counts = {w: 0 for w in WEATHERS}
+    pairs = {w: 0 for w in RAIN_WEATHERS}
     for town in rec.towns:
+        found = {w: len(frame_images(rec.root / town / w)) for w in WEATHERS}
         for w in WEATHERS:
-            d = rec.root / town / w
-            counts[w] += len(list(d.glob("*.png"))) if d.is_dir() else 0
+            counts[w] += found[w]
+        for w in RAIN_WEATHERS:
+            pairs[w] += min(found[w], found["clear"]) if w in held[town] else 0
     print("  images: " + ", ".join(f"{w} {counts[w]}" for w in WEATHERS))
-    print(f"  pairs per rain weather: {min(counts[w] for w in RAIN_WEATHERS + ('clear',))}")
+    print("  pairs per rain weather: " + ", ".join(f"{w} {pairs[w]}" for w in RAIN_WEATHERS))
     defects = rec.validate(check_images=not args.quick)
     if defects:
         for d in defects[:50]:
@@ -123,7 +128,11 @@ def _inspect(args: argparse.Namespace) -> int:
             print(f"... and {len(defects) - 50} more defects", file=sys.stderr)
         print(f"derain data inspect: {len(defects)} defect(s), first: {defects[0]}", file=sys.stderr)
         return 1
-    print("  ok: every frame has all three weathers, sizes agree")
+    if all(held[t] == WEATHERS for t in rec.towns):
+        print("  ok: every frame has all three weathers, sizes agree")
+    else:
+        listed = "; ".join(f"{t}: {', '.join(held[t])}" for t in rec.towns)
+        print(f"  ok: every frame has its town's weathers ({listed}), sizes agree")
     return 0
 
 

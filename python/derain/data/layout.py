@@ -67,6 +67,29 @@ def image_name(frame: int) -> str:
     return f"{frame:06d}.png"
 
 
+#: what :func:`image_name` writes; other files in a weather folder (a writer's hidden temporary
+#: file, a viewer's sidecar) are not frames
+IMAGE_NAME = re.compile(r"\d{6,}\.png")
+
+
+def frame_images(folder: Path) -> list[Path]:
+    """The frame images of a weather folder (names as :func:`image_name` writes them)."""
+    if not folder.is_dir():
+        return []
+    return [p for p in folder.iterdir() if IMAGE_NAME.fullmatch(p.name)]
+
+
+def check_out_folder(path: Path, flag: str = "--out") -> None:
+    """Refuses an output folder that is a file (or lies under one) with the flag named, before any
+    work: ``mkdir`` says only ``[Errno 17] File exists``."""
+    for folder in (Path(path), *Path(path).parents):
+        if folder.exists():
+            if not folder.is_dir():
+                what = "is a file" if folder == Path(path) else f"lies under the file {folder}"
+                raise RecordingError(f"{flag} {path}: {what}, not a folder")
+            return
+
+
 # ----------------------------------------------------------------------------------------------- writing
 
 
@@ -251,6 +274,16 @@ class Recording:
                 return present
         return WEATHERS
 
+    def town_weathers(self, town: str) -> tuple[str, ...]:
+        """The weathers ``town`` holds: clear and the rain folders meta.json's ``sequences`` lists
+        for it (the towns of a rainify recording may have different ones), else :attr:`weathers`."""
+        sequences = self.meta.get("sequences")
+        entry = sequences.get(town) if isinstance(sequences, dict) else None
+        listed = entry.get("weathers") if isinstance(entry, dict) else None
+        if isinstance(listed, dict) and any(w in listed for w in RAIN_WEATHERS):
+            return ("clear", *(w for w in RAIN_WEATHERS if w in listed))
+        return self.weathers
+
     # -- images
     def image_path(self, town: str, weather: str, frame: int) -> Path:
         if weather not in WEATHERS:
@@ -297,8 +330,8 @@ class Recording:
         """Every defect found, one line each naming the file: missing images and partners, sizes."""
         defects: list[str] = []
         expected = self.image_size
-        weathers = self.weathers
         for town in self.towns:
+            weathers = self.town_weathers(town)
             frames = self.frames(town)
             declared = self.meta["towns"].get(town)
             if isinstance(declared, int) and declared != len(frames):
@@ -343,14 +376,23 @@ def png_size(path: Path) -> tuple[int, int]:
 
 
 def read_image(path: Path, expected_size: tuple[int, int] | None = None) -> np.ndarray:
-    """Decode an image file to (H, W, 3) uint8 RGB, refusing with the file named."""
-    from PIL import Image, UnidentifiedImageError
+    """Decode an image file to (H, W, 3) uint8 RGB, refusing with the file named.
+
+    As OpenCV's ``IMREAD_COLOR`` reads it (``derain video``): turned upright by its EXIF
+    orientation, and 16-bit grey scaled to 8 bits by its high byte (Pillow's ``convert`` clips
+    it, which made every such frame white)."""
+    from PIL import Image, ImageOps, UnidentifiedImageError
 
     path = Path(path)
     try:
         with Image.open(path) as im:
             im.load()
-            rgb = np.asarray(im.convert("RGB"))
+            upright = ImageOps.exif_transpose(im)
+            if upright.mode.startswith("I;16") or upright.mode == "I":
+                grey = (np.asarray(upright).astype(np.int64).clip(0, 65535) >> 8).astype(np.uint8)
+                rgb = np.repeat(grey[..., None], 3, axis=2)
+            else:
+                rgb = np.asarray(upright.convert("RGB"))
     except FileNotFoundError:
         raise RecordingError(f"{path}: missing") from None
     except Image.DecompressionBombError as exc:

@@ -21,6 +21,7 @@ import argparse
 import json
 import math
 import re
+import shutil
 import zlib
 from collections.abc import Iterator
 from dataclasses import asdict
@@ -41,8 +42,10 @@ class RainifyError(ValueError):
 
 
 def image_files(folder: Path) -> list[Path]:
+    # hidden files are no frames: macOS writes a ``._1.jpg`` sidecar beside each copied ``1.jpg``
     files = sorted(
-        (p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=layout.natural_key
+        (p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")),
+        key=layout.natural_key,
     )
     if not files:
         raise RainifyError(f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)})")
@@ -52,14 +55,36 @@ def image_files(folder: Path) -> list[Path]:
 def read_frames(
     source: Path, width: int | None = None, every: int = 1, limit: int | None = None
 ) -> Iterator[np.ndarray]:
-    """(H, W, 3) uint8 RGB frames of an image folder or a video, optionally resized to ``width``."""
+    """(H, W, 3) uint8 RGB frames of an image folder or a video, optionally resized to ``width``.
+
+    The first frame's size (after the resize) must be one the contract takes, and every later
+    frame must have it; both are checked before a frame is resized, so that a huge ``--width``
+    is refused instead of allocated."""
     import cv2
 
-    def resized(rgb: np.ndarray) -> np.ndarray:
-        if width is None or rgb.shape[1] == width:
+    first_size: tuple[int, int] | None = None
+
+    def resized(rgb: np.ndarray, where: str) -> np.ndarray:
+        nonlocal first_size
+        size = (rgb.shape[1], rgb.shape[0])
+        if width is not None:
+            size = (width, max(1, round(rgb.shape[0] * width / rgb.shape[1])))
+        if first_size is None:
+            refusal = contract_refusal(*size)
+            if refusal is not None:
+                resize = f" (after --width {width})" if width is not None else ""
+                raise RainifyError(
+                    f"{where}: a {size[0]}x{size[1]} frame{resize} is refused by the model contract "
+                    f"({refusal}); choose a --width that fits it"
+                )
+            first_size = size
+        elif size != first_size:
+            raise RainifyError(
+                f"{where}: frame is {size[0]}x{size[1]}, the first was {first_size[0]}x{first_size[1]}"
+            )
+        if size == (rgb.shape[1], rgb.shape[0]):
             return rgb
-        height = round(rgb.shape[0] * width / rgb.shape[1])
-        return cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+        return cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
 
     count = 0
     if source.is_dir():
@@ -67,9 +92,10 @@ def read_frames(
             if i % every:
                 continue
             try:
-                yield resized(layout.read_image(path))
+                frame = layout.read_image(path)
             except layout.RecordingError as exc:
                 raise RainifyError(str(exc)) from exc
+            yield resized(frame, str(path))
             count += 1
             if limit is not None and count >= limit:
                 return
@@ -86,7 +112,7 @@ def read_frames(
             if not ok:
                 break
             if i % every == 0:
-                yield resized(np.ascontiguousarray(bgr[..., ::-1]))
+                yield resized(np.ascontiguousarray(bgr[..., ::-1]), f"{source}, frame {i}")
                 count += 1
                 if limit is not None and count >= limit:
                     return
@@ -95,6 +121,20 @@ def read_frames(
         capture.release()
     if count == 0:
         raise RainifyError(f"{source}: the video has no frames OpenCV can decode")
+
+
+def contract_refusal(width: int, height: int) -> str | None:
+    """Why the model contract refuses frames of this size (a short side below its minimum, too many
+    pixels), or None. The trainer's ``Recording.load_prepared`` applies the same check to every
+    frame; it runs here on a zero-stride view, which the engine sizes up before copying a pixel."""
+    from derain import DerainError, contract
+
+    probe = np.broadcast_to(np.zeros((1, 1), np.uint8), (height, width))
+    try:
+        contract.prepare_frame(probe)
+    except DerainError as exc:
+        return str(exc)
+    return None
 
 
 def town_name(source: Path) -> str:
@@ -122,6 +162,88 @@ def sequence_weathers(intensity: str, seed: int, town: str) -> dict[str, object]
     raise RainifyError(f"unknown intensity {intensity!r}; choose one of {list(INTENSITIES)}")
 
 
+def _same_path(a: str, b: str) -> bool:
+    try:
+        return Path(a).resolve() == Path(b).resolve()
+    except (OSError, RuntimeError):
+        return a == b
+
+
+def _changes(old: object, new: dict) -> list[str]:
+    """The options (keys of a ``meta["sequences"]`` entry) in which ``new`` differs from the town
+    recorded as ``old``; ``camera`` is compared on the keys ``new`` knows (its size only once the
+    first frame is read)."""
+    if not isinstance(old, dict):
+        return ["source"]
+    new = json.loads(json.dumps(new))  # compare as JSON: meta.json holds lists, not tuples
+    changed = []
+    for key, value in new.items():
+        before = old.get(key)
+        if key == "source":
+            same = isinstance(before, str) and _same_path(before, value)
+        elif key == "camera":
+            same = isinstance(before, dict) and all(before.get(k) == v for k, v in value.items())
+        else:
+            same = before == value
+        if not same:
+            changed.append(key)
+    return changed
+
+
+def _refuse_replacing(out: Path, meta: dict, town: str, sequence: dict, overwrite: bool) -> None:
+    """A town already in ``out`` is replaced only by the same command again (deterministic: the
+    same bytes) or with ``--overwrite``: camera folders are often all called ``frames``, and a second
+    clip's run replaced the first clip's town of that name without a word."""
+    folder = out / town
+    source = Path(sequence["source"])
+    if _same_path(str(source), str(folder)) or folder.resolve() in source.resolve().parents:
+        raise RainifyError(f"--in {source}: lies in {folder}, the town this run writes; choose another --out")
+    old = meta["sequences"].get(town)
+    if old is None and town not in meta["towns"]:
+        if folder.exists():
+            raise RainifyError(
+                f"{folder}: exists but is no town of {out / layout.META_FILE}; move it away or choose another --out"
+            )
+        return
+    changed = _changes(old, sequence)
+    if changed and not overwrite:
+        was = old.get("source") if isinstance(old, dict) else None
+        shown = [k for k in changed if k != "weathers"] or changed  # the weathers follow the seed
+        differs = f"from {was}, not {source}" if "source" in changed else f"with other {', '.join(shown)}"
+        raise RainifyError(
+            f"{folder}: town {town!r} (named after its input) was made {differs}; pass --overwrite to "
+            "replace it, or choose another --out"
+        )
+
+
+def _weathers_meta(sequences: dict, presets: dict) -> dict:
+    """meta.json's ``weathers``: the rain folders some town holds, each with the preset's parameters
+    where every such town used the preset, else a pointer to the per-sequence draws."""
+    weathers = {"clear": presets["clear"]}
+    for folder in layout.RAIN_WEATHERS:
+        kinds = {s.get("intensity") for s in sequences.values() if folder in s.get("weathers", {})}
+        if kinds:
+            weathers[folder] = (
+                presets[folder]
+                if "random" not in kinds
+                else ("random (per sequence)" if kinds == {"random"} else "per sequence")
+            )
+    return weathers
+
+
+def _replace_town(out: Path, town: str, partial: Path, meta: dict) -> None:
+    """Swaps the finished ``partial`` folder in for ``out/town``. meta.json is written between moving
+    the old folder aside and moving the new one in, so an interruption leaves the town missing (its
+    frames.csv named by ``derain data inspect``), never old and new frames mixed under one meta."""
+    folder, replaced = out / town, out / f".{town}.replaced"
+    shutil.rmtree(replaced, ignore_errors=True)
+    if folder.exists():
+        folder.rename(replaced)
+    layout.write_meta(out, meta)
+    partial.rename(folder)
+    shutil.rmtree(replaced, ignore_errors=True)
+
+
 def rainify(
     sources: list[Path],
     out: Path,
@@ -138,9 +260,13 @@ def rainify(
     every: int = 1,
     max_frames: int | None = None,
     with_atmosphere: bool = True,
+    overwrite: bool = False,
     log=print,
 ) -> dict:
-    """Write one town per source into ``out``; returns the meta.json written."""
+    """Write one town per source into ``out``; returns the meta.json written.
+
+    Each town is written into a hidden folder beside it and renamed into place when whole. A town
+    ``out`` already holds is replaced only by the same command again or with ``overwrite``."""
     from derain.sim.rain import weather_meta
     from derain.sim.rainify import CameraModel, rainify_frame
 
@@ -152,6 +278,13 @@ def rainify(
         )
     if width is not None and width < 16:
         raise RainifyError(f"--width must be at least 16 pixels, got {width}")
+    if lens_drops < 0:
+        raise RainifyError(f"--lens-drops must be 0 or more, got {lens_drops}")
+    try:  # the camera options, before a frame is read
+        CameraModel(256, 256, hfov_deg, camera_height_m, pitch_deg, speed_mps)
+        layout.check_out_folder(out)
+    except ValueError as exc:
+        raise RainifyError(str(exc)) from exc
     names = [town_name(s) for s in sources]
     if len(set(names)) != len(names):
         raise RainifyError(f"inputs share a town name ({names}); rename a folder or video")
@@ -177,76 +310,87 @@ def rainify(
         "sequences": {},
     }
     presets = weather_meta()
+    plans = []
     for source, town in zip(sources, names, strict=True):
         weathers = sequence_weathers(intensity, seed, town)
-        records, camera = [], None
-        for frame, clean in enumerate(read_frames(source, width, every, max_frames)):
-            if camera is None:
-                camera = CameraModel(
-                    clean.shape[1], clean.shape[0], hfov_deg, camera_height_m, pitch_deg, speed_mps
-                )
-            elif (clean.shape[1], clean.shape[0]) != (camera.width, camera.height):
-                raise RainifyError(
-                    f"{source}: frame {frame} is {clean.shape[1]}x{clean.shape[0]}, the first was "
-                    f"{camera.width}x{camera.height}"
-                )
-            layout.atomic_write_bytes(
-                out / town / "clear" / layout.image_name(frame), layout.encode_png(clean)
-            )
-            for k, (folder, weather) in enumerate(weathers.items()):
-                rainy = rainify_frame(
-                    clean, weather, camera, _rng(seed, town, 2 + k, frame), lens_drops, with_atmosphere
-                )
-                layout.atomic_write_bytes(
-                    out / town / folder / layout.image_name(frame), layout.encode_png(rainy)
-                )
-            nan = float("nan")
-            records.append(
-                layout.FrameRecord(frame, frame * every / fps, nan, nan, nan, nan, nan, nan, "straight")
-            )
-        if camera is None:
-            raise RainifyError(f"{source}: no frames")
-        layout.write_frames(out, town, records)
-        # a town written again with fewer frames: the earlier run's later images go too
-        for folder in ("clear", *weathers):
-            for path in (out / town / folder).glob("*.png"):
-                if path.stem.isdigit() and int(path.stem) >= len(records):
-                    path.unlink()
-        meta["towns"][town] = len(records)
-        for s in layout.SPLIT_NAMES:
-            meta["splits"][s] = [t for t in meta["splits"].get(s, []) if t != town]
-        meta["splits"][split].append(town)
-        meta["sequences"][town] = {
+        sequence = {
             "source": str(source),
-            "camera": asdict(camera),
+            "camera": {
+                "hfov_deg": hfov_deg,
+                "height_m": camera_height_m,
+                "pitch_deg": pitch_deg,
+                "speed_mps": speed_mps,
+            },
             "intensity": intensity,
             "weathers": {f: asdict(w) for f, w in weathers.items()},
             "lens_drops": lens_drops,
             "atmosphere": with_atmosphere,
             "every": every,
+            "max_frames": max_frames,
+            "fps": fps,
             "seed": seed,  # the recording's "seed" is its first town's; each town keeps its own
         }
+        _refuse_replacing(out, meta, town, sequence, overwrite)  # every town, before any is written
+        plans.append((source, town, weathers, sequence))
+    for source, town, weathers, sequence in plans:
+        partial = out / f".{town}.partial"
+        shutil.rmtree(partial, ignore_errors=True)  # an interrupted run's
+        records, camera = [], None
+        try:
+            for frame, clean in enumerate(read_frames(source, width, every, max_frames)):
+                if camera is None:
+                    camera = CameraModel(
+                        clean.shape[1], clean.shape[0], hfov_deg, camera_height_m, pitch_deg, speed_mps
+                    )
+                    sequence["camera"] = asdict(camera)
+                    _refuse_replacing(out, meta, town, sequence, overwrite)  # now with the frame size
+                layout.atomic_write_bytes(
+                    partial / "clear" / layout.image_name(frame), layout.encode_png(clean)
+                )
+                for k, (folder, weather) in enumerate(weathers.items()):
+                    rainy = rainify_frame(
+                        clean, weather, camera, _rng(seed, town, 2 + k, frame), lens_drops, with_atmosphere
+                    )
+                    layout.atomic_write_bytes(
+                        partial / folder / layout.image_name(frame), layout.encode_png(rainy)
+                    )
+                nan = float("nan")
+                records.append(
+                    layout.FrameRecord(frame, frame * every / fps, nan, nan, nan, nan, nan, nan, "straight")
+                )
+            if camera is None:
+                raise RainifyError(f"{source}: no frames")
+            layout.atomic_write_bytes(partial / layout.FRAMES_FILE, layout.frames_csv_bytes(records))
+        except BaseException:
+            shutil.rmtree(partial, ignore_errors=True)
+            raise
+        meta["towns"][town] = len(records)
+        for s in layout.SPLIT_NAMES:
+            meta["splits"][s] = [t for t in meta["splits"].get(s, []) if t != town]
+        meta["splits"][split].append(town)
+        meta["sequences"][town] = sequence
         # the weathers present: the presets' parameters where used, else the draws (per sequence)
-        meta["weathers"] = {
-            "clear": presets["clear"],
-            **{f: presets[f] if intensity != "random" else "random (per sequence)" for f in weathers},
-            **{w: v for w, v in meta.get("weathers", {}).items() if w != "clear"},
-        }
+        meta["weathers"] = _weathers_meta(meta["sequences"], presets)
+        sizes = {(v["camera"]["width"], v["camera"]["height"]) for v in meta["sequences"].values()}
+        if len(sizes) == 1:
+            ((w, h),) = sizes
+            meta["camera"] = {"width": w, "height": h}
+        else:  # towns of different sizes: each image is checked against its clear partner instead
+            meta.pop("camera", None)
+        _replace_town(out, town, partial, meta)
         log(f"{town}: {len(records)} frames {camera.width}x{camera.height}, {', '.join(weathers)}")
-    sizes = {(v["camera"]["width"], v["camera"]["height"]) for v in meta["sequences"].values()}
-    if len(sizes) == 1:
-        ((w, h),) = sizes
-        meta["camera"] = {"width": w, "height": h}
-    else:  # towns of different sizes: each image is checked against its clear partner instead
-        meta.pop("camera", None)
-    layout.write_meta(out, meta)
     return meta
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     r = sub.add_parser("rainify", help="paired clean/rainy recording from real clean footage")
     r.add_argument("--in", dest="inputs", type=Path, nargs="+", required=True, help="image folders or videos")
-    r.add_argument("--out", type=Path, required=True, help="recording root (towns are added to it)")
+    r.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        help="recording root (towns are added to it; a town is named after its input folder or video)",
+    )
     r.add_argument("--intensity", choices=INTENSITIES, default="random")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--split", choices=layout.SPLIT_NAMES, default="train", help="split the towns join")
@@ -264,6 +408,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         dest="with_atmosphere",
         action="store_false",
         help="streaks (and lens drops) only, over the frame's own light: no overcast, veil or wet road",
+    )
+    r.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace a town --out already holds that was made from another input or with other options "
+        "(without it that is refused; the same command again is always allowed)",
     )
     r.set_defaults(func=_main)
 
@@ -285,5 +435,6 @@ def _main(args: argparse.Namespace) -> int:
         every=args.every,
         max_frames=args.max_frames,
         with_atmosphere=args.with_atmosphere,
+        overwrite=args.overwrite,
     )
     return 0

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -87,8 +88,12 @@ def _merge_meta(root: Path, meta: dict) -> dict:
         return meta
     try:
         old = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise layout.RecordingError(f"{path}: unreadable JSON ({exc}); remove it to start afresh") from exc
+    if not isinstance(old, dict):
+        raise layout.RecordingError(
+            f"{path}: expected a JSON object, got {type(old).__name__}; remove it to start afresh"
+        )
     for key in _COMPARED:
         if key == "random_weather":  # recordings from before the mode existed hold no key: False
             if bool(old.get(key)) != bool(meta.get(key)):
@@ -199,6 +204,17 @@ def render_frame(
         want_depth=want_depth,
     )
     return {w: image for w, (image, _) in out.items()}, {w: depth for w, (_, depth) in out.items()}
+
+
+#: the temporary files ``derain.files.atomic_write`` writes (``.000002.png.<16 hex>.tmp.png``)
+LEFTOVER_TEMP = re.compile(r"\..+\.[0-9a-f]{16}\.tmp(\.[^.]+)?")
+
+
+def _remove_leftovers(folder: Path) -> None:
+    """Deletes the temporary files an interrupted run left in a town's folder and its weather folders."""
+    for path in (*folder.glob(".*.tmp*"), *folder.glob("*/.*.tmp*")):
+        if LEFTOVER_TEMP.fullmatch(path.name):
+            path.unlink(missing_ok=True)
 
 
 def _frame_done(root: Path, town: str, frame: int) -> bool:
@@ -325,6 +341,9 @@ def generate(
         raise ValueError(f"steering ratio must be a positive number, not {steering_ratio}")
     if seed < 0:  # numpy's seeds are non-negative; refused before the folder is made
         raise ValueError(f"--seed must be 0 or more, not {seed}")
+    if workers is not None and workers < 0:  # 0, like None, means every core
+        raise ValueError(f"--workers must be 0 (every core) or more, not {workers}")
+    layout.check_out_folder(root)
     root.mkdir(parents=True, exist_ok=True)
     meta = _meta(seed, dt, steering_ratio, counts, preset)
     meta["random_weather"] = bool(random_weather)
@@ -335,9 +354,9 @@ def generate(
     meta = _merge_meta(root, meta)
     # the drive is cheap and deterministic: write every frames.csv first
     tasks = []
+    _remove_leftovers(root)  # meta.json's and frames.csv's, from an interrupted run
     for town_name, n in counts.items():
-        for leftover in (root / town_name).glob("*/.*.tmp"):  # from an interrupted run
-            leftover.unlink(missing_ok=True)
+        _remove_leftovers(root / town_name)  # from an interrupted run
         _, _, records = drive_town(town_name, n, seed, dt, steering_ratio)
         csv_path = root / town_name / layout.FRAMES_FILE
         data = layout.frames_csv_bytes(records)
