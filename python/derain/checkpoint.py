@@ -153,6 +153,22 @@ def settle_for_resume(run_dir: Path, state: dict[str, Any], keep_best: bool) -> 
         )
 
 
+def mark_unfinished(run_dir: Path, epochs: int) -> None:
+    """A finished run about to train on to ``epochs``: its ``summary.json`` says at once that it is
+    not complete (the old summary kept under ``previous``), so that a run stopped before its new end
+    is neither exported with the old end's test metrics nor taken as done by the batching experiment."""
+    path = run_dir / SUMMARY
+    if not path.is_file():
+        return
+    try:
+        previous: dict[str, Any] | None = read_json(path)
+    except RunError:
+        previous = None  # a torn summary is no record of anything: replaced all the same
+    if previous is not None and not previous.get("complete"):
+        return
+    write_json(path, {"complete": False, "epochs": epochs, "previous": previous})
+
+
 def write_metrics_csv(run_dir: Path) -> None:
     rows = read_metrics(run_dir)
     columns = sorted({k for r in rows for k in r}, key=lambda k: (k != "epoch", k))
@@ -189,6 +205,7 @@ def load_run_for_export(run_dir: Path) -> tuple[nn.Module, dict[str, Any]]:
             f"{run_dir} has not finished training (no complete {SUMMARY}); "
             f"resume it with --resume before exporting"
         )
+    check_summary_is_of_the_weights(run_dir, summary, state)
     data_meta = config.get("data_meta") or {}
     provenance = {
         "model": state["model"],
@@ -211,6 +228,26 @@ def load_run_for_export(run_dir: Path) -> tuple[nn.Module, dict[str, Any]]:
         "training": training_budget(config, read_metrics(run_dir)),
     }
     return model, provenance
+
+
+def check_summary_is_of_the_weights(run_dir: Path, summary: dict[str, Any], state: dict[str, Any]) -> None:
+    """Refuses a complete summary of another epoch count than the weights beside it: a finished run
+    extended and stopped before its new end (by a version that left its summary as it was) would
+    otherwise export with the old end's epochs and test metrics and the new weights."""
+    if summary.get("epochs") is None:
+        return  # an older summary without the count: nothing to compare
+    epochs = int(summary["epochs"])
+    trained = int(state["epoch"])
+    if kept_weights(run_dir) == BEST:  # these are the best epoch's weights; the last is checkpoint.pt's
+        if (run_dir / CHECKPOINT).is_file():
+            trained = int(load_checkpoint(run_dir)["epoch"])
+        elif trained <= epochs:
+            return  # best.pt alone: the best may be any of the run's epochs
+    if trained != epochs:
+        raise RunError(
+            f"{run_dir}: {SUMMARY} is of {epochs} epochs, but the run has trained {trained}: it was "
+            "extended and not finished; resume it with --resume before exporting"
+        )
 
 
 def training_budget(config: dict[str, Any], rows: list[dict[str, Any]]) -> dict[str, Any]:

@@ -45,6 +45,15 @@ def load_default_contract(kind: str, frames: int = 1) -> dict[str, Any]:
     return contract_module.default_contract(kind, frames)
 
 
+def check_output_file(path: str | os.PathLike[str]) -> None:
+    """Refuses an ``--out`` that is a folder, before any model is loaded or traced (the rename at the
+    end of the write would fail, and name only a temporary file)."""
+    if Path(path).is_dir():
+        raise ExportError(
+            f"--out {os.fspath(path)} is a folder; name the ONNX file to write (e.g. {Path(path) / 'model.onnx'})"
+        )
+
+
 def _input_spec(contract: dict[str, Any]) -> tuple[str, tuple[int, ...], str, tuple[int, ...]]:
     try:
         spec_in, spec_out = contract["input"], contract["output"]
@@ -76,8 +85,11 @@ def export_onnx(
     inputs; otherwise ``ExportError`` is raised. Returns a report: the path, the max abs difference,
     the provenance written.
     """
+    check_output_file(path)
     if kind not in ("derain", "steering"):
         raise ExportError(f"unknown contract kind {kind!r}; expected 'derain' or 'steering'")
+    if contract is not None and not isinstance(contract, dict):
+        raise ExportError(f"a contract is a JSON object, got {type(contract).__name__}")
     expected_kind = model_kind(model_name(model))
     if kind != expected_kind:
         raise ExportError(f"{model_name(model)} is a {expected_kind!r} model, not {kind!r}")
@@ -217,6 +229,11 @@ def _main(args: argparse.Namespace) -> int:
             contract = json.loads(args.contract.read_text())
         except (OSError, json.JSONDecodeError) as exc:
             raise ValueError(f"cannot read contract {args.contract}: {exc}") from exc
+        if not isinstance(contract, dict):
+            raise ValueError(
+                f"contract {args.contract}: expected a JSON object, got {type(contract).__name__}"
+            )
+    check_output_file(args.out)
     report = export_run(args.run, args.out, check=not args.no_check, contract=contract)
     diff = report["max_abs_diff"]
     checked = f"onnxruntime parity {diff:.2e}" if diff is not None else "parity not checked"

@@ -100,10 +100,11 @@ def interpolate(
     base_path: Path, tuned_path: Path, alpha: float, out: Path, check: bool = True
 ) -> dict[str, Any]:
     """Blends the two models and exports the result to ``out``; returns the export's report."""
-    from derain.export import export_onnx
+    from derain.export import check_output_file, export_onnx
     from derain.train import same_weights
 
     _check_alpha(alpha)  # before the two models are loaded
+    check_output_file(out)
     base, base_provenance, base_contract = load_any(base_path)
     tuned, provenance, contract = load_any(tuned_path)
     if base_provenance.get("model") != provenance.get("model") or not same_weights(

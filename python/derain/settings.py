@@ -11,7 +11,10 @@ metadata), so a run folder records what actually ran.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+import types
+import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -24,6 +27,8 @@ MACHINE_SETTINGS = frozenset(
 )
 #: keys older run folders wrote that no setting carries any more (read and dropped)
 LEGACY_KEYS = frozenset({"amp", "width"})
+#: keys every run's config.json has held: without them a resume would train on defaults, not the run's
+RUN_CONFIG_KEYS = ("model", "data", "epochs")
 
 
 @dataclass(frozen=True)
@@ -139,6 +144,8 @@ class TrainSettings:
     parameters: int | None = None
     flops_per_frame: int | None = None
     data_meta: Mapping[str, Any] | None = None
+    #: the --extra-data recordings' meta.json, in order: a resume may name them where they are now
+    extra_data_meta: tuple[Mapping[str, Any], ...] | None = None
     init_budget: Mapping[str, Any] | None = None  # what the --init-from weights had cost
     epochs_requested: int | None = None  # the epochs asked for, where --time-budget changed ``epochs``
     commit: str | None = None
@@ -152,16 +159,38 @@ class TrainSettings:
         return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
     @classmethod
-    def from_dict(cls, values: Mapping[str, Any]) -> TrainSettings:
-        """Settings from ``config.json`` or the command line; refuses keys no setting has."""
+    def from_dict(
+        cls, values: Mapping[str, Any], source: str | None = None, required: tuple[str, ...] = ()
+    ) -> TrainSettings:
+        """Settings from ``config.json`` or the command line; refuses keys no setting has, values of
+        the wrong type and missing ``required`` keys, naming ``source`` (the file) and the key: a
+        hand-edited config fails here, not as a TypeError deep in the training loop."""
+        where = f"{source}: " if source else ""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - names - LEGACY_KEYS)
         if unknown:
-            raise ValueError(f"unknown training settings: {', '.join(unknown)}")
+            raise ValueError(f"{where}unknown training settings: {', '.join(unknown)}")
+        missing = [key for key in required if values.get(key) is None]
+        if missing:
+            raise ValueError(
+                f"{where}no {', '.join(repr(k) for k in missing)}: not a training run's settings"
+            )
         given = {k: v for k, v in values.items() if k in names}
+        hints = _field_types()
+        for name, value in given.items():
+            if not _fits(hints[name], value):
+                raise ValueError(f"{where}{name!r} must be {_words(hints[name])}, got {value!r}")
         if values.get("amp") is False and "precision" not in values:  # runs made before --precision
             given["precision"] = "fp32"
-        for name in ("extra_data", "segments", "eval_segments", "brightness", "contrast", "saturation"):
+        for name in (
+            "extra_data",
+            "extra_data_meta",
+            "segments",
+            "eval_segments",
+            "brightness",
+            "contrast",
+            "saturation",
+        ):
             if isinstance(given.get(name), list):
                 given[name] = tuple(given[name])
         return cls(**given)
@@ -215,6 +244,9 @@ class TrainSettings:
                 raise ValueError(f"--{name} must be a range 0 < LOW <= HIGH, got {low} {high}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"--lr must be a positive number, got {self.lr}")
+        if self.shift_correction is not None and not math.isfinite(self.shift_correction):
+            # a NaN label correction would surface only as a diverged loss, blamed on --lr
+            raise ValueError(f"--shift-correction must be a finite number, got {self.shift_correction}")
         if self.time_budget_min is not None and not self.time_budget_min > 0:
             raise ValueError(f"--time-budget must be positive (minutes), got {self.time_budget_min}")
         if self.road_weight is not None:
@@ -273,6 +305,7 @@ def resolve(
     """The settings of a run: CLI values (None = not given) over ``defaults``, or over the saved
     settings of a resumed run, where only ``epochs`` (to extend it) and the machine settings may
     change; a conflicting value is refused rather than silently ignored."""
+    args = _precision_of_no_amp(args)
     if saved is not None:
         conflicts = [
             f"--{_option(k)} {v} (run has {saved.get(k)})"
@@ -292,12 +325,71 @@ def resolve(
         )
         if args.get("epochs") is not None:
             merged["epochs_requested"] = None  # a new ask replaces what a time budget had shortened
+        elif args.get("time_budget_min") is not None and saved.get("epochs_requested") is not None:
+            # a new budget counts from this invocation (README): it fits the epochs first asked for,
+            # not the ones the last budget left, or the resume would have nothing to train
+            merged["epochs"] = saved["epochs_requested"]
+            merged["epochs_requested"] = None
     else:
         merged = dict(defaults)
         merged.update({k: v for k, v in args.items() if v is not None})
     settings = TrainSettings.from_dict(merged)
     settings.check()
     return settings
+
+
+def _precision_of_no_amp(args: Mapping[str, Any]) -> Mapping[str, Any]:
+    """``--no-amp`` (``amp`` False) is ``--precision fp32``: translated here, so that a resumed run,
+    which takes only the machine settings from the command line, honours it too."""
+    if args.get("amp") is not False:
+        return args
+    if args.get("precision") not in (None, "fp32"):
+        raise ValueError(f"--no-amp is --precision fp32; it cannot go with --precision {args['precision']}")
+    return {**{k: v for k, v in args.items() if k != "amp"}, "precision": "fp32"}
+
+
+@functools.cache
+def _field_types() -> dict[str, Any]:
+    return typing.get_type_hints(TrainSettings)
+
+
+def _fits(hint: Any, value: Any) -> bool:
+    """Whether ``value`` (as JSON gives it) fits the type ``hint``: a list fits a tuple, an integer a
+    float, but true is no integer."""
+    origin, parts = typing.get_origin(hint), typing.get_args(hint)
+    if hint is Any:
+        return True
+    if origin in (types.UnionType, typing.Union):
+        return any(_fits(part, value) for part in parts)
+    if hint is type(None):
+        return value is None
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint in (int, float):
+        return isinstance(value, int | float if hint is float else int) and not isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    if origin is Mapping:
+        return isinstance(value, Mapping)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            return False
+        if parts[-1] is Ellipsis:
+            return all(_fits(parts[0], item) for item in value)
+        return len(value) == len(parts) and all(_fits(p, v) for p, v in zip(parts, value, strict=True))
+    raise TypeError(f"no check for settings of type {hint}")  # a new field's type: teach _fits
+
+
+def _words(hint: Any) -> str:
+    """The type ``hint`` in words, for an error message."""
+    origin, parts = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (types.UnionType, typing.Union):
+        return " or ".join(_words(part) for part in parts)
+    if origin is tuple:
+        item = {str: "strings", float: "numbers", int: "integers"}.get(parts[0], "objects")
+        return f"a list of {item}" if parts[-1] is Ellipsis else f"a list of {len(parts)} {item}"
+    names = {type(None): "null", bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+    return names.get(hint, "an object")
 
 
 def _option(key: str) -> str:

@@ -26,7 +26,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,7 +41,7 @@ from derain.data.samplers import SCHEMES, SchemeBatchSampler
 from derain.models.derain_net import DerainNetConfig
 from derain.models.from_onnx import calibrate_folded_batch_norms, load_onnx_weights, onnx_provenance
 from derain.provenance import git_commit, utc_now
-from derain.settings import PRECISIONS, TrainSettings, resolve
+from derain.settings import PRECISIONS, RUN_CONFIG_KEYS, TrainSettings, resolve
 
 # The paper's defaults are TrainSettings' own (derain.settings); the one option that is not a setting:
 PAPER_WIDTH = 64  # derain_net's base width (DCGAN's); --width folds into the run's arch
@@ -583,6 +583,8 @@ def fit(
         start_epoch = int(state["epoch"])
         if is_main():
             run_files.settle_for_resume(run_dir, state, keep_best=bool(settings.keep_best))
+            if settings.epochs > start_epoch:
+                run_files.mark_unfinished(run_dir, settings.epochs)
     else:
         if settings.init_from and Path(settings.init_from).suffix == ".onnx":
             # fine-tuning an exported model (e.g. the shipped one): its provenance names the network
@@ -982,17 +984,125 @@ def _format_row(row: dict[str, Any]) -> str:
 # Configuration and the CLI
 
 
+def absolute_paths(settings: TrainSettings) -> TrainSettings:
+    """A new run's --data, --extra-data, --init-from and the models its losses read
+    (--steering-model, --anchor-model) as absolute paths, so that ``--resume`` of its config.json
+    works from any working directory."""
+
+    def absolute(path: str | None) -> str | None:
+        return None if path is None else str(Path(path).resolve())
+
+    return settings.replace(
+        data=absolute(settings.data),
+        extra_data=tuple(str(absolute(p)) for p in settings.extra_data),
+        init_from=absolute(settings.init_from),
+        steering_model=absolute(settings.steering_model),
+        anchor_model=absolute(settings.anchor_model),
+    )
+
+
+def recorded_meta(settings: TrainSettings) -> TrainSettings:
+    """A new run's settings with the meta.json of its --data and --extra-data recordings, which a
+    resume compares a moved recording against."""
+    from derain.data.datasets import recording_meta
+
+    extra = []
+    for root in settings.extra_data:
+        try:
+            extra.append(recording_meta(root))
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"--extra-data {root}: {exc}") from exc
+    return settings.replace(data_meta=recording_meta(settings.data), extra_data_meta=tuple(extra) or None)
+
+
+def refuse_other_trainer(saved: dict[str, Any], out: str, command: str) -> None:
+    """A resumed run must be one ``command`` trains: PilotNet's runs are ``train-steering``'s, the
+    deraining networks' ``train``'s (the other loop would fail on its shapes or its arch)."""
+    model = saved.get("model")
+    trainer = "train-steering" if model == "pilotnet" else "train"
+    if trainer != command:
+        raise ValueError(
+            f"{out} is a {model} run, made by `derain {trainer}`: resume it with `derain {trainer} --resume`"
+        )
+
+
+def relocated_recordings(
+    values: dict[str, Any], saved: dict[str, Any]
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """On ``--resume``: the command line's --data and --extra-data in place of the run's saved paths
+    where they are the same data (a recording moved, or a run made with a relative path resumed
+    from elsewhere), so that they are not refused as a change of settings; other data is refused,
+    naming what differs. Without them, a saved recording that is not there is refused, naming the
+    flag that says where it is now."""
+    values, saved = dict(values), dict(saved)
+    config = Path(values["out"]) / run_files.CONFIG
+    data = values.get("data")
+    if data is not None:
+        data = str(Path(data).resolve())
+        require_same_recording("--data", data, saved.get("data_meta"), saved.get("data"), config)
+        saved["data"] = data
+    elif not Path(saved["data"]).is_dir():
+        raise ValueError(
+            f"{config}: the run's recording {saved['data']} does not exist (from {Path.cwd()}); "
+            "pass --data with where it is now"
+        )
+    before = list(saved.get("extra_data") or [])
+    extra = values.get("extra_data")
+    if extra is not None:
+        extra = [str(Path(root).resolve()) for root in extra]
+        if len(extra) != len(before):
+            raise ValueError(
+                f"--extra-data: the run trained with {len(before)} extra recording(s) "
+                f"({', '.join(before) or 'none'}), got {len(extra)}"
+            )
+        metas = list(saved.get("extra_data_meta") or [None] * len(before))
+        for root, old, meta in zip(extra, before, metas, strict=True):
+            require_same_recording("--extra-data", root, meta, old, config)
+        saved["extra_data"] = extra
+    elif missing := [root for root in before if not Path(root).is_dir()]:
+        raise ValueError(
+            f"{config}: the run's extra recording(s) {', '.join(missing)} do not exist (from {Path.cwd()}); "
+            "pass --extra-data with where they are now"
+        )
+    values["data"] = values["extra_data"] = None
+    return values, saved
+
+
+def require_same_recording(flag: str, root: str, meta: Any, saved_root: str | None, config: Path) -> None:
+    """Refuses ``root`` unless it is the same data as the run's recording, whose meta.json ``meta``
+    the run recorded (or, for a run that recorded none, the one still at ``saved_root``)."""
+    from derain.data.datasets import recording_meta
+    from derain.experiments.batching import recording_identity
+
+    if meta is None:
+        if saved_root is None or not Path(saved_root).is_dir():
+            raise ValueError(
+                f"{flag} {root}: {config} records no meta.json of the run's recording {saved_root}, and "
+                "it is not there to compare with, so this cannot be told to be the same data"
+            )
+        meta = recording_meta(saved_root)
+    given = recording_meta(root)
+    if not isinstance(given, dict) or not isinstance(meta, Mapping):
+        raise ValueError(f"{flag} {root}: its meta.json or the run's is not a JSON object")
+    mine, theirs = recording_identity(given), recording_identity(dict(meta))
+    differ = [f"{key} {mine[key]!r} (run has {theirs[key]!r})" for key in theirs if mine[key] != theirs[key]]
+    if differ:
+        raise ValueError(f"{flag} {root} is not the recording this run trained on: {'; '.join(differ)}")
+
+
 def derain_config(args: dict[str, Any], saved: dict[str, Any] | None) -> TrainSettings:
     """``derain train``'s settings: the paper's defaults, the options given, the model's arch."""
     args = dict(args)
     width = args.pop("width", None)
     if saved is not None:
+        refuse_other_trainer(saved, args["out"], "train")
         if width is not None and width != saved.get("arch", {}).get("width"):
             raise ValueError(
                 f"cannot change a resumed run's settings: --width {width} (run has {saved.get('arch')})"
             )
+        args, saved = relocated_recordings(args, saved)
         return resolve(args, {}, saved)
-    settings = resolve(args, {}, None)
+    settings = absolute_paths(resolve(args, {}, None))
     if settings.scheme not in SCHEMES:
         raise ValueError(f"unknown scheme {settings.scheme!r}; choose one of {list(SCHEMES)}")
     if settings.model == "derain_net":
@@ -1031,9 +1141,7 @@ def derain_config(args: dict[str, Any], saved: dict[str, Any] | None) -> TrainSe
         )
     else:
         raise ValueError(f"`derain train` trains derain_net or prenet, not {settings.model!r}")
-    from derain.data.datasets import recording_meta
-
-    return settings.replace(data_meta=recording_meta(settings.data), commit=git_commit(), started=utc_now())
+    return recorded_meta(settings).replace(commit=git_commit(), started=utc_now())
 
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
@@ -1240,11 +1348,23 @@ def _cli_values(args: argparse.Namespace) -> dict[str, Any]:
 
 def saved_config(args: argparse.Namespace) -> dict[str, Any] | None:
     out = Path(args.out)
+    # refused before any data loads, and before a run writes into what is not a run folder
+    existing = next(p for p in (out, *out.parents) if p.exists())  # "." and "/" always are
+    if not existing.is_dir():
+        where = "" if existing == out else f" ({existing} is)"
+        raise ValueError(f"--out {out} is a file{where}, not a run folder; choose another --out")
+    if (out / "meta.json").exists():
+        raise ValueError(
+            f"--out {out} is a recording (it holds meta.json), not a run folder; choose another --out"
+        )
     has_checkpoint = (out / run_files.CHECKPOINT).exists()
+    config_path = out / run_files.CONFIG
     if args.resume:
         if not has_checkpoint:
             raise FileNotFoundError(f"--resume: {out / run_files.CHECKPOINT} does not exist")
-        return run_files.read_json(out / run_files.CONFIG)
+        config = run_files.read_json(config_path)
+        TrainSettings.from_dict(config, source=str(config_path), required=RUN_CONFIG_KEYS)  # its types
+        return config
     # A folder with any trained epoch in it is a run, also without its checkpoint (a --keep-best run
     # whose checkpoint.pt was deleted is still exportable); a config alone is a run that never
     # finished an epoch, and a new run may take its place.
@@ -1256,6 +1376,17 @@ def saved_config(args: argparse.Namespace) -> dict[str, Any] | None:
         raise ValueError(
             f"{out} already holds a run ({', '.join(trained)}); pass --resume to continue it or choose another --out"
         )
+    if config_path.exists():
+        # a config alone is a run that never finished an epoch; any other config.json is not ours
+        try:
+            TrainSettings.from_dict(
+                run_files.read_json(config_path), source=str(config_path), required=RUN_CONFIG_KEYS
+            )
+        except (run_files.RunError, ValueError) as exc:
+            raise ValueError(
+                f"--out {out} holds a {run_files.CONFIG} that is not a training run's ({exc}); "
+                "choose another --out"
+            ) from exc
     if args.data is None:
         raise ValueError("--data is required for a new run")
     return None

@@ -27,11 +27,15 @@ from derain.settings import TrainSettings, resolve
 from derain.sim.vehicle import heading_gain
 from derain.train import (
     Task,
+    absolute_paths,
     add_common_arguments,
     extra_train_towns,
     extra_val_towns,
     fit,
     make_loss,
+    recorded_meta,
+    refuse_other_trainer,
+    relocated_recordings,
     saved_config,
 )
 
@@ -166,6 +170,9 @@ def steering_config(args: dict[str, Any], saved: dict[str, Any] | None) -> Train
 
     args = dict(args)
     dropout = args.pop("dropout", None)  # travels in the architecture, not as a setting of its own
+    if saved is not None:
+        refuse_other_trainer(saved, args["out"], "train-steering")
+        args, saved = relocated_recordings(args, saved)
     settings = resolve(args, STEERING_DEFAULTS, saved)
     if saved is not None:
         if dropout is not None and float(dropout) != float(settings.arch.get("dropout", 0.0)):
@@ -174,6 +181,7 @@ def steering_config(args: dict[str, Any], saved: dict[str, Any] | None) -> Train
                 f"(run has {settings.arch.get('dropout', 0.0)})"
             )
         return settings
+    settings = absolute_paths(settings)
     if settings.cache == "device":
         settings = settings.replace(cache="cpu")  # augmentation runs on the CPU; frames stay there
     meta = recording_meta(settings.data)
@@ -193,12 +201,7 @@ def steering_config(args: dict[str, Any], saved: dict[str, Any] | None) -> Train
     arch = {**settings.arch, "output_scale": label_spread(labels)}
     if dropout is not None:
         arch["dropout"] = float(dropout)
-    return settings.replace(
-        arch=arch,
-        data_meta=meta,
-        commit=git_commit(),
-        started=utc_now(),
-    )
+    return recorded_meta(settings).replace(arch=arch, commit=git_commit(), started=utc_now())
 
 
 def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> None:

@@ -101,6 +101,19 @@ def test_a_resumed_run_trains_where_it_is_and_guards_what_it_holds(tiny_recordin
     (copy / "config.json").write_text("[1]")
     assert main([*resume, "--epochs", "3"]) == 1
     assert f"{copy / 'config.json'}: expected a JSON object" in capsys.readouterr().err
+    # a config that is an object but not a run's settings, or of the wrong types
+    (copy / "config.json").write_text("{}")
+    assert main([*resume, "--epochs", "3"]) == 1
+    assert f"{copy / 'config.json'}: no 'model', 'data', 'epochs'" in capsys.readouterr().err
+    config = json.loads((first / "config.json").read_text())
+    for key, value, words in [
+        ("epochs", "ten", "an integer"),
+        ("batch_size", None, "an integer"),
+        ("lr", "x", "a number"),
+    ]:
+        (copy / "config.json").write_text(json.dumps({**config, key: value}))
+        assert main([*resume, "--no-progress"]) == 1
+        assert f"{copy / 'config.json'}: '{key}' must be {words}, got {value!r}" in capsys.readouterr().err
     # a finished run without its checkpoint is still a run: a new one does not take its place
     (first / "checkpoint.pt").unlink()
     assert main(["train", "--out", str(first), *base]) == 1
@@ -158,6 +171,85 @@ def test_train_steering_then_export(tiny_recording, tmp_path, contracts):
     onnx_path = tmp_path / "pilotnet.onnx"
     assert main(["export", str(run), "--out", str(onnx_path)]) == 0
     assert read_metadata(onnx_path)["contract"] == contracts["steering"]
+
+
+def test_a_run_resumes_only_with_the_command_that_trains_it(tiny_recording, tmp_path, capsys):
+    pilotnet, derain_net = tmp_path / "pilotnet", tmp_path / "derain-net"
+    small = ["--data", str(tiny_recording), "--max-frames-per-town", "2", "--max-eval-frames-per-town", "1"]
+    assert main(["train-steering", *small, "--out", str(pilotnet), *FAST]) == 0
+    assert main(["train", *small, "--out", str(derain_net), "--width", "4", *FAST]) == 0
+    resume = ["--resume", "--epochs", "2", "--no-progress", "--workers", "0"]
+    assert main(["train", "--out", str(pilotnet), *resume]) == 1
+    assert "is a pilotnet run, made by `derain train-steering`" in capsys.readouterr().err
+    assert main(["train-steering", "--out", str(derain_net), *resume]) == 1
+    assert "is a derain_net run, made by `derain train`: resume it with `derain train --resume`" in (
+        capsys.readouterr().err
+    )
+    assert [json.loads(r)["epoch"] for r in (pilotnet / "metrics.jsonl").read_text().splitlines()] == [1]
+
+
+def test_a_run_resumes_from_anywhere_and_with_its_recordings_moved(
+    tiny_recording, tmp_path, monkeypatch, capsys
+):
+    recordings = tmp_path / "recordings"
+    shutil.copytree(tiny_recording, recordings / "tiny")
+    run = tmp_path / "run"
+    monkeypatch.chdir(recordings)
+    small = ["--width", "4", "--max-frames-per-town", "2", "--max-eval-frames-per-town", "1", *FAST]
+    assert main(["train", "--data", "tiny", "--extra-data", "tiny", "--out", str(run), *small]) == 0
+    config = json.loads((run / "config.json").read_text())
+    here = str((recordings / "tiny").resolve())
+    assert (config["data"], config["extra_data"]) == (here, [here])  # as absolute paths
+    assert config["extra_data_meta"][0]["preset"] == "tiny"
+    resume = ["train", "--out", str(run), "--resume", "--no-progress", "--workers", "0"]
+    monkeypatch.chdir(tmp_path)
+    assert main([*resume, "--epochs", "2"]) == 0
+    # the recording moved: without --data it is refused naming the flag, with --data it trains on
+    moved = tmp_path / "moved"
+    (recordings / "tiny").rename(moved)
+    assert main([*resume, "--epochs", "3"]) == 1
+    assert f"the run's recording {here} does not exist" in capsys.readouterr().err
+    assert main([*resume, "--epochs", "3", "--data", str(moved)]) == 1
+    assert "pass --extra-data with where they are now" in capsys.readouterr().err
+    assert main([*resume, "--epochs", "3", "--data", "moved", "--extra-data", "moved", "moved"]) == 1
+    assert "--extra-data: the run trained with 1 extra recording(s)" in capsys.readouterr().err
+    # a recording of other data is refused naming what differs
+    other = tmp_path / "other"
+    shutil.copytree(moved, other)
+    meta = json.loads((other / "meta.json").read_text())
+    (other / "meta.json").write_text(json.dumps({**meta, "seed": meta["seed"] + 1}))
+    assert main([*resume, "--epochs", "3", "--data", str(other), "--extra-data", "moved"]) == 1
+    assert f"--data {other} is not the recording this run trained on: seed" in capsys.readouterr().err
+    assert main([*resume, "--epochs", "3", "--data", "moved", "--extra-data", str(other)]) == 1
+    assert f"--extra-data {other} is not the recording this run trained on: seed" in capsys.readouterr().err
+    assert main([*resume, "--epochs", "3", "--data", "moved", "--extra-data", "moved"]) == 0
+    config = json.loads((run / "config.json").read_text())
+    assert (config["data"], config["extra_data"]) == (str(moved.resolve()), [str(moved.resolve())])
+    assert [json.loads(r)["epoch"] for r in (run / "metrics.jsonl").read_text().splitlines()] == [1, 2, 3]
+
+
+def test_out_must_be_a_run_folder_or_a_new_one(tiny_recording, tmp_path, capsys):
+    a_file = tmp_path / "a-file"
+    a_file.write_text("mine")
+    # refused before the data loads: --data names no recording here
+    assert main(["train", "--data", str(tmp_path / "nope"), "--out", str(a_file)]) == 1
+    assert f"--out {a_file} is a file, not a run folder" in capsys.readouterr().err
+    assert main(["train", "--data", str(tmp_path / "nope"), "--out", str(a_file / "run")]) == 1
+    assert f"--out {a_file / 'run'} is a file ({a_file} is), not a run folder" in capsys.readouterr().err
+    recording = tmp_path / "recording"
+    recording.mkdir()
+    (recording / "meta.json").write_text("{}")
+    argv = ["--data", str(tiny_recording), "--width", "4", "--max-frames-per-town", "2", *FAST]
+    assert main(["train", *argv, "--out", str(recording)]) == 1
+    assert f"--out {recording} is a recording (it holds meta.json)" in capsys.readouterr().err
+    assert sorted(p.name for p in recording.iterdir()) == ["meta.json"]
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "config.json").write_text('{"my": 1}')
+    assert main(["train-steering", "--data", str(tiny_recording), "--out", str(foreign), *FAST]) == 1
+    assert f"--out {foreign} holds a config.json that is not a training run's" in capsys.readouterr().err
+    assert (foreign / "config.json").read_text() == '{"my": 1}'
+    assert sorted(p.name for p in foreign.iterdir()) == ["config.json"]
 
 
 def test_validate_extra_adds_the_extra_recordings_val_towns(tiny_recording, tmp_path):
@@ -257,6 +349,15 @@ def test_validate_extra_adds_the_extra_recordings_val_towns(tiny_recording, tmp_
             ["train-steering", "--data", "{tmp}", "--out", "{tmp}/r", "--validate-extra"],
             "--validate-extra needs --extra-data",
         ),
+        (
+            ["train-steering", "--data", "{tmp}", "--out", "{tmp}/r", "--shift-correction", "nan"],
+            "--shift-correction must be a finite number, got nan",
+        ),
+        (["export", "{tmp}/missing", "--out", "{tmp}"], "is a folder; name the ONNX file to write"),
+        (
+            ["interpolate", "{tmp}/a.onnx", "{tmp}/b.onnx", "--alpha", "0.5", "--out", "{tmp}"],
+            "is a folder; name the ONNX file to write",
+        ),
     ],
 )
 def test_bad_input_is_a_clear_error(tmp_path, capsys, argv, message):
@@ -294,6 +395,10 @@ def test_export_refuses_an_unfinished_run(tiny_recording, tmp_path, capsys):
         "2",
     ]
     assert main([*args, "--max-eval-frames-per-town", "1", *FAST]) == 0
+    contract = tmp_path / "contract.json"
+    contract.write_text("[]")
+    assert main(["export", str(run), "--out", str(tmp_path / "m.onnx"), "--contract", str(contract)]) == 1
+    assert f"contract {contract}: expected a JSON object, got list" in capsys.readouterr().err
     (run / "summary.json").unlink()
     assert main(["export", str(run), "--out", str(tmp_path / "m.onnx")]) == 1
     assert "has not finished training" in capsys.readouterr().err

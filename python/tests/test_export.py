@@ -95,3 +95,12 @@ def test_the_residual_variant_exports_with_parity(tmp_path, contracts):
     assert report["max_abs_diff"] <= PARITY_ATOL
     assert read_metadata(path)["provenance"]["arch"]["residual"] is True
     assert any(node.op_type == "Add" for node in onnx.load(str(path)).graph.node)
+
+
+def test_export_refuses_a_folder_as_out_and_a_contract_that_is_no_object(tmp_path, contracts):
+    model = build_model("pilotnet")
+    with pytest.raises(ExportError, match=f"--out {tmp_path} is a folder; name the ONNX file to write"):
+        export_onnx(model, "steering", tmp_path, {}, contract=contracts["steering"])
+    with pytest.raises(ExportError, match="a contract is a JSON object, got list"):
+        export_onnx(model, "steering", tmp_path / "x.onnx", {}, contract=[])
+    assert list(tmp_path.iterdir()) == []

@@ -87,4 +87,6 @@ def test_the_cli_refuses_different_networks_a_bad_alpha_and_a_missing_file(tmp_p
     assert "--alpha must be in [0, 1]" in capsys.readouterr().err
     assert main(["interpolate", str(tmp_path / "nope.onnx"), base, "--alpha", "0.5", "--out", out]) == 1
     assert "nope.onnx" in capsys.readouterr().err
+    assert main(["interpolate", base, base, "--alpha", "0.5", "--out", str(tmp_path)]) == 1
+    assert f"--out {tmp_path} is a folder; name the ONNX file to write" in capsys.readouterr().err
     assert not (tmp_path / "out.onnx").exists()

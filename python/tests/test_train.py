@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 import torch
@@ -120,10 +121,92 @@ def test_time_budget_is_checked_and_a_new_epoch_count_replaces_a_shortened_one()
     with pytest.raises(ValueError, match="--time-budget must be positive"):
         TrainSettings(time_budget_min=0.0).check()
     saved = {"scheme": "strb", "epochs": 3, "epochs_requested": 20, "time_budget_min": 5.0, "out": "x"}
-    kept = resolve({"epochs": None, "time_budget_min": 30.0}, {}, saved)  # a machine setting
-    assert (kept.epochs, kept.epochs_requested, kept.time_budget_min) == (3, 20, 30.0)
+    kept = resolve({"epochs": None, "threads": 2}, {}, saved)
+    assert (kept.epochs, kept.epochs_requested, kept.time_budget_min) == (3, 20, 5.0)
+    # a new budget (a machine setting) fits the epochs first asked for, not the ones the last one left
+    budgeted = resolve({"epochs": None, "time_budget_min": 30.0}, {}, saved)
+    assert (budgeted.epochs, budgeted.epochs_requested, budgeted.time_budget_min) == (20, None, 30.0)
     extended = resolve({"epochs": 8}, {}, saved)
     assert (extended.epochs, extended.epochs_requested) == (8, None)
+
+
+def test_a_resume_with_a_new_time_budget_trains_on_towards_the_epochs_asked_for(tmp_path):
+    run = tmp_path / "run"
+    fit(streak_config(run, epochs=3, time_budget_min=1e-6), streak_task, resume=False)
+    assert [r["epoch"] for r in run_files.read_metrics(run)] == [1]  # the budget was spent at once
+    saved = json.loads((run / "config.json").read_text())
+    settings = resolve({"epochs": None, "time_budget_min": 600.0, "out": str(run)}, {}, saved)
+    summary = fit(settings, streak_task, resume=True)
+    assert [r["epoch"] for r in run_files.read_metrics(run)] == [1, 2, 3]
+    assert summary["complete"] and (summary["epochs"], summary["epochs_requested"]) == (3, 3)
+
+
+def test_an_extension_stopped_before_its_end_is_not_a_finished_run(tmp_path, monkeypatch):
+    import derain.train as train_module
+
+    run = tmp_path / "run"
+    fit(streak_config(run, epochs=2), streak_task, resume=False)
+    train_epoch = train_module.train_epoch
+
+    def interrupted_at_the_fourth_epoch(*args, **kwargs):
+        if args[7] == 3:  # the 0-based epoch: three have been trained
+            raise KeyboardInterrupt
+        return train_epoch(*args, **kwargs)
+
+    monkeypatch.setattr(train_module, "train_epoch", interrupted_at_the_fourth_epoch)
+    with pytest.raises(KeyboardInterrupt):
+        fit(streak_config(run, epochs=30), streak_task, resume=True)
+    assert run_files.load_checkpoint(run)["epoch"] == 3
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["complete"] is False and summary["previous"]["epochs"] == 2
+    with pytest.raises(run_files.RunError, match="has not finished training"):
+        run_files.load_run_for_export(run)
+    # such a run left complete (by a version that kept its old summary) is refused all the same
+    (run / "summary.json").write_text(json.dumps(summary["previous"]))
+    with pytest.raises(run_files.RunError, match="summary.json is of 2 epochs, but the run has trained 3"):
+        run_files.load_run_for_export(run)
+    monkeypatch.undo()
+    fit(streak_config(run, epochs=4), streak_task, resume=True)
+    _, provenance = run_files.load_run_for_export(run)
+    assert provenance["epochs"] == provenance["kept_epoch"] == 4
+
+
+@pytest.mark.parametrize(
+    ("values", "message"),
+    [
+        ({"epochs": "ten"}, "'epochs' must be an integer, got 'ten'"),
+        ({"epochs": True}, "'epochs' must be an integer, got True"),
+        ({"batch_size": None}, "'batch_size' must be an integer, got None"),
+        ({"lr": "x"}, "'lr' must be a number, got 'x'"),
+        ({"data": 5}, "'data' must be a string or null, got 5"),
+        ({"keep_best": 1}, "'keep_best' must be true or false, got 1"),
+        ({"arch": [4]}, "'arch' must be an object, got [4]"),
+        ({"extra_data": "data/real"}, "'extra_data' must be a list of strings, got 'data/real'"),
+        ({"brightness": [0.6]}, "'brightness' must be a list of 2 numbers, got [0.6]"),
+        ({"segments": [1]}, "'segments' must be a list of strings or null, got [1]"),
+    ],
+)
+def test_settings_of_the_wrong_type_are_refused_naming_the_file_and_key(values, message):
+    with pytest.raises(ValueError, match=f"^runs/x/config.json: {re.escape(message)}$"):
+        TrainSettings.from_dict(values, source="runs/x/config.json")
+
+
+def test_a_saved_config_without_a_runs_keys_is_refused_naming_them():
+    from derain.settings import RUN_CONFIG_KEYS
+
+    with pytest.raises(ValueError, match="config.json: no 'model', 'data', 'epochs': not a training run's"):
+        TrainSettings.from_dict({}, source="config.json", required=RUN_CONFIG_KEYS)
+    complete = {"model": "derain_net", "data": "/d", "epochs": 2, "lr": 1}  # an integer is a number
+    assert TrainSettings.from_dict(complete, required=RUN_CONFIG_KEYS).lr == 1
+
+
+def test_no_amp_is_fp32_also_on_resume():
+    saved = {"scheme": "strb", "epochs": 1, "precision": "auto", "out": "x"}
+    assert resolve({"amp": False, "precision": None}, {}, saved).precision == "fp32"
+    assert resolve({"amp": False}, {}, None).precision == "fp32"
+    assert resolve({"amp": None}, {}, saved).precision == "auto"
+    with pytest.raises(ValueError, match="--no-amp is --precision fp32; it cannot go with --precision bf16"):
+        resolve({"amp": False, "precision": "bf16"}, {}, None)
 
 
 def test_settings_are_one_frozen_record_that_round_trips_through_config_json():
