@@ -263,6 +263,7 @@ def training_budget(config: dict[str, Any], rows: list[dict[str, Any]]) -> dict[
         "epoch_seconds": round(sum(float(r.get("epoch_s") or 0.0) for r in rows), 1),
         "precision": config.get("precision_used", "fp32"),
         "device": config.get("device") or "auto",
+        "device_used": config.get("device_used"),
         "cpu": config.get("cpu"),
         "threads": config.get("torch_threads", config.get("threads")),
         "batch_size": config.get("batch_size"),

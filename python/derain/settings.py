@@ -138,6 +138,9 @@ class TrainSettings:
     # -- resolved when the run starts (recorded in config.json, never given)
     precision_used: str | None = None
     cpu: Mapping[str, Any] | None = None
+    #: where the steps ran: "cpu", or the GPU's name ("cuda:0 NVIDIA H100 ..."): ``cpu`` describes
+    #: only the host, which on a GPU machine is not what trained
+    device_used: str | None = None
     torch_threads: int | None = None
     loader_workers: int | None = None  # the epoch and evaluation loaders' processes (--workers, or resolved)
     world_size: int | None = None

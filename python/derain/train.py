@@ -418,6 +418,14 @@ def autocast(device: torch.device, precision: str):
     return contextlib.nullcontext()
 
 
+def device_description(device: torch.device) -> str:
+    """``cpu``, or ``cuda:N`` with the GPU's name, for config.json and the reports."""
+    if device.type != "cuda":
+        return device.type
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    return f"cuda:{index} {torch.cuda.get_device_name(index)}"
+
+
 def eval_precision(settings: TrainSettings, device: torch.device) -> str:
     """Evaluation measures the float32 model that is exported; on CUDA it keeps the training autocast."""
     return (settings.precision_used or "fp32") if device.type == "cuda" else "fp32"
@@ -544,6 +552,7 @@ def fit(
         precision_used=resolve_precision(settings.precision or "auto", device),
         channels_last=bool(settings.channels_last) and device.type == "cpu",
         cpu=cpu_capability(),
+        device_used=device_description(device),
         torch_threads=torch.get_num_threads(),
         loader_workers=workers,
     )

@@ -388,6 +388,15 @@ def test_batching_smoke_trains_each_scheme_and_writes_report_and_figures(batchin
     assert "STSB (seed 0), STRB (seed 0), RTRB (seed 0)" in text
 
 
+def test_a_run_on_a_gpu_is_described_by_its_gpu_not_its_host_cpu():
+    host = {"name": "Some Xeon", "isa": "AVX512", "bf16": True}
+    assert batching._machine_text({"cpu": host, "device_used": "cuda:0 NVIDIA H100 80GB HBM3"}) == (
+        "NVIDIA H100 80GB HBM3 (GPU)"
+    )
+    assert batching._machine_text({"cpu": host, "device_used": "cpu"}) == "Some Xeon (AVX512, bf16 yes)"
+    assert batching._machine_text({"cpu": host}) == "Some Xeon (AVX512, bf16 yes)"  # runs before it was kept
+
+
 def test_frame_figures_are_redrawn_only_from_more_schemes_or_earlier_seeds():
     on_disk = {"stsb": (3, None), "strb": (3, None), "rtrb": (3, None)}
     drawn = {"schemes": ["stsb", "strb", "rtrb"], "seeds": {"stsb": 0, "strb": 0, "rtrb": 0}}

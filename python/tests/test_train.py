@@ -52,6 +52,7 @@ def test_run_folder_holds_config_metrics_checkpoint_and_summary(tmp_path):
     assert config["scheme"] == "strb" and config["parameters"] > 0
     # --workers as given (0 here), and what the epoch loaders ran with
     assert config["workers"] == 0 and config["loader_workers"] == 0
+    assert config["device_used"] == "cpu"  # a GPU run names its GPU: cpu describes only the host
     header = (run / "metrics.csv").read_text().splitlines()[0].split(",")
     assert header[0] == "epoch" and {"train_loss", "val_loss", "val_psnr", "val_ssim"} <= set(header)
     assert json.loads((run / "summary.json").read_text())["complete"] is True

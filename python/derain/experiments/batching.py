@@ -410,6 +410,7 @@ def collect_run(result_dir: Path) -> dict[str, Any]:
         "device": config.get("device") or "auto",
         "precision": config.get("precision_used", "fp32"),
         "cpu": config.get("cpu"),
+        "device_used": config.get("device_used"),
     }
 
 
@@ -779,7 +780,7 @@ def run_batching(
         "train_seconds": sum(r["train_seconds"] for r in collected),
         "wall_seconds": time.perf_counter() - started,
         "machine": machine_description(),
-        "machines": sorted({_cpu_text(r.get("cpu")) for r in collected} - {None}),
+        "machines": sorted({_machine_text(r) for r in collected} - {None}),
         "figures": {**figures, "single": FIG_SINGLE, "consecutive": FIG_CONSECUTIVE, "curves": FIG_CURVES},
     }
     from derain.experiments.figures import write_text
@@ -788,6 +789,14 @@ def run_batching(
     write_text(out / REPORT_FILE, batching_markdown(results))
     log(f"wrote {out / REPORT_FILE}" + (f"; missing runs: {', '.join(missing)}" if missing else ""))
     return results
+
+
+def _machine_text(run: dict[str, Any]) -> str | None:
+    """What trained a run: its GPU where it ran on one (the CPU beside it did not train), else its CPU."""
+    device = run.get("device_used") or ""
+    if device.startswith("cuda"):
+        return f"{device.partition(' ')[2] or device} (GPU)"
+    return _cpu_text(run.get("cpu"))
 
 
 def _cpu_text(cpu: dict[str, Any] | None) -> str | None:

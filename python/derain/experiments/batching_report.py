@@ -87,7 +87,8 @@ def _budget_lines(results: dict[str, Any]) -> list[str]:
             else ""
         )
         + "), MSE loss, Adam lr 2e-4, betas (0.5, 0.999) (the paper's optimiser settings); "
-        f"precision {', '.join(precisions)} (bf16 autocast where the CPU has it; evaluation in fp32).",
+        f"precision {', '.join(precisions)} (bf16 autocast where the hardware has it; evaluation in fp32 "
+        "on a CPU, in the training precision on a GPU).",
         f"- Seeds {', '.join(str(s) for s in seeds)} for each of "
         f"{', '.join(s.upper() for s in budget['schemes'])}: {len(runs)} of "
         f"{len(seeds) * len(budget['schemes'])} runs complete, {frames:,} frame updates in all.",
