@@ -1080,8 +1080,7 @@ def relocated_recordings(
 def require_same_recording(flag: str, root: str, meta: Any, saved_root: str | None, config: Path) -> None:
     """Refuses ``root`` unless it is the same data as the run's recording, whose meta.json ``meta``
     the run recorded (or, for a run that recorded none, the one still at ``saved_root``)."""
-    from derain.data.datasets import recording_meta
-    from derain.experiments.batching import recording_identity
+    from derain.data.datasets import recording_identity, recording_meta
 
     if meta is None:
         if saved_root is None or not Path(saved_root).is_dir():

@@ -14,6 +14,7 @@ import torch
 
 from derain import checkpoint as run_files
 from derain.cli import main
+from derain.data.datasets import recording_identity
 from derain.data.layout import SEGMENTS, FrameRecord
 from derain.experiments import batching, paper, report, steering
 
@@ -812,8 +813,8 @@ def test_frame_figures_of_an_earlier_invocation_are_kept_only_for_the_same_budge
 
 def test_a_recording_from_before_random_weather_is_the_same_data_as_one_that_says_false():
     old = {"generator": "derain-sim", "generator_version": "3", "preset": "cpu", "seed": 2024}
-    assert batching.recording_identity(old) == batching.recording_identity({**old, "random_weather": False})
-    assert batching.recording_identity(old) != batching.recording_identity({**old, "random_weather": True})
+    assert recording_identity(old) == recording_identity({**old, "random_weather": False})
+    assert recording_identity(old) != recording_identity({**old, "random_weather": True})
 
 
 # ------------------------------------------------------------------------------ two steering reports

@@ -66,6 +66,14 @@ def recording_meta(root: str | Path) -> dict[str, Any]:
         raise ValueError(f"cannot read {path}: {exc}") from exc
 
 
+def recording_identity(meta: dict[str, Any]) -> dict[str, Any]:
+    """What makes two recordings the same data, wherever they sit on disk (a resumed run's moved
+    recording, the batching experiment's published results)."""
+    keys = ("generator", "generator_version", "preset", "seed", "towns", "splits")
+    # recordings made before --random-weather existed have no such key: they are its False
+    return {**{k: meta.get(k) for k in keys}, "random_weather": bool(meta.get("random_weather", False))}
+
+
 def to_unit_float(images: torch.Tensor) -> torch.Tensor:
     """uint8 images -> float32 in [0, 1], the contract's input scaling (value / 255)."""
     return images.float().div_(255.0)

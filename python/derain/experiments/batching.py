@@ -188,13 +188,6 @@ def run_trainer(argv: list[str]) -> None:
         raise RuntimeError(f"`derain {' '.join(argv)}` failed with exit code {code} (its error is above)")
 
 
-def recording_identity(meta: dict[str, Any]) -> dict[str, Any]:
-    """What makes two recordings the same data, wherever they sit on disk."""
-    keys = ("generator", "generator_version", "preset", "seed", "towns", "splits")
-    # recordings made before --random-weather existed have no such key: they are its False
-    return {**{k: meta.get(k) for k in keys}, "random_weather": bool(meta.get("random_weather", False))}
-
-
 def published_state(
     result_dir: Path,
     wanted: dict[str, Any],
@@ -217,6 +210,8 @@ def published_state(
         for key, value in wanted.items()
         if key != "data" and config.get(key) != value
     ]
+    from derain.data.datasets import recording_identity
+
     theirs = recording_identity(config.get("data_meta", {}))
     different += [
         f"recording {key} {theirs[key]!r} (wanted {identity[key]!r})"
@@ -276,7 +271,7 @@ def train_all(
     only scored and published), ``train``, ``resume``, or ``left`` (not started: ``max_new_runs``
     runs were trained or resumed in this invocation already)."""
     from derain import checkpoint
-    from derain.data.datasets import recording_meta
+    from derain.data.datasets import recording_identity, recording_meta
 
     results = Path(results) if results is not None else runs
     identity = recording_identity(recording_meta(data))
