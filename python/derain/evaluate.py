@@ -113,16 +113,18 @@ def _summarise(rows, **about: Any) -> dict[str, Any]:
 
 def format_report(report: dict[str, Any]) -> str:
     """A plain-text table: one line per town/weather and the overall mean."""
+    groups = [*report["groups"].items(), ("overall", {"frames": report["frames"], **report["overall"]})]
+    width = max(24, *(len(name) for name, _ in groups))  # a long town name keeps the columns
     header = (
-        f"{'group':<24} {'frames':>6}  {'MSE':>8} {'PSNR dB':>8} {'SSIM':>6}   (rainy input: MSE PSNR SSIM)"
+        f"{'group':<{width}} {'frames':>6}  {'MSE':>8} {'PSNR dB':>8} {'SSIM':>6}   "
+        "(rainy input: MSE PSNR SSIM)"
     )
     about = f"[{report['split']}, {report['rain']}, backend {report['backend']}]"
     lines = [f"{report['model']} on {report['data']} {about}", header]
-    groups = [*report["groups"].items(), ("overall", {"frames": report["frames"], **report["overall"]})]
     for name, g in groups:
         d, r = g["derained"], g["rainy"]
         lines.append(
-            f"{name:<24} {g['frames']:>6}  {d['mse']:>8.5f} {d['psnr']:>8.2f} {d['ssim']:>6.3f}   "
+            f"{name:<{width}} {g['frames']:>6}  {d['mse']:>8.5f} {d['psnr']:>8.2f} {d['ssim']:>6.3f}   "
             f"({r['mse']:.5f} {r['psnr']:.2f} {r['ssim']:.3f})"
         )
     return "\n".join(lines)
@@ -144,7 +146,7 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
     parser.add_argument("--split", choices=SPLITS, default="test")
     parser.add_argument("--backend", choices=BACKENDS, default="rust", help="engine (default %(default)s)")
     parser.add_argument("--rain", choices=("heavy_rain", "light_rain", "both"), default="heavy_rain")
-    parser.add_argument("--limit", type=int, help="at most this many frames per town")
+    parser.add_argument("--limit", type=int, help="at most this many frames per town and rain weather")
     parser.add_argument("--workers", type=int, help="parallel frames (default: all cores; torch: 1)")
     parser.add_argument("--json", type=Path, help="also write the report as JSON here")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -158,6 +160,8 @@ def _main(args: argparse.Namespace) -> int:
         raise ValueError(f"--limit must be at least 1, got {args.limit}")
     if args.workers is not None and args.workers < 1:
         raise ValueError(f"--workers must be at least 1, got {args.workers}")
+    if args.json is not None:
+        check_report_path(args.json, args.model, args.data)
     try:
         report = evaluate(
             args.model,
@@ -173,6 +177,20 @@ def _main(args: argparse.Namespace) -> int:
         raise ValueError(str(exc)) from exc
     print(format_report(report))
     if args.json is not None:
+        from derain.files import atomic_write_text
+
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=2) + "\n")
+        atomic_write_text(args.json, json.dumps(report, indent=2) + "\n")
     return 0
+
+
+def check_report_path(path: Path, model: Path, data: Path) -> None:
+    """Refuses, before any frame is scored, a ``--json`` path that is a folder or would replace
+    the model or a file of the recording (it replaced them after the whole evaluation)."""
+    if path.is_dir():
+        raise ValueError(f"--json {path}: a folder, not a file")
+    target = path.resolve()
+    if target == Path(model).resolve() or Path(model).resolve() in target.parents:
+        raise ValueError(f"--json {path}: would replace the model {model}")
+    if Path(data).resolve() in (target, *target.parents):
+        raise ValueError(f"--json {path}: lies in the recording {data}; write the report elsewhere")

@@ -59,8 +59,12 @@ class FrameSource:
     _capture: Any = None
     _images: list[Path] | None = None
 
+    #: a video's timestamps are the container's (a variable-rate clip's frames are not index / fps
+    #: apart); an image sequence's, and a video's whose rate ``--fps`` overrides, are index / fps
+    container_times: bool = False
+
     def frames(self) -> Iterator[tuple[int, float, Any]]:
-        """(index, timestamp in seconds, RGB uint8 frame); the timestamp is index / fps."""
+        """(index, timestamp in seconds, RGB uint8 frame)."""
         import cv2
 
         yield 0, 0.0, self.first
@@ -74,7 +78,12 @@ class FrameSource:
             ok, bgr = self._capture.read()
             if not ok:
                 return
-            yield index, index / self.fps, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            timestamp = index / self.fps
+            if self.container_times:
+                msec = self._capture.get(cv2.CAP_PROP_POS_MSEC)
+                if math.isfinite(msec) and msec >= 0:
+                    timestamp = msec / 1000.0
+            yield index, timestamp, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
             index += 1
 
     def describe(self, index: int) -> str:
@@ -95,6 +104,9 @@ def open_source(input: str | os.PathLike[str], fps: float | None = None) -> Fram
 
     from derain.data.layout import natural_key
 
+    if fps is not None and not (math.isfinite(fps) and fps > 0):
+        # an infinite rate hung OpenCV's writer for good (Ctrl-C could not stop it)
+        raise VideoError(f"--fps must be a positive finite number, got {fps}")
     text = os.fspath(input)
     path = Path(text)
     if path.is_dir() or (not path.exists() and glob.has_magic(text)):
@@ -131,7 +143,14 @@ def open_source(input: str | os.PathLike[str], fps: float | None = None) -> Fram
     if not rate or not math.isfinite(rate) or rate <= 0:
         rate = 30.0  # some containers do not say; the CSV's timestamps then assume 30 fps
     count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) or None
-    return FrameSource(text, float(rate), count, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), _capture=capture)
+    return FrameSource(
+        text,
+        float(rate),
+        count,
+        cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
+        _capture=capture,
+        container_times=fps is None,
+    )
 
 
 def _read_image(path: Path) -> Any:
@@ -186,8 +205,10 @@ class FrameSink:
             self._gif_frames = None
 
 
-def check_output(path: Path, input: str, what: str = "output") -> None:
-    """Refuses an output that cannot be written, before any work starts."""
+def check_output(path: Path, input: str, what: str = "output", overwrite: bool = False) -> None:
+    """Refuses an output that cannot be written, before any work starts: the input itself (also
+    through a hard link), a folder, and, unless ``overwrite``, an existing file (the default CSV
+    is named after the video, and a clip's own ``drive.csv`` beside ``drive.mp4`` was replaced)."""
     if what == "output" and path.suffix.lower() not in CODECS:
         raise VideoError(
             f"output {path}: unsupported container {path.suffix!r}; use one of {', '.join(CODECS)}"
@@ -195,10 +216,15 @@ def check_output(path: Path, input: str, what: str = "output") -> None:
     if path.is_dir():
         raise VideoError(f"{what} {path} is a folder")
     try:
-        if path.resolve() == Path(input).resolve():
-            raise VideoError(f"{what} {path} would overwrite the input")
+        same = path.resolve() == Path(input).resolve() or (
+            path.exists() and Path(input).is_file() and os.path.samefile(path, input)
+        )
     except OSError:
-        pass
+        same = False
+    if same:
+        raise VideoError(f"{what} {path} would overwrite the input")
+    if path.exists() and not overwrite:
+        raise VideoError(f"{what} {path} exists; pass --overwrite to replace it")
     parent = path.parent
     if not parent.is_dir():
         raise VideoError(f"cannot write {what} {path}: folder {parent} does not exist")
@@ -338,6 +364,7 @@ def derain_video(
     gauge_deg: float = 90.0,
     progress: bool = True,
     pipeline: Any = None,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Derains ``input`` into ``output`` and writes the per-frame CSV (default: beside the output).
 
@@ -353,8 +380,8 @@ def derain_video(
         raise VideoError(f"unknown layout {layout!r}; choose one of {', '.join(LAYOUTS)}")
     output = Path(output)
     csv_path = Path(csv_path) if csv_path is not None else output.with_suffix(".csv")
-    check_output(output, os.fspath(input))
-    check_output(csv_path, os.fspath(input), what="CSV")
+    check_output(output, os.fspath(input), overwrite=overwrite)
+    check_output(csv_path, os.fspath(input), what="CSV", overwrite=overwrite)
     if csv_path.resolve() == output.resolve():
         raise VideoError(f"the CSV and the video would both be written to {output}")
     source = open_source(input, fps)
@@ -416,8 +443,17 @@ def derain_video(
             bar.update()
 
         with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="derain-video") as pool:
+            unreadable: VideoError | None = None  # a frame the source could not decode
+            frames = source.frames()
             try:
-                for index, timestamp, rgb in source.frames():
+                while True:
+                    try:
+                        index, timestamp, rgb = next(frames)
+                    except StopIteration:
+                        break
+                    except VideoError as exc:
+                        unreadable = exc
+                        break
                     if max_frames is not None and index >= max_frames:
                         break
                     rgb = np.ascontiguousarray(rgb)
@@ -432,10 +468,12 @@ def derain_video(
                         write_oldest()
             except KeyboardInterrupt:
                 interrupted = True
-            # Frames already submitted are finished and written, in order, also after Ctrl-C (a
-            # second Ctrl-C abandons them; the file is still closed properly below).
+            # Frames already submitted are finished and written, in order, also after Ctrl-C or an
+            # unreadable frame (a second Ctrl-C abandons them; the file is still closed properly below).
             while pending:
                 write_oldest()
+            if unreadable is not None:
+                raise VideoError(f"{unreadable} (the {sink.written} frames before it are in {output})")
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -444,6 +482,13 @@ def derain_video(
         sink.close()
         source.close()
     elapsed = time.perf_counter() - started
+    wanted = source.count if max_frames is None else min(source.count or max_frames, max_frames)
+    if not interrupted and source._capture is not None and source.count and sink.written < wanted - 1:
+        # the decoder stops quietly where a file ends; a container's frame count may be one off
+        raise VideoError(
+            f"{source.name}: the video ended after {sink.written} of the {source.count} frames its "
+            f"header gives (truncated or damaged?); the {sink.written} frames are in {output}"
+        )
     return {
         "input": os.fspath(input),
         "output": os.fspath(output),
@@ -481,6 +526,7 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
     )
     parser.add_argument("--no-overlay", action="store_true", help="no steering gauge on the frames")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing output video and CSV")
     parser.set_defaults(func=_main)
 
 
@@ -490,8 +536,6 @@ def _main(args: argparse.Namespace) -> int:
     for flag, value in (("--workers", args.workers), ("--max-frames", args.max_frames)):
         if value is not None and value < 1:
             raise VideoError(f"{flag} must be at least 1, got {value}")
-    if args.fps is not None and not args.fps > 0:
-        raise VideoError(f"--fps must be positive, got {args.fps}")
     if not args.gauge_deg > 0:
         raise VideoError(f"--gauge-deg must be positive, got {args.gauge_deg}")
     try:
@@ -508,6 +552,7 @@ def _main(args: argparse.Namespace) -> int:
             overlay=not args.no_overlay,
             gauge_deg=args.gauge_deg,
             progress=not args.no_progress,
+            overwrite=args.overwrite,
         )
     except DerainError as exc:  # a model or a frame the engine refused; the message names it
         raise VideoError(str(exc)) from exc

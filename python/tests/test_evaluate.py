@@ -106,6 +106,10 @@ def test_cli_prints_a_table_and_writes_json(tiny_recording, tiny, tmp_path, caps
         (["--backend", "rust", "--model", "{run}"], "is a folder"),
         (["--backend", "onnxruntime", "--model", "{run}"], "is a folder"),
         (["--limit", "0"], "--limit"),
+        # the report never replaces what it scores, nor waits for the end to find a folder
+        (["--json", "{model}"], "would replace the model"),
+        (["--json", "{data}/meta.json"], "lies in the recording"),
+        (["--json", "{tmp}"], "a folder, not a file"),
     ],
 )
 def test_cli_errors_name_the_problem(tiny_recording, tiny, tmp_path, capsys, args, message):
@@ -113,10 +117,14 @@ def test_cli_errors_name_the_problem(tiny_recording, tiny, tmp_path, capsys, arg
     base = {"--model": str(onnx_path), "--data": str(tiny_recording)}
     it = iter(args)
     for flag, value in zip(it, it, strict=True):
-        base[flag] = value.format(missing=tmp_path / "nope", run=run)
+        base[flag] = value.format(
+            missing=tmp_path / "nope", run=run, model=onnx_path, data=tiny_recording, tmp=tmp_path
+        )
     argv = ["eval", "--no-progress"] + [x for kv in base.items() for x in kv]
+    model_bytes, meta = onnx_path.read_bytes(), (tiny_recording / "meta.json").read_bytes()
     assert main(argv) == 1
     assert message in capsys.readouterr().err
+    assert onnx_path.read_bytes() == model_bytes and (tiny_recording / "meta.json").read_bytes() == meta
 
 
 def test_a_frame_the_contract_refuses_is_named(tiny_recording, tiny, tmp_path, capsys):

@@ -82,7 +82,8 @@ def test_derained_output_equals_the_pipeline(models, rainy_video, rainy_frames, 
         np.testing.assert_array_equal(written, expected["derained"])
         for column in ("steering_raw_deg", "steering_derained_deg"):
             assert float(rows[i][column]) == pytest.approx(expected[column], abs=1e-6)
-        assert float(rows[i]["timestamp_s"]) == pytest.approx(i / FPS, abs=1e-6)
+        # the container's own times, at its resolution (Matroska's: 1 ms)
+        assert float(rows[i]["timestamp_s"]) == pytest.approx(i / FPS, abs=1e-3)
         assert float(rows[i]["latency_ms"]) > 0
 
 
@@ -261,3 +262,65 @@ def test_bad_model_and_small_frames_fail_before_writing(models, rainy_video, tmp
     assert cli(models, small, "--out", tmp_path / "o2.mp4") == 1
     assert "too small" in capsys.readouterr().err
     assert not (tmp_path / "o.mp4").exists() and not (tmp_path / "o2.mp4").exists()
+
+
+def test_an_infinite_rate_is_refused(models, rainy_video, tmp_path, capsys):
+    # it hung OpenCV's writer for good, beyond Ctrl-C
+    assert cli(models, rainy_video, "--out", tmp_path / "o.mp4", "--fps", "inf") == 1
+    assert "--fps must be a positive finite number, got inf" in capsys.readouterr().err
+
+
+def test_existing_outputs_are_kept_unless_overwrite_and_the_input_never_replaced(
+    models, rainy_video, tmp_path, capsys
+):
+    import os
+
+    clip = tmp_path / "drive.mkv"
+    clip.write_bytes(rainy_video.read_bytes())
+    own_csv = tmp_path / "drive.csv"
+    own_csv.write_text("time,speed\n0,12\n")  # the clip's own log, where the default CSV would go
+    assert cli(models, clip, "--out", tmp_path / "drive.avi", "--max-frames", "2") == 1
+    assert f"CSV {own_csv} exists; pass --overwrite" in capsys.readouterr().err
+    assert own_csv.read_text() == "time,speed\n0,12\n" and not (tmp_path / "drive.avi").exists()
+    out = tmp_path / "out.mkv"
+    assert cli(models, clip, "--out", out, "--max-frames", "2") == 0
+    assert cli(models, clip, "--out", out, "--max-frames", "1") == 1
+    assert f"output {out} exists" in capsys.readouterr().err
+    assert cli(models, clip, "--out", out, "--max-frames", "1", "--overwrite") == 0
+    assert len(read_csv(tmp_path / "out.csv")) == 1
+    os.link(clip, tmp_path / "linked.mkv")  # the same file under another name
+    before = clip.read_bytes()
+    assert cli(models, clip, "--out", tmp_path / "linked.mkv", "--overwrite") == 1
+    assert "would overwrite the input" in capsys.readouterr().err and clip.read_bytes() == before
+
+
+def test_a_truncated_video_is_an_error_and_its_decoded_frames_are_kept(models, tmp_path, capsys):
+    whole = tmp_path / "whole.mkv"
+    writer = cv2.VideoWriter(str(whole), cv2.VideoWriter_fourcc(*"FFV1"), FPS, (320, 256))
+    for i in range(30):
+        writer.write(np.full((256, 320, 3), 8 * i, np.uint8))
+    writer.release()
+    cut = tmp_path / "cut.mkv"
+    cut.write_bytes(whole.read_bytes()[: whole.stat().st_size // 2])
+    out = tmp_path / "out.mkv"
+    assert cli(models, cut, "--out", out) == 1
+    err = capsys.readouterr().err
+    assert "the video ended after" in err and "of the 30 frames its header gives" in err
+    frames, _ = read_video(out)  # what was decoded is there, and plays
+    assert 0 < len(frames) < 29 and len(frames) == len(read_csv(tmp_path / "out.csv"))
+    assert f"the {len(frames)} frames are in {out}" in err
+
+
+def test_an_unreadable_image_mid_folder_keeps_the_frames_before_it(models, rainy_frames, tmp_path, capsys):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, frame in enumerate(rainy_frames[:4]):
+        cv2.imwrite(str(folder / f"{i:06d}.png"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    broken = folder / "000002.png"
+    broken.write_bytes(b"not a png")
+    out = tmp_path / "cut.mkv"
+    assert cli(models, folder, "--out", out, "--workers", "2") == 1
+    err = capsys.readouterr().err
+    assert f"cannot read image {broken}" in err and "the 2 frames before it" in err
+    frames, _ = read_video(out)
+    assert len(frames) == 2 == len(read_csv(out.with_suffix(".csv")))
