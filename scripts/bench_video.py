@@ -87,6 +87,7 @@ def main() -> int:
                     pipeline=pipeline,
                     workers=workers,
                     progress=False,
+                    overwrite=True,  # one scratch output, written again per run
                 )
                 print(
                     f"{width}x{height:<5} {workers:>7} {summary['frames']:>6} {summary['frames_per_second']:>9.1f}"
