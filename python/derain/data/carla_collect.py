@@ -163,14 +163,9 @@ def merged_meta(out: Path, meta: dict) -> dict:
     another generator or made with other settings, naming the file."""
     path = Path(out) / layout.META_FILE
     meta = json.loads(json.dumps(meta))  # compare as JSON: tuples read back as lists
-    if not path.exists():
+    old = layout.read_existing_meta(path, "use another --out")
+    if old is None:
         return meta
-    try:
-        old = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise layout.RecordingError(f"{path}: unreadable JSON ({exc}); use another --out") from exc
-    if not isinstance(old, dict):
-        raise layout.RecordingError(f"{path}: expected a JSON object; use another --out")
     if old.get("generator") != meta.get("generator"):
         raise layout.RecordingError(
             f"{path}: is a recording of {old.get('generator')!r}, not of {meta.get('generator')!r}; "

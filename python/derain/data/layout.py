@@ -116,6 +116,21 @@ def write_frames(root: Path, town: str, records: list[FrameRecord]) -> Path:
     return path
 
 
+def read_existing_meta(path: Path, advice: str) -> dict | None:
+    """A recording's meta.json that a writer adds towns to, or None where there is none yet;
+    unreadable JSON or anything but an object is refused naming the file and ``advice`` (what to
+    do instead)."""
+    if not path.exists():
+        return None
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise RecordingError(f"{path}: unreadable JSON ({exc}); {advice}") from exc
+    if not isinstance(old, dict):
+        raise RecordingError(f"{path}: expected a JSON object, got {type(old).__name__}; {advice}")
+    return old
+
+
 def write_meta(root: Path, meta: dict) -> Path:
     path = Path(root) / META_FILE
     atomic_write_bytes(path, (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode())

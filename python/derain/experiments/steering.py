@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from derain.data.layout import LANE_FOLLOWING_SEGMENTS, SEGMENTS
+from derain.data.layout import LANE_FOLLOWING_SEGMENTS, SEGMENTS, FrameRecord
 from derain.experiments import paper
 
 #: Segment kinds the evaluation leaves out, as the paper did (PilotNet is a lane follower).
@@ -654,6 +654,19 @@ def _model_info(engine) -> dict[str, Any]:
     return {"path": str(engine.source), "backend": engine.backend, "provenance": engine.provenance}
 
 
+def require_recorded_angles(frames: list[tuple[Path, FrameRecord]], test: str) -> None:
+    """Refuses, before any frame is derained, evaluated frames (each with its town's frames.csv)
+    that have no recorded steering angle, naming the first one's frames.csv: footage rainified
+    without angles failed at the end ("contains NaN") or wrote NaN into the report."""
+    unknown = [(csv_path, r) for csv_path, r in frames if math.isnan(r.steering_wheel_deg)]
+    if unknown:
+        csv_path, record = unknown[0]
+        raise ValueError(
+            f"{csv_path}: no steering angle for {len(unknown)} evaluated frame(s) (first: frame "
+            f"{record.frame}); {test} needs recorded angles"
+        )
+
+
 def run_steering(
     data: Path,
     derain_model: Path,
@@ -702,13 +715,9 @@ def run_steering(
         kept = kept[:max_frames]
     if not kept:
         raise ValueError(f"{data}: the test town(s) {', '.join(towns)} have no lane-following frames")
-    unknown = [(t, r) for t, r in kept if math.isnan(r.steering_wheel_deg)]
-    if unknown:
-        town, record = unknown[0]
-        raise ValueError(
-            f"{town.recording.root / town.town / 'frames.csv'}: no steering angle for {len(unknown)} evaluated "
-            f"frame(s) (first: frame {record.frame}); the steering test needs recorded angles"
-        )
+    require_recorded_angles(
+        [(t.recording.root / t.town / "frames.csv", r) for t, r in kept], "the steering test"
+    )
     jobs = jobs or os.cpu_count() or 1
     import torch
 

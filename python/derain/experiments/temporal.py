@@ -17,7 +17,6 @@ the clear frames, so 0 means the output changes exactly as much as the scene doe
 from __future__ import annotations
 
 import json
-import math
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -78,13 +77,11 @@ def _require_lane_angles(recording, towns: Sequence[str], lane_following) -> Non
         raise ValueError(
             f"{recording.root}: the test town(s) {', '.join(towns)} have no lane-following frames"
         )
-    unknown = [(town, r) for town, r in lane if math.isnan(r.steering_wheel_deg)]
-    if unknown:
-        town, record = unknown[0]
-        raise ValueError(
-            f"{recording.root / town / 'frames.csv'}: no steering angle for {len(unknown)} lane-following "
-            f"frame(s) (first: frame {record.frame}); the temporal test scores PilotNet on recorded angles"
-        )
+    from derain.experiments.steering import require_recorded_angles
+
+    require_recorded_angles(
+        [(recording.root / town / "frames.csv", r) for town, r in lane], "the temporal test"
+    )
 
 
 def evaluate_model(

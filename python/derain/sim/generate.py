@@ -84,16 +84,9 @@ def _merge_meta(root: Path, meta: dict) -> dict:
     """Resume only into a recording made with the same settings; add this run's towns to it."""
     path = root / layout.META_FILE
     meta = json.loads(json.dumps(meta))  # compare as JSON: tuples read back as lists
-    if not path.exists():
+    old = layout.read_existing_meta(path, "remove it to start afresh")
+    if old is None:
         return meta
-    try:
-        old = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise layout.RecordingError(f"{path}: unreadable JSON ({exc}); remove it to start afresh") from exc
-    if not isinstance(old, dict):
-        raise layout.RecordingError(
-            f"{path}: expected a JSON object, got {type(old).__name__}; remove it to start afresh"
-        )
     for key in _COMPARED:
         if key == "random_weather":  # recordings from before the mode existed hold no key: False
             if bool(old.get(key)) != bool(meta.get(key)):
