@@ -606,18 +606,10 @@ def tiny_models(tmp_path_factory, contracts):
 def test_steering_refuses_a_test_town_without_recorded_angles_before_evaluating(
     tiny_recording, tiny_models, tmp_path, capsys
 ):
-    import shutil
+    from _recordings import copy_without_test_angles
 
     data = tmp_path / "data"
-    shutil.copytree(tiny_recording, data)
-    town = json.loads((data / "meta.json").read_text())["splits"]["test"][0]
-    csv_path = data / town / "frames.csv"
-    lines = csv_path.read_text().splitlines()
-    header = lines[0].split(",")
-    column = header.index("steering_wheel_deg")
-    cells = lines[1].split(",")
-    cells[column] = ""  # "no angle", as rainify writes for real footage
-    csv_path.write_text("\n".join([lines[0], ",".join(cells), *lines[2:]]) + "\n")
+    csv_path = copy_without_test_angles(tiny_recording, data, rows=slice(0, 1))  # the first frame's
     argv = [
         "experiment", "steering", "--data", str(data), "--derain", str(tiny_models["derain"]),
         "--pilotnet", str(tiny_models["pilotnet"]), "--skip-prenet", "--out", str(tmp_path / "out"),

@@ -214,20 +214,12 @@ def test_the_temporal_experiment_pools_each_mae_over_the_lane_following_frames()
 def test_the_temporal_experiment_refuses_a_test_town_without_angles_before_evaluating(
     tiny_recording, temporal_onnx, pilotnet_onnx, tmp_path
 ):
-    import shutil
+    from _recordings import copy_without_test_angles
 
     from derain.experiments.temporal import run_temporal
 
     data = tmp_path / "data"
-    shutil.copytree(tiny_recording, data)
-    town = json.loads((data / "meta.json").read_text())["splits"]["test"][0]
-    csv_path = data / town / "frames.csv"
-    lines = csv_path.read_text().splitlines()
-    column = lines[0].split(",").index("steering_wheel_deg")
-    rows = [line.split(",") for line in lines[1:]]
-    for cells in rows:
-        cells[column] = ""  # footage without angles, as rainify writes it
-    csv_path.write_text("\n".join([lines[0], *(",".join(c) for c in rows)]) + "\n")
+    csv_path = copy_without_test_angles(tiny_recording, data)  # footage without angles
     single = tmp_path / "single.onnx"
     export_onnx(build_model("derain_net", {"width": 4, "residual": True}).eval(), "derain", single, {})
     with pytest.raises(ValueError, match=f"{csv_path}: no steering angle"):
