@@ -189,8 +189,9 @@ def check_report_path(path: Path, model: Path, data: Path) -> None:
     the model or a file of the recording (it replaced them after the whole evaluation)."""
     if path.is_dir():
         raise ValueError(f"--json {path}: a folder, not a file")
-    target = path.resolve()
-    if target == Path(model).resolve() or Path(model).resolve() in target.parents:
+    target, model_path = path.resolve(), Path(model).resolve()
+    # the model file itself, or a file of the run folder --backend torch reads
+    if target == model_path or (model_path in target.parents and target.exists()):
         raise ValueError(f"--json {path}: would replace the model {model}")
     if Path(data).resolve() in (target, *target.parents):
         raise ValueError(f"--json {path}: lies in the recording {data}; write the report elsewhere")

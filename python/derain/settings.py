@@ -126,7 +126,8 @@ class TrainSettings:
     # -- the machine (may change on --resume)
     device: str | None = None  # cpu | cuda | cuda:N; None = cuda when present
     #: data-loader processes of every loader (epochs, evaluation, the frame cache); None = each
-    #: resolved from the CPU count (the epochs' beside the training step, the cache's on every core)
+    #: resolved from the CPU count (the epochs' beside the training step, the cache's on every
+    #: core up to 8)
     workers: int | None = None
     threads: int | None = None  # torch CPU threads; None = torch's default
     cache: str = "auto"  # decode the train frames once: auto (= cpu) | none | cpu | device

@@ -1136,7 +1136,8 @@ def derain_config(args: dict[str, Any], saved: dict[str, Any] | None) -> TrainSe
         settings = settings.replace(arch=arch, loss=settings.loss or "mse")
         steering = settings.steering_weight is not None or settings.anchor_steering_weight is not None
         if steering and settings.steering_model is None:
-            settings = settings.replace(steering_model=DEFAULT_STEERING_MODEL)  # recorded as used
+            # recorded as used, as an absolute path like the rest (a resume from elsewhere finds it)
+            settings = settings.replace(steering_model=str(Path(DEFAULT_STEERING_MODEL).resolve()))
     elif settings.model == "prenet":
         if settings.residual:
             raise ValueError("--residual applies to derain_net only")

@@ -68,7 +68,7 @@ class FrameSource:
         import cv2
 
         yield 0, 0.0, self.first
-        index = 1
+        index, previous = 1, 0.0
         if self._images is not None:
             for path in self._images[1:]:
                 yield index, index / self.fps, _read_image(path)
@@ -80,9 +80,12 @@ class FrameSource:
                 return
             timestamp = index / self.fps
             if self.container_times:
-                msec = self._capture.get(cv2.CAP_PROP_POS_MSEC)
-                if math.isfinite(msec) and msec >= 0:
-                    timestamp = msec / 1000.0
+                # a stream without timestamps (raw .h264, .mjpeg) reads 0 for every frame: its
+                # frames keep index / fps
+                container = self._capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+                if math.isfinite(container) and container > previous:
+                    timestamp = container
+            previous = timestamp
             yield index, timestamp, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
             index += 1
 

@@ -118,7 +118,7 @@ def test_towns_collected_one_per_call_are_all_kept(tmp_path):
         ("{not json", "unreadable JSON"),
     ],
 )
-def test_a_recording_of_another_generator_or_settings_is_refused(tmp_path, existing, problem):
+def test_a_recording_of_another_generator_or_settings_is_refused(tmp_path, existing, problem, capsys):
     import json
 
     meta_path = tmp_path / "meta.json"
@@ -135,4 +135,5 @@ def test_a_recording_of_another_generator_or_settings_is_refused(tmp_path, exist
         code = derain_main(
             ["data", "collect-carla", "--town", "town02", "--frames", "1", "--out", str(tmp_path)]
         )
-        assert code == 1
+        err = capsys.readouterr().err
+        assert code == 1 and f"{meta_path}" in err and "not installed" not in err, err

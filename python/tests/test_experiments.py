@@ -807,6 +807,12 @@ def test_a_recording_from_before_random_weather_is_the_same_data_as_one_that_say
     old = {"generator": "derain-sim", "generator_version": "3", "preset": "cpu", "seed": 2024}
     assert recording_identity(old) == recording_identity({**old, "random_weather": False})
     assert recording_identity(old) != recording_identity({**old, "random_weather": True})
+    # a rainify recording: the same clip with other rain is other data, wherever the clip lies
+    rain = {"clip": {"source": "/a/clip", "intensity": "heavy", "atmosphere": True}}
+    moved = {"clip": {**rain["clip"], "source": "/b/clip"}}
+    dry = {"clip": {**rain["clip"], "atmosphere": False}}
+    assert recording_identity({**old, "sequences": rain}) == recording_identity({**old, "sequences": moved})
+    assert recording_identity({**old, "sequences": rain}) != recording_identity({**old, "sequences": dry})
 
 
 # ------------------------------------------------------------------------------ two steering reports

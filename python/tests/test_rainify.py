@@ -225,6 +225,22 @@ def test_a_town_of_the_same_name_from_another_input_is_refused_without_overwrite
         rainify([tmp_path / "other"], out, overwrite=True, log=lambda *_: None)
 
 
+def test_the_same_command_runs_again_on_a_town_written_before_its_options_were_all_recorded(tmp_path):
+    import json
+
+    clean_folder(tmp_path / "drive", frames=2)
+    out = tmp_path / "out"
+    rainify([tmp_path / "drive"], out, seed=1, log=lambda *_: None)
+    meta_path = out / layout.META_FILE
+    meta = json.loads(meta_path.read_text())
+    for key in ("fps", "max_frames"):  # what a recording made before these were kept holds
+        del meta["sequences"]["drive"][key]
+    meta_path.write_text(json.dumps(meta))
+    rainify([tmp_path / "drive"], out, seed=1, log=lambda *_: None)  # the documented command again
+    with pytest.raises(RainifyError, match="with other seed"):
+        rainify([tmp_path / "drive"], out, seed=2, log=lambda *_: None)
+
+
 def test_an_interrupted_rewrite_leaves_the_town_as_it_was(tmp_path, monkeypatch):
     import derain.sim.rainify as sim_rainify
 

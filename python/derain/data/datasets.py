@@ -70,8 +70,20 @@ def recording_identity(meta: dict[str, Any]) -> dict[str, Any]:
     """What makes two recordings the same data, wherever they sit on disk (a resumed run's moved
     recording, the batching experiment's published results)."""
     keys = ("generator", "generator_version", "preset", "seed", "towns", "splits")
-    # recordings made before --random-weather existed have no such key: they are its False
-    return {**{k: meta.get(k) for k in keys}, "random_weather": bool(meta.get("random_weather", False))}
+    # a rainify recording's rain is its towns' options (intensity, atmosphere, lens drops, camera):
+    # two of the same clip with other options are other data; where each clip lies on disk is not
+    sequences = meta.get("sequences")
+    if isinstance(sequences, dict):
+        sequences = {
+            town: {k: v for k, v in entry.items() if k != "source"} if isinstance(entry, dict) else entry
+            for town, entry in sequences.items()
+        }
+    return {
+        **{k: meta.get(k) for k in keys},
+        # recordings made before --random-weather existed have no such key: they are its False
+        "random_weather": bool(meta.get("random_weather", False)),
+        "sequences": sequences,
+    }
 
 
 def to_unit_float(images: torch.Tensor) -> torch.Tensor:

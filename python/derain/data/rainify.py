@@ -172,12 +172,14 @@ def _same_path(a: str, b: str) -> bool:
 def _changes(old: object, new: dict) -> list[str]:
     """The options (keys of a ``meta["sequences"]`` entry) in which ``new`` differs from the town
     recorded as ``old``; ``camera`` is compared on the keys ``new`` knows (its size only once the
-    first frame is read)."""
+    first frame is read), and keys ``old`` lacks (recorded since it was written) are not compared."""
     if not isinstance(old, dict):
         return ["source"]
     new = json.loads(json.dumps(new))  # compare as JSON: meta.json holds lists, not tuples
     changed = []
     for key, value in new.items():
+        if key not in old:
+            continue  # a town written before the key was recorded: the same command still runs
         before = old.get(key)
         if key == "source":
             same = isinstance(before, str) and _same_path(before, value)

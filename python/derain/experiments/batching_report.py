@@ -87,8 +87,9 @@ def _budget_lines(results: dict[str, Any]) -> list[str]:
             else ""
         )
         + "), MSE loss, Adam lr 2e-4, betas (0.5, 0.999) (the paper's optimiser settings); "
-        f"precision {', '.join(precisions)} (bf16 autocast where the hardware has it; evaluation in fp32 "
-        "on a CPU, in the training precision on a GPU).",
+        f"precision {', '.join(precisions)} (bf16 autocast where the hardware has it; the trainer's "
+        "validation and test in fp32 on a CPU, in the training precision on a GPU; the train-split "
+        "scores in fp32).",
         f"- Seeds {', '.join(str(s) for s in seeds)} for each of "
         f"{', '.join(s.upper() for s in budget['schemes'])}: {len(runs)} of "
         f"{len(seeds) * len(budget['schemes'])} runs complete, {frames:,} frame updates in all.",
