@@ -230,8 +230,26 @@ def test_the_temporal_experiment_refuses_a_test_town_without_angles_before_evalu
 
 
 @pytest.mark.parametrize("backend", ["rust", "onnxruntime"])
-def test_the_one_frame_engines_refuse_a_temporal_model_on_every_backend(temporal_onnx, backend):
+def test_the_one_frame_engines_refuse_a_temporal_onnx_model_on_both_onnx_backends(temporal_onnx, backend):
     from derain.experiments.engines import EngineError, load
 
     with pytest.raises(EngineError, match="a temporal model \\(it reads 3 consecutive frames\\)"):
         load(temporal_onnx[1], "derain", backend)
+
+
+def test_the_torch_engine_refuses_a_temporal_run_folder(temporal_onnx, tmp_path):
+    from derain.checkpoint import save_checkpoint
+    from derain.experiments.engines import EngineError, load
+    from derain.models import model_config, model_name
+
+    model = temporal_onnx[0]
+    run = tmp_path / "run"
+    state = {
+        "model": model_name(model),
+        "arch": model_config(model),
+        "state_dict": model.state_dict(),
+        "epoch": 1,
+    }
+    save_checkpoint(run, state)
+    with pytest.raises(EngineError, match="a temporal model \\(it reads 3 consecutive frames\\)"):
+        load(run, "derain", "torch")
