@@ -415,6 +415,7 @@ def derain_video(
     history: deque[Any] = deque(maxlen=frames_per_window)
 
     interrupted = False
+    # the frames this run should write: the progress bar's total, and the truncation check's
     total = source.count if max_frames is None else min(source.count or max_frames, max_frames)
     bar = tqdm(total=total, unit="frame", desc="derain video", disable=not progress, dynamic_ncols=True)
     pending: deque[tuple[int, float, Any, Future]] = deque()
@@ -485,8 +486,7 @@ def derain_video(
         sink.close()
         source.close()
     elapsed = time.perf_counter() - started
-    wanted = source.count if max_frames is None else min(source.count or max_frames, max_frames)
-    if not interrupted and source._capture is not None and source.count and sink.written < wanted - 1:
+    if not interrupted and source._capture is not None and source.count and sink.written < total - 1:
         # the decoder stops quietly where a file ends; a container's frame count may be one off
         raise VideoError(
             f"{source.name}: the video ended after {sink.written} of the {source.count} frames its "

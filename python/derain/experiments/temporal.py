@@ -68,17 +68,17 @@ def pool_town_scores(chunks: Sequence[tuple[int, int, dict[str, Any]]]) -> dict[
     return pooled
 
 
-def _require_lane_angles(recording, towns: Sequence[str], lane_following) -> None:
+def _require_lane_angles(recording, towns: Sequence[str]) -> None:
     """Refuse, before any frame is derained, test towns whose lane-following frames PilotNet is
     scored on are missing or have no recorded angle (a rainify recording of footage without angles
     wrote NaN into the report and invalid JSON)."""
+    from derain.experiments.steering import lane_following, require_recorded_angles
+
     lane = [(town, r) for town in towns for r in lane_following(recording.frames(town))]
     if not lane:
         raise ValueError(
             f"{recording.root}: the test town(s) {', '.join(towns)} have no lane-following frames"
         )
-    from derain.experiments.steering import require_recorded_angles
-
     require_recorded_angles(
         [(recording.root / town / "frames.csv", r) for town, r in lane], "the temporal test"
     )
@@ -394,7 +394,7 @@ def run_temporal(
             f"{temporal_model}: reads one frame; --temporal needs a temporal model (derain train --frames K)"
         )
     steerer = _native.Steerer(str(pilotnet))
-    _require_lane_angles(recording, towns, lane_following)
+    _require_lane_angles(recording, towns)
 
     results: dict[str, Any] = {"single": {}, "temporal": {}}
     per_model: dict[str, dict[str, list]] = {"single": {}, "temporal": {}}
