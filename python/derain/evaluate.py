@@ -33,16 +33,19 @@ def evaluate(
     import numpy as np
     from tqdm import tqdm
 
-    from derain.data.datasets import open_recording, rain_weathers
+    from derain.data.datasets import open_recording, rain_weathers, town_rain_weathers
     from derain.experiments.engines import load
 
     recording = open_recording(data)
     towns = recording.split_towns(split)
     if not towns:
         raise ValueError(f"{data} has no towns in the {split!r} split (towns: {', '.join(recording.towns)})")
+    held = {town: town_rain_weathers(recording, town, rain) for town in towns}
     jobs = []
     for weather in rain_weathers(rain):
         for town in towns:
+            if weather not in held[town]:
+                continue  # ``both`` over a town of one rain
             pairs = recording.pairs(town, rainy=weather)
             if limit is not None:
                 pairs = pairs[:limit]

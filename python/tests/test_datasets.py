@@ -39,6 +39,29 @@ def test_both_rains_make_two_sequences_per_town(tiny_recording):
         rain_weathers("drizzle")
 
 
+def test_both_rains_take_the_rain_each_town_of_a_mixed_recording_holds(tmp_path):
+    from test_rainify import clean_folder
+
+    from derain.data.layout import RecordingError
+    from derain.data.rainify import rainify
+
+    out = tmp_path / "rec"
+    for name, intensity in (("light", "light"), ("heavy", "heavy")):
+        clean_folder(tmp_path / name, frames=2)
+        rainify([tmp_path / name], out, intensity=intensity, log=lambda *_: None)
+    data = PairedFrames(out, ["light", "heavy"], rain="both", identity=True)
+    assert [(s[0].town, s[0].weather) for s in data.sequences] == [
+        ("heavy", "heavy_rain"),
+        ("light", "light_rain"),
+        ("light", "clear"),
+        ("heavy", "clear"),
+    ]
+    assert data.identity_sequences == 2 and len(data) == 8
+    # one rain asked of a town without it: the town and what it holds are named
+    with pytest.raises(RecordingError, match=r"light: no heavy_rain frames \(it holds light_rain\)"):
+        PairedFrames(out, ["light", "heavy"], rain="heavy_rain")
+
+
 def test_patches_are_a_pure_function_of_seed_epoch_and_index(tiny_recording):
     data = PairedFrames(tiny_recording, ["town01"], patch_size=64, seed=5)
     a = data[2]

@@ -144,3 +144,20 @@ def test_a_frame_the_contract_refuses_is_named(tiny_recording, tiny, tmp_path, c
     assert main(["eval", "--no-progress", "--model", str(onnx_path), "--data", str(data)]) == 1
     err = capsys.readouterr().err
     assert f"{small}:" in err and "too small" in err
+
+
+def test_both_rains_score_the_rain_each_town_of_a_mixed_recording_holds(tmp_path):
+    from test_rainify import clean_folder
+
+    from derain.data.layout import RecordingError
+    from derain.data.rainify import rainify
+
+    rec = tmp_path / "rec"
+    for name, intensity in (("light", "light"), ("heavy", "heavy")):
+        clean_folder(tmp_path / name, frames=2)
+        rainify([tmp_path / name], rec, split="test", intensity=intensity, log=lambda *_: None)
+    model = export_tiny(tmp_path, "derain_residual").path
+    report = evaluate(model, rec, "test", rain="both", progress=False)
+    assert report["frames"] == 4
+    with pytest.raises(RecordingError, match="light: no heavy_rain frames"):
+        evaluate(model, rec, "test", rain="heavy_rain", progress=False)

@@ -42,3 +42,33 @@ def test_real_report_scores_inputs_and_models(tmp_path):
     assert "| heavy rain (rainify, our physics) |" in text and "✗" in text
     assert (out / "real_grid_heavy_rain.png").is_file()
     assert cli_main([*args[:6], "--model", "oops"]) == 1
+
+
+def test_a_clip_whose_towns_hold_different_rain_scores_each_rain_over_its_own_frames(tmp_path):
+    out_rec = tmp_path / "rec"
+    for name, intensity, frames in (("light", "light", 2), ("heavy", "heavy", 3)):
+        clean_folder(tmp_path / name, frames=frames, size=(320, 256))
+        rainify([tmp_path / name], out_rec, split="test", intensity=intensity, log=lambda *_: None)
+    identity = export_tiny(tmp_path, "derain_residual")
+    out = tmp_path / "reports"
+    args = [
+        "experiment",
+        "real",
+        "--data",
+        str(out_rec),
+        "--out",
+        str(out),
+        "--model",
+        f"identity={identity.path}",
+    ]
+    assert cli_main(args) == 0
+    results = json.loads((out / "real.json").read_text())
+    assert results["frames"] == 5
+    assert results["frames_per_rain"] == {"light_rain": 2, "heavy_rain": 3, "streak_filter": 5, "clear": 5}
+    # the identity model's scores are the input's, each rain's mean over its own frames
+    for rain, row in results["scores"].items():
+        assert row["identity"]["psnr"] == row["input"]["psnr"], rain
+    text = (out / "real.md").read_text()
+    assert "| light rain (rainify, our physics), 2 frames |" in text
+    assert "| heavy rain (rainify, our physics), 3 frames |" in text
+    assert (out / "real_grid_heavy_rain.png").is_file()

@@ -40,6 +40,22 @@ def rain_weathers(rain: str) -> tuple[str, ...]:
     raise ValueError(f"unknown rain choice {rain!r}; choose one of {list(RAIN_CHOICES)}")
 
 
+def town_rain_weathers(recording, town: str, rain: str) -> tuple[str, ...]:
+    """The rainy weathers of a ``--rain`` choice that ``town`` of ``recording`` holds.
+
+    The towns of one recording may hold different rain (``derain data rainify --intensity`` per
+    town): ``both`` takes the rain each town has, a single weather is refused for a town without
+    it, naming what the town holds, rather than failing later on a missing image."""
+    wanted = rain_weathers(rain)
+    held = recording.town_weathers(town)
+    present = tuple(w for w in wanted if w in held)
+    if not present:
+        rains = [w for w in held if w != "clear"]
+        holds = f"it holds {', '.join(rains)}" if rains else "it holds only clear frames"
+        raise RecordingError(f"{recording.root / town}: no {' or '.join(wanted)} frames ({holds})")
+    return present
+
+
 def open_recording(root: str | Path):
     """Open a recording folder with a clear error when it is missing or not a recording."""
     from derain.data.layout import Recording
@@ -153,9 +169,16 @@ class PairedFrames(Dataset):
         self.sequences: list[list[FrameRef]] = []
         weathers = rain_weathers(rain) + (("clear",) if identity else ())
         self.identity_sequences = sum(len(names) for _, names in sources) if identity else 0
+        # each town's rain, checked before any frame is listed (refusals name the town)
+        held = [
+            {town: town_rain_weathers(recording, town, rain) for town in names}
+            for recording, names in sources
+        ]
         for weather in weathers:
             for source, (recording, names) in enumerate(sources):
                 for town in names:
+                    if weather != "clear" and weather not in held[source][town]:
+                        continue  # ``both`` over a town of one rain
                     if weather == "clear":
                         records = [
                             r

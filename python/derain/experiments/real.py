@@ -68,19 +68,23 @@ def evaluate_clip(
     """Mean PSNR/SSIM per (rain, image) over the clip's frames, and a few frames for the grid."""
     from derain import contract
 
-    rains = [w for w in ("light_rain", "heavy_rain") if w in recording.weathers]
+    # the towns of one clip may hold different rain (rainify's --intensity per town): each rain's
+    # row is the mean over the frames that have it
+    rains = {t: [w for w in ("light_rain", "heavy_rain") if w in recording.town_weathers(t)] for t in towns}
     sums: dict[str, dict[str, dict[str, float]]] = {}
+    counts: dict[str, int] = {}
     count = 0
     frames_kept: list[dict[str, np.ndarray]] = []
     selected = [(t, r) for t in towns for r in recording.frames(t)][::every]
     keep_at = {int((2 * i + 1) * len(selected) / (2 * keep)) for i in range(keep)}
     for i, (town, record) in enumerate(selected):
         clean = contract.prepare_frame(recording.load_image(town, "clear", record.frame))
-        inputs = {w: contract.prepare_frame(recording.load_image(town, w, record.frame)) for w in rains}
+        inputs = {w: contract.prepare_frame(recording.load_image(town, w, record.frame)) for w in rains[town]}
         inputs[OTHER_RAIN] = streak_filter_rain(clean, np.random.default_rng([seed, i]))
         inputs["clear"] = clean
         shown: dict[str, np.ndarray] = {"clean": clean}
         for rain, image in inputs.items():
+            counts[rain] = counts.get(rain, 0) + 1
             row = sums.setdefault(rain, {})
             for name, score in _scores(image, clean).items():
                 row.setdefault("input", {}).setdefault(name, 0.0)
@@ -100,10 +104,10 @@ def evaluate_clip(
     if count == 0:
         raise ValueError(f"{recording.root}: no frames in {', '.join(towns)}")
     means = {
-        rain: {img: {k: v / count for k, v in vals.items()} for img, vals in row.items()}
+        rain: {img: {k: v / counts[rain] for k, v in vals.items()} for img, vals in row.items()}
         for rain, row in sums.items()
     }
-    return {"frames": count, "scores": means}, frames_kept
+    return {"frames": count, "frames_per_rain": counts, "scores": means}, frames_kept
 
 
 def figure_grid(frames: list[dict[str, np.ndarray]], model_names: list[str], rain: str, path: Path) -> None:
@@ -113,6 +117,7 @@ def figure_grid(frames: list[dict[str, np.ndarray]], model_names: list[str], rai
     columns = ["input", *model_names]
     tile = 256
     labels = [f"{rain} input", *model_names, "clean"]
+    frames = [shown for shown in frames if f"{rain}|input" in shown]  # a clip's towns of other rain
     sheet = Image.new("RGB", (tile * len(labels), tile * len(frames) + 18), "white")
     draw = ImageDraw.Draw(sheet)
     for c, label in enumerate(labels):
@@ -159,7 +164,11 @@ def real_markdown(results: dict[str, Any]) -> str:
             better = sc["psnr"] > row["input"]["psnr"] and sc["ssim"] > row["input"]["ssim"]
             mark = "" if rain == "clear" else (" ✓" if better else " ✗")
             cells.append(f"{psnr_text(sc['psnr'])} / {sc['ssim']:.3f}{mark}")
-        lines.append(f"| {RAIN_LABELS.get(rain, rain)} | " + " | ".join(cells) + " |")
+        label = RAIN_LABELS.get(rain, rain)
+        frames = results.get("frames_per_rain", {}).get(rain, results["frames"])
+        if frames != results["frames"]:  # a rain only some of the clip's towns hold
+            label += f", {frames} frames"
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines += [
         "",
         "✓: the output is closer to the clean frame than the rainy input on both PSNR and SSIM (the frame "
@@ -209,7 +218,7 @@ def run_real(
     out.mkdir(parents=True, exist_ok=True)
     grids = {}
     for rain in ("heavy_rain", OTHER_RAIN, "clear"):
-        if rain in results["scores"]:
+        if rain in results["scores"] and any(f"{rain}|input" in shown for shown in kept):
             name = FIG_GRID.replace(".png", f"_{rain}.png")
             figure_grid(kept, list(loaded), rain, out / name)
             grids[rain] = name
