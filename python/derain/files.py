@@ -41,3 +41,16 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
 
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
     return atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+
+
+def check_out_folder(path: str | os.PathLike[str], flag: str = "--out", noun: str = "folder") -> None:
+    """Refuses an output folder that is a file, or lies under one, with the option named, before
+    any work is done: ``mkdir`` says only ``File exists`` or ``Not a directory``, and only once the
+    results are written. ``noun`` says what the folder is for ("run folder", "report folder")."""
+    path = Path(path)
+    for folder in (path, *path.parents):  # "." and "/" always exist
+        if folder.exists():
+            if not folder.is_dir():
+                what = "is a file" if folder == path else f"lies under the file {folder}"
+                raise ValueError(f"{flag} {path}: {what}, not a {noun}")
+            return

@@ -38,6 +38,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from derain import checkpoint as run_files
 from derain.data.samplers import SCHEMES, SchemeBatchSampler
+from derain.files import check_out_folder
 from derain.models.derain_net import DerainNetConfig
 from derain.models.from_onnx import calibrate_folded_batch_norms, load_onnx_weights, onnx_provenance
 from derain.provenance import git_commit, utc_now
@@ -1358,10 +1359,7 @@ def _cli_values(args: argparse.Namespace) -> dict[str, Any]:
 def saved_config(args: argparse.Namespace) -> dict[str, Any] | None:
     out = Path(args.out)
     # refused before any data loads, and before a run writes into what is not a run folder
-    existing = next(p for p in (out, *out.parents) if p.exists())  # "." and "/" always are
-    if not existing.is_dir():
-        where = "" if existing == out else f" ({existing} is)"
-        raise ValueError(f"--out {out} is a file{where}, not a run folder; choose another --out")
+    check_out_folder(out, noun="run folder")
     if (out / "meta.json").exists():
         raise ValueError(
             f"--out {out} is a recording (it holds meta.json), not a run folder; choose another --out"

@@ -233,9 +233,11 @@ def test_out_must_be_a_run_folder_or_a_new_one(tiny_recording, tmp_path, capsys)
     a_file.write_text("mine")
     # refused before the data loads: --data names no recording here
     assert main(["train", "--data", str(tmp_path / "nope"), "--out", str(a_file)]) == 1
-    assert f"--out {a_file} is a file, not a run folder" in capsys.readouterr().err
+    assert f"--out {a_file}: is a file, not a run folder" in capsys.readouterr().err
     assert main(["train", "--data", str(tmp_path / "nope"), "--out", str(a_file / "run")]) == 1
-    assert f"--out {a_file / 'run'} is a file ({a_file} is), not a run folder" in capsys.readouterr().err
+    assert (
+        f"--out {a_file / 'run'}: lies under the file {a_file}, not a run folder" in capsys.readouterr().err
+    )
     recording = tmp_path / "recording"
     recording.mkdir()
     (recording / "meta.json").write_text("{}")

@@ -496,17 +496,21 @@ def test_folder_options_that_name_a_file_are_refused_before_any_work(
         changed = [*argv]
         changed[changed.index(flag) + 1] = str(a_file)
         assert main(changed) == 1
-        assert f"{flag} {a_file}: a file, not a folder" in capsys.readouterr().err
+        assert f"{flag} {a_file}: is a file, not a folder" in capsys.readouterr().err
     steering_argv = [
         "experiment", "steering", "--data", str(root), "--derain", str(tiny_models["derain"]),
         "--pilotnet", str(tiny_models["pilotnet"]), "--skip-prenet", "--no-progress",
     ]  # fmt: skip
     assert main([*steering_argv, "--out", str(a_file)]) == 1
-    assert f"--out {a_file}: a file, not a folder" in capsys.readouterr().err
+    assert f"--out {a_file}: is a file, not a folder" in capsys.readouterr().err
+    assert main([*steering_argv, "--out", str(a_file / "steering")]) == 1
+    assert (
+        f"--out {a_file / 'steering'}: lies under the file {a_file}, not a folder" in capsys.readouterr().err
+    )
     assert main([*steering_argv, "--out", str(tmp_path / "out"), "--jobs", "-3"]) == 1
     assert "--jobs must be at least 1, got -3" in capsys.readouterr().err
     assert main(["experiment", "report", "--out", str(a_file)]) == 1
-    assert f"--out {a_file}: a file, not a report folder" in capsys.readouterr().err
+    assert f"--out {a_file}: is a file, not a report folder" in capsys.readouterr().err
 
 
 def test_real_refuses_a_model_named_after_its_own_columns_or_named_twice(tiny_models, tmp_path, capsys):

@@ -36,3 +36,17 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary_one(tmp_path):
         atomic_write(path, fails)
     assert path.read_bytes() == b"old"
     assert [p.name for p in tmp_path.iterdir()] == ["frame.png"]
+
+
+def test_an_output_folder_that_is_or_lies_under_a_file_is_refused_naming_the_option(tmp_path):
+    from derain.files import check_out_folder
+
+    a_file = tmp_path / "a-file"
+    a_file.write_text("mine")
+    check_out_folder(tmp_path / "new" / "deeper")  # folders still to be made are fine
+    check_out_folder(tmp_path)
+    with pytest.raises(ValueError, match=r"--runs .*a-file: is a file, not a run folder$"):
+        check_out_folder(a_file, "--runs", "run folder")
+    with pytest.raises(ValueError, match=r"--out .*deeper: lies under the file .*a-file, not a folder$"):
+        check_out_folder(a_file / "sub" / "deeper")
+    assert a_file.read_text() == "mine"

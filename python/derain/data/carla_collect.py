@@ -20,6 +20,7 @@ import numpy as np
 
 from derain.data import layout
 from derain.data.presets import SPLITS, split_of
+from derain.files import check_out_folder
 
 COLLECTOR = "derain.data.carla_collect"
 COLLECTOR_VERSION = "1.0"
@@ -191,7 +192,7 @@ def write_recording(
         frames = images.get(weather, [])
         if len(frames) != len(records):
             raise ValueError(f"{weather}: {len(frames)} images for {len(records)} frames")
-    layout.check_out_folder(out)
+    check_out_folder(out)
     meta = merged_meta(out, meta)
     layout.write_frames(out, town, records)
     for weather in layout.WEATHERS:
@@ -228,7 +229,7 @@ def collect(
         raise ValueError(f"frames must be at least 1, not {frames}")
     ratio = DEFAULT_STEERING_RATIO if steering_ratio is None else steering_ratio
     map_name = carla_map_name(town)
-    layout.check_out_folder(Path(out))
+    check_out_folder(Path(out))
     merged_meta(Path(out), collector_meta(town, frames, ratio, seed, "?"))  # refused before the drive
     carla = _import_carla()
     try:

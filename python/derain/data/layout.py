@@ -79,17 +79,6 @@ def frame_images(folder: Path) -> list[Path]:
     return [p for p in folder.iterdir() if IMAGE_NAME.fullmatch(p.name)]
 
 
-def check_out_folder(path: Path, flag: str = "--out") -> None:
-    """Refuses an output folder that is a file (or lies under one) with the flag named, before any
-    work: ``mkdir`` says only ``[Errno 17] File exists``."""
-    for folder in (Path(path), *Path(path).parents):
-        if folder.exists():
-            if not folder.is_dir():
-                what = "is a file" if folder == Path(path) else f"lies under the file {folder}"
-                raise RecordingError(f"{flag} {path}: {what}, not a folder")
-            return
-
-
 # ----------------------------------------------------------------------------------------------- writing
 
 

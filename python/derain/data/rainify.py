@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from derain.data import layout
+from derain.files import check_out_folder
 
 GENERATOR = "derain-rainify"
 GENERATOR_VERSION = 1
@@ -284,7 +285,7 @@ def rainify(
         raise RainifyError(f"--lens-drops must be 0 or more, got {lens_drops}")
     try:  # the camera options, before a frame is read
         CameraModel(256, 256, hfov_deg, camera_height_m, pitch_deg, speed_mps)
-        layout.check_out_folder(out)
+        check_out_folder(out)
     except ValueError as exc:
         raise RainifyError(str(exc)) from exc
     names = [town_name(s) for s in sources]

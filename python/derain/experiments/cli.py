@@ -203,10 +203,12 @@ def register(subparsers: argparse._SubParsersAction, name: str = "experiment", h
 
 
 def _folder_option(path: Path | None, flag: str) -> None:
-    """Refuse, before any work, a folder option that names an existing file (it failed only when
-    the results were written, after every frame or run)."""
-    if path is not None and path.exists() and not path.is_dir():
-        raise ValueError(f"{flag} {path}: a file, not a folder")
+    """A folder option refused before any work when it names a file (it failed only when the
+    results were written, after every frame or run)."""
+    from derain.files import check_out_folder
+
+    if path is not None:
+        check_out_folder(path, flag)
 
 
 def _batching(args: argparse.Namespace) -> int:

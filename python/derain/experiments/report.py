@@ -367,10 +367,10 @@ def readme_markdown(
 def write_readme(out: Path) -> Path:
     """Assemble ``<out>/README.md`` from whichever results files exist there."""
     from derain.experiments.figures import write_text
+    from derain.files import check_out_folder
 
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out}: a file, not a report folder")
+    check_out_folder(out, noun="report folder")
     if not out.is_dir():
         raise FileNotFoundError(
             f"report folder {out} does not exist (run `derain experiment batching` first)"

@@ -19,6 +19,7 @@ import numpy as np
 
 from derain.data import layout
 from derain.data.presets import SPLITS, frames_per_town
+from derain.files import check_out_folder
 
 GENERATOR = "derain.sim"
 GENERATOR_VERSION = "1.0"
@@ -336,7 +337,7 @@ def generate(
         raise ValueError(f"--seed must be 0 or more, not {seed}")
     if workers is not None and workers < 0:  # 0, like None, means every core
         raise ValueError(f"--workers must be 0 (every core) or more, not {workers}")
-    layout.check_out_folder(root)
+    check_out_folder(root)
     root.mkdir(parents=True, exist_ok=True)
     meta = _meta(seed, dt, steering_ratio, counts, preset)
     meta["random_weather"] = bool(random_weather)
