@@ -168,6 +168,22 @@ def _read_image(path: Path) -> Any:
 # --- writing ---------------------------------------------------------------------------------
 
 
+#: The shortest GIF frame delay browsers honour (they show shorter ones as 100 ms).
+GIF_MIN_DELAY_MS = 20
+
+
+def gif_durations(count: int, fps: float) -> list[int]:
+    """Display times in ms of ``count`` GIF frames at ``fps``: GIF delays are whole hundredths of a
+    second, so one delay for all would play 30 frames/s at 33.3 (30 ms: 11% fast); these alternate
+    so that frame i starts within 5 ms of i / fps. Above 50 frames/s every frame gets the shortest
+    delay browsers honour and the clip plays slower."""
+    step_ms = 1000.0 / fps
+    if step_ms < GIF_MIN_DELAY_MS:
+        return [GIF_MIN_DELAY_MS] * count
+    starts = [10 * round(i * step_ms / 10) for i in range(count + 1)]
+    return [end - start for start, end in zip(starts, starts[1:], strict=False)]
+
+
 class FrameSink:
     """Writes BGR frames of one size to a video file (OpenCV) or a GIF (Pillow)."""
 
@@ -203,7 +219,7 @@ class FrameSink:
             from PIL import Image
 
             images = [Image.fromarray(f) for f in self._gif_frames]
-            duration = max(20, round(1000 / self.fps))
+            duration = gif_durations(len(images), self.fps)
             images[0].save(self.path, save_all=True, append_images=images[1:], duration=duration, loop=0)
             self._gif_frames = None
 

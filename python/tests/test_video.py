@@ -324,3 +324,25 @@ def test_an_unreadable_image_mid_folder_keeps_the_frames_before_it(models, rainy
     assert f"cannot read image {broken}" in err and "the 2 frames before it" in err
     frames, _ = read_video(out)
     assert len(frames) == 2 == len(read_csv(out.with_suffix(".csv")))
+
+
+def test_gif_frame_delays_keep_the_clips_rate_in_hundredths_of_a_second(tmp_path):
+    from derain.video import FrameSink, gif_durations
+
+    # 30 frames/s: delays of 30 and 40 ms whose running sum stays within 5 ms of i / 30 s
+    delays = gif_durations(30, 30.0)
+    assert set(delays) == {30, 40} and sum(delays) == 1000
+    assert all(abs(sum(delays[:i]) - i * 1000 / 30) <= 5 for i in range(31))
+    assert gif_durations(4, 10.0) == [100] * 4 and gif_durations(3, 120.0) == [20] * 3
+    sink = FrameSink(tmp_path / "clip.gif", 30.0, (8, 8))
+    for i in range(9):  # frames that differ, so Pillow keeps each one
+        sink.write(np.full((8, 8, 3), 20 * i, np.uint8))
+    sink.close()
+    from PIL import Image
+
+    with Image.open(tmp_path / "clip.gif") as gif:
+        read = []
+        for frame in range(gif.n_frames):
+            gif.seek(frame)
+            read.append(gif.info["duration"])
+    assert sum(read) == 300 and read == gif_durations(9, 30.0)
