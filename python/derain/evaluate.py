@@ -148,7 +148,12 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
     )
     parser.add_argument("--split", choices=SPLITS, default="test")
     parser.add_argument("--backend", choices=BACKENDS, default="rust", help="engine (default %(default)s)")
-    parser.add_argument("--rain", choices=("heavy_rain", "light_rain", "both"), default="heavy_rain")
+    parser.add_argument(
+        "--rain",
+        choices=("heavy_rain", "light_rain", "both"),
+        default="heavy_rain",
+        help="rainy weather scored (both: each a town holds)",
+    )
     parser.add_argument("--limit", type=int, help="at most this many frames per town and rain weather")
     parser.add_argument("--workers", type=int, help="parallel frames (default: all cores; torch: 1)")
     parser.add_argument("--json", type=Path, help="also write the report as JSON here")

@@ -1238,7 +1238,7 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
     parser.add_argument(
         "--rain",
         choices=["heavy_rain", "light_rain", "both"],
-        help="rainy weather paired with clear frames (default heavy_rain; both = each frame twice)",
+        help="rainy weather paired with clear frames (default heavy_rain; both = each frame twice, or once in a town of one rain)",
     )
     parser.add_argument(
         "--loss",
