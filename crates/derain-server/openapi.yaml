@@ -68,6 +68,16 @@ paths:
           schema:
             type: string
             example: image/png
+        - in: query
+          name: size
+          description: |
+            `square` (default): the contract's centre square at its size (256×256 for the shipped
+            models), what the networks see and return. `full`: the whole frame at its own size,
+            each square of its short side derained and the network's correction carried to the
+            camera's pixels by a guided filter (`derain_core::full_frame`); the steering angles
+            still read the centre square. `full` is refused (400 `bad_query`) for a temporal
+            model.
+          schema: {type: string, enum: [square, full], default: square}
       requestBody:
         required: true
         content:
@@ -171,6 +181,10 @@ paths:
           name: format
           description: Encoding of the derained images sent back.
           schema: {type: string, enum: [png, jpeg], default: png}
+        - in: query
+          name: size
+          description: As for `POST /derain`; `full` sends each derained frame at its own size.
+          schema: {type: string, enum: [square, full], default: square}
       responses:
         "101":
           description: Switching to the WebSocket protocol.

@@ -46,6 +46,8 @@ __all__ = [
     "decode_image",
     "decode_and_prepare",
     "direct_vectors",
+    "FULL_FRAME_GUIDE_RADIUS",
+    "FULL_FRAME_GUIDE_EPS",
     "Derainer",
     "Steerer",
     "Pipeline",
@@ -54,6 +56,11 @@ __all__ = [
 _Frame = npt.NDArray[np.uint8]
 _Tensor = npt.NDArray[np.float32]
 _StrPath = str | os.PathLike[str]
+
+#: The guided filter ``Derainer.derain_full`` carries the network's correction to the camera's
+#: pixels with: its windows' radius at the contract's frame, and its regulariser (values in [0, 1]).
+FULL_FRAME_GUIDE_RADIUS: int
+FULL_FRAME_GUIDE_EPS: float
 
 class DerainError(RuntimeError):
     kind: str
@@ -157,6 +164,11 @@ class Derainer:
     def derain(self, frame: _Frame) -> _Frame:
         """Any frame in, the derained (256, 256, 3) uint8 frame out (a temporal model sees the
         frame alone, repeated as its window)."""
+    def derain_full(self, frame: _Frame) -> _Frame:
+        """Any frame in, the derained frame at its own size out, (H, W, 3) uint8: each square of
+        its short side through the network, the correction carried to the camera's pixels by a
+        guided filter. Raises ImageError for a frame whose short side is below the contract's
+        size or that is over ``max_pixels``."""
     def derain_window(self, frames: list[_Frame]) -> _Frame:
         """The last of ``frames`` consecutive frames (oldest first, ``self.frames`` of them)
         derained with the ones before; each is prepared by the contract. Raises InputError for a
@@ -202,6 +214,9 @@ class Pipeline:
     def steerer(self) -> Steerer: ...
     def run(self, frame: _Frame) -> _PipelineResult:
         """One frame alone (a temporal model sees it repeated as its window)."""
+    def run_full(self, frame: _Frame) -> _PipelineResult:
+        """``run`` with ``derained`` at the frame's own size, (H, W, 3) uint8
+        (``Derainer.derain_full``); both angles still read the contract's centre square."""
     def run_stream(self, frame: _Frame) -> _PipelineResult:
         """The next frame of this pipeline's stream: a temporal model derains it with the frames
         ``run_stream`` was given before; a new frame size starts the stream over."""

@@ -4,7 +4,9 @@ Every frame runs through the Rust ``Pipeline`` (the service's engine, through th
 contract's centre crop and resize, deraining, and PilotNet on the derained and on the raw frame.
 Frames are processed by ``--workers`` threads (the engine releases the GIL) and written in order.
 Output: the video at the input's frame rate (``--layout side-by-side``: the original frame with the
-contract's crop marked beside the derained frame; ``--layout derained``: the derained frame only),
+contract's crop marked beside the derained frame; ``--layout derained``: the derained frame only;
+the derained frame is the contract's square, or with ``--full-frame`` the whole frame at its own
+size, ``Pipeline.run_full``),
 a gauge with both angles on each frame, and a CSV with one row per frame.
 
 Inputs: any file OpenCV decodes (MP4/H.264, AVI/MJPEG, ...), a folder of images, or a glob.
@@ -315,9 +317,12 @@ def _pt(xy: tuple[float, float]) -> tuple[int, int]:
 
 
 class Composer:
-    """Lays out one output frame: the derained frame alone, or the original beside it."""
+    """Lays out one output frame: the derained frame alone, or the original beside it. The derained
+    frame is the contract's square, or with ``full_frame`` the whole frame at its own shape."""
 
-    def __init__(self, layout: str, first_rgb: Any, overlay: bool, full_scale: float) -> None:
+    def __init__(
+        self, layout: str, first_rgb: Any, overlay: bool, full_scale: float, full_frame: bool = False
+    ) -> None:
         from derain import contract
 
         self.layout, self.overlay, self.full_scale = layout, overlay, full_scale
@@ -327,26 +332,30 @@ class Composer:
         steering = contract.default_contract("steering")
         size = derain_contract["frame"]["size"]
         if layout == "derained":
-            self.panel = size
+            # the frame's own size (even, for codecs), or the network's square
+            self.derained_size = (width - width % 2, height - height % 2) if full_frame else (size, size)
             self.left_size = (0, 0)
         else:
             # Both panels share a height between the network's 256 and 512 (even, for codecs).
-            self.panel = max(size, min(2 * size, height - height % 2))
-            left_width = round(width * self.panel / height)
-            self.left_size = (left_width + left_width % 2, self.panel)
+            panel = max(size, min(2 * size, height - height % 2))
+            left_width = round(width * panel / height)
+            self.left_size = (left_width + left_width % 2, panel)
+            self.derained_size = self.left_size if full_frame else (panel, panel)
         self.regions = crop_regions(width, height, derain_contract["frame"], steering["road_crop"])
 
     @property
     def size(self) -> tuple[int, int]:
-        return (self.left_size[0] + self.panel, self.panel)
+        return (self.left_size[0] + self.derained_size[0], self.derained_size[1])
 
     def compose(self, rgb: Any, result: dict) -> Any:
         import cv2
         import numpy as np
 
         derained = cv2.cvtColor(result["derained"], cv2.COLOR_RGB2BGR)
-        if derained.shape[0] != self.panel:
-            derained = cv2.resize(derained, (self.panel, self.panel), interpolation=cv2.INTER_LINEAR)
+        if (derained.shape[1], derained.shape[0]) != self.derained_size:
+            larger = derained.shape[0] < self.derained_size[1]
+            method = cv2.INTER_LINEAR if larger else cv2.INTER_AREA
+            derained = cv2.resize(derained, self.derained_size, interpolation=method)
         derained = np.ascontiguousarray(derained)
         if self.overlay:
             draw_gauge(derained, result["steering_raw_deg"], result["steering_derained_deg"], self.full_scale)
@@ -384,6 +393,7 @@ def derain_video(
     progress: bool = True,
     pipeline: Any = None,
     overwrite: bool = False,
+    full_frame: bool = False,
 ) -> dict[str, Any]:
     """Derains ``input`` into ``output`` and writes the per-frame CSV (default: beside the output).
 
@@ -412,7 +422,12 @@ def derain_video(
             pipeline.derainer.prepare(source.first)
         except DerainError as exc:
             raise VideoError(f"{source.describe(0)}: {exc}") from exc
-        composer = Composer(layout, source.first, overlay, gauge_deg)
+        if full_frame and int(getattr(pipeline, "frames", 1)) > 1:
+            raise VideoError(
+                f"{model}: --full-frame is for single-frame models (a temporal model derains the "
+                "contract's square from the frames before it)"
+            )
+        composer = Composer(layout, source.first, overlay, gauge_deg, full_frame)
         workers = workers or (os.cpu_count() or 1)
         sink = FrameSink(output, source.fps, composer.size)
         csv_file = open(csv_path, "w", newline="")  # noqa: SIM115 - closed in the finally below
@@ -422,7 +437,10 @@ def derain_video(
 
     def process(rgb: Any, window: list | None) -> tuple[dict, float]:
         started = time.perf_counter()
-        result = pipeline.run(rgb) if window is None else pipeline.run_window(window)
+        if full_frame:
+            result = pipeline.run_full(rgb)
+        else:
+            result = pipeline.run(rgb) if window is None else pipeline.run_window(window)
         return result, time.perf_counter() - started
 
     # A temporal model reads each frame with the ones before it: explicit windows (oldest first,
@@ -536,6 +554,11 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
         "--steering-model", type=Path, default=Path("models/pilotnet.onnx"), help="steering ONNX model"
     )
     parser.add_argument("--layout", choices=LAYOUTS, default="side-by-side")
+    parser.add_argument(
+        "--full-frame",
+        action="store_true",
+        help="derain the whole frame at its own size (default: the contract's 256x256 centre square)",
+    )
     parser.add_argument("--csv", type=Path, help="per-frame CSV (default: the output's name with .csv)")
     parser.add_argument("--workers", type=int, help="frames processed in parallel (default: all cores)")
     parser.add_argument("--fps", type=float, help="frame rate of an image sequence (default 10), or override")
@@ -572,6 +595,7 @@ def _main(args: argparse.Namespace) -> int:
             gauge_deg=args.gauge_deg,
             progress=not args.no_progress,
             overwrite=args.overwrite,
+            full_frame=args.full_frame,
         )
     except DerainError as exc:  # a model or a frame the engine refused; the message names it
         raise VideoError(str(exc)) from exc

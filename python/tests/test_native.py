@@ -192,6 +192,28 @@ def test_derainer_runs_any_frame_and_agrees_with_its_parts(models):
     np.testing.assert_array_equal(out, contract.output_to_image(network))
 
 
+def test_derain_full_returns_the_frame_at_its_own_size(models, tmp_path):
+    identity = derain.Derainer(export_tiny(tmp_path, "derain_residual").path)
+    yy, xx = np.mgrid[0:300, 0:640]
+    frame = np.stack([xx % 256, (yy * 3) % 256, (xx + 2 * yy) % 200 + 30], axis=-1).astype(np.uint8)
+    frame[::7, ::5] = 255  # thin bright marks, finer than the contract's frame holds
+    out = identity.derain_full(frame)
+    assert out.shape == frame.shape and out.dtype == np.uint8
+    # a network that changes nothing leaves the camera's pixels as they were, detail included
+    difference = np.abs(out.astype(int) - frame.astype(int))
+    assert difference.mean() < 1.0 and np.percentile(difference, 99) <= 3
+    # tall frames, grey frames; a frame the contract refuses is refused here too
+    assert identity.derain_full(frame.transpose(1, 0, 2)).shape == (640, 300, 3)
+    assert identity.derain_full(frame[..., 0]).shape == (300, 640, 3)
+    with pytest.raises(derain.ImageError, match="too small"):
+        identity.derain_full(frame[:200])
+    with pytest.raises(derain.ImageError):
+        derain.Derainer(models["derain_net"].path, max_pixels=100_000).derain_full(frame)
+    repainting = derain.Derainer(models["derain_net"].path).derain_full(frame)
+    assert repainting.shape == frame.shape and not np.array_equal(repainting, frame)
+    assert derain.FULL_FRAME_GUIDE_RADIUS >= 1 and 0 < derain.FULL_FRAME_GUIDE_EPS < 1e-2
+
+
 def test_both_vector_widths_compute_the_same(models):
     # the direct convolution loops laid out for AVX2's 8 lanes and AVX-512's 16 (two AVX2
     # registers per vector on a CPU without AVX-512): the same networks within float rounding

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 from _native_models import export_tiny
 from test_rainify import clean_folder
 
@@ -41,7 +42,19 @@ def test_real_report_scores_inputs_and_models(tmp_path):
     text = (out / "real.md").read_text()
     assert "| heavy rain (rainify, our physics) |" in text and "✗" in text
     assert (out / "real_grid_heavy_rain.png").is_file()
+    assert "camera's own size" not in text
     assert cli_main([*args[:6], "--model", "oops"]) == 1
+    # at the camera's own size too: the identity model still gives back the input's scores
+    assert cli_main([*args, "--full-frame"]) == 0
+    full = json.loads((out / "real.json").read_text())["full_frame"]
+    assert full["sizes"] == ["320x256"] and full["frames"] == 3
+    assert set(full["scores"]) == set(scores)
+    for rain, row in full["scores"].items():
+        if rain != "clear":
+            assert row["identity"]["psnr"] == pytest.approx(row["input"]["psnr"], abs=0.5), rain
+    assert full["scores"]["clear"]["identity"]["psnr"] > 40  # the guided fit's rounding, no more
+    assert full["scores"]["clear"]["paper"]["psnr"] < 40
+    assert "## At the camera's own size (320x256)" in (out / "real.md").read_text()
 
 
 def test_a_clip_whose_towns_hold_different_rain_scores_each_rain_over_its_own_frames(tmp_path):

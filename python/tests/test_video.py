@@ -87,6 +87,31 @@ def test_derained_output_equals_the_pipeline(models, rainy_video, rainy_frames, 
         assert float(rows[i]["latency_ms"]) > 0
 
 
+def test_full_frame_output_equals_the_pipelines_whole_frames(models, rainy_video, rainy_frames, tmp_path):
+    out = tmp_path / "full.mkv"
+    height, width = rainy_frames[0].shape[:2]
+    summary = run(models, rainy_video, out, layout="derained", overlay=False, max_frames=3, full_frame=True)
+    assert summary["size"] == (width - width % 2, height - height % 2)
+    frames, _ = read_video(out)
+    pipeline = derain.Pipeline.load(*models)
+    rows = read_csv(tmp_path / "full.csv")
+    for i, written in enumerate(frames):
+        expected = pipeline.run_full(rainy_frames[i])
+        assert expected["derained"].shape == rainy_frames[i].shape
+        np.testing.assert_array_equal(
+            written, expected["derained"][: summary["size"][1], : summary["size"][0]]
+        )
+        # the angles are the centre square's, as without --full-frame
+        assert float(rows[i]["steering_derained_deg"]) == pytest.approx(
+            pipeline.run(rainy_frames[i])["steering_derained_deg"], abs=1e-6
+        )
+    # side by side: the whole derained frame beside the input, at the same height
+    summary = run(models, rainy_video, tmp_path / "both.mp4", max_frames=2, full_frame=True)
+    panel = max(256, min(512, height - height % 2))
+    left = round(width * panel / height)
+    assert summary["size"] == (2 * (left + left % 2), panel)
+
+
 def test_side_by_side_mp4_keeps_count_and_rate(models, rainy_video, rainy_frames, tmp_path):
     out = tmp_path / "demo.mp4"
     summary = run(models, rainy_video, out, workers=3)

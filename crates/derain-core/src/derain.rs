@@ -5,9 +5,11 @@ use std::path::Path;
 use image::{DynamicImage, RgbImage};
 
 use crate::contract::{Contract, ContractKind};
-use crate::error::Result;
+use crate::error::{Error, Result};
+use crate::full_frame::{self, FullFrame};
 use crate::image_io::Limits;
 use crate::model::{LoadOptions, LoadedModel, ModelInfo};
+use crate::resize::resize;
 
 /// A loaded deraining model (derain_net or PReNet).
 ///
@@ -74,6 +76,39 @@ impl Derainer {
         let contract = self.contract();
         let output = self.model.run(&contract.window_tensor(window)?)?;
         contract.output_to_image(&output)
+    }
+
+    /// Derains a frame at its own size (RGB, RGBA or grey; short side at least the contract's
+    /// frame size, pixels within the limit): every square of its short side through the network,
+    /// the network's correction carried to the camera's pixels by a guided filter (see
+    /// [`full_frame`](crate::full_frame)). A temporal model sees each square repeated as its
+    /// window, as [`Derainer::derain_frame`] gives it.
+    pub fn derain_full(&self, image: &DynamicImage) -> Result<RgbImage> {
+        let (width, height) = (image.width(), image.height());
+        self.limits.check_pixels(width, height)?;
+        let frame = self.contract().frame;
+        if width.min(height) < frame.size {
+            return Err(Error::ImageTooSmall {
+                width,
+                height,
+                min_side: frame.size,
+            });
+        }
+        let converted;
+        let rgb = match image {
+            DynamicImage::ImageRgb8(rgb) => rgb,
+            other => {
+                converted = other.to_rgb8();
+                &converted
+            }
+        };
+        let mut full = FullFrame::new(width, height);
+        for tile in full_frame::tiles(width, height) {
+            let prepared = resize(rgb, tile, frame.size, frame.size, frame.filter)?;
+            let derained = self.derain_frame(&prepared)?;
+            full.add(rgb, tile, &prepared, &derained)?;
+        }
+        Ok(full.finish())
     }
 
     /// How many consecutive frames the model reads: 1, or K for a temporal model (the current

@@ -26,6 +26,7 @@ mod direct_conv;
 pub mod encode;
 mod error;
 mod exported_patterns;
+pub mod full_frame;
 mod history;
 mod image_io;
 #[cfg(feature = "libjpeg-turbo")]

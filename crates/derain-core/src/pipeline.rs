@@ -98,6 +98,17 @@ impl Pipeline {
         Ok(output)
     }
 
+    /// [`Pipeline::run`] with the derained frame at the camera's own size
+    /// ([`Derainer::derain_full`]); both steering angles still read the contract's centre square,
+    /// derained as [`Pipeline::run`] derains it. `timings.derain` holds both derainings.
+    pub fn run_full(&self, image: &DynamicImage) -> Result<PipelineOutput> {
+        let mut output = self.run(image)?;
+        let started = Instant::now();
+        output.derained = self.derainer.derain_full(image)?;
+        output.timings.derain += started.elapsed();
+        Ok(output)
+    }
+
     /// One frame of a stream: prepares it, adds it to the stream's `history` (see
     /// [`FrameHistory::push`] for `number`) and derains the window ending at it.
     pub fn run_in_stream(

@@ -168,6 +168,21 @@ impl PyDerainer {
         Ok(rgb_to_array(py, derained))
     }
 
+    /// Any uint8 frame in, the derained frame at its own size out ((H, W, 3) uint8): every
+    /// square of its short side through the network, the correction carried to the camera's
+    /// pixels by a guided filter (`derain_core::full_frame`).
+    fn derain_full<'py>(
+        &self,
+        py: Python<'py>,
+        frame: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyArray3<u8>>> {
+        let image = image_from_array(frame, self.inner.limits())?;
+        let derained = py
+            .detach(|| self.inner.derain_full(&image))
+            .map_err(|err| to_py_err(py, err))?;
+        Ok(rgb_to_array(py, derained))
+    }
+
     /// Derains the last of a window of consecutive frames (a list, oldest first, as long as
     /// `frames`); each frame is prepared by the contract first.
     fn derain_window<'py>(
@@ -354,6 +369,20 @@ impl PyPipeline {
         let image = image_from_array(frame, self.inner.derainer().limits())?;
         let output = py
             .detach(|| self.inner.run(&image))
+            .map_err(|err| to_py_err(py, err))?;
+        output_dict(py, output)
+    }
+
+    /// [`run`](Self::run) with `derained` at the frame's own size ((H, W, 3) uint8,
+    /// `Derainer.derain_full`); the angles still read the contract's centre square.
+    fn run_full<'py>(
+        &self,
+        py: Python<'py>,
+        frame: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let image = image_from_array(frame, self.inner.derainer().limits())?;
+        let output = py
+            .detach(|| self.inner.run_full(&image))
             .map_err(|err| to_py_err(py, err))?;
         output_dict(py, output)
     }

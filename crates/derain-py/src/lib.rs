@@ -25,6 +25,13 @@ fn _native(module: &Bound<'_, PyModule>) -> PyResult<()> {
     module.add_function(wrap_pyfunction!(decode::decode_image, module)?)?;
     module.add_function(wrap_pyfunction!(decode::decode_and_prepare, module)?)?;
     module.add_function(wrap_pyfunction!(engines::direct_vectors, module)?)?;
+    // the guided filter `Derainer.derain_full` carries the network's correction to the camera
+    // frame with (the reports name it)
+    module.add(
+        "FULL_FRAME_GUIDE_RADIUS",
+        derain_core::full_frame::GUIDE_RADIUS,
+    )?;
+    module.add("FULL_FRAME_GUIDE_EPS", derain_core::full_frame::GUIDE_EPS)?;
     module.add_class::<engines::PyDerainer>()?;
     module.add_class::<engines::PySteerer>()?;
     module.add_class::<engines::PyPipeline>()?;

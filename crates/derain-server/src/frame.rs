@@ -7,7 +7,7 @@ use axum::body::Bytes;
 use derain_core::encode::{encode_jpeg, encode_png, JPEG_QUALITY};
 use derain_core::HistoryReset;
 use image::RgbImage;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::error::ApiError;
 
@@ -40,6 +40,35 @@ impl ImageFormat {
             ),
         })?;
         Ok(Bytes::from(bytes))
+    }
+}
+
+/// How much of the camera frame the derained image covers (the `size` query of `/derain` and
+/// `/stream`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OutputSize {
+    /// The contract's centre square at its size (256×256 for the shipped models): what the
+    /// networks see and return.
+    #[default]
+    Square,
+    /// The whole frame at its own size (`derain_core::Derainer::derain_full`).
+    Full,
+}
+
+/// What a frame's reply holds: the derained image's encoding and size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Output {
+    pub format: ImageFormat,
+    pub size: OutputSize,
+}
+
+impl From<ImageFormat> for Output {
+    fn from(format: ImageFormat) -> Output {
+        Output {
+            format,
+            size: OutputSize::Square,
+        }
     }
 }
 

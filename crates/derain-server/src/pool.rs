@@ -24,12 +24,12 @@ use std::sync::{mpsc as std_mpsc, Arc, Mutex, MutexGuard, PoisonError};
 use std::time::Instant;
 
 use axum::body::Bytes;
-use derain_core::{decode_frame, Limits, Pipeline, PipelineOutput};
+use derain_core::{decode_frame, decode_image, Limits, Pipeline, PipelineOutput};
 use image::DynamicImage;
 use tokio::sync::{oneshot, OwnedSemaphorePermit, Semaphore, TryAcquireError};
 
 use crate::error::ApiError;
-use crate::frame::{FrameResult, FrameTimings, ImageFormat, WindowUse};
+use crate::frame::{FrameResult, FrameTimings, Output, OutputSize, WindowUse};
 use crate::history::{SharedHistory, Turn};
 use crate::metrics::Metrics;
 
@@ -55,7 +55,22 @@ pub trait Engine: Send + Sync + 'static {
         drop(turn);
         self.run(frame).map(|output| (output, 1))
     }
+
+    /// One frame alone with the derained image at the frame's own size
+    /// ([`Pipeline::run_full`]); an engine that derains only the square refuses it.
+    fn run_full(&self, frame: &DynamicImage) -> derain_core::Result<PipelineOutput> {
+        let _ = frame;
+        Err(derain_core::Error::InvalidInput {
+            reason: "this engine derains only the contract's square".to_owned(),
+        })
+    }
 }
+
+/// Why the whole frame is refused in a temporal model's stream: each square would be derained
+/// without the frames before it, which the model was trained to read.
+pub const FULL_FRAME_OF_A_STREAM: &str =
+    "size=full is for single-frame models: a temporal model derains the contract's square \
+     from the frames before it (ask for size=square)";
 
 impl Engine for Pipeline {
     fn run(&self, frame: &DynamicImage) -> derain_core::Result<PipelineOutput> {
@@ -64,6 +79,10 @@ impl Engine for Pipeline {
 
     fn frames(&self) -> usize {
         Pipeline::frames(self)
+    }
+
+    fn run_full(&self, frame: &DynamicImage) -> derain_core::Result<PipelineOutput> {
+        Pipeline::run_full(self, frame)
     }
 
     fn run_in_stream(
@@ -87,7 +106,7 @@ type Reply = Result<FrameResult, ApiError>;
 
 struct Job {
     frame: Bytes,
-    format: ImageFormat,
+    output: Output,
     enqueued: Instant,
     reply: oneshot::Sender<Reply>,
     /// The frame's place in its stream (a temporal model's history), if it belongs to one.
@@ -247,11 +266,11 @@ impl Pool {
     pub fn try_submit(
         &self,
         frame: Bytes,
-        format: ImageFormat,
+        output: impl Into<Output>,
         history: Option<&Arc<SharedHistory>>,
     ) -> Result<Ticket, ApiError> {
         match Arc::clone(&self.dispatch.room).try_acquire_owned() {
-            Ok(room) => self.send(room, frame, format, history),
+            Ok(room) => self.send(room, frame, output.into(), history),
             Err(TryAcquireError::NoPermits) => {
                 self.metrics.queue_rejected.inc();
                 Err(ApiError::Overloaded {
@@ -269,14 +288,15 @@ impl Pool {
     pub async fn submit(
         &self,
         frame: Bytes,
-        format: ImageFormat,
+        output: impl Into<Output>,
         history: Option<&Arc<SharedHistory>>,
     ) -> Result<Ticket, ApiError> {
+        let output = output.into();
         let room = Arc::clone(&self.dispatch.room)
             .acquire_owned()
             .await
             .map_err(|_| ApiError::ShuttingDown)?;
-        self.send(room, frame, format, history)
+        self.send(room, frame, output, history)
     }
 
     /// Hands the job to the most recently idle worker, or queues it (holding `room`) when every
@@ -286,7 +306,7 @@ impl Pool {
         &self,
         room: OwnedSemaphorePermit,
         frame: Bytes,
-        format: ImageFormat,
+        output: Output,
         history: Option<&Arc<SharedHistory>>,
     ) -> Result<Ticket, ApiError> {
         let (reply, receiver) = oneshot::channel();
@@ -296,7 +316,7 @@ impl Pool {
         }
         let mut job = Job {
             frame,
-            format,
+            output,
             enqueued: Instant::now(),
             reply,
             turn: history.map(SharedHistory::issue),
@@ -386,11 +406,24 @@ impl Worker {
 
     fn process(&self, job: &Job, turn: Option<Turn>, queue: std::time::Duration) -> Reply {
         let started = Instant::now();
-        let frame = decode_frame(&job.frame, &self.limits)?;
+        let full = job.output.size == OutputSize::Full;
+        // only the square is read unless the whole frame is asked for
+        let frame = if full {
+            decode_image(&job.frame, &self.limits)?
+        } else {
+            decode_frame(&job.frame, &self.limits)?
+        };
         let decode = started.elapsed();
 
         let inference_started = Instant::now();
         let (output, window) = match turn {
+            // the routes refuse the whole frame of a temporal model's stream
+            Some(_) if full => {
+                return Err(ApiError::BadQuery {
+                    reason: FULL_FRAME_OF_A_STREAM.to_owned(),
+                })
+            }
+            None if full => (self.engine.run_full(&frame)?, None),
             Some(turn) => {
                 let (output, frames) = self.engine.run_in_stream(&frame, turn)?;
                 let reset = output.history_reset;
@@ -405,7 +438,7 @@ impl Worker {
             .observe_stage("inference", inference_started.elapsed());
 
         let encode_started = Instant::now();
-        let image = job.format.encode(&output.derained)?;
+        let image = job.output.format.encode(&output.derained)?;
         let encode = encode_started.elapsed();
 
         let timings = FrameTimings {
@@ -422,7 +455,7 @@ impl Worker {
         }
         Ok(FrameResult {
             image,
-            format: job.format,
+            format: job.output.format,
             width: output.derained.width(),
             height: output.derained.height(),
             steering_derained_deg: output.steering_derained_deg,
@@ -441,6 +474,7 @@ mod tests {
     use derain_core::image::{codecs::png::PngEncoder, ExtendedColorType, ImageEncoder};
 
     use super::*;
+    use crate::frame::ImageFormat;
 
     /// Answers every frame with itself, once `open`, and records which worker ran it.
     #[derive(Default)]

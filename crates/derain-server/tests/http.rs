@@ -84,6 +84,54 @@ async fn png_in_png_out_with_the_cores_angles() {
 }
 
 #[tokio::test]
+async fn size_full_answers_the_whole_frame_at_its_own_size() {
+    let server = TestServer::plain().await;
+    let body = png(400, 300, 4);
+    let want = expected(&body);
+    let image = derain_core::decode_image(&body, &derain_core::Limits::default()).unwrap();
+    let full = pipeline().derainer().derain_full(&image).unwrap();
+    let response = Client::new()
+        .post(server.url("/derain?size=full"))
+        .header(CONTENT_TYPE, "image/png")
+        .body(body.clone())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), StatusCode::OK);
+    // the steering angles still read the contract's square, as without size=full
+    assert_eq!(
+        header_f32(&response, "x-steering-derained-deg"),
+        want.steering_derained_deg
+    );
+    let returned = derain_core::image::load_from_memory(&response.bytes().await.unwrap()).unwrap();
+    assert_eq!(
+        returned.to_rgb8(),
+        full,
+        "the core's whole-frame pixels exactly"
+    );
+
+    // the default is the square; an unknown size or key is a bad query
+    let response = Client::new()
+        .post(server.url("/derain?size=square"))
+        .body(body.clone())
+        .send()
+        .await
+        .unwrap();
+    let returned = derain_core::image::load_from_memory(&response.bytes().await.unwrap()).unwrap();
+    assert_eq!(returned.to_rgb8(), want.derained);
+    for query in ["?size=huge", "?sizes=full"] {
+        let response = Client::new()
+            .post(server.url(&format!("/derain{query}")))
+            .body(body.clone())
+            .send()
+            .await
+            .unwrap();
+        let message = assert_error(response, StatusCode::BAD_REQUEST, "bad_query").await;
+        assert!(message.contains("size is square or full"), "{message}");
+    }
+}
+
+#[tokio::test]
 async fn jpeg_in_and_out_and_untyped_bodies() {
     let server = TestServer::plain().await;
     let jpeg = encode(&frame(300, 260, 2), ImageFormat::Jpeg);

@@ -33,6 +33,25 @@ async fn policy_all_answers_every_frame_in_order() {
 }
 
 #[tokio::test]
+async fn size_full_streams_the_whole_frames() {
+    let server = TestServer::plain().await;
+    let mut socket = connect(&server, "?policy=all&size=full").await;
+    let frame_bytes = png(384, 288, 9);
+    socket
+        .send(Message::binary(frame_bytes.clone()))
+        .await
+        .unwrap();
+    let image = derain_core::decode_image(&frame_bytes, &derain_core::Limits::default()).unwrap();
+    let message = next_json(&mut socket).await;
+    assert_angles(&message, &expected(&frame_bytes));
+    assert_eq!(
+        next_image(&mut socket).await,
+        pipeline().derainer().derain_full(&image).unwrap()
+    );
+    socket.close(None).await.unwrap();
+}
+
+#[tokio::test]
 async fn bad_frames_get_an_error_message_and_the_stream_goes_on() {
     let server = TestServer::plain().await;
     let mut socket = connect(&server, "?policy=all&format=jpeg").await;

@@ -104,6 +104,32 @@ async fn two_connections_never_share_a_history_and_a_new_size_starts_one_over() 
 }
 
 #[tokio::test]
+async fn the_whole_frame_is_refused_for_a_temporal_model() {
+    let server = TestServer::temporal().await;
+    for path in ["/derain?size=full", "/stream?size=full"] {
+        let request = reqwest::Client::new().request(
+            if path.starts_with("/derain") {
+                reqwest::Method::POST
+            } else {
+                reqwest::Method::GET
+            },
+            server.url(path),
+        );
+        let response = request.body(png(256, 256, 3)).send().await.unwrap();
+        assert_eq!(response.status(), 400, "{path}");
+        let body: Value = response.json().await.unwrap();
+        assert_eq!(body["error"]["code"], "bad_query", "{body}");
+        assert!(
+            body["error"]["message"]
+                .as_str()
+                .unwrap()
+                .contains("single-frame models"),
+            "{body}"
+        );
+    }
+}
+
+#[tokio::test]
 async fn a_single_frame_post_is_derained_alone_and_says_so() {
     let server = TestServer::temporal().await;
     let body = png(256, 256, 3);

@@ -140,6 +140,11 @@ def register(subparsers: argparse._SubParsersAction, name: str = "experiment", h
     real.add_argument("--out", type=Path, default=Path("reports"), help="report folder (default reports/)")
     real.add_argument("--every", type=int, default=1, help="evaluate one frame in every N")
     real.add_argument("--seed", type=int, default=0, help="seed of the 2-D filter rain")
+    real.add_argument(
+        "--full-frame",
+        action="store_true",
+        help="also score every frame at the camera's own size (Derainer.derain_full), as the service returns it",
+    )
     real.set_defaults(func=_real)
 
     sc = commands.add_parser(
@@ -279,7 +284,15 @@ def _real(args: argparse.Namespace) -> int:
     command = (
         "derain experiment real " + " ".join(sys.argv[3:]) if len(sys.argv) > 3 else "derain experiment real"
     )
-    run_real(args.data, models, args.out, every=args.every, seed=args.seed, command=command)
+    run_real(
+        args.data,
+        models,
+        args.out,
+        every=args.every,
+        seed=args.seed,
+        command=command,
+        full_frame=args.full_frame,
+    )
     return 0
 
 

@@ -36,6 +36,8 @@ class Engine:
     backend: str
     source: Path
     provenance: dict[str, Any]
+    #: a deraining model on a camera frame at its own size (the Rust engine's ``derain_full``)
+    run_full: Callable[[np.ndarray], Any] | None = None
 
 
 def _contract():
@@ -116,7 +118,13 @@ def _load_rust(path: Path, kind: str, threads: int | None) -> Engine:
     except Exception as exc:  # the bindings raise derain.DerainError subclasses with the core's message
         raise EngineError(f"{path}: the Rust engine refused it: {exc}") from exc
     if kind == "derain":
-        return Engine(lambda frame: np.asarray(model.derain(frame)), "rust", path, provenance)
+        return Engine(
+            lambda frame: np.asarray(model.derain(frame)),
+            "rust",
+            path,
+            provenance,
+            run_full=lambda frame: np.asarray(model.derain_full(frame)),
+        )
     return Engine(lambda frame: float(model.steer(frame)), "rust", path, provenance)
 
 

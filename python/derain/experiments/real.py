@@ -12,7 +12,10 @@ model's output, for:
 - the clean frame itself: what a model does to a frame with no rain (it should come back unchanged).
 
 Everything is compared at the contract's 256x256 frame (``derain.contract.prepare_frame``), which is
-what the networks see and return. Writes ``real.md``, ``real.json`` and a grid of frames.
+what the networks see and return; with ``--full-frame`` also at the camera's own size, through the
+engine's ``derain_full`` (each square of the frame's short side derained, the correction carried to
+the camera's pixels by a guided filter), which is what a camera beside the service gets back.
+Writes ``real.md``, ``real.json`` and a grid of frames.
 """
 
 from __future__ import annotations
@@ -62,38 +65,63 @@ def _scores(image: np.ndarray, clean: np.ndarray) -> dict[str, float]:
     return image_scores(image, clean)
 
 
+def _full_frame_scores(image: np.ndarray, clean: np.ndarray) -> dict[str, float]:
+    """PSNR and SSIM of a camera-size frame (the road-crop scores are the 256 frame's rows)."""
+    from derain.experiments.steering import _as_float
+    from derain.metrics import psnr, ssim
+
+    a, b = _as_float(image), _as_float(clean)
+    return {"psnr": float(psnr(a, b)[0]), "ssim": float(ssim(a, b)[0])}
+
+
 def evaluate_clip(
-    recording, towns: Sequence[str], models: dict[str, Any], every: int, seed: int, keep: int = 3
+    recording,
+    towns: Sequence[str],
+    models: dict[str, Any],
+    every: int,
+    seed: int,
+    keep: int = 3,
+    full_frame: bool = False,
 ) -> tuple[dict[str, Any], list[dict[str, np.ndarray]]]:
-    """Mean PSNR/SSIM per (rain, image) over the clip's frames, and a few frames for the grid."""
+    """Mean PSNR/SSIM per (rain, image) over the clip's frames, and a few frames for the grid;
+    with ``full_frame``, at the camera's size through each engine's ``run_full`` (no grid)."""
     from derain import contract
+
+    if full_frame:
+        prepare, score, keep = np.ascontiguousarray, _full_frame_scores, 0
+        runs = {name: engine.run_full for name, engine in models.items()}
+    else:
+        prepare, score = contract.prepare_frame, _scores
+        runs = {name: engine.run for name, engine in models.items()}
 
     # the towns of one clip may hold different rain (rainify's --intensity per town): each rain's
     # row is the mean over the frames that have it
     rains = {t: [w for w in ("light_rain", "heavy_rain") if w in recording.town_weathers(t)] for t in towns}
     sums: dict[str, dict[str, dict[str, float]]] = {}
     counts: dict[str, int] = {}
+    sizes: set[str] = set()
     count = 0
     frames_kept: list[dict[str, np.ndarray]] = []
     selected = [(t, r) for t in towns for r in recording.frames(t)][::every]
     keep_at = {int((2 * i + 1) * len(selected) / (2 * keep)) for i in range(keep)}
     for i, (town, record) in enumerate(selected):
-        clean = contract.prepare_frame(recording.load_image(town, "clear", record.frame))
-        inputs = {w: contract.prepare_frame(recording.load_image(town, w, record.frame)) for w in rains[town]}
+        clean = prepare(recording.load_image(town, "clear", record.frame))
+        sizes.add(f"{clean.shape[1]}x{clean.shape[0]}")
+        inputs = {w: prepare(recording.load_image(town, w, record.frame)) for w in rains[town]}
         inputs[OTHER_RAIN] = streak_filter_rain(clean, np.random.default_rng([seed, i]))
         inputs["clear"] = clean
         shown: dict[str, np.ndarray] = {"clean": clean}
         for rain, image in inputs.items():
             counts[rain] = counts.get(rain, 0) + 1
             row = sums.setdefault(rain, {})
-            for name, score in _scores(image, clean).items():
+            for name, value in score(image, clean).items():
                 row.setdefault("input", {}).setdefault(name, 0.0)
-                row["input"][name] += score
-            for model_name, engine in models.items():
-                out = engine.run(image)
-                for name, score in _scores(out, clean).items():
+                row["input"][name] += value
+            for model_name, run in runs.items():
+                out = run(image)
+                for name, value in score(out, clean).items():
                     row.setdefault(model_name, {}).setdefault(name, 0.0)
-                    row[model_name][name] += score
+                    row[model_name][name] += value
                 if i in keep_at:
                     shown[f"{rain}|{model_name}"] = out
             if i in keep_at:
@@ -107,7 +135,10 @@ def evaluate_clip(
         rain: {img: {k: v / counts[rain] for k, v in vals.items()} for img, vals in row.items()}
         for rain, row in sums.items()
     }
-    return {"frames": count, "frames_per_rain": counts, "scores": means}, frames_kept
+    result: dict[str, Any] = {"frames": count, "frames_per_rain": counts, "scores": means}
+    if full_frame:
+        result["sizes"] = sorted(sizes)
+    return result, frames_kept
 
 
 def figure_grid(frames: list[dict[str, np.ndarray]], model_names: list[str], rain: str, path: Path) -> None:
@@ -138,8 +169,28 @@ RAIN_LABELS = {
 }
 
 
+def score_table(results: dict[str, Any], names: list[str]) -> list[str]:
+    """The markdown table of one size's scores: a row per rain, the input and each model."""
+    from derain.metrics import psnr_text
+
+    lines = ["| Rain | Input | " + " | ".join(names) + " |", "|---|---:|" + "---:|" * len(names)]
+    for rain, row in results["scores"].items():
+        cells = [f"{psnr_text(row['input']['psnr'])} / {row['input']['ssim']:.3f}"]
+        for name in names:
+            sc = row[name]
+            better = sc["psnr"] > row["input"]["psnr"] and sc["ssim"] > row["input"]["ssim"]
+            mark = "" if rain == "clear" else (" ✓" if better else " ✗")
+            cells.append(f"{psnr_text(sc['psnr'])} / {sc['ssim']:.3f}{mark}")
+        label = RAIN_LABELS.get(rain, rain)
+        frames = results.get("frames_per_rain", {}).get(rain, results["frames"])
+        if frames != results["frames"]:  # a rain only some of the clip's towns hold
+            label += f", {frames} frames"
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def real_markdown(results: dict[str, Any]) -> str:
-    from derain.metrics import IDENTICAL_DEFINED, SCORES_DEFINED, psnr_text
+    from derain.metrics import IDENTICAL_DEFINED, SCORES_DEFINED
 
     names = list(results["models"])
     lines = [
@@ -156,28 +207,30 @@ def real_markdown(results: dict[str, Any]) -> str:
     ]
     for name, info in results["models"].items():
         lines.append(f"  - **{name}**: `{info['path']}` — {info['summary']}")
-    lines += ["", "| Rain | Input | " + " | ".join(names) + " |", "|---|---:|" + "---:|" * len(names)]
-    for rain, row in results["scores"].items():
-        cells = [f"{psnr_text(row['input']['psnr'])} / {row['input']['ssim']:.3f}"]
-        for name in names:
-            sc = row[name]
-            better = sc["psnr"] > row["input"]["psnr"] and sc["ssim"] > row["input"]["ssim"]
-            mark = "" if rain == "clear" else (" ✓" if better else " ✗")
-            cells.append(f"{psnr_text(sc['psnr'])} / {sc['ssim']:.3f}{mark}")
-        label = RAIN_LABELS.get(rain, rain)
-        frames = results.get("frames_per_rain", {}).get(rain, results["frames"])
-        if frames != results["frames"]:  # a rain only some of the clip's towns hold
-            label += f", {frames} frames"
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += ["", *score_table(results, names)]
     lines += [
         "",
         "✓: the output is closer to the clean frame than the rainy input on both PSNR and SSIM (the frame "
         "left better than it came in); ✗: it is not. On the clean frame the input column is the frame "
         "itself (identical), so the model columns say how much a model changes a frame without rain.",
         "",
-        "## Frames",
-        "",
     ]
+    full = results.get("full_frame")
+    if full:
+        guide = full["guide"]
+        lines += [
+            f"## At the camera's own size ({', '.join(full['sizes'])})",
+            "",
+            "The same frames as the service returns them when the whole camera frame is asked for "
+            "(`derain.Derainer.derain_full`): every square of the frame's short side derained at the "
+            "contract's frame, the network's correction carried to the camera's pixels by a guided "
+            f"filter (radius {guide['radius']} at the contract's frame, ε {guide['eps']:g}), the squares "
+            "blended where they overlap; scored against the clean camera frame.",
+            "",
+            *score_table(full, names),
+            "",
+        ]
+    lines += ["## Frames", ""]
     for rain in results["grids"]:
         lines += [f"{RAIN_LABELS.get(rain, rain)}:", "", f"![{rain}]({results['grids'][rain]})", ""]
     return "\n".join(lines)
@@ -191,6 +244,7 @@ def run_real(
     seed: int = 0,
     command: str = "derain experiment real",
     log=print,
+    full_frame: bool = False,
 ) -> dict[str, Any]:
     from derain.data.datasets import open_recording
     from derain.experiments import engines
@@ -215,6 +269,15 @@ def run_real(
     loaded = {name: engines.load(Path(path), "derain", "rust") for name, path in models.items()}
     log(f"real: {', '.join(towns)} of {data}, models {', '.join(loaded)}")
     results, kept = evaluate_clip(recording, towns, loaded, every, seed)
+    if full_frame:
+        from derain import _native
+
+        log("real: again at the camera's own size (--full-frame)")
+        results["full_frame"], _ = evaluate_clip(recording, towns, loaded, every, seed, full_frame=True)
+        results["full_frame"]["guide"] = {
+            "radius": _native.FULL_FRAME_GUIDE_RADIUS,
+            "eps": _native.FULL_FRAME_GUIDE_EPS,
+        }
     out.mkdir(parents=True, exist_ok=True)
     grids = {}
     for rain in ("heavy_rain", OTHER_RAIN, "clear"):

@@ -6,23 +6,24 @@ use std::sync::Arc;
 
 use axum::body::{Body, Bytes};
 use axum::extract::multipart::MultipartError;
-use axum::extract::{FromRequest, Multipart, Request, State};
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{FromRequest, Multipart, Query, Request, State};
 use axum::http::{header, HeaderMap, HeaderName, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use base64::Engine as _;
 use futures_util::future::BoxFuture;
 use futures_util::{stream, StreamExt};
 use http_body_util::LengthLimitError;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use tokio::sync::OwnedSemaphorePermit;
 use tokio::time::{timeout_at, Instant};
 
 use crate::app::AppState;
 use crate::error::{ApiError, ErrorDetail};
-use crate::frame::{FrameResult, FrameSummary, ImageFormat};
+use crate::frame::{FrameResult, FrameSummary, ImageFormat, Output, OutputSize};
 use crate::history::SharedHistory;
 use crate::negotiate::{negotiate, Representation};
-use crate::pool::Ticket;
+use crate::pool::{Ticket, FULL_FRAME_OF_A_STREAM};
 
 pub const STEERING_DERAINED_HEADER: HeaderName = HeaderName::from_static("x-steering-derained-deg");
 pub const STEERING_RAW_HEADER: HeaderName = HeaderName::from_static("x-steering-raw-deg");
@@ -32,14 +33,46 @@ pub const FRAME_HEADER: HeaderName = HeaderName::from_static("x-frame");
 pub const WINDOW_HEADER: HeaderName = HeaderName::from_static("x-window");
 const SERVER_TIMING: HeaderName = HeaderName::from_static("server-timing");
 
-pub async fn derain(State(state): State<AppState>, request: Request) -> Response {
-    match handle(state, request).await {
+/// `POST /derain?size=square|full`: the derained image is the contract's centre square (the
+/// default) or the whole frame at its own size.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DerainQuery {
+    #[serde(default)]
+    size: OutputSize,
+}
+
+pub async fn derain(
+    State(state): State<AppState>,
+    query: Result<Query<DerainQuery>, QueryRejection>,
+    request: Request,
+) -> Response {
+    let size = match query {
+        Ok(Query(query)) => query.size,
+        Err(rejection) => {
+            return ApiError::BadQuery {
+                reason: format!("{} (size is square or full)", rejection.body_text()),
+            }
+            .into_response()
+        }
+    };
+    match handle(state, size, request).await {
         Ok(response) => response,
         Err(err) => err.into_response(),
     }
 }
 
-async fn handle(state: AppState, request: Request) -> Result<Response, ApiError> {
+/// The whole frame is refused for a temporal model (see [`FULL_FRAME_OF_A_STREAM`]).
+pub fn check_size(size: OutputSize, frames: usize) -> Result<(), ApiError> {
+    if size == OutputSize::Full && frames > 1 {
+        return Err(ApiError::BadQuery {
+            reason: FULL_FRAME_OF_A_STREAM.to_owned(),
+        });
+    }
+    Ok(())
+}
+
+async fn handle(state: AppState, size: OutputSize, request: Request) -> Result<Response, ApiError> {
     // One deadline for the whole request: reading the body past it is the client's fault (408),
     // processing past it the server's (503).
     let deadline = Instant::now() + state.timeout;
@@ -51,6 +84,7 @@ async fn handle(state: AppState, request: Request) -> Result<Response, ApiError>
     let representation = negotiate(accept.as_deref()).ok_or_else(|| ApiError::NotAcceptable {
         accept: accept.clone().unwrap_or_default(),
     })?;
+    check_size(size, state.pool.frames())?;
     let content_type = essence(request.headers());
     // Admitted before its body is read; the place is held until the response is complete.
     let upload = state.pool.admit_upload()?;
@@ -88,13 +122,14 @@ async fn handle(state: AppState, request: Request) -> Result<Response, ApiError>
         Representation::Jpeg => ImageFormat::Jpeg,
         Representation::Png | Representation::Json => ImageFormat::Png,
     };
+    let output = Output { format, size };
     let mut frames = frames.into_iter();
     let Some(first) = frames.next() else {
         return Err(ApiError::MissingFrame);
     };
     if frames.as_slice().is_empty() {
         // A frame alone: a temporal model sees it repeated (and `x-window: repeated` says so).
-        let ticket = state.pool.try_submit(first, format, None)?;
+        let ticket = state.pool.try_submit(first, output, None)?;
         let result = finish(ticket, deadline, &state).await?;
         drop(upload);
         return Ok(single_response(&result, representation));
@@ -102,14 +137,14 @@ async fn handle(state: AppState, request: Request) -> Result<Response, ApiError>
     // The frames of one request are consecutive frames of one stream.
     let history = state.pool.new_history();
     // The first frame is admitted (or refused with 503) before any response byte goes out.
-    let first = state.pool.try_submit(first, format, history.as_ref())?;
+    let first = state.pool.try_submit(first, output, history.as_ref())?;
     Ok(streamed_response(
         state,
         first,
         frames.collect(),
         history,
         representation,
-        format,
+        output,
         upload,
     ))
 }
@@ -291,7 +326,7 @@ fn streamed_response(
     rest: Vec<Bytes>,
     history: Option<Arc<SharedHistory>>,
     representation: Representation,
-    format: ImageFormat,
+    output: Output,
     upload: OwnedSemaphorePermit,
 ) -> Response {
     let timeout = state.timeout;
@@ -304,7 +339,7 @@ fn streamed_response(
         let state = state.clone();
         let history = history.clone();
         Box::pin(async move {
-            let ticket = state.pool.submit(frame, format, history.as_ref()).await?;
+            let ticket = state.pool.submit(frame, output, history.as_ref()).await?;
             finish(ticket, Instant::now() + timeout, &state).await
         })
     });

@@ -40,7 +40,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::app::AppState;
 use crate::error::{ApiError, ErrorDetail};
-use crate::frame::{FrameResult, ImageFormat, TimingsMs, WindowUse};
+use crate::frame::{FrameResult, ImageFormat, Output, OutputSize, TimingsMs, WindowUse};
+use crate::routes::derain::check_size;
 
 /// WebSocket close code 1001: the server is going away.
 const CLOSE_GOING_AWAY: u16 = 1001;
@@ -72,6 +73,8 @@ pub struct StreamQuery {
     policy: Policy,
     #[serde(default)]
     format: StreamFormat,
+    #[serde(default)]
+    size: OutputSize,
 }
 
 pub async fn stream(
@@ -84,13 +87,16 @@ pub async fn stream(
         Err(rejection) => {
             return ApiError::BadQuery {
                 reason: format!(
-                    "{} (policy is latest or all, format is png or jpeg)",
+                    "{} (policy is latest or all, format is png or jpeg, size is square or full)",
                     rejection.body_text()
                 ),
             }
             .into_response()
         }
     };
+    if let Err(refused) = check_size(query.size, state.pool.frames()) {
+        return refused.into_response();
+    }
     let upgrade = match upgrade {
         Ok(upgrade) => upgrade,
         Err(rejection) => {
@@ -111,15 +117,18 @@ pub async fn stream(
         }
         .into_response();
     };
-    let format = match query.format {
-        StreamFormat::Png => ImageFormat::Png,
-        StreamFormat::Jpeg => ImageFormat::Jpeg,
+    let output = Output {
+        format: match query.format {
+            StreamFormat::Png => ImageFormat::Png,
+            StreamFormat::Jpeg => ImageFormat::Jpeg,
+        },
+        size: query.size,
     };
     upgrade
         .max_message_size(state.max_body)
         .max_frame_size(state.max_body)
         .on_upgrade(move |socket| async move {
-            run(socket, state, query.policy, format).await;
+            run(socket, state, query.policy, output).await;
             drop(slot);
         })
 }
@@ -162,7 +171,7 @@ struct Done {
     result: Result<FrameResult, ApiError>,
 }
 
-async fn run(socket: WebSocket, state: AppState, policy: Policy, format: ImageFormat) {
+async fn run(socket: WebSocket, state: AppState, policy: Policy, output: Output) {
     let _open = state.open_stream();
     let (mut socket_sink, mut source) = socket.split();
     let window = state.pool.stream_window();
@@ -203,7 +212,7 @@ async fn run(socket: WebSocket, state: AppState, policy: Policy, format: ImageFo
             let history = history.as_ref();
             async move {
                 match next_bytes {
-                    Some(bytes) => pool.submit(bytes, format, history).await,
+                    Some(bytes) => pool.submit(bytes, output, history).await,
                     None => std::future::pending().await,
                 }
             }
