@@ -72,6 +72,11 @@ CRITERION_ROWS = (
 AVX2_ROWS = ("derain/network, AVX2 loops (8 lanes)", "steer/network, AVX2 loops (8 lanes)")
 
 
+#: a decoded camera frame derained to the contract's square, and at its own size (derain_full: two
+#: squares of 720 through the network, the guided filter, the blend)
+FULL_FRAME_ROWS = ("derain/square_of_1280x720", "derain/full_frame_1280x720")
+
+
 def export_standins() -> tuple[Path, Path]:
     import torch
 
@@ -111,6 +116,7 @@ def tract_calls(derain: Path, steering: Path, jpeg: bytes) -> dict[str, Callable
     d_in = np.full(derainer.info()["input_shape"], 0.5, dtype=np.float32)
     s_in = np.full(steerer.info()["input_shape"], 0.5, dtype=np.float32)
     camera = np.random.default_rng(0).integers(0, 256, size=(720, 1280, 3), dtype=np.uint8)
+    decoded = _native.decode_image(jpeg)
     narrow: dict[str, Callable[[], object]] = {}
     if _native.direct_vectors().startswith("AVX-512"):
         derainer8 = _native.Derainer(str(derain), vector_lanes=8)
@@ -128,6 +134,9 @@ def tract_calls(derain: Path, steering: Path, jpeg: bytes) -> dict[str, Callable
         "frame/decode_and_prepare_jpeg": lambda: _native.prepare_frame(_native.decode_image(jpeg)),
         # the service's way in: only the centre square decoded, no array between decode and resize
         "frame/decode_and_prepare_jpeg_centre": lambda: _native.decode_and_prepare(jpeg),
+        # a decoded camera frame derained: the contract's square, and the whole frame at its size
+        "derain/square_of_1280x720": lambda: derainer.derain(decoded),
+        "derain/full_frame_1280x720": lambda: derainer.derain_full(decoded),
     }
 
 
@@ -290,6 +299,7 @@ def main() -> int:
         ("frame/decode_jpeg", "ort"): pillow_decode_call(jpeg),
         ("frame/decode_and_prepare_jpeg", "tract"): tract["frame/decode_and_prepare_jpeg"],
         ("frame/decode_and_prepare_jpeg_centre", "tract"): tract["frame/decode_and_prepare_jpeg_centre"],
+        **{(name, "tract"): tract[name] for name in FULL_FRAME_ROWS},
     }
     times = time_interleaved(calls, args.rounds, args.runs)
     for name, network in zip(AVX2_ROWS, ("derain/network", "steer/network"), strict=True):
@@ -317,6 +327,7 @@ def main() -> int:
         "frame/decode_jpeg",
         "frame/decode_and_prepare_jpeg",
         "frame/decode_and_prepare_jpeg_centre",
+        *FULL_FRAME_ROWS,
     )
     for name in rows:
         ours, theirs = times[(name, "tract")], times.get((name, "ort"))

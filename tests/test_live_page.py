@@ -198,6 +198,19 @@ def test_the_page_plays_the_sample_and_shows_what_the_stream_computes(chromium, 
         )
         assert "frame refused" in text
 
+        # the whole frame: the derained canvas takes the input's own size
+        page.eval(
+            "(s => { s.value = 'full'; s.dispatchEvent(new Event('change')); })(document.getElementById('size'))"
+        )
+        page.wait_for("document.getElementById('conn').textContent.includes('whole frame')", "size full")
+        shown = int(page.eval("window.derainDemo.shown"))
+        page.eval("document.getElementById('play').click()")  # play again
+        page.wait_for(f"window.derainDemo.shown > {shown + 1}", "whole derained frames")
+        sizes = page.eval(
+            "['input', 'derained'].map(id => [document.getElementById(id).width, document.getElementById(id).height])"
+        )
+        assert sizes[0] == sizes[1] and sizes[0] != [256, 256], sizes
+
         shot = base64.b64decode(page.call("Page.captureScreenshot", format="png")["data"])
         assert shot[:8] == b"\x89PNG\r\n\x1a\n"
         (tmp_path / "live_page.png").write_bytes(shot)
