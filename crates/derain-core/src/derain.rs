@@ -106,9 +106,9 @@ impl Derainer {
         for tile in full_frame::tiles(width, height) {
             let prepared = resize(rgb, tile, frame.size, frame.size, frame.filter)?;
             let derained = self.derain_frame(&prepared)?;
-            full.add(rgb, tile, &prepared, &derained)?;
+            full.add(tile, &prepared, &derained)?;
         }
-        Ok(full.finish())
+        full.finish(rgb)
     }
 
     /// How many consecutive frames the model reads: 1, or K for a temporal model (the current

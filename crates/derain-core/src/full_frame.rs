@@ -19,8 +19,6 @@
 //! to the clean frame than the rainy input on PSNR and SSIM in light and heavy rain
 //! (`derain experiment real --full-frame`, reports/real.md).
 
-use fast_image_resize as fr;
-use fr::pixels::F32x3;
 use image::RgbImage;
 
 use crate::error::{Error, Result};
@@ -116,13 +114,13 @@ fn box_mean(plane: &[f32], size: usize, radius: usize) -> Vec<f32> {
 }
 
 /// The guided filter's mean coefficients `(a, b)` of `target ≈ a·guide + b`, per channel, for two
-/// square RGB frames of one size, as pixels of three channels.
+/// square RGB frames of one size: interleaved like the frames' pixels (three values a pixel).
 pub fn guided_coefficients(
     guide: &RgbImage,
     target: &RgbImage,
     radius: u32,
     eps: f32,
-) -> Result<(Vec<F32x3>, Vec<F32x3>)> {
+) -> Result<(Vec<f32>, Vec<f32>)> {
     let size = guide.width() as usize;
     if guide.dimensions() != target.dimensions() || guide.height() as usize != size {
         return Err(Error::invalid_input(format!(
@@ -135,8 +133,8 @@ pub fn guided_coefficients(
     }
     let radius = radius as usize;
     let pixels = size * size;
-    let mut a_out = vec![F32x3::new([0.0; 3]); pixels];
-    let mut b_out = vec![F32x3::new([0.0; 3]); pixels];
+    let mut a_out = vec![0.0f32; pixels * 3];
+    let mut b_out = vec![0.0f32; pixels * 3];
     for channel in 0..3 {
         let plane = |image: &RgbImage| -> Vec<f32> {
             image
@@ -160,35 +158,46 @@ pub fn guided_coefficients(
         }
         let (a, b) = (box_mean(&a, size, radius), box_mean(&b, size, radius));
         for k in 0..pixels {
-            a_out[k].0[channel] = a[k];
-            b_out[k].0[channel] = b[k];
+            a_out[k * 3 + channel] = a[k];
+            b_out[k * 3 + channel] = b[k];
         }
     }
     Ok((a_out, b_out))
 }
 
-/// A `size` × `size` map of coefficients resized bilinearly to `side` × `side`.
-fn upsample(map: Vec<F32x3>, size: u32, side: u32) -> Result<Vec<F32x3>> {
-    if size == side {
-        return Ok(map);
-    }
-    let source = fr::images::TypedImage::from_pixels(size, size, map)
-        .map_err(|e| Error::invalid_input(format!("coefficient map: {e}")))?;
-    let mut out = fr::images::TypedImage::<F32x3>::new(side, side);
-    let options =
-        fr::ResizeOptions::new().resize_alg(fr::ResizeAlg::Convolution(fr::FilterType::Bilinear));
-    fr::Resizer::new()
-        .resize_typed(&source, &mut out, &options)
-        .map_err(|e| Error::invalid_input(format!("coefficient upsampling failed: {e}")))?;
-    Ok(out.pixels().to_vec())
+/// Bilinear taps from `side` positions onto `size` (≤ `side`) with pixel centres aligned, as an
+/// image resize places them: for each position, the two source positions and the second's
+/// weight (the edges repeat).
+fn bilinear_taps(size: usize, side: usize) -> Vec<(usize, usize, f32)> {
+    let scale = size as f32 / side as f32;
+    (0..side)
+        .map(|i| {
+            let at = ((i as f32 + 0.5) * scale - 0.5).clamp(0.0, (size - 1) as f32);
+            let first = at.floor() as usize;
+            (first, (first + 1).min(size - 1), at - first as f32)
+        })
+        .collect()
 }
 
-/// Accumulates camera-size outputs of the squares of one frame and blends them.
+/// One square's fitted map, kept at the contract's size until the frame is assembled: the
+/// camera-size map is never held whole (for a 36-megapixel frame it would be 0.9 GB).
+struct Square {
+    tile: CropBox,
+    size: usize,
+    a: Vec<f32>,
+    b: Vec<f32>,
+    weights: Vec<f32>,
+    taps: Vec<(usize, usize, f32)>,
+}
+
+/// Collects the squares of one frame and assembles the derained frame from them, a row at a
+/// time.
 pub struct FullFrame {
     width: u32,
     height: u32,
-    sums: Vec<f32>,
-    weights: Vec<f32>,
+    squares: Vec<Square>,
+    /// The squares' blending weights summed, along the long side.
+    totals: Vec<f32>,
 }
 
 impl FullFrame {
@@ -196,65 +205,110 @@ impl FullFrame {
         FullFrame {
             width,
             height,
-            sums: vec![0.0; width as usize * height as usize * 3],
-            weights: vec![0.0; width.max(height) as usize],
+            squares: Vec::new(),
+            totals: vec![0.0; width.max(height) as usize],
         }
     }
 
-    /// Adds one square: `frame` is the camera frame, `tile` the square, `prepared` and `derained`
-    /// the contract's frame of that square and the network's output for it.
-    pub fn add(
-        &mut self,
-        frame: &RgbImage,
-        tile: CropBox,
-        prepared: &RgbImage,
-        derained: &RgbImage,
-    ) -> Result<()> {
+    fn along_width(&self) -> bool {
+        self.width >= self.height
+    }
+
+    /// Adds one square: `tile` where it lies in the camera frame, `prepared` and `derained` the
+    /// contract's frame of it and the network's output for it.
+    pub fn add(&mut self, tile: CropBox, prepared: &RgbImage, derained: &RgbImage) -> Result<()> {
+        let fits = tile.width == tile.height
+            && tile.width >= prepared.width()
+            && u64::from(tile.left) + u64::from(tile.width) <= u64::from(self.width)
+            && u64::from(tile.top) + u64::from(tile.height) <= u64::from(self.height);
+        if !fits {
+            return Err(Error::invalid_input(format!(
+                "square {tile:?} is not a square of at least {} pixels inside the {}x{} frame",
+                prepared.width(),
+                self.width,
+                self.height
+            )));
+        }
         let (a, b) = guided_coefficients(prepared, derained, GUIDE_RADIUS, GUIDE_EPS)?;
-        let side = tile.width;
-        let size = prepared.width();
-        let (a, b) = (upsample(a, size, side)?, upsample(b, size, side)?);
-        let weights = tile_weights(side);
-        let along_width = self.width >= self.height;
-        let width = self.width as usize;
-        for y in 0..side {
-            for x in 0..side {
-                let weight = weights[if along_width { x } else { y } as usize];
-                let (fx, fy) = (tile.left + x, tile.top + y);
-                let camera = frame.get_pixel(fx, fy).0;
-                let k = (y * side + x) as usize;
-                let at = (fy as usize * width + fx as usize) * 3;
-                for (c, &level) in camera.iter().enumerate() {
-                    let value = a[k].0[c] * (f32::from(level) / 255.0) + b[k].0[c];
-                    self.sums[at + c] += weight * value;
-                }
-            }
-        }
-        let start = if along_width { tile.left } else { tile.top } as usize;
+        let side = tile.width as usize;
+        let size = prepared.width() as usize;
+        let weights = tile_weights(tile.width);
+        let start = if self.along_width() {
+            tile.left
+        } else {
+            tile.top
+        } as usize;
         for (i, weight) in weights.iter().enumerate() {
-            self.weights[start + i] += weight;
+            self.totals[start + i] += weight;
         }
+        self.squares.push(Square {
+            tile,
+            size,
+            a,
+            b,
+            weights,
+            taps: bilinear_taps(size, side),
+        });
         Ok(())
     }
 
-    /// The blended frame, clamped and rounded to 8 bits as the contract's output is.
-    pub fn finish(self) -> RgbImage {
-        let along_width = self.width >= self.height;
+    /// The derained frame: each square's `a` and `b` resized bilinearly to its camera size and
+    /// applied to `frame`'s own pixels, the squares blended by their weights, then clamped and
+    /// rounded to 8 bits as the contract's output is. `frame` is the camera frame the squares
+    /// were cut from.
+    pub fn finish(&self, frame: &RgbImage) -> Result<RgbImage> {
+        if frame.dimensions() != (self.width, self.height) {
+            return Err(Error::invalid_input(format!(
+                "the frame is {}x{}, its squares were cut from {}x{}",
+                frame.width(),
+                frame.height(),
+                self.width,
+                self.height
+            )));
+        }
+        let along_width = self.along_width();
         let width = self.width as usize;
+        let camera = frame.as_raw();
         let mut out = RgbImage::new(self.width, self.height);
-        for (k, channels) in out.as_mut().chunks_exact_mut(3).enumerate() {
-            let (x, y) = (k % width, k / width);
-            let weight = self.weights[if along_width { x } else { y }];
-            for (c, value) in channels.iter_mut().enumerate() {
-                let v = if weight > 0.0 {
-                    self.sums[k * 3 + c] / weight
-                } else {
-                    0.0
+        let mut row = vec![0.0f32; width * 3];
+        let (mut row_a, mut row_b) = (Vec::new(), Vec::new());
+        for (y, out_row) in out.as_mut().chunks_exact_mut(width * 3).enumerate() {
+            row.fill(0.0);
+            for square in &self.squares {
+                let (top, left) = (square.tile.top as usize, square.tile.left as usize);
+                let side = square.tile.width as usize;
+                if y < top || y >= top + side {
+                    continue;
+                }
+                // the square's maps at this row: its two source rows, mixed
+                let (y0, y1, wy) = square.taps[y - top];
+                let stride = square.size * 3;
+                let mix = |map: &[f32], into: &mut Vec<f32>| {
+                    into.clear();
+                    let (r0, r1) = (&map[y0 * stride..][..stride], &map[y1 * stride..][..stride]);
+                    into.extend(r0.iter().zip(r1).map(|(u, v)| u + (v - u) * wy));
                 };
+                mix(&square.a, &mut row_a);
+                mix(&square.b, &mut row_b);
+                let pixels = &camera[(y * width + left) * 3..][..side * 3];
+                for (tx, &(x0, x1, wx)) in square.taps.iter().enumerate() {
+                    let weight = square.weights[if along_width { tx } else { y - top }];
+                    for c in 0..3 {
+                        let (i0, i1) = (x0 * 3 + c, x1 * 3 + c);
+                        let a = row_a[i0] + (row_a[i1] - row_a[i0]) * wx;
+                        let b = row_b[i0] + (row_b[i1] - row_b[i0]) * wx;
+                        let level = f32::from(pixels[tx * 3 + c]) / 255.0;
+                        row[(left + tx) * 3 + c] += weight * (a * level + b);
+                    }
+                }
+            }
+            for (x, (value, sum)) in out_row.iter_mut().zip(&row).enumerate() {
+                let total = self.totals[if along_width { x / 3 } else { y }];
+                let v = if total > 0.0 { sum / total } else { 0.0 };
                 *value = (v.clamp(0.0, 1.0) * 255.0).round() as u8;
             }
         }
-        out
+        Ok(out)
     }
 }
 
@@ -312,10 +366,8 @@ mod tests {
     fn an_unchanged_output_gives_the_identity_map_where_there_is_texture() {
         let frame = textured(32, 1);
         let (a, b) = guided_coefficients(&frame, &frame, 2, 1e-6).unwrap();
-        assert!(a
-            .iter()
-            .all(|p| p.0.iter().all(|&v| (v - 1.0).abs() < 0.01)));
-        assert!(b.iter().all(|p| p.0.iter().all(|&v| v.abs() < 0.01)));
+        assert!(a.iter().all(|&v| (v - 1.0).abs() < 0.01));
+        assert!(b.iter().all(|&v| v.abs() < 0.01));
         assert!(guided_coefficients(&frame, &textured(16, 1), 2, 1e-6).is_err());
     }
 
@@ -323,8 +375,8 @@ mod tests {
     fn an_untouched_square_frame_comes_back_as_it_was() {
         let frame = textured(64, 3);
         let mut full = FullFrame::new(64, 64);
-        full.add(&frame, tiles(64, 64)[0], &frame, &frame).unwrap();
-        let out = full.finish();
+        full.add(tiles(64, 64)[0], &frame, &frame).unwrap();
+        let out = full.finish(&frame).unwrap();
         let worst = out
             .as_raw()
             .iter()
@@ -335,41 +387,68 @@ mod tests {
     }
 
     #[test]
-    fn a_uniform_correction_applies_to_the_camera_pixels_of_every_square() {
-        // the "network" darkens every pixel of its frame by 20 levels: the camera frame, at twice
-        // the size and wider than a square, comes back 20 levels darker everywhere
-        let camera = RgbImage::from_fn(96, 64, |x, y| {
-            image::Rgb([
-                (x * 2 + 40) as u8,
-                (y * 3 + 30) as u8,
-                ((x + y) % 90 + 60) as u8,
-            ])
-        });
-        let mut full = FullFrame::new(96, 64);
-        for tile in tiles(96, 64) {
-            let prepared = crate::resize::resize(
-                &camera,
-                tile,
-                32,
-                32,
-                crate::contract::ResizeFilter::Triangle,
-            )
-            .unwrap();
-            let mut derained = prepared.clone();
-            derained
-                .pixels_mut()
-                .for_each(|p| p.0.iter_mut().for_each(|v| *v -= 20));
-            full.add(&camera, tile, &prepared, &derained).unwrap();
-        }
-        let out = full.finish();
-        assert_eq!(out.dimensions(), (96, 64));
-        let errors: Vec<i32> = out
-            .as_raw()
+    fn taps_of_one_size_are_the_positions_and_upsampled_taps_stay_inside() {
+        assert!(bilinear_taps(8, 8)
             .iter()
-            .zip(camera.as_raw())
-            .map(|(o, c)| (i32::from(*c) - 20 - i32::from(*o)).abs())
-            .collect();
-        let mean = errors.iter().sum::<i32>() as f64 / errors.len() as f64;
-        assert!(mean < 1.0, "mean error {mean}");
+            .enumerate()
+            .all(|(i, &(a, b, w))| a == i && w == 0.0 && b == (i + 1).min(7)));
+        let taps = bilinear_taps(4, 10);
+        assert_eq!(taps[0], (0, 1, 0.0)); // the edge repeats
+        assert_eq!(taps[9].0, 3);
+        assert!(taps
+            .iter()
+            .all(|&(a, b, w)| a <= b && b < 4 && (0.0..1.0).contains(&w)));
+    }
+
+    #[test]
+    fn squares_outside_the_frame_and_another_frame_are_refused() {
+        let frame = textured(64, 2);
+        let mut full = FullFrame::new(64, 64);
+        let outside = CropBox {
+            left: 10,
+            top: 0,
+            width: 64,
+            height: 64,
+        };
+        assert!(full.add(outside, &frame, &frame).is_err());
+        full.add(tiles(64, 64)[0], &frame, &frame).unwrap();
+        assert!(full.finish(&textured(32, 2)).is_err());
+    }
+
+    #[test]
+    fn a_uniform_correction_applies_to_the_camera_pixels_of_every_square() {
+        // the "network" darkens every pixel of its frame by 20 levels: the camera frame, larger
+        // than the network's and wider (or taller) than a square, comes back 20 levels darker
+        for (width, height) in [(96, 64), (64, 150)] {
+            let camera = RgbImage::from_fn(width, height, |x, y| {
+                image::Rgb([(x + 40) as u8, (y + 30) as u8, ((x + y) % 90 + 60) as u8])
+            });
+            let mut full = FullFrame::new(width, height);
+            for tile in tiles(width, height) {
+                let prepared = crate::resize::resize(
+                    &camera,
+                    tile,
+                    32,
+                    32,
+                    crate::contract::ResizeFilter::Triangle,
+                )
+                .unwrap();
+                let mut derained = prepared.clone();
+                derained
+                    .pixels_mut()
+                    .for_each(|p| p.0.iter_mut().for_each(|v| *v -= 20));
+                full.add(tile, &prepared, &derained).unwrap();
+            }
+            let out = full.finish(&camera).unwrap();
+            assert_eq!(out.dimensions(), (width, height));
+            let errors: Vec<i32> = out
+                .as_raw()
+                .iter()
+                .zip(camera.as_raw())
+                .map(|(o, c)| (i32::from(*c) - 20 - i32::from(*o)).abs())
+                .collect();
+            let mean = errors.iter().sum::<i32>() as f64 / errors.len() as f64;
+            assert!(mean < 1.0, "{width}x{height}: mean error {mean}");
+        }
     }
 }

@@ -9,8 +9,9 @@ use std::sync::{Mutex, PoisonError};
 use std::time::Duration;
 
 use derain_core::{
-    image::RgbImage, Derainer, FrameHistory, Limits, LoadOptions, ModelInfo, Pipeline,
-    PipelineOutput, Steerer, VectorWidth,
+    image::{DynamicImage, RgbImage},
+    Derainer, FrameHistory, Limits, LoadOptions, ModelInfo, Pipeline, PipelineOutput, Steerer,
+    VectorWidth,
 };
 use numpy::{PyArray3, PyArrayDyn};
 use pyo3::prelude::*;
@@ -138,6 +139,23 @@ pub(crate) struct PyDerainer {
     inner: Derainer,
 }
 
+impl PyDerainer {
+    /// A numpy frame through one of the core's frame-in, image-out calls, detached from the
+    /// interpreter, and the image back as numpy.
+    fn frame_through<'py>(
+        &self,
+        py: Python<'py>,
+        frame: &Bound<'py, PyAny>,
+        derain: fn(&Derainer, &DynamicImage) -> derain_core::Result<RgbImage>,
+    ) -> PyResult<Bound<'py, PyArray3<u8>>> {
+        let image = image_from_array(frame, self.inner.limits())?;
+        let derained = py
+            .detach(|| derain(&self.inner, &image))
+            .map_err(|err| to_py_err(py, err))?;
+        Ok(rgb_to_array(py, derained))
+    }
+}
+
 #[pymethods]
 impl PyDerainer {
     #[new]
@@ -161,11 +179,7 @@ impl PyDerainer {
         py: Python<'py>,
         frame: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArray3<u8>>> {
-        let image = image_from_array(frame, self.inner.limits())?;
-        let derained = py
-            .detach(|| self.inner.derain(&image))
-            .map_err(|err| to_py_err(py, err))?;
-        Ok(rgb_to_array(py, derained))
+        self.frame_through(py, frame, Derainer::derain)
     }
 
     /// Any uint8 frame in, the derained frame at its own size out ((H, W, 3) uint8): every
@@ -176,11 +190,7 @@ impl PyDerainer {
         py: Python<'py>,
         frame: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArray3<u8>>> {
-        let image = image_from_array(frame, self.inner.limits())?;
-        let derained = py
-            .detach(|| self.inner.derain_full(&image))
-            .map_err(|err| to_py_err(py, err))?;
-        Ok(rgb_to_array(py, derained))
+        self.frame_through(py, frame, Derainer::derain_full)
     }
 
     /// Derains the last of a window of consecutive frames (a list, oldest first, as long as
@@ -325,6 +335,21 @@ impl PyPipeline {
         let history = Mutex::new(FrameHistory::new(inner.frames()));
         PyPipeline { inner, history }
     }
+
+    /// A numpy frame through one of the core's one-frame runs, detached from the interpreter,
+    /// and its output as the result dict.
+    fn frame_through<'py>(
+        &self,
+        py: Python<'py>,
+        frame: &Bound<'py, PyAny>,
+        run: fn(&Pipeline, &DynamicImage) -> derain_core::Result<PipelineOutput>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let image = image_from_array(frame, self.inner.derainer().limits())?;
+        let output = py
+            .detach(|| run(&self.inner, &image))
+            .map_err(|err| to_py_err(py, err))?;
+        output_dict(py, output)
+    }
 }
 
 #[pymethods]
@@ -366,11 +391,7 @@ impl PyPipeline {
     /// One frame through both models: a dict with `derained` ((256, 256, 3) uint8),
     /// `steering_derained_deg`, `steering_raw_deg` and `timings` (seconds per stage and total).
     fn run<'py>(&self, py: Python<'py>, frame: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyDict>> {
-        let image = image_from_array(frame, self.inner.derainer().limits())?;
-        let output = py
-            .detach(|| self.inner.run(&image))
-            .map_err(|err| to_py_err(py, err))?;
-        output_dict(py, output)
+        self.frame_through(py, frame, Pipeline::run)
     }
 
     /// [`run`](Self::run) with `derained` at the frame's own size ((H, W, 3) uint8,
@@ -380,11 +401,7 @@ impl PyPipeline {
         py: Python<'py>,
         frame: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let image = image_from_array(frame, self.inner.derainer().limits())?;
-        let output = py
-            .detach(|| self.inner.run_full(&image))
-            .map_err(|err| to_py_err(py, err))?;
-        output_dict(py, output)
+        self.frame_through(py, frame, Pipeline::run_full)
     }
 
     /// The next frame of this pipeline's stream: a temporal model derains it with the frames
