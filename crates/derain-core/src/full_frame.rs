@@ -27,7 +27,9 @@ use crate::resize::CropBox;
 /// Radius of the guided filter's windows, in pixels of the contract's frame: (2r+1)² windows.
 /// Chosen with the shipped model on a rainified clip of its training footage
 /// (`udacity_highway_1280x720`, `rainify --seed 5 --every 8`, every third of its 54 frames at
-/// 1280×720), not on the held-out clip the report measures: radius 1, 2, 3, 4, 6 and 8 gave heavy
+/// 1280×720), not on the held-out clip the report measures; measured with a numpy prototype of
+/// this method (OpenCV's box filter, reflecting at the edges, where this one clips the window;
+/// ε 1e-5 at radius 1 and 2, 3e-5 above), 2026-12-24: radius 1, 2, 3, 4, 6 and 8 gave heavy
 /// rain 20.25, 20.27, 20.28, 20.30, 20.31 and 20.29 dB (input 17.78), light rain 26.45 to 26.77
 /// rising with the radius (input 21.49), a clean frame 37.7 to 39.1 dB from itself; upsampling
 /// the network's correction without the guide gave 20.19 / 0.828 and 26.32 / 0.949 against
