@@ -30,6 +30,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 use crate::image_io::Limits;
 use crate::resize::{resize, CropBox};
+use crate::rgb::rgb_crop;
 
 /// The only contract version this build reads and writes.
 pub const CONTRACT_VERSION: u32 = 1;
@@ -512,7 +513,7 @@ impl Contract {
             DynamicImage::ImageRgb8(rgb) => resize(rgb, crop, size, size, self.frame.filter),
             // Other layouts convert only the pixels the crop keeps.
             other => {
-                let square = other.crop_imm(crop.left, crop.top, side, side).to_rgb8();
+                let square = rgb_crop(other, crop);
                 resize(
                     &square,
                     CropBox::whole(&square),

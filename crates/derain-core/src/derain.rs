@@ -10,6 +10,7 @@ use crate::full_frame::{self, FullFrame};
 use crate::image_io::Limits;
 use crate::model::{LoadOptions, LoadedModel, ModelInfo};
 use crate::resize::resize;
+use crate::rgb::rgb_frame;
 
 /// A loaded deraining model (derain_net or PReNet).
 ///
@@ -94,21 +95,14 @@ impl Derainer {
                 min_side: frame.size,
             });
         }
-        let converted;
-        let rgb = match image {
-            DynamicImage::ImageRgb8(rgb) => rgb,
-            other => {
-                converted = other.to_rgb8();
-                &converted
-            }
-        };
+        let rgb = rgb_frame(image);
         let mut full = FullFrame::new(width, height);
         for tile in full_frame::tiles(width, height) {
-            let prepared = resize(rgb, tile, frame.size, frame.size, frame.filter)?;
+            let prepared = resize(&rgb, tile, frame.size, frame.size, frame.filter)?;
             let derained = self.derain_frame(&prepared)?;
             full.add(tile, &prepared, &derained)?;
         }
-        full.finish(rgb)
+        full.finish(&rgb)
     }
 
     /// How many consecutive frames the model reads: 1, or K for a temporal model (the current

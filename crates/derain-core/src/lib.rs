@@ -40,6 +40,7 @@ mod pipeline;
 mod pointwise_conv;
 pub mod profile;
 pub mod resize;
+pub mod rgb;
 mod steer;
 mod strided_conv;
 mod strided_conv_transpose;

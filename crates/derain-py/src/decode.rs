@@ -3,6 +3,7 @@
 //! A camera recording of JPEG files decoded here gives the pixels `derain-server` sees for the
 //! same bytes, size limits and refusals included.
 
+use derain_core::rgb::into_rgb;
 use derain_core::{decode_frame, decode_image as core_decode_image, Contract};
 use numpy::PyArray3;
 use pyo3::prelude::*;
@@ -21,7 +22,7 @@ pub(crate) fn decode_image<'py>(
 ) -> PyResult<Bound<'py, PyArray3<u8>>> {
     let limits = limits(max_pixels.as_ref())?;
     let rgb = py
-        .detach(|| core_decode_image(data, &limits).map(|image| image.into_rgb8()))
+        .detach(|| core_decode_image(data, &limits).map(into_rgb))
         .map_err(|err| to_py_err(py, err))?;
     Ok(rgb_to_array(py, rgb))
 }
