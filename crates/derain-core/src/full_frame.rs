@@ -19,8 +19,12 @@
 //! to the clean frame than the rainy input on PSNR and SSIM in light and heavy rain
 //! (`derain experiment real --full-frame`, reports/real.md).
 
+use std::cell::RefCell;
+
 use image::RgbImage;
 
+#[cfg(target_arch = "x86_64")]
+use crate::direct_conv::host_has_avx2_fma;
 use crate::error::{Error, Result};
 use crate::resize::CropBox;
 
@@ -86,33 +90,127 @@ pub fn tile_weights(side: u32) -> Vec<f32> {
         .collect()
 }
 
-/// Means over the (2r+1)² windows of a `size` × `size` plane, each window clipped to the plane
-/// (the mean of the pixels it holds), as the guided filter's reference implementation does.
-fn box_mean(plane: &[f32], size: usize, radius: usize) -> Vec<f32> {
-    let mut rows = vec![0.0f32; plane.len()];
-    for y in 0..size {
-        let row = &plane[y * size..(y + 1) * size];
-        let mut prefix = vec![0.0f32; size + 1];
-        for x in 0..size {
-            prefix[x + 1] = prefix[x] + row[x];
-        }
-        for x in 0..size {
-            let (lo, hi) = (x.saturating_sub(radius), (x + radius + 1).min(size));
-            rows[y * size + x] = (prefix[hi] - prefix[lo]) / (hi - lo) as f32;
+/// Each value of a `size` × `size` plane of `channels` interleaved values a pixel, replaced by
+/// its mean over the (2r+1)² window around it, each window clipped to the plane (the mean of
+/// the pixels it holds), as the guided filter's reference implementation does. The means are
+/// written to `out`; `plane` is left holding the row means.
+///
+/// The window is separable, and each pass is a running sum (a value enters the window, one
+/// leaves) kept in f64, so no error builds up along the plane: the fit subtracts means (a
+/// variance) next to a small regulariser. Along a row the sums of all `channels` advance
+/// together; down the columns whole rows do, so both passes vectorise.
+fn box_mean(plane: &mut [f32], size: usize, channels: usize, radius: usize, out: &mut Vec<f32>) {
+    #[cfg(target_arch = "x86_64")]
+    if host_has_avx2_fma() {
+        // SAFETY: the CPU has AVX2 and FMA.
+        return unsafe { box_mean_avx2(plane, size, channels, radius, out) };
+    }
+    box_mean_loops(plane, size, channels, radius, out)
+}
+
+/// [`box_mean`] compiled for AVX2: four f64 sums a register, where x86-64's baseline SSE2 holds
+/// two. No multiply-adds are fused, so the means are those of the portable loops to the bit.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn box_mean_avx2(
+    plane: &mut [f32],
+    size: usize,
+    channels: usize,
+    radius: usize,
+    out: &mut Vec<f32>,
+) {
+    box_mean_loops(plane, size, channels, radius, out)
+}
+
+#[inline(always)]
+fn box_mean_loops(
+    plane: &mut [f32],
+    size: usize,
+    channels: usize,
+    radius: usize,
+    out: &mut Vec<f32>,
+) {
+    let stride = size * channels;
+    let window = |i: usize| (i.saturating_sub(radius), (i + radius + 1).min(size));
+    // along each row, in place (each row is read whole before it is written)
+    let mut sums = vec![0.0f64; channels];
+    let mut row = vec![0.0f32; stride];
+    for values in plane.chunks_exact_mut(stride) {
+        row.copy_from_slice(values);
+        sums.fill(0.0);
+        let (mut entered, mut left) = (0, 0);
+        for (x, mean) in values.chunks_exact_mut(channels).enumerate() {
+            let (first, end) = window(x);
+            if end == entered + 1 && first == left + 1 {
+                // inside the row: one pixel enters, one leaves
+                let (new, old) = (
+                    &row[entered * channels..][..channels],
+                    &row[left * channels..][..channels],
+                );
+                for ((s, &n), &o) in sums.iter_mut().zip(new).zip(old) {
+                    *s += f64::from(n) - f64::from(o);
+                }
+            } else {
+                for pixel in row[entered * channels..end * channels].chunks_exact(channels) {
+                    sums.iter_mut()
+                        .zip(pixel)
+                        .for_each(|(s, &v)| *s += f64::from(v));
+                }
+                for pixel in row[left * channels..first * channels].chunks_exact(channels) {
+                    sums.iter_mut()
+                        .zip(pixel)
+                        .for_each(|(s, &v)| *s -= f64::from(v));
+                }
+            }
+            (entered, left) = (end, first);
+            let scale = 1.0 / (end - first) as f64;
+            mean.iter_mut()
+                .zip(&sums)
+                .for_each(|(m, s)| *m = (s * scale) as f32);
         }
     }
-    let mut out = vec![0.0f32; plane.len()];
-    let mut prefix = vec![0.0f32; size + 1];
-    for x in 0..size {
-        for y in 0..size {
-            prefix[y + 1] = prefix[y] + rows[y * size + x];
+    // down the columns, into `out` (every value is written: only a longer `out` is filled first)
+    out.resize(plane.len(), 0.0);
+    let mut sums = vec![0.0f64; stride];
+    let (mut entered, mut left) = (0, 0);
+    for (y, means) in out.chunks_exact_mut(stride).enumerate() {
+        let (top, bottom) = window(y);
+        for values in plane[entered * stride..bottom * stride].chunks_exact(stride) {
+            sums.iter_mut()
+                .zip(values)
+                .for_each(|(s, &v)| *s += f64::from(v));
         }
-        for y in 0..size {
-            let (lo, hi) = (y.saturating_sub(radius), (y + radius + 1).min(size));
-            out[y * size + x] = (prefix[hi] - prefix[lo]) / (hi - lo) as f32;
+        for values in plane[left * stride..top * stride].chunks_exact(stride) {
+            sums.iter_mut()
+                .zip(values)
+                .for_each(|(s, &v)| *s -= f64::from(v));
         }
+        (entered, left) = (bottom, top);
+        let scale = 1.0 / (bottom - top) as f64;
+        means
+            .iter_mut()
+            .zip(&sums)
+            .for_each(|(m, s)| *m = (s * scale) as f32);
     }
-    out
+}
+
+/// The guided fit's working planes, kept per thread between frames: a 256² fit holds 6 MB of
+/// them, which fresh each time cost more in page faults than the arithmetic.
+#[derive(Default)]
+struct FitScratch {
+    moments: Vec<f32>,
+    fits: Vec<f32>,
+    means: Vec<f32>,
+}
+
+thread_local! {
+    static FIT_SCRATCH: RefCell<FitScratch> = RefCell::new(FitScratch::default());
+    /// [`FullFrame::finish`]'s maps of every square in camera columns (9 MB for 1280×720), kept
+    /// at the largest frame the thread has assembled.
+    static COLUMNS_SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
 /// The guided filter's mean coefficients `(a, b)` of `target ≈ a·guide + b`, per channel, for two
@@ -134,37 +232,46 @@ pub fn guided_coefficients(
         )));
     }
     let radius = radius as usize;
-    let pixels = size * size;
-    let mut a_out = vec![0.0f32; pixels * 3];
-    let mut b_out = vec![0.0f32; pixels * 3];
-    for channel in 0..3 {
-        let plane = |image: &RgbImage| -> Vec<f32> {
-            image
-                .pixels()
-                .map(|p| f32::from(p.0[channel]) / 255.0)
-                .collect()
-        };
-        let (i, q) = (plane(guide), plane(target));
-        let product =
-            |x: &[f32], y: &[f32]| x.iter().zip(y).map(|(u, v)| u * v).collect::<Vec<_>>();
-        let (mean_i, mean_q) = (box_mean(&i, size, radius), box_mean(&q, size, radius));
-        let mean_iq = box_mean(&product(&i, &q), size, radius);
-        let mean_ii = box_mean(&product(&i, &i), size, radius);
-        let mut a = vec![0.0f32; pixels];
-        let mut b = vec![0.0f32; pixels];
-        for k in 0..pixels {
-            let variance = (mean_ii[k] - mean_i[k] * mean_i[k]).max(0.0);
-            let covariance = mean_iq[k] - mean_i[k] * mean_q[k];
-            a[k] = covariance / (variance + eps);
-            b[k] = mean_q[k] - a[k] * mean_i[k];
+    FIT_SCRATCH.with(|scratch| {
+        let scratch = &mut *scratch.borrow_mut();
+        // per pixel and channel: the guide I, the target Q, I·Q and I·I, side by side, so that
+        // one pass of the box filter takes all twelve means
+        let moments = &mut scratch.moments;
+        moments.clear();
+        for (g, t) in guide.pixels().zip(target.pixels()) {
+            let i = g.0.map(|v| f32::from(v) / 255.0);
+            let q = t.0.map(|v| f32::from(v) / 255.0);
+            moments.extend_from_slice(&i);
+            moments.extend_from_slice(&q);
+            moments.extend_from_slice(&[i[0] * q[0], i[1] * q[1], i[2] * q[2]]);
+            moments.extend_from_slice(&[i[0] * i[0], i[1] * i[1], i[2] * i[2]]);
         }
-        let (a, b) = (box_mean(&a, size, radius), box_mean(&b, size, radius));
-        for k in 0..pixels {
-            a_out[k * 3 + channel] = a[k];
-            b_out[k * 3 + channel] = b[k];
+        box_mean(moments, size, 12, radius, &mut scratch.means);
+        // each window's fit, a and b side by side for the second pass
+        let fits = &mut scratch.fits;
+        fits.clear();
+        for m in scratch.means.chunks_exact(12) {
+            let (mean_i, mean_q, mean_iq, mean_ii) = (&m[..3], &m[3..6], &m[6..9], &m[9..]);
+            let mut ab = [0.0f32; 6];
+            for c in 0..3 {
+                let variance = (mean_ii[c] - mean_i[c] * mean_i[c]).max(0.0);
+                let covariance = mean_iq[c] - mean_i[c] * mean_q[c];
+                ab[c] = covariance / (variance + eps);
+                ab[3 + c] = mean_q[c] - ab[c] * mean_i[c];
+            }
+            fits.extend_from_slice(&ab);
         }
-    }
-    Ok((a_out, b_out))
+        box_mean(fits, size, 6, radius, &mut scratch.means);
+        let (mut a, mut b) = (
+            Vec::with_capacity(fits.len() / 2),
+            Vec::with_capacity(fits.len() / 2),
+        );
+        for ab in scratch.means.chunks_exact(6) {
+            a.extend_from_slice(&ab[..3]);
+            b.extend_from_slice(&ab[3..]);
+        }
+        Ok((a, b))
+    })
 }
 
 /// Bilinear taps from `side` positions onto `size` (≤ `side`) with pixel centres aligned, as an
@@ -182,7 +289,8 @@ fn bilinear_taps(size: usize, side: usize) -> Vec<(usize, usize, f32)> {
 }
 
 /// One square's fitted map, kept at the contract's size until the frame is assembled: the
-/// camera-size map is never held whole (for a 36-megapixel frame it would be 0.9 GB).
+/// camera-size map is never held whole (for a 36-megapixel frame it would be 0.9 GB), only
+/// upsampled along the rows (`size` × the square's side) and then a camera row at a time.
 struct Square {
     tile: CropBox,
     size: usize,
@@ -254,10 +362,50 @@ impl FullFrame {
         Ok(())
     }
 
+    /// One square's maps upsampled along its rows to the square's camera width, with what is
+    /// constant down a column folded in: the column's blending weight (for a wide frame, whose
+    /// squares overlap side by side) and, in `a`, the 1/255 that turns an 8-bit pixel into a
+    /// level. The rows stay at the contract's size: `size` × `side`·3 values each (the length of
+    /// `a` and `b`), not camera-sized.
+    fn columns(&self, square: &Square, a: &mut [f32], b: &mut [f32]) {
+        let side = square.tile.width as usize;
+        let stride = square.size * 3;
+        let column_weight = |tx: usize| {
+            if self.along_width() {
+                square.weights[tx] / self.totals[square.tile.left as usize + tx]
+            } else {
+                1.0
+            }
+        };
+        let weights: Vec<f32> = (0..side).map(column_weight).collect();
+        let maps = square
+            .a
+            .chunks_exact(stride)
+            .zip(square.b.chunks_exact(stride));
+        let spans = a
+            .chunks_exact_mut(side * 3)
+            .zip(b.chunks_exact_mut(side * 3));
+        for ((map_a, map_b), (span_a, span_b)) in maps.zip(spans) {
+            let pixels = span_a.chunks_exact_mut(3).zip(span_b.chunks_exact_mut(3));
+            for ((pixel_a, pixel_b), (&(x0, x1, wx), &weight)) in
+                pixels.zip(square.taps.iter().zip(&weights))
+            {
+                let (a0, a1) = (&map_a[x0 * 3..][..3], &map_a[x1 * 3..][..3]);
+                let (b0, b1) = (&map_b[x0 * 3..][..3], &map_b[x1 * 3..][..3]);
+                for c in 0..3 {
+                    pixel_a[c] = (a0[c] + (a1[c] - a0[c]) * wx) * (weight / 255.0);
+                    pixel_b[c] = (b0[c] + (b1[c] - b0[c]) * wx) * weight;
+                }
+            }
+        }
+    }
+
     /// The derained frame: each square's `a` and `b` resized bilinearly to its camera size and
     /// applied to `frame`'s own pixels, the squares blended by their weights, then clamped and
-    /// rounded to 8 bits as the contract's output is. `frame` is the camera frame the squares
-    /// were cut from.
+    /// rounded to 8 bits. `frame` is the camera frame the squares were cut from.
+    ///
+    /// A row at a time: each square's two map rows around it are mixed and applied to the row's
+    /// pixels in one pass of whole rows, which the compiler vectorises.
     pub fn finish(&self, frame: &RgbImage) -> Result<RgbImage> {
         if frame.dimensions() != (self.width, self.height) {
             return Err(Error::invalid_input(format!(
@@ -268,49 +416,144 @@ impl FullFrame {
                 self.height
             )));
         }
-        let along_width = self.along_width();
+        COLUMNS_SCRATCH.with(|scratch| {
+            let scratch = &mut *scratch.borrow_mut();
+            let lengths: Vec<usize> = (self.squares.iter())
+                .map(|s| s.size * s.tile.width as usize * 3)
+                .collect();
+            let needed = 2 * lengths.iter().sum::<usize>();
+            if scratch.len() < needed {
+                scratch.resize(needed, 0.0);
+            }
+            let mut free = &mut scratch[..needed];
+            let mut columns = Vec::with_capacity(self.squares.len());
+            for (square, &length) in self.squares.iter().zip(&lengths) {
+                let (a, rest) = free.split_at_mut(length);
+                let (b, rest) = rest.split_at_mut(length);
+                self.columns(square, a, b);
+                columns.push((&*a, &*b));
+                free = rest;
+            }
+            self.assemble(frame, &columns)
+        })
+    }
+
+    /// The rows of the frame from each square's [`FullFrame::columns`] maps.
+    fn assemble(&self, frame: &RgbImage, columns: &[(&[f32], &[f32])]) -> Result<RgbImage> {
         let width = self.width as usize;
         let camera = frame.as_raw();
         let mut out = RgbImage::new(self.width, self.height);
         let mut row = vec![0.0f32; width * 3];
-        let (mut row_a, mut row_b) = (Vec::new(), Vec::new());
         for (y, out_row) in out.as_mut().chunks_exact_mut(width * 3).enumerate() {
             row.fill(0.0);
-            for square in &self.squares {
+            for (square, &(a, b)) in self.squares.iter().zip(columns) {
                 let (top, left) = (square.tile.top as usize, square.tile.left as usize);
                 let side = square.tile.width as usize;
                 if y < top || y >= top + side {
                     continue;
                 }
-                // the square's maps at this row: its two source rows, mixed
-                let (y0, y1, wy) = square.taps[y - top];
-                let stride = square.size * 3;
-                let mix = |map: &[f32], into: &mut Vec<f32>| {
-                    into.clear();
-                    let (r0, r1) = (&map[y0 * stride..][..stride], &map[y1 * stride..][..stride]);
-                    into.extend(r0.iter().zip(r1).map(|(u, v)| u + (v - u) * wy));
+                // a tall frame's squares overlap one above the other: their weight is the row's
+                let weight = if self.along_width() {
+                    1.0
+                } else {
+                    square.weights[y - top] / self.totals[y]
                 };
-                mix(&square.a, &mut row_a);
-                mix(&square.b, &mut row_b);
-                let pixels = &camera[(y * width + left) * 3..][..side * 3];
-                for (tx, &(x0, x1, wx)) in square.taps.iter().enumerate() {
-                    let weight = square.weights[if along_width { tx } else { y - top }];
-                    for c in 0..3 {
-                        let (i0, i1) = (x0 * 3 + c, x1 * 3 + c);
-                        let a = row_a[i0] + (row_a[i1] - row_a[i0]) * wx;
-                        let b = row_b[i0] + (row_b[i1] - row_b[i0]) * wx;
-                        let level = f32::from(pixels[tx * 3 + c]) / 255.0;
-                        row[(left + tx) * 3 + c] += weight * (a * level + b);
-                    }
-                }
+                let (y0, y1, wy) = square.taps[y - top];
+                let span = side * 3;
+                let (a0, a1) = (&a[y0 * span..][..span], &a[y1 * span..][..span]);
+                let (b0, b1) = (&b[y0 * span..][..span], &b[y1 * span..][..span]);
+                let pixels = &camera[(y * width + left) * 3..][..span];
+                let sums = &mut row[left * 3..][..span];
+                add_square_row(sums, pixels, (a0, a1), (b0, b1), wy, weight);
             }
-            for (x, (value, sum)) in out_row.iter_mut().zip(&row).enumerate() {
-                let total = self.totals[if along_width { x / 3 } else { y }];
-                let v = if total > 0.0 { sum / total } else { 0.0 };
-                *value = (v.clamp(0.0, 1.0) * 255.0).round() as u8;
-            }
+            to_levels(out_row, &row);
         }
         Ok(out)
+    }
+}
+
+/// One square's part of a camera row: `sums += weight · (a·pixel + b)`, `a` and `b` mixed from
+/// the square's two map rows around the camera row by `wy`.
+fn add_square_row(
+    sums: &mut [f32],
+    pixels: &[u8],
+    a: (&[f32], &[f32]),
+    b: (&[f32], &[f32]),
+    wy: f32,
+    weight: f32,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if host_has_avx2_fma() {
+        // SAFETY: the CPU has AVX2 and FMA.
+        return unsafe { add_square_row_avx2(sums, pixels, a, b, wy, weight) };
+    }
+    add_square_row_loop(sums, pixels, a, b, wy, weight)
+}
+
+/// [`add_square_row`] compiled for AVX2 (eight lanes, not SSE2's four; no fused multiply-adds,
+/// so to the bit the portable loop's result).
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn add_square_row_avx2(
+    sums: &mut [f32],
+    pixels: &[u8],
+    a: (&[f32], &[f32]),
+    b: (&[f32], &[f32]),
+    wy: f32,
+    weight: f32,
+) {
+    add_square_row_loop(sums, pixels, a, b, wy, weight)
+}
+
+#[inline(always)]
+fn add_square_row_loop(
+    sums: &mut [f32],
+    pixels: &[u8],
+    (a0, a1): (&[f32], &[f32]),
+    (b0, b1): (&[f32], &[f32]),
+    wy: f32,
+    weight: f32,
+) {
+    for (((sum, &pixel), (&a0, &a1)), (&b0, &b1)) in sums
+        .iter_mut()
+        .zip(pixels)
+        .zip(a0.iter().zip(a1))
+        .zip(b0.iter().zip(b1))
+    {
+        let a = a0 + (a1 - a0) * wy;
+        let b = b0 + (b1 - b0) * wy;
+        *sum += weight * (a * f32::from(pixel) + b);
+    }
+}
+
+/// A row of levels as 8-bit values: clamped, then rounded half up (exact for the non-negative
+/// values left).
+fn to_levels(out: &mut [u8], levels: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if host_has_avx2_fma() {
+        // SAFETY: the CPU has AVX2 and FMA.
+        return unsafe { to_levels_avx2(out, levels) };
+    }
+    to_levels_loop(out, levels)
+}
+
+/// [`to_levels`] compiled for AVX2.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn to_levels_avx2(out: &mut [u8], levels: &[f32]) {
+    to_levels_loop(out, levels)
+}
+
+#[inline(always)]
+fn to_levels_loop(out: &mut [u8], levels: &[f32]) {
+    for (value, level) in out.iter_mut().zip(levels) {
+        *value = (level.clamp(0.0, 1.0) * 255.0 + 0.5) as u8;
     }
 }
 
@@ -345,16 +588,147 @@ mod tests {
 
     #[test]
     fn box_means_of_a_constant_are_the_constant_up_to_the_edges() {
-        let plane = vec![0.5f32; 64];
-        assert!(box_mean(&plane, 8, 3)
-            .iter()
-            .all(|v| (v - 0.5).abs() < 1e-6));
+        let mut plane = vec![0.5f32; 64];
+        box_mean(&mut plane, 8, 1, 3, &mut Vec::new());
+        assert!(plane.iter().all(|v| (v - 0.5).abs() < 1e-6));
         // a single bright pixel spreads over its window only
         let mut spike = vec![0.0f32; 64];
         spike[0] = 1.0;
-        let mean = box_mean(&spike, 8, 1);
+        let mut mean = Vec::new();
+        box_mean(&mut spike, 8, 1, 1, &mut mean);
         assert!((mean[0] - 0.25).abs() < 1e-6); // the corner window holds 2x2 pixels
         assert_eq!(mean[3 * 8 + 3], 0.0);
+    }
+
+    #[test]
+    fn box_means_are_the_means_of_each_clipped_window() {
+        let (size, channels) = (11, 3);
+        let plane: Vec<f32> = (0..size * size * channels)
+            .map(|k| ((k * 37 + 11) % 101) as f32 / 100.0)
+            .collect();
+        for radius in [0, 1, 3, 12] {
+            let mut fast = Vec::new();
+            box_mean(&mut plane.clone(), size, channels, radius, &mut fast);
+            for (k, got) in fast.iter().enumerate() {
+                let (y, x, c) = (k / (size * channels), k / channels % size, k % channels);
+                let (ys, xs) = (
+                    y.saturating_sub(radius)..(y + radius + 1).min(size),
+                    x.saturating_sub(radius)..(x + radius + 1).min(size),
+                );
+                let values: Vec<f32> = ys
+                    .flat_map(|wy| xs.clone().map(move |wx| (wy, wx)))
+                    .map(|(wy, wx)| plane[(wy * size + wx) * channels + c])
+                    .collect();
+                let want = values.iter().sum::<f32>() / values.len() as f32;
+                assert!((got - want).abs() < 1e-6, "radius {radius} at {k}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_vectorised_loops_are_the_portable_ones_to_the_bit() {
+        let (size, channels, radius) = (37, 12, 6);
+        let plane: Vec<f32> = (0..size * size * channels)
+            .map(|k| ((k * 7919) % 1009) as f32 / 1009.0)
+            .collect();
+        let (mut fast, mut portable) = (Vec::new(), Vec::new());
+        box_mean(&mut plane.clone(), size, channels, radius, &mut fast);
+        box_mean_loops(&mut plane.clone(), size, channels, radius, &mut portable);
+        assert_eq!(fast, portable);
+
+        let n = 101;
+        let maps: Vec<Vec<f32>> = (0..4)
+            .map(|m| {
+                (0..n)
+                    .map(|k| ((k * 31 + m * 17) % 97) as f32 / 300.0)
+                    .collect()
+            })
+            .collect();
+        let pixels: Vec<u8> = (0..n).map(|k| (k * 53 % 256) as u8).collect();
+        let (mut fast, mut portable) = (vec![0.1f32; n], vec![0.1f32; n]);
+        let (a, b) = ((&maps[0][..], &maps[1][..]), (&maps[2][..], &maps[3][..]));
+        add_square_row(&mut fast, &pixels, a, b, 0.3, 0.7);
+        add_square_row_loop(&mut portable, &pixels, a, b, 0.3, 0.7);
+        assert_eq!(fast, portable);
+
+        let levels: Vec<f32> = (0..n).map(|k| k as f32 / 80.0 - 0.1).collect();
+        let (mut fast, mut portable) = (vec![0u8; n], vec![0u8; n]);
+        to_levels(&mut fast, &levels);
+        to_levels_loop(&mut portable, &levels);
+        assert_eq!(fast, portable);
+        assert_eq!((portable[0], portable[n - 1]), (0, 255));
+    }
+
+    /// The assembly written pixel by pixel from its definition: every square holding the pixel,
+    /// its maps sampled bilinearly there, weighted by the square's blending weight.
+    fn assembled_pixel_by_pixel(full: &FullFrame, frame: &RgbImage) -> RgbImage {
+        RgbImage::from_fn(full.width, full.height, |x, y| {
+            let (x, y) = (x as usize, y as usize);
+            let mut value = [0.0f32; 3];
+            let mut total = 0.0;
+            for square in &full.squares {
+                let (left, top) = (square.tile.left as usize, square.tile.top as usize);
+                let side = square.tile.width as usize;
+                if x < left || x >= left + side || y < top || y >= top + side {
+                    continue;
+                }
+                let (x0, x1, wx) = square.taps[x - left];
+                let (y0, y1, wy) = square.taps[y - top];
+                let weight = square.weights[if full.along_width() {
+                    x - left
+                } else {
+                    y - top
+                }];
+                for (c, v) in value.iter_mut().enumerate() {
+                    let at = |map: &[f32], row: usize, column: usize| {
+                        map[(row * square.size + column) * 3 + c]
+                    };
+                    let bilinear = |map: &[f32]| {
+                        let top = at(map, y0, x0) + (at(map, y0, x1) - at(map, y0, x0)) * wx;
+                        let bottom = at(map, y1, x0) + (at(map, y1, x1) - at(map, y1, x0)) * wx;
+                        top + (bottom - top) * wy
+                    };
+                    let level = f32::from(frame.get_pixel(x as u32, y as u32).0[c]) / 255.0;
+                    *v += weight * (bilinear(&square.a) * level + bilinear(&square.b));
+                }
+                total += weight;
+            }
+            image::Rgb(value.map(|v| ((v / total).clamp(0.0, 1.0) * 255.0).round() as u8))
+        })
+    }
+
+    #[test]
+    fn the_row_assembly_is_the_pixel_by_pixel_definition() {
+        for (width, height) in [(100, 64), (64, 150), (48, 48)] {
+            let camera = RgbImage::from_fn(width, height, |x, y| {
+                image::Rgb([(x * 3 + y) as u8, (y * 5 + 7) as u8, ((x * y) % 251) as u8])
+            });
+            let mut full = FullFrame::new(width, height);
+            for (k, tile) in tiles(width, height).into_iter().enumerate() {
+                let prepared = crate::resize::resize(
+                    &camera,
+                    tile,
+                    24,
+                    24,
+                    crate::contract::ResizeFilter::Triangle,
+                )
+                .unwrap();
+                let derained = textured(24, k as u32);
+                full.add(tile, &prepared, &derained).unwrap();
+            }
+            let rows = full.finish(&camera).unwrap();
+            let pixels = assembled_pixel_by_pixel(&full, &camera);
+            let worst = rows
+                .as_raw()
+                .iter()
+                .zip(pixels.as_raw())
+                .map(|(a, b)| a.abs_diff(*b))
+                .max();
+            assert!(
+                worst <= Some(1),
+                "{width}x{height}: largest difference {worst:?}"
+            );
+        }
     }
 
     fn textured(size: u32, seed: u32) -> RgbImage {

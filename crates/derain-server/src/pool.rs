@@ -66,12 +66,6 @@ pub trait Engine: Send + Sync + 'static {
     }
 }
 
-/// Why the whole frame is refused in a temporal model's stream: each square would be derained
-/// without the frames before it, which the model was trained to read.
-pub const FULL_FRAME_OF_A_STREAM: &str =
-    "size=full is for single-frame models: a temporal model derains the contract's square \
-     from the frames before it (ask for size=square)";
-
 impl Engine for Pipeline {
     fn run(&self, frame: &DynamicImage) -> derain_core::Result<PipelineOutput> {
         Pipeline::run(self, frame)
@@ -417,18 +411,14 @@ impl Worker {
 
         let inference_started = Instant::now();
         let (output, window) = match turn {
-            // the routes refuse the whole frame of a temporal model's stream
-            Some(_) if full => {
-                return Err(ApiError::BadQuery {
-                    reason: FULL_FRAME_OF_A_STREAM.to_owned(),
-                })
-            }
-            None if full => (self.engine.run_full(&frame)?, None),
+            // Only a temporal model's stream takes turns, and the routes refuse it the whole
+            // frame (`check_size`): a turn's frame is always the square.
             Some(turn) => {
                 let (output, frames) = self.engine.run_in_stream(&frame, turn)?;
                 let reset = output.history_reset;
                 (output, Some(WindowUse::History { frames, reset }))
             }
+            None if full => (self.engine.run_full(&frame)?, None),
             None => {
                 let repeated = (self.engine.frames() > 1).then_some(WindowUse::Repeated);
                 (self.engine.run(&frame)?, repeated)

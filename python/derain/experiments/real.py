@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -59,21 +60,6 @@ def streak_filter_rain(clean: np.ndarray, rng: np.random.Generator, amount: floa
     return (np.clip(screened, 0.0, 1.0) * 255.0).round().astype(np.uint8)
 
 
-def _scores(image: np.ndarray, clean: np.ndarray) -> dict[str, float]:
-    from derain.experiments.steering import image_scores
-
-    return image_scores(image, clean)
-
-
-def _full_frame_scores(image: np.ndarray, clean: np.ndarray) -> dict[str, float]:
-    """PSNR and SSIM of a camera-size frame (the road-crop scores are the 256 frame's rows)."""
-    from derain.experiments.steering import _as_float
-    from derain.metrics import psnr, ssim
-
-    a, b = _as_float(image), _as_float(clean)
-    return {"psnr": float(psnr(a, b)[0]), "ssim": float(ssim(a, b)[0])}
-
-
 def evaluate_clip(
     recording,
     towns: Sequence[str],
@@ -86,12 +72,13 @@ def evaluate_clip(
     """Mean PSNR/SSIM per (rain, image) over the clip's frames, and a few frames for the grid;
     with ``full_frame``, at the camera's size through each engine's ``run_full`` (no grid)."""
     from derain import contract
+    from derain.experiments.steering import image_scores
 
     if full_frame:
-        prepare, score, keep = np.ascontiguousarray, _full_frame_scores, 0
+        prepare, score, keep = np.ascontiguousarray, partial(image_scores, regions=False), 0
         runs = {name: engine.run_full for name, engine in models.items()}
     else:
-        prepare, score = contract.prepare_frame, _scores
+        prepare, score = contract.prepare_frame, image_scores
         runs = {name: engine.run for name, engine in models.items()}
 
     # the towns of one clip may hold different rain (rainify's --intensity per town): each rain's
@@ -106,7 +93,8 @@ def evaluate_clip(
     keep_at = {int((2 * i + 1) * len(selected) / (2 * keep)) for i in range(keep)}
     for i, (town, record) in enumerate(selected):
         clean = prepare(recording.load_image(town, "clear", record.frame))
-        sizes.add(f"{clean.shape[1]}x{clean.shape[0]}")
+        if full_frame:
+            sizes.add(f"{clean.shape[1]}x{clean.shape[0]}")
         inputs = {w: prepare(recording.load_image(town, w, record.frame)) for w in rains[town]}
         inputs[OTHER_RAIN] = streak_filter_rain(clean, np.random.default_rng([seed, i]))
         inputs["clear"] = clean

@@ -113,21 +113,21 @@ def image_psnr(image: np.ndarray, clear: np.ndarray) -> float:
     return float(psnr(_as_float(image), _as_float(clear))[0])
 
 
-def image_scores(image: np.ndarray, clear: np.ndarray) -> dict[str, float]:
-    """PSNR and SSIM of the whole frame against the clear one, and PSNR of two regions: the road
-    PilotNet reads (the steering contract's road crop rows) and what lies above it (sky and far
-    scenery, where the simulator's clear weather has sun and blue sky and its rain has none)."""
+def image_scores(image: np.ndarray, clear: np.ndarray, regions: bool = True) -> dict[str, float]:
+    """PSNR and SSIM of the whole frame against the clear one and, with ``regions``, PSNR of two
+    regions of a contract frame: the road PilotNet reads (the steering contract's road crop rows)
+    and what lies above it (sky and far scenery, where the simulator's clear weather has sun and
+    blue sky and its rain has none). A camera-size frame has no such rows: ``regions=False``."""
     from derain import contract
     from derain.metrics import psnr, ssim
 
     a, b = _as_float(image), _as_float(clear)
-    top, bottom = contract.road_rows()
-    return {
-        "psnr": float(psnr(a, b)[0]),
-        "ssim": float(ssim(a, b)[0]),
-        "psnr_sky": float(psnr(a[..., :top, :], b[..., :top, :])[0]),
-        "psnr_road": float(psnr(a[..., top:bottom, :], b[..., top:bottom, :])[0]),
-    }
+    scores = {"psnr": float(psnr(a, b)[0]), "ssim": float(ssim(a, b)[0])}
+    if regions:
+        top, bottom = contract.road_rows()
+        scores["psnr_sky"] = float(psnr(a[..., :top, :], b[..., :top, :])[0])
+        scores["psnr_road"] = float(psnr(a[..., top:bottom, :], b[..., top:bottom, :])[0])
+    return scores
 
 
 def evaluate_frame(

@@ -23,7 +23,7 @@ use crate::error::{ApiError, ErrorDetail};
 use crate::frame::{FrameResult, FrameSummary, ImageFormat, Output, OutputSize};
 use crate::history::SharedHistory;
 use crate::negotiate::{negotiate, Representation};
-use crate::pool::{Ticket, FULL_FRAME_OF_A_STREAM};
+use crate::pool::Ticket;
 
 pub const STEERING_DERAINED_HEADER: HeaderName = HeaderName::from_static("x-steering-derained-deg");
 pub const STEERING_RAW_HEADER: HeaderName = HeaderName::from_static("x-steering-raw-deg");
@@ -61,6 +61,12 @@ pub async fn derain(
         Err(err) => err.into_response(),
     }
 }
+
+/// Why the whole frame is refused in a temporal model's stream: each square would be derained
+/// without the frames before it, which the model was trained to read.
+pub const FULL_FRAME_OF_A_STREAM: &str =
+    "size=full is for single-frame models: a temporal model derains the contract's square \
+     from the frames before it (ask for size=square)";
 
 /// The whole frame is refused for a temporal model (see [`FULL_FRAME_OF_A_STREAM`]).
 pub fn check_size(size: OutputSize, frames: usize) -> Result<(), ApiError> {
