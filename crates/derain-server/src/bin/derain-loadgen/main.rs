@@ -21,6 +21,7 @@ use clap::Parser;
 use derain_core::image::codecs::jpeg::JpegEncoder;
 use derain_core::image::{DynamicImage, ImageFormat, Rgb, RgbImage};
 use derain_core::{decode_frame, decode_image, Derainer, Limits, Pipeline, Steerer};
+use derain_server::frame::OutputSize;
 use derain_server::{serve, AppState, Settings};
 use futures_util::{SinkExt, StreamExt};
 use tokio_tungstenite::tungstenite::Message;
@@ -55,6 +56,10 @@ struct Args {
     /// Encoding of the synthetic frames.
     #[arg(long, value_enum, default_value_t = FrameFormat::Png)]
     format: FrameFormat,
+    /// The derained image each frame asks back: the contract's square, or the whole frame at its
+    /// own size (the server's `size=full`; the core stages time `Pipeline::run_full`).
+    #[arg(long, value_enum, default_value_t = OutputArg::Square)]
+    output: OutputArg,
     /// Send these PNG or JPEG files (e.g. real camera frames) instead of synthetic frames (repeat).
     #[arg(long = "frame", value_name = "FILE")]
     frame_files: Vec<PathBuf>,
@@ -96,6 +101,22 @@ fn count_up_to(max: u64) -> clap::builder::RangedU64ValueParser<usize> {
     clap::builder::RangedU64ValueParser::new().range(1..=max)
 }
 
+/// `--output`: the server's [`OutputSize`], as clap reads it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum OutputArg {
+    Square,
+    Full,
+}
+
+impl From<OutputArg> for OutputSize {
+    fn from(arg: OutputArg) -> OutputSize {
+        match arg {
+            OutputArg::Square => OutputSize::Square,
+            OutputArg::Full => OutputSize::Full,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 enum FrameFormat {
     Png,
@@ -116,6 +137,27 @@ impl FrameFormat {
 struct Frame {
     bytes: Vec<u8>,
     content_type: &'static str,
+}
+
+/// What every stage sends: the frames, taken in turn, and the derained image each asks back.
+struct Workload {
+    frames: Vec<Frame>,
+    output: OutputSize,
+}
+
+impl Workload {
+    /// The `i`-th frame to send (they repeat).
+    fn frame(&self, i: usize) -> &Frame {
+        &self.frames[i % self.frames.len()]
+    }
+
+    /// The `size` query the server reads, for `/derain?...` and `/stream?...`.
+    fn size_query(&self) -> &'static str {
+        match self.output {
+            OutputSize::Square => "size=square",
+            OutputSize::Full => "size=full",
+        }
+    }
 }
 
 /// `256` (a square) or `1280x720`.
@@ -258,11 +300,15 @@ async fn run(args: Args) -> anyhow::Result<()> {
         let described = format!("{} frame file(s)", frames.len());
         (frames, described)
     };
-    let frames = Arc::new(frames);
+    let frames = Arc::new(Workload {
+        frames,
+        output: args.output.into(),
+    });
     let stage_cap = args.stage_secs;
     println!(
-        "derain-loadgen: model {}, {described}, {workers} workers, queue {}, {} frames per client, stages capped at {:.0} s, {window} frames in flight per stream",
+        "derain-loadgen: model {}, {described} ({} derained back), {workers} workers, queue {}, {} frames per client, stages capped at {:.0} s, {window} frames in flight per stream",
         args.model.display(),
+        frames.size_query(),
         args.queue,
         args.frames,
         args.stage_secs.as_secs_f64()
@@ -389,10 +435,11 @@ fn file_frames(paths: &[PathBuf]) -> anyhow::Result<Vec<Frame>> {
 }
 
 /// The core alone: decode + pipeline on `threads` OS threads, each sequential. The decode is the
-/// server's own (`decode_frame`: a JPEG's centre square), so the overhead rows compare equal work.
+/// server's own (`decode_frame`: a JPEG's centre square; `decode_image`, the whole frame, for
+/// `--output full`), so the overhead rows compare equal work.
 async fn core_stage(
     pipeline: &Arc<Pipeline>,
-    frames: &Arc<Vec<Frame>>,
+    frames: &Arc<Workload>,
     threads: usize,
     per_thread: usize,
     cap: Duration,
@@ -409,9 +456,15 @@ async fn core_stage(
                         break;
                     }
                     let t0 = Instant::now();
-                    let frame = &frames[(i + thread) % frames.len()];
-                    let image = decode_frame(&frame.bytes, &Limits::default())?;
-                    pipeline.run(&image)?;
+                    let frame = frames.frame(i + thread);
+                    match frames.output {
+                        OutputSize::Square => {
+                            pipeline.run(&decode_frame(&frame.bytes, &Limits::default())?)?
+                        }
+                        OutputSize::Full => {
+                            pipeline.run_full(&decode_image(&frame.bytes, &Limits::default())?)?
+                        }
+                    };
                     latencies.push(t0.elapsed());
                 }
                 Ok(Tally {
@@ -438,13 +491,13 @@ async fn core_stage(
 /// `clients` concurrent HTTP clients, each posting frames one after another (keep-alive).
 async fn http_stage(
     addr: SocketAddr,
-    frames: &Arc<Vec<Frame>>,
+    frames: &Arc<Workload>,
     clients: usize,
     per_client: usize,
     cap: Duration,
 ) -> anyhow::Result<Stage> {
     let started = Instant::now();
-    let url = format!("http://{addr}/derain");
+    let url = format!("http://{addr}/derain?{}", frames.size_query());
     let tasks: Vec<_> = (0..clients)
         .map(|client_index| {
             let frames = Arc::clone(frames);
@@ -457,7 +510,7 @@ async fn http_stage(
                         break;
                     }
                     let t0 = Instant::now();
-                    let frame = &frames[(i + client_index) % frames.len()];
+                    let frame = frames.frame(i + client_index);
                     let sent = client
                         .post(&url)
                         .header("content-type", frame.content_type)
@@ -485,7 +538,7 @@ async fn http_stage(
 /// flight while reading results; latency is send → result.
 async fn ws_stage(
     addr: SocketAddr,
-    frames: &Arc<Vec<Frame>>,
+    frames: &Arc<Workload>,
     streams: usize,
     per_stream: usize,
     window: usize,
@@ -513,15 +566,18 @@ async fn ws_stage(
 
 async fn run_ws_stream(
     addr: SocketAddr,
-    frames: Arc<Vec<Frame>>,
+    frames: Arc<Workload>,
     offset: usize,
     count: usize,
     window: usize,
     started: Instant,
     cap: Duration,
 ) -> anyhow::Result<Tally> {
-    let (socket, _) =
-        tokio_tungstenite::connect_async(format!("ws://{addr}/stream?policy=all")).await?;
+    let (socket, _) = tokio_tungstenite::connect_async(format!(
+        "ws://{addr}/stream?policy=all&{}",
+        frames.size_query()
+    ))
+    .await?;
     let (mut sink, mut source) = socket.split();
     // Send times of the frames whose results are still due, oldest first. Its capacity is the
     // window: the sender waits for a free slot before sending, and a slot frees when the
@@ -537,7 +593,7 @@ async fn run_ws_stream(
                 break;
             };
             slot.send(Instant::now());
-            let frame = frames[(i + offset) % frames.len()].bytes.clone();
+            let frame = frames.frame(i + offset).bytes.clone();
             if sink.send(Message::binary(frame)).await.is_err() {
                 break;
             }
@@ -588,7 +644,7 @@ async fn run_ws_stream(
 /// Keeps `streams` streams busy for `duration`, printing resident memory every 10 s.
 async fn soak(
     addr: SocketAddr,
-    frames: &Arc<Vec<Frame>>,
+    frames: &Arc<Workload>,
     streams: usize,
     window: usize,
     duration: Duration,
@@ -694,6 +750,32 @@ mod tests {
         }
         let jpeg = &synthetic_frames(64, 64, 1, FrameFormat::Jpeg).unwrap()[0].bytes;
         assert_eq!(&jpeg[..2], &[0xFF, 0xD8], "a JPEG starts with SOI");
+    }
+
+    #[test]
+    fn the_output_queries_are_what_the_routes_read() {
+        use axum::extract::Query;
+        use axum::http::Uri;
+        use derain_server::routes::{derain::DerainQuery, stream::StreamQuery};
+
+        let uri = |text: String| -> Uri { text.parse().unwrap() };
+        for output in [OutputArg::Square, OutputArg::Full] {
+            let workload = Workload {
+                frames: Vec::new(),
+                output: output.into(),
+            };
+            let query = workload.size_query();
+            let post = uri(format!("/derain?{query}"));
+            assert!(Query::<DerainQuery>::try_from_uri(&post).is_ok(), "{post}");
+            let stream = uri(format!("/stream?policy=all&{query}"));
+            assert!(
+                Query::<StreamQuery>::try_from_uri(&stream).is_ok(),
+                "{stream}"
+            );
+        }
+        // the routes do refuse a size they do not know, so the check above can fail
+        let unknown = uri("/derain?size=half".to_owned());
+        assert!(Query::<DerainQuery>::try_from_uri(&unknown).is_err());
     }
 
     #[test]

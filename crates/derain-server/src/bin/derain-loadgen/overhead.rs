@@ -16,7 +16,7 @@ use anyhow::bail;
 use derain_core::Pipeline;
 use derain_server::frame::FrameTimings;
 
-use crate::{core_stage, http_stage, Frame};
+use crate::{core_stage, http_stage, Workload};
 
 /// One HTTP frame's time: the server's own account of it (`server-timing`, ms) and the rest of
 /// what the client waited.
@@ -79,7 +79,7 @@ fn median(values: &mut [f64]) -> f64 {
 pub async fn overhead_rounds(
     pipeline: &Arc<Pipeline>,
     addr: SocketAddr,
-    frames: &Arc<Vec<Frame>>,
+    frames: &Arc<Workload>,
     per_round: usize,
     rounds: usize,
     cap: Duration,
