@@ -99,13 +99,22 @@ pub fn tile_weights(side: u32) -> Vec<f32> {
 /// leaves) kept in f64, so no error builds up along the plane: the fit subtracts means (a
 /// variance) next to a small regulariser. Along a row the sums of all `channels` advance
 /// together; down the columns whole rows do, so both passes vectorise.
-fn box_mean(plane: &mut [f32], size: usize, channels: usize, radius: usize, out: &mut Vec<f32>) {
+fn box_mean(plane: &mut [f32], window: BoxWindow, out: &mut Vec<f32>) {
     #[cfg(target_arch = "x86_64")]
     if host_has_avx2_fma() {
         // SAFETY: the CPU has AVX2 and FMA.
-        return unsafe { box_mean_avx2(plane, size, channels, radius, out) };
+        return unsafe { box_mean_avx2(plane, window, out) };
     }
-    box_mean_loops(plane, size, channels, radius, out)
+    box_mean_loops(plane, window, out)
+}
+
+/// A [`box_mean`]'s plane and window: `size` × `size` pixels of `channels` values, windows of
+/// (2·`radius` + 1)² pixels.
+#[derive(Debug, Clone, Copy)]
+struct BoxWindow {
+    size: usize,
+    channels: usize,
+    radius: usize,
 }
 
 /// [`box_mean`] compiled for AVX2: four f64 sums a register, where x86-64's baseline SSE2 holds
@@ -115,26 +124,19 @@ fn box_mean(plane: &mut [f32], size: usize, channels: usize, radius: usize, out:
 /// The CPU must have AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn box_mean_avx2(
-    plane: &mut [f32],
-    size: usize,
-    channels: usize,
-    radius: usize,
-    out: &mut Vec<f32>,
-) {
-    box_mean_loops(plane, size, channels, radius, out)
+unsafe fn box_mean_avx2(plane: &mut [f32], window: BoxWindow, out: &mut Vec<f32>) {
+    box_mean_loops(plane, window, out)
 }
 
 #[inline(always)]
-fn box_mean_loops(
-    plane: &mut [f32],
-    size: usize,
-    channels: usize,
-    radius: usize,
-    out: &mut Vec<f32>,
-) {
+fn box_mean_loops(plane: &mut [f32], window: BoxWindow, out: &mut Vec<f32>) {
+    let BoxWindow {
+        size,
+        channels,
+        radius,
+    } = window;
     let stride = size * channels;
-    let window = |i: usize| (i.saturating_sub(radius), (i + radius + 1).min(size));
+    let span = |i: usize| (i.saturating_sub(radius), (i + radius + 1).min(size));
     // along each row, in place (each row is read whole before it is written)
     let mut sums = vec![0.0f64; channels];
     let mut row = vec![0.0f32; stride];
@@ -143,7 +145,7 @@ fn box_mean_loops(
         sums.fill(0.0);
         let (mut entered, mut left) = (0, 0);
         for (x, mean) in values.chunks_exact_mut(channels).enumerate() {
-            let (first, end) = window(x);
+            let (first, end) = span(x);
             if end == entered + 1 && first == left + 1 {
                 // inside the row: one pixel enters, one leaves
                 let (new, old) = (
@@ -154,22 +156,10 @@ fn box_mean_loops(
                     *s += f64::from(n) - f64::from(o);
                 }
             } else {
-                for pixel in row[entered * channels..end * channels].chunks_exact(channels) {
-                    sums.iter_mut()
-                        .zip(pixel)
-                        .for_each(|(s, &v)| *s += f64::from(v));
-                }
-                for pixel in row[left * channels..first * channels].chunks_exact(channels) {
-                    sums.iter_mut()
-                        .zip(pixel)
-                        .for_each(|(s, &v)| *s -= f64::from(v));
-                }
+                slide(&mut sums, &row, channels, (entered, end), (left, first));
             }
             (entered, left) = (end, first);
-            let scale = 1.0 / (end - first) as f64;
-            mean.iter_mut()
-                .zip(&sums)
-                .for_each(|(m, s)| *m = (s * scale) as f32);
+            write_means(mean, &sums, end - first);
         }
     }
     // down the columns, into `out` (every value is written: only a longer `out` is filled first)
@@ -177,24 +167,43 @@ fn box_mean_loops(
     let mut sums = vec![0.0f64; stride];
     let (mut entered, mut left) = (0, 0);
     for (y, means) in out.chunks_exact_mut(stride).enumerate() {
-        let (top, bottom) = window(y);
-        for values in plane[entered * stride..bottom * stride].chunks_exact(stride) {
-            sums.iter_mut()
-                .zip(values)
-                .for_each(|(s, &v)| *s += f64::from(v));
-        }
-        for values in plane[left * stride..top * stride].chunks_exact(stride) {
-            sums.iter_mut()
-                .zip(values)
-                .for_each(|(s, &v)| *s -= f64::from(v));
-        }
+        let (top, bottom) = span(y);
+        slide(&mut sums, plane, stride, (entered, bottom), (left, top));
         (entered, left) = (bottom, top);
-        let scale = 1.0 / (bottom - top) as f64;
-        means
-            .iter_mut()
-            .zip(&sums)
-            .for_each(|(m, s)| *m = (s * scale) as f32);
+        write_means(means, &sums, bottom - top);
     }
+}
+
+/// Moves a window's `sums` (one per value of a run of `width`): the runs `entering.0..entering.1`
+/// of `values` are added, the runs `leaving.0..leaving.1` taken away.
+#[inline(always)]
+fn slide(
+    sums: &mut [f64],
+    values: &[f32],
+    width: usize,
+    entering: (usize, usize),
+    leaving: (usize, usize),
+) {
+    for run in values[entering.0 * width..entering.1 * width].chunks_exact(width) {
+        sums.iter_mut()
+            .zip(run)
+            .for_each(|(s, &v)| *s += f64::from(v));
+    }
+    for run in values[leaving.0 * width..leaving.1 * width].chunks_exact(width) {
+        sums.iter_mut()
+            .zip(run)
+            .for_each(|(s, &v)| *s -= f64::from(v));
+    }
+}
+
+/// `means` = `sums` over a window of `count`.
+#[inline(always)]
+fn write_means(means: &mut [f32], sums: &[f64], count: usize) {
+    let scale = 1.0 / count as f64;
+    means
+        .iter_mut()
+        .zip(sums)
+        .for_each(|(m, s)| *m = (s * scale) as f32);
 }
 
 /// The guided fit's working planes, kept per thread between frames: a 256² fit holds 6 MB of
@@ -246,7 +255,15 @@ pub fn guided_coefficients(
             moments.extend_from_slice(&[i[0] * q[0], i[1] * q[1], i[2] * q[2]]);
             moments.extend_from_slice(&[i[0] * i[0], i[1] * i[1], i[2] * i[2]]);
         }
-        box_mean(moments, size, 12, radius, &mut scratch.means);
+        box_mean(
+            moments,
+            BoxWindow {
+                size,
+                channels: 12,
+                radius,
+            },
+            &mut scratch.means,
+        );
         // each window's fit, a and b side by side for the second pass
         let fits = &mut scratch.fits;
         fits.clear();
@@ -261,7 +278,15 @@ pub fn guided_coefficients(
             }
             fits.extend_from_slice(&ab);
         }
-        box_mean(fits, size, 6, radius, &mut scratch.means);
+        box_mean(
+            fits,
+            BoxWindow {
+                size,
+                channels: 6,
+                radius,
+            },
+            &mut scratch.means,
+        );
         let (mut a, mut b) = (
             Vec::with_capacity(fits.len() / 2),
             Vec::with_capacity(fits.len() / 2),
@@ -462,9 +487,14 @@ impl FullFrame {
                 let span = side * 3;
                 let (a0, a1) = (&a[y0 * span..][..span], &a[y1 * span..][..span]);
                 let (b0, b1) = (&b[y0 * span..][..span], &b[y1 * span..][..span]);
-                let pixels = &camera[(y * width + left) * 3..][..span];
-                let sums = &mut row[left * 3..][..span];
-                add_square_row(sums, pixels, (a0, a1), (b0, b1), wy, weight);
+                let square_row = SquareRow {
+                    pixels: &camera[(y * width + left) * 3..][..span],
+                    a: (a0, a1),
+                    b: (b0, b1),
+                    wy,
+                    weight,
+                };
+                add_square_row(&mut row[left * 3..][..span], &square_row);
             }
             to_levels(out_row, &row);
         }
@@ -472,22 +502,24 @@ impl FullFrame {
     }
 }
 
-/// One square's part of a camera row: `sums += weight · (a·pixel + b)`, `a` and `b` mixed from
-/// the square's two map rows around the camera row by `wy`.
-fn add_square_row(
-    sums: &mut [f32],
-    pixels: &[u8],
-    a: (&[f32], &[f32]),
-    b: (&[f32], &[f32]),
+/// One square's part of a camera row: the row's pixels under the square, the square's two map
+/// rows around it (`a`, `b`; [`FullFrame::columns`]), mixed by `wy`, and the row's weight.
+struct SquareRow<'a> {
+    pixels: &'a [u8],
+    a: (&'a [f32], &'a [f32]),
+    b: (&'a [f32], &'a [f32]),
     wy: f32,
     weight: f32,
-) {
+}
+
+/// `sums += weight · (a·pixel + b)` along the row.
+fn add_square_row(sums: &mut [f32], row: &SquareRow) {
     #[cfg(target_arch = "x86_64")]
     if host_has_avx2_fma() {
         // SAFETY: the CPU has AVX2 and FMA.
-        return unsafe { add_square_row_avx2(sums, pixels, a, b, wy, weight) };
+        return unsafe { add_square_row_avx2(sums, row) };
     }
-    add_square_row_loop(sums, pixels, a, b, wy, weight)
+    add_square_row_loop(sums, row)
 }
 
 /// [`add_square_row`] compiled for AVX2 (eight lanes, not SSE2's four; no fused multiply-adds,
@@ -497,26 +529,19 @@ fn add_square_row(
 /// The CPU must have AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn add_square_row_avx2(
-    sums: &mut [f32],
-    pixels: &[u8],
-    a: (&[f32], &[f32]),
-    b: (&[f32], &[f32]),
-    wy: f32,
-    weight: f32,
-) {
-    add_square_row_loop(sums, pixels, a, b, wy, weight)
+unsafe fn add_square_row_avx2(sums: &mut [f32], row: &SquareRow) {
+    add_square_row_loop(sums, row)
 }
 
 #[inline(always)]
-fn add_square_row_loop(
-    sums: &mut [f32],
-    pixels: &[u8],
-    (a0, a1): (&[f32], &[f32]),
-    (b0, b1): (&[f32], &[f32]),
-    wy: f32,
-    weight: f32,
-) {
+fn add_square_row_loop(sums: &mut [f32], row: &SquareRow) {
+    let SquareRow {
+        pixels,
+        a: (a0, a1),
+        b: (b0, b1),
+        wy,
+        weight,
+    } = *row;
     for (((sum, &pixel), (&a0, &a1)), (&b0, &b1)) in sums
         .iter_mut()
         .zip(pixels)
@@ -588,14 +613,19 @@ mod tests {
 
     #[test]
     fn box_means_of_a_constant_are_the_constant_up_to_the_edges() {
-        let mut plane = vec![0.5f32; 64];
-        box_mean(&mut plane, 8, 1, 3, &mut Vec::new());
-        assert!(plane.iter().all(|v| (v - 0.5).abs() < 1e-6));
+        let mut mean = Vec::new();
+        let window = |radius| BoxWindow {
+            size: 8,
+            channels: 1,
+            radius,
+        };
+        box_mean(&mut vec![0.5f32; 64], window(3), &mut mean);
+        assert_eq!(mean.len(), 64);
+        assert!(mean.iter().all(|v| (v - 0.5).abs() < 1e-6));
         // a single bright pixel spreads over its window only
         let mut spike = vec![0.0f32; 64];
         spike[0] = 1.0;
-        let mut mean = Vec::new();
-        box_mean(&mut spike, 8, 1, 1, &mut mean);
+        box_mean(&mut spike, window(1), &mut mean);
         assert!((mean[0] - 0.25).abs() < 1e-6); // the corner window holds 2x2 pixels
         assert_eq!(mean[3 * 8 + 3], 0.0);
     }
@@ -608,7 +638,16 @@ mod tests {
             .collect();
         for radius in [0, 1, 3, 12] {
             let mut fast = Vec::new();
-            box_mean(&mut plane.clone(), size, channels, radius, &mut fast);
+            box_mean(
+                &mut plane.clone(),
+                BoxWindow {
+                    size,
+                    channels,
+                    radius,
+                },
+                &mut fast,
+            );
+            assert_eq!(fast.len(), plane.len());
             for (k, got) in fast.iter().enumerate() {
                 let (y, x, c) = (k / (size * channels), k / channels % size, k % channels);
                 let (ys, xs) = (
@@ -632,8 +671,13 @@ mod tests {
             .map(|k| ((k * 7919) % 1009) as f32 / 1009.0)
             .collect();
         let (mut fast, mut portable) = (Vec::new(), Vec::new());
-        box_mean(&mut plane.clone(), size, channels, radius, &mut fast);
-        box_mean_loops(&mut plane.clone(), size, channels, radius, &mut portable);
+        let window = BoxWindow {
+            size,
+            channels,
+            radius,
+        };
+        box_mean(&mut plane.clone(), window, &mut fast);
+        box_mean_loops(&mut plane.clone(), window, &mut portable);
         assert_eq!(fast, portable);
 
         let n = 101;
@@ -646,9 +690,15 @@ mod tests {
             .collect();
         let pixels: Vec<u8> = (0..n).map(|k| (k * 53 % 256) as u8).collect();
         let (mut fast, mut portable) = (vec![0.1f32; n], vec![0.1f32; n]);
-        let (a, b) = ((&maps[0][..], &maps[1][..]), (&maps[2][..], &maps[3][..]));
-        add_square_row(&mut fast, &pixels, a, b, 0.3, 0.7);
-        add_square_row_loop(&mut portable, &pixels, a, b, 0.3, 0.7);
+        let row = SquareRow {
+            pixels: &pixels,
+            a: (&maps[0], &maps[1]),
+            b: (&maps[2], &maps[3]),
+            wy: 0.3,
+            weight: 0.7,
+        };
+        add_square_row(&mut fast, &row);
+        add_square_row_loop(&mut portable, &row);
         assert_eq!(fast, portable);
 
         let levels: Vec<f32> = (0..n).map(|k| k as f32 / 80.0 - 0.1).collect();
