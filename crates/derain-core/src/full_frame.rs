@@ -206,6 +206,9 @@ fn write_means(means: &mut [f32], sums: &[f64], count: usize) {
         .for_each(|(m, s)| *m = (s * scale) as f32);
 }
 
+/// The most map values a thread keeps between frames (32 MiB of them: a 4K camera's).
+const COLUMNS_KEPT: usize = 8 << 20;
+
 /// The guided fit's working planes, kept per thread between frames: a 256² fit holds 6 MB of
 /// them, which fresh each time cost more in page faults than the arithmetic.
 #[derive(Default)]
@@ -217,8 +220,8 @@ struct FitScratch {
 
 thread_local! {
     static FIT_SCRATCH: RefCell<FitScratch> = RefCell::new(FitScratch::default());
-    /// [`FullFrame::finish`]'s maps of every square in camera columns (9 MB for 1280×720), kept
-    /// at the largest frame the thread has assembled.
+    /// [`FullFrame::finish`]'s maps of every square in camera columns (9 MB for 1280×720, 27 MB
+    /// for 3840×2160), kept between frames up to [`COLUMNS_KEPT`] values.
     static COLUMNS_SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
@@ -459,7 +462,12 @@ impl FullFrame {
                 columns.push((&*a, &*b));
                 free = rest;
             }
-            self.assemble(frame, &columns)
+            let out = self.assemble(frame, &columns);
+            if needed > COLUMNS_KEPT {
+                // a frame far past a camera's (36 megapixels: 60 MB of maps): not kept per thread
+                *scratch = Vec::new();
+            }
+            out
         })
     }
 
