@@ -83,6 +83,41 @@ async fn png_in_png_out_with_the_cores_angles() {
     );
 }
 
+/// A mono camera (IR, or a grey JPEG) is derained as its grey repeated in R, G and B: the square
+/// and the whole frame are exactly what the core gives the RGB frame of those values.
+#[tokio::test]
+async fn a_grey_frame_is_derained_as_its_grey_in_every_channel() {
+    use derain_core::image::{DynamicImage, GrayImage, Luma};
+    let server = TestServer::plain().await;
+    let grey = GrayImage::from_fn(400, 300, |x, y| Luma([((x * 7 + y * 3) % 251) as u8]));
+    let as_rgb = DynamicImage::ImageLuma8(grey.clone()).to_rgb8();
+    let mut body = Vec::new();
+    DynamicImage::ImageLuma8(grey)
+        .write_to(&mut std::io::Cursor::new(&mut body), ImageFormat::Png)
+        .unwrap();
+    let want = expected(&encode(&as_rgb, ImageFormat::Png));
+    let full = (pipeline().derainer())
+        .derain_full(&DynamicImage::ImageRgb8(as_rgb))
+        .unwrap();
+    for (query, pixels) in [("", want.derained), ("?size=full", full)] {
+        let response = Client::new()
+            .post(server.url(&format!("/derain{query}")))
+            .header(CONTENT_TYPE, "image/png")
+            .body(body.clone())
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(response.status(), StatusCode::OK, "{query}");
+        assert_eq!(
+            header_f32(&response, "x-steering-raw-deg"),
+            want.steering_raw_deg
+        );
+        let bytes = response.bytes().await.unwrap();
+        let returned = derain_core::image::load_from_memory(&bytes).unwrap();
+        assert_eq!(returned.to_rgb8(), pixels, "{query}");
+    }
+}
+
 #[tokio::test]
 async fn size_full_answers_the_whole_frame_at_its_own_size() {
     let server = TestServer::plain().await;
