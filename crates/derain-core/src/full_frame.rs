@@ -243,6 +243,9 @@ pub fn guided_coefficients(
             target.height()
         )));
     }
+    if size == 0 {
+        return Ok((Vec::new(), Vec::new()));
+    }
     let radius = radius as usize;
     FIT_SCRATCH.with(|scratch| {
         let scratch = &mut *scratch.borrow_mut();
@@ -367,6 +370,11 @@ impl FullFrame {
                 self.height
             )));
         }
+        if prepared.width() == 0 {
+            return Err(Error::invalid_input(
+                "the contract's frame of a square is empty",
+            ));
+        }
         let (a, b) = guided_coefficients(prepared, derained, GUIDE_RADIUS, GUIDE_EPS)?;
         let side = tile.width as usize;
         let size = prepared.width() as usize;
@@ -443,6 +451,9 @@ impl FullFrame {
                 self.width,
                 self.height
             )));
+        }
+        if self.width == 0 || self.height == 0 {
+            return Ok(RgbImage::new(self.width, self.height));
         }
         COLUMNS_SCRATCH.with(|scratch| {
             let scratch = &mut *scratch.borrow_mut();
@@ -803,6 +814,10 @@ mod tests {
         assert!(a.iter().all(|&v| (v - 1.0).abs() < 0.01));
         assert!(b.iter().all(|&v| v.abs() < 0.01));
         assert!(guided_coefficients(&frame, &textured(16, 1), 2, 1e-6).is_err());
+        // an empty frame has an empty fit, not a panic
+        let empty = RgbImage::new(0, 0);
+        let (a, b) = guided_coefficients(&empty, &empty, 2, 1e-6).unwrap();
+        assert!(a.is_empty() && b.is_empty());
     }
 
     #[test]
@@ -847,6 +862,11 @@ mod tests {
         assert!(full.add(outside, &frame, &frame).is_err());
         full.add(tiles(64, 64)[0], &frame, &frame).unwrap();
         assert!(full.finish(&textured(32, 2)).is_err());
+        // empty squares and frames are refused or empty, never a panic
+        let empty = RgbImage::new(0, 0);
+        assert!(full.add(tiles(64, 64)[0], &empty, &empty).is_err());
+        let nothing = FullFrame::new(0, 0);
+        assert_eq!(nothing.finish(&empty).unwrap().dimensions(), (0, 0));
     }
 
     #[test]
