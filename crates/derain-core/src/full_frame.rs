@@ -136,74 +136,48 @@ fn box_mean_loops(plane: &mut [f32], window: BoxWindow, out: &mut Vec<f32>) {
         radius,
     } = window;
     let stride = size * channels;
-    let span = |i: usize| (i.saturating_sub(radius), (i + radius + 1).min(size));
+    debug_assert_eq!(plane.len(), stride * size);
     // along each row, in place (each row is read whole before it is written)
-    let mut sums = vec![0.0f64; channels];
     let mut row = vec![0.0f32; stride];
     for values in plane.chunks_exact_mut(stride) {
         row.copy_from_slice(values);
-        sums.fill(0.0);
-        let (mut entered, mut left) = (0, 0);
-        for (x, mean) in values.chunks_exact_mut(channels).enumerate() {
-            let (first, end) = span(x);
-            if end == entered + 1 && first == left + 1 {
-                // inside the row: one pixel enters, one leaves
-                let (new, old) = (
-                    &row[entered * channels..][..channels],
-                    &row[left * channels..][..channels],
-                );
-                for ((s, &n), &o) in sums.iter_mut().zip(new).zip(old) {
-                    *s += f64::from(n) - f64::from(o);
-                }
-            } else {
-                slide(&mut sums, &row, channels, (entered, end), (left, first));
-            }
-            (entered, left) = (end, first);
-            write_means(mean, &sums, end - first);
-        }
+        window_means(&row, channels, radius, values);
     }
-    // down the columns, into `out` (every value is written: only a longer `out` is filled first)
+    // down the columns, whole rows at a time, into `out` (every value is written: only a
+    // longer `out` is filled first)
     out.resize(plane.len(), 0.0);
-    let mut sums = vec![0.0f64; stride];
+    window_means(plane, stride, radius, out);
+}
+
+/// `values` as consecutive runs of `width`, each replaced in `means` by the mean of the runs in
+/// its window (the `radius` runs on either side, fewer at the ends), value by value: a running
+/// f64 sum that each run enters and leaves once.
+#[inline(always)]
+fn window_means(values: &[f32], width: usize, radius: usize, means: &mut [f32]) {
+    let count = values.len() / width;
+    let runs = |range: std::ops::Range<usize>| {
+        values[range.start * width..range.end * width].chunks_exact(width)
+    };
+    let mut sums = vec![0.0f64; width];
     let (mut entered, mut left) = (0, 0);
-    for (y, means) in out.chunks_exact_mut(stride).enumerate() {
-        let (top, bottom) = span(y);
-        slide(&mut sums, plane, stride, (entered, bottom), (left, top));
-        (entered, left) = (bottom, top);
-        write_means(means, &sums, bottom - top);
+    for (i, mean) in means.chunks_exact_mut(width).enumerate() {
+        let (first, end) = (i.saturating_sub(radius), (i + radius + 1).min(count));
+        for run in runs(entered..end) {
+            sums.iter_mut()
+                .zip(run)
+                .for_each(|(s, &v)| *s += f64::from(v));
+        }
+        for run in runs(left..first) {
+            sums.iter_mut()
+                .zip(run)
+                .for_each(|(s, &v)| *s -= f64::from(v));
+        }
+        (entered, left) = (end, first);
+        let scale = 1.0 / (end - first) as f64;
+        mean.iter_mut()
+            .zip(&sums)
+            .for_each(|(m, s)| *m = (s * scale) as f32);
     }
-}
-
-/// Moves a window's `sums` (one per value of a run of `width`): the runs `entering.0..entering.1`
-/// of `values` are added, the runs `leaving.0..leaving.1` taken away.
-#[inline(always)]
-fn slide(
-    sums: &mut [f64],
-    values: &[f32],
-    width: usize,
-    entering: (usize, usize),
-    leaving: (usize, usize),
-) {
-    for run in values[entering.0 * width..entering.1 * width].chunks_exact(width) {
-        sums.iter_mut()
-            .zip(run)
-            .for_each(|(s, &v)| *s += f64::from(v));
-    }
-    for run in values[leaving.0 * width..leaving.1 * width].chunks_exact(width) {
-        sums.iter_mut()
-            .zip(run)
-            .for_each(|(s, &v)| *s -= f64::from(v));
-    }
-}
-
-/// `means` = `sums` over a window of `count`.
-#[inline(always)]
-fn write_means(means: &mut [f32], sums: &[f64], count: usize) {
-    let scale = 1.0 / count as f64;
-    means
-        .iter_mut()
-        .zip(sums)
-        .for_each(|(m, s)| *m = (s * scale) as f32);
 }
 
 /// The most map values a thread keeps between frames (32 MiB of them: a 4K camera's).
@@ -443,6 +417,12 @@ impl FullFrame {
     /// A row at a time: each square's two map rows around it are mixed and applied to the row's
     /// pixels in one pass of whole rows, which the compiler vectorises.
     pub fn finish(&self, frame: &RgbImage) -> Result<RgbImage> {
+        self.finish_with(frame, FullFrame::assemble)
+    }
+
+    /// [`FullFrame::finish`] with the rows assembled by `assemble` (the tests pass the portable
+    /// loops).
+    fn finish_with(&self, frame: &RgbImage, assemble: Assemble) -> Result<RgbImage> {
         if frame.dimensions() != (self.width, self.height) {
             return Err(Error::invalid_input(format!(
                 "the frame is {}x{}, its squares were cut from {}x{}",
@@ -473,17 +453,39 @@ impl FullFrame {
                 columns.push((&*a, &*b));
                 free = rest;
             }
-            let out = self.assemble(frame, &columns);
+            let out = assemble(self, frame, &columns);
             if needed > COLUMNS_KEPT {
                 // a frame far past a camera's (36 megapixels: 60 MB of maps): not kept per thread
                 *scratch = Vec::new();
             }
-            out
+            Ok(out)
         })
     }
 
-    /// The rows of the frame from each square's [`FullFrame::columns`] maps.
-    fn assemble(&self, frame: &RgbImage, columns: &[(&[f32], &[f32])]) -> Result<RgbImage> {
+    /// The rows of the frame from each square's [`FullFrame::columns`] maps, compiled for AVX2
+    /// where the CPU has it.
+    fn assemble(&self, frame: &RgbImage, columns: &[(&[f32], &[f32])]) -> RgbImage {
+        #[cfg(target_arch = "x86_64")]
+        if host_has_avx2_fma() {
+            // SAFETY: the CPU has AVX2 and FMA.
+            return unsafe { self.assemble_avx2(frame, columns) };
+        }
+        self.assemble_rows(frame, columns)
+    }
+
+    /// [`FullFrame::assemble`] compiled for AVX2: eight lanes a row loop, not SSE2's four. No
+    /// multiply-adds are fused, so the frame is the portable loops' to the bit.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn assemble_avx2(&self, frame: &RgbImage, columns: &[(&[f32], &[f32])]) -> RgbImage {
+        self.assemble_rows(frame, columns)
+    }
+
+    #[inline(always)]
+    fn assemble_rows(&self, frame: &RgbImage, columns: &[(&[f32], &[f32])]) -> RgbImage {
         let width = self.width as usize;
         let camera = frame.as_raw();
         let mut out = RgbImage::new(self.width, self.height);
@@ -517,9 +519,12 @@ impl FullFrame {
             }
             to_levels(out_row, &row);
         }
-        Ok(out)
+        out
     }
 }
+
+/// How [`FullFrame::finish_with`] assembles the rows.
+type Assemble = fn(&FullFrame, &RgbImage, &[(&[f32], &[f32])]) -> RgbImage;
 
 /// One square's part of a camera row: the row's pixels under the square, the square's two map
 /// rows around it (`a`, `b`; [`FullFrame::columns`]), mixed by `wy`, and the row's weight.
@@ -532,28 +537,8 @@ struct SquareRow<'a> {
 }
 
 /// `sums += weight · (a·pixel + b)` along the row.
-fn add_square_row(sums: &mut [f32], row: &SquareRow) {
-    #[cfg(target_arch = "x86_64")]
-    if host_has_avx2_fma() {
-        // SAFETY: the CPU has AVX2 and FMA.
-        return unsafe { add_square_row_avx2(sums, row) };
-    }
-    add_square_row_loop(sums, row)
-}
-
-/// [`add_square_row`] compiled for AVX2 (eight lanes, not SSE2's four; no fused multiply-adds,
-/// so to the bit the portable loop's result).
-///
-/// # Safety
-/// The CPU must have AVX2 and FMA.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn add_square_row_avx2(sums: &mut [f32], row: &SquareRow) {
-    add_square_row_loop(sums, row)
-}
-
 #[inline(always)]
-fn add_square_row_loop(sums: &mut [f32], row: &SquareRow) {
+fn add_square_row(sums: &mut [f32], row: &SquareRow) {
     let SquareRow {
         pixels,
         a: (a0, a1),
@@ -575,27 +560,8 @@ fn add_square_row_loop(sums: &mut [f32], row: &SquareRow) {
 
 /// A row of levels as 8-bit values: clamped, then rounded half up (exact for the non-negative
 /// values left).
-fn to_levels(out: &mut [u8], levels: &[f32]) {
-    #[cfg(target_arch = "x86_64")]
-    if host_has_avx2_fma() {
-        // SAFETY: the CPU has AVX2 and FMA.
-        return unsafe { to_levels_avx2(out, levels) };
-    }
-    to_levels_loop(out, levels)
-}
-
-/// [`to_levels`] compiled for AVX2.
-///
-/// # Safety
-/// The CPU must have AVX2 and FMA.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn to_levels_avx2(out: &mut [u8], levels: &[f32]) {
-    to_levels_loop(out, levels)
-}
-
 #[inline(always)]
-fn to_levels_loop(out: &mut [u8], levels: &[f32]) {
+fn to_levels(out: &mut [u8], levels: &[f32]) {
     for (value, level) in out.iter_mut().zip(levels) {
         *value = (level.clamp(0.0, 1.0) * 255.0 + 0.5) as u8;
     }
@@ -699,33 +665,12 @@ mod tests {
         box_mean_loops(&mut plane.clone(), window, &mut portable);
         assert_eq!(fast, portable);
 
+        // the assembly's loops, on whole frames: `the_row_assembly_is_the_pixel_by_pixel_definition`
         let n = 101;
-        let maps: Vec<Vec<f32>> = (0..4)
-            .map(|m| {
-                (0..n)
-                    .map(|k| ((k * 31 + m * 17) % 97) as f32 / 300.0)
-                    .collect()
-            })
-            .collect();
-        let pixels: Vec<u8> = (0..n).map(|k| (k * 53 % 256) as u8).collect();
-        let (mut fast, mut portable) = (vec![0.1f32; n], vec![0.1f32; n]);
-        let row = SquareRow {
-            pixels: &pixels,
-            a: (&maps[0], &maps[1]),
-            b: (&maps[2], &maps[3]),
-            wy: 0.3,
-            weight: 0.7,
-        };
-        add_square_row(&mut fast, &row);
-        add_square_row_loop(&mut portable, &row);
-        assert_eq!(fast, portable);
-
         let levels: Vec<f32> = (0..n).map(|k| k as f32 / 80.0 - 0.1).collect();
-        let (mut fast, mut portable) = (vec![0u8; n], vec![0u8; n]);
-        to_levels(&mut fast, &levels);
-        to_levels_loop(&mut portable, &levels);
-        assert_eq!(fast, portable);
-        assert_eq!((portable[0], portable[n - 1]), (0, 255));
+        let mut bytes = vec![0u8; n];
+        to_levels(&mut bytes, &levels);
+        assert_eq!((bytes[0], bytes[n - 1]), (0, 255));
     }
 
     /// The assembly written pixel by pixel from its definition: every square holding the pixel,
@@ -786,6 +731,9 @@ mod tests {
                 full.add(tile, &prepared, &derained).unwrap();
             }
             let rows = full.finish(&camera).unwrap();
+            // the AVX2 build of the row loops, where the CPU has it, is the portable one's frame
+            let portable = full.finish_with(&camera, FullFrame::assemble_rows).unwrap();
+            assert_eq!(rows, portable, "{width}x{height}");
             let pixels = assembled_pixel_by_pixel(&full, &camera);
             let worst = rows
                 .as_raw()
