@@ -717,35 +717,44 @@ mod tests {
             let camera = RgbImage::from_fn(width, height, |x, y| {
                 image::Rgb([(x * 3 + y) as u8, (y * 5 + 7) as u8, ((x * y) % 251) as u8])
             });
-            let mut full = FullFrame::new(width, height);
-            for (k, tile) in tiles(width, height).into_iter().enumerate() {
-                let prepared = crate::resize::resize(
-                    &camera,
-                    tile,
-                    24,
-                    24,
-                    crate::contract::ResizeFilter::Triangle,
-                )
-                .unwrap();
-                let derained = textured(24, k as u32);
-                full.add(tile, &prepared, &derained).unwrap();
-            }
+            let full = squares_of(&camera, 24, |k, _| textured(24, k as u32));
             let rows = full.finish(&camera).unwrap();
             // the AVX2 build of the row loops, where the CPU has it, is the portable one's frame
             let portable = full.finish_with(&camera, FullFrame::assemble_rows).unwrap();
             assert_eq!(rows, portable, "{width}x{height}");
             let pixels = assembled_pixel_by_pixel(&full, &camera);
-            let worst = rows
-                .as_raw()
-                .iter()
-                .zip(pixels.as_raw())
-                .map(|(a, b)| a.abs_diff(*b))
-                .max();
+            let worst = largest_difference(&rows, &pixels);
             assert!(
                 worst <= Some(1),
                 "{width}x{height}: largest difference {worst:?}"
             );
         }
+    }
+
+    /// The squares of `camera`, each prepared at `size` (triangle filter) and given the output
+    /// `network` makes of it (from the square's index and its prepared frame).
+    fn squares_of(
+        camera: &RgbImage,
+        size: u32,
+        network: impl Fn(usize, &RgbImage) -> RgbImage,
+    ) -> FullFrame {
+        let mut full = FullFrame::new(camera.width(), camera.height());
+        for (k, tile) in tiles(camera.width(), camera.height())
+            .into_iter()
+            .enumerate()
+        {
+            let filter = crate::contract::ResizeFilter::Triangle;
+            let prepared = crate::resize::resize(camera, tile, size, size, filter).unwrap();
+            full.add(tile, &prepared, &network(k, &prepared)).unwrap();
+        }
+        full
+    }
+
+    /// The largest difference of two frames' values, in levels (None for empty frames).
+    fn largest_difference(a: &RgbImage, b: &RgbImage) -> Option<u8> {
+        assert_eq!(a.dimensions(), b.dimensions());
+        let pairs = a.as_raw().iter().zip(b.as_raw());
+        pairs.map(|(u, v)| u.abs_diff(*v)).max()
     }
 
     fn textured(size: u32, seed: u32) -> RgbImage {
@@ -774,12 +783,7 @@ mod tests {
         let mut full = FullFrame::new(64, 64);
         full.add(tiles(64, 64)[0], &frame, &frame).unwrap();
         let out = full.finish(&frame).unwrap();
-        let worst = out
-            .as_raw()
-            .iter()
-            .zip(frame.as_raw())
-            .map(|(a, b)| a.abs_diff(*b))
-            .max();
+        let worst = largest_difference(&out, &frame);
         assert!(worst <= Some(2), "largest difference {worst:?}");
     }
 
@@ -825,22 +829,13 @@ mod tests {
             let camera = RgbImage::from_fn(width, height, |x, y| {
                 image::Rgb([(x + 40) as u8, (y + 30) as u8, ((x + y) % 90 + 60) as u8])
             });
-            let mut full = FullFrame::new(width, height);
-            for tile in tiles(width, height) {
-                let prepared = crate::resize::resize(
-                    &camera,
-                    tile,
-                    32,
-                    32,
-                    crate::contract::ResizeFilter::Triangle,
-                )
-                .unwrap();
+            let full = squares_of(&camera, 32, |_, prepared| {
                 let mut derained = prepared.clone();
                 derained
                     .pixels_mut()
                     .for_each(|p| p.0.iter_mut().for_each(|v| *v -= 20));
-                full.add(tile, &prepared, &derained).unwrap();
-            }
+                derained
+            });
             let out = full.finish(&camera).unwrap();
             assert_eq!(out.dimensions(), (width, height));
             let errors: Vec<i32> = out
