@@ -14,7 +14,7 @@ use image::{DynamicImage, RgbImage};
 use crate::resize::CropBox;
 
 /// The whole of `image` as RGB: borrowed when it already is.
-pub fn rgb_frame(image: &DynamicImage) -> Cow<'_, RgbImage> {
+pub(crate) fn rgb_frame(image: &DynamicImage) -> Cow<'_, RgbImage> {
     match image {
         DynamicImage::ImageRgb8(rgb) => Cow::Borrowed(rgb),
         other => Cow::Owned(rgb_crop(
@@ -38,8 +38,9 @@ pub fn into_rgb(image: DynamicImage) -> RgbImage {
 }
 
 /// `crop` of `image` as RGB, converting only the pixels the crop keeps. The crop must lie
-/// inside the image (callers derive it from the image's size).
-pub fn rgb_crop(image: &DynamicImage, crop: CropBox) -> RgbImage {
+/// inside the image (the crate's callers derive it from the image's size). An RGB frame (the
+/// callers read one in place) takes the `image` crate's crop, already a plain copy for it.
+pub(crate) fn rgb_crop(image: &DynamicImage, crop: CropBox) -> RgbImage {
     let CropBox {
         left,
         top,
@@ -51,12 +52,6 @@ pub fn rgb_crop(image: &DynamicImage, crop: CropBox) -> RgbImage {
     let rows = top..top + height as usize;
     let mut out = Vec::with_capacity(width * height as usize * 3);
     match image {
-        DynamicImage::ImageRgb8(rgb) => {
-            for row in rows {
-                let start = (row * row_pixels + left) * 3;
-                out.extend_from_slice(&rgb.as_raw()[start..start + width * 3]);
-            }
-        }
         DynamicImage::ImageLuma8(grey) => {
             for row in rows {
                 let start = row * row_pixels + left;
