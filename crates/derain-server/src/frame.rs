@@ -44,8 +44,8 @@ impl ImageFormat {
 }
 
 /// How much of the camera frame the derained image covers (the `size` query of `/derain` and
-/// `/stream`).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+/// `/stream`, and `derain-loadgen --output`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum OutputSize {
     /// The contract's centre square at its size (256×256 for the shipped models): what the

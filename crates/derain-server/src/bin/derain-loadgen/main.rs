@@ -58,8 +58,8 @@ struct Args {
     format: FrameFormat,
     /// The derained image each frame asks back: the contract's square, or the whole frame at its
     /// own size (the server's `size=full`; the core stages time `Pipeline::run_full`).
-    #[arg(long, value_enum, default_value_t = OutputArg::Square)]
-    output: OutputArg,
+    #[arg(long, value_enum, default_value_t = OutputSize::Square)]
+    output: OutputSize,
     /// Send these PNG or JPEG files (e.g. real camera frames) instead of synthetic frames (repeat).
     #[arg(long = "frame", value_name = "FILE")]
     frame_files: Vec<PathBuf>,
@@ -99,22 +99,6 @@ const MAX_BODY: usize = derain_server::DEFAULT_MAX_BODY;
 /// channel or the server's threads; clap now says why.
 fn count_up_to(max: u64) -> clap::builder::RangedU64ValueParser<usize> {
     clap::builder::RangedU64ValueParser::new().range(1..=max)
-}
-
-/// `--output`: the server's [`OutputSize`], as clap reads it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-enum OutputArg {
-    Square,
-    Full,
-}
-
-impl From<OutputArg> for OutputSize {
-    fn from(arg: OutputArg) -> OutputSize {
-        match arg {
-            OutputArg::Square => OutputSize::Square,
-            OutputArg::Full => OutputSize::Full,
-        }
-    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -302,7 +286,7 @@ async fn run(args: Args) -> anyhow::Result<()> {
     };
     let frames = Arc::new(Workload {
         frames,
-        output: args.output.into(),
+        output: args.output,
     });
     let stage_cap = args.stage_secs;
     println!(
@@ -759,10 +743,10 @@ mod tests {
         use derain_server::routes::{derain::DerainQuery, stream::StreamQuery};
 
         let uri = |text: String| -> Uri { text.parse().unwrap() };
-        for output in [OutputArg::Square, OutputArg::Full] {
+        for output in [OutputSize::Square, OutputSize::Full] {
             let workload = Workload {
                 frames: Vec::new(),
-                output: output.into(),
+                output,
             };
             let query = workload.size_query();
             let post = uri(format!("/derain?{query}"));
