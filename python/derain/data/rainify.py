@@ -5,7 +5,7 @@ decodes) becomes one town of a recording in the usual layout (``docs/data.md``),
 evaluator reads it unchanged:
 
     OUT/meta.json                         generator derain-rainify, camera, weathers drawn, splits
-    OUT/<town>/frames.csv                 frame, time_s; odometry and steering left empty (unknown)
+    OUT/<town>/frames.csv                 frame, time_s; steering and odometry from --drive-log, else empty
     OUT/<town>/clear/<frame>.png          the input frame's pixels, exactly
     OUT/<town>/light_rain|heavy_rain/...  the same frame with rain (``derain.sim.rainify``)
 
@@ -23,13 +23,14 @@ import math
 import re
 import shutil
 import zlib
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from derain.data import layout
+from derain.data.drive_log import DriveLog, DriveLogError, read_drive_log
 from derain.files import check_out_folder
 
 GENERATOR = "derain-rainify"
@@ -186,11 +187,17 @@ def _changes(old: object, new: dict) -> list[str]:
             same = isinstance(before, str) and _same_path(before, value)
         elif key == "camera":
             same = isinstance(before, dict) and all(before.get(k) == v for k, v in value.items())
+        elif key == "drive_log":  # the same log's bytes, wherever the file lies now
+            same = _log_digest(before) == _log_digest(value)
         else:
             same = before == value
         if not same:
             changed.append(key)
     return changed
+
+
+def _log_digest(described: object) -> str | None:
+    return described.get("sha256") if isinstance(described, dict) else None
 
 
 def _refuse_replacing(out: Path, meta: dict, town: str, sequence: dict, overwrite: bool) -> None:
@@ -264,12 +271,15 @@ def rainify(
     max_frames: int | None = None,
     with_atmosphere: bool = True,
     overwrite: bool = False,
+    drive_logs: Sequence[Path] | None = None,
     log=print,
 ) -> dict:
     """Write one town per source into ``out``; returns the meta.json written.
 
-    Each town is written into a hidden folder beside it and renamed into place when whole. A town
-    ``out`` already holds is replaced only by the same command again or with ``overwrite``."""
+    ``drive_logs``, one per source, give each frame its recorded steering and odometry
+    (:mod:`derain.data.drive_log`); without them those columns stay empty. Each town is written into
+    a hidden folder beside it and renamed into place when whole. A town ``out`` already holds is
+    replaced only by the same command again or with ``overwrite``."""
     from derain.sim.rain import weather_meta
     from derain.sim.rainify import CameraModel, rainify_frame
 
@@ -283,6 +293,14 @@ def rainify(
         raise RainifyError(f"--width must be at least 16 pixels, got {width}")
     if lens_drops < 0:
         raise RainifyError(f"--lens-drops must be 0 or more, got {lens_drops}")
+    if drive_logs is not None and len(drive_logs) != len(sources):
+        raise RainifyError(
+            f"--drive-log gives {len(drive_logs)} log(s) for {len(sources)} input(s); give one per --in, in order"
+        )
+    try:  # every log, before a frame is written
+        logs = [read_drive_log(p) for p in drive_logs] if drive_logs is not None else [None] * len(sources)
+    except DriveLogError as exc:
+        raise RainifyError(str(exc)) from exc
     try:  # the camera options, before a frame is read
         CameraModel(256, 256, hfov_deg, camera_height_m, pitch_deg, speed_mps)
         check_out_folder(out)
@@ -314,7 +332,7 @@ def rainify(
     }
     presets = weather_meta()
     plans = []
-    for source, town in zip(sources, names, strict=True):
+    for source, town, drive_log in zip(sources, names, logs, strict=True):
         weathers = sequence_weathers(intensity, seed, town)
         sequence = {
             "source": str(source),
@@ -332,10 +350,11 @@ def rainify(
             "max_frames": max_frames,
             "fps": fps,
             "seed": seed,  # the recording's "seed" is its first town's; each town keeps its own
+            "drive_log": drive_log.describe() if drive_log is not None else None,
         }
         _refuse_replacing(out, meta, town, sequence, overwrite)  # every town, before any is written
-        plans.append((source, town, weathers, sequence))
-    for source, town, weathers, sequence in plans:
+        plans.append((source, town, weathers, sequence, drive_log))
+    for source, town, weathers, sequence, drive_log in plans:
         partial = out / f".{town}.partial"
         shutil.rmtree(partial, ignore_errors=True)  # an interrupted run's
         records, camera = [], None
@@ -357,10 +376,7 @@ def rainify(
                     layout.atomic_write_bytes(
                         partial / folder / layout.image_name(frame), layout.encode_png(rainy)
                     )
-                nan = float("nan")
-                records.append(
-                    layout.FrameRecord(frame, frame * every / fps, nan, nan, nan, nan, nan, nan, "straight")
-                )
+                records.append(_frame_record(frame, every, fps, drive_log))
             if camera is None:
                 raise RainifyError(f"{source}: no frames")
             layout.atomic_write_bytes(partial / layout.FRAMES_FILE, layout.frames_csv_bytes(records))
@@ -372,6 +388,7 @@ def rainify(
             meta["splits"][s] = [t for t in meta["splits"].get(s, []) if t != town]
         meta["splits"][split].append(town)
         meta["sequences"][town] = sequence
+        meta["steering"] = all(isinstance(v.get("drive_log"), dict) for v in meta["sequences"].values())
         # the weathers present: the presets' parameters where used, else the draws (per sequence)
         meta["weathers"] = _weathers_meta(meta["sequences"], presets)
         sizes = {(v["camera"]["width"], v["camera"]["height"]) for v in meta["sequences"].values()}
@@ -383,6 +400,18 @@ def rainify(
         _replace_town(out, town, partial, meta)
         log(f"{town}: {len(records)} frames {camera.width}x{camera.height}, {', '.join(weathers)}")
     return meta
+
+
+def _frame_record(frame: int, every: int, fps: float, drive_log: DriveLog | None) -> layout.FrameRecord:
+    """Output frame ``frame``'s row of frames.csv: its time, and what the drive log says then."""
+    input_frame, time_s = frame * every, frame * every / fps
+    if drive_log is None:
+        nan = float("nan")
+        return layout.FrameRecord(frame, time_s, nan, nan, nan, nan, nan, nan, "straight")
+    try:
+        return layout.FrameRecord(frame=frame, time_s=time_s, **drive_log.at(input_frame, time_s))
+    except DriveLogError as exc:
+        raise RainifyError(str(exc)) from exc
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -413,6 +442,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="streaks (and lens drops) only, over the frame's own light: no overcast, veil or wet road",
     )
     r.add_argument(
+        "--drive-log",
+        dest="drive_logs",
+        type=Path,
+        nargs="+",
+        metavar="CSV",
+        help="the car's log for each --in, in order: a CSV keyed by frame (0-based input frame) or time_s "
+        "(seconds from the first frame) with steering_wheel_deg and any other frames.csv column; "
+        "docs/data.md",
+    )
+    r.add_argument(
         "--overwrite",
         action="store_true",
         help="replace a town --out already holds that was made from another input or with other options "
@@ -439,5 +478,6 @@ def _main(args: argparse.Namespace) -> int:
         max_frames=args.max_frames,
         with_atmosphere=args.with_atmosphere,
         overwrite=args.overwrite,
+        drive_logs=args.drive_logs,
     )
     return 0
