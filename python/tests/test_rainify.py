@@ -338,3 +338,22 @@ def test_hidden_files_are_skipped_and_bad_options_named(tmp_path, capsys):
     argv = ["data", "rainify", "--in", str(tmp_path / "drive"), "--out", str(tmp_path / "file")]
     assert cli_main(argv) == 1
     assert f"--out {tmp_path / 'file'}: is a file, not a folder" in capsys.readouterr().err
+
+
+def test_town_names_each_input_and_bad_names_are_refused(tmp_path, capsys):
+    clean_folder(tmp_path / "a" / "frames", frames=1)
+    clean_folder(tmp_path / "b" / "frames", frames=1)
+    inputs = [tmp_path / "a" / "frames", tmp_path / "b" / "frames"]
+    with pytest.raises(
+        RainifyError, match=r"share a town name \(\['frames', 'frames'\]\); name them with --town"
+    ):
+        rainify(inputs, tmp_path / "out", log=lambda *_: None)
+    meta = rainify(inputs, tmp_path / "out", towns=["drive_a", "drive_b"], log=lambda *_: None)
+    assert meta["towns"] == {"drive_a": 1, "drive_b": 1}
+    assert layout.Recording.open(tmp_path / "out").validate() == []
+    argv = ["data", "rainify", "--in", *map(str, inputs), "--out", str(tmp_path / "o2")]
+    assert cli_main([*argv, "--town", "one"]) == 1
+    assert "--town gives 1 name(s) for 2 input(s)" in capsys.readouterr().err
+    assert cli_main([*argv, "--town", "one", "Two/"]) == 1
+    assert "--town 'Two/': a town's name is lower-case letters, digits and _" in capsys.readouterr().err
+    assert not (tmp_path / "o2").exists()

@@ -144,6 +144,24 @@ def town_name(source: Path) -> str:
     return name or "sequence"
 
 
+#: what a town's folder may be called (names made from inputs are reduced to it)
+TOWN_NAME = re.compile(r"[a-z0-9_]+")
+
+
+def town_names(sources: Sequence[Path], towns: Sequence[str] | None) -> list[str]:
+    """Each input's town: ``towns`` where given (one per input), else named after the input."""
+    if towns is None:
+        return [town_name(s) for s in sources]
+    if len(towns) != len(sources):
+        raise RainifyError(
+            f"--town gives {len(towns)} name(s) for {len(sources)} input(s); give one per --in"
+        )
+    bad = [t for t in towns if not TOWN_NAME.fullmatch(t)]
+    if bad:
+        raise RainifyError(f"--town {bad[0]!r}: a town's name is lower-case letters, digits and _")
+    return list(towns)
+
+
 def _rng(seed: int, town: str, *parts: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(town.encode()), *parts]))
 
@@ -272,11 +290,13 @@ def rainify(
     with_atmosphere: bool = True,
     overwrite: bool = False,
     drive_logs: Sequence[Path] | None = None,
+    towns: Sequence[str] | None = None,
     log=print,
 ) -> dict:
     """Write one town per source into ``out``; returns the meta.json written.
 
-    ``drive_logs``, one per source, give each frame its recorded steering and odometry
+    ``towns`` names each source's town (default: after the folder or video). ``drive_logs``, one
+    per source, give each frame its recorded steering and odometry
     (:mod:`derain.data.drive_log`); without them those columns stay empty. Each town is written into
     a hidden folder beside it and renamed into place when whole. A town ``out`` already holds is
     replaced only by the same command again or with ``overwrite``."""
@@ -306,9 +326,9 @@ def rainify(
         check_out_folder(out)
     except ValueError as exc:
         raise RainifyError(str(exc)) from exc
-    names = [town_name(s) for s in sources]
+    names = town_names(sources, towns)
     if len(set(names)) != len(names):
-        raise RainifyError(f"inputs share a town name ({names}); rename a folder or video")
+        raise RainifyError(f"inputs share a town name ({names}); name them with --town")
     meta_path = out / layout.META_FILE
     try:
         meta = json.loads(meta_path.read_text()) if meta_path.is_file() else None
@@ -442,6 +462,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="streaks (and lens drops) only, over the frame's own light: no overcast, veil or wet road",
     )
     r.add_argument(
+        "--town",
+        dest="towns",
+        nargs="+",
+        metavar="NAME",
+        help="each --in's town, in order (default: named after the folder or video; camera folders are "
+        "often all called frames)",
+    )
+    r.add_argument(
         "--drive-log",
         dest="drive_logs",
         type=Path,
@@ -479,5 +507,6 @@ def _main(args: argparse.Namespace) -> int:
         with_atmosphere=args.with_atmosphere,
         overwrite=args.overwrite,
         drive_logs=args.drive_logs,
+        towns=args.towns,
     )
     return 0
