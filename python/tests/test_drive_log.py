@@ -123,7 +123,7 @@ def test_the_cli_refuses_a_log_count_that_does_not_match_the_inputs_and_a_missin
     assert json.loads((tmp_path / "o" / layout.META_FILE).read_text())["steering"] is True
 
 
-def test_another_log_makes_another_recording_the_same_log_elsewhere_does_not(tmp_path):
+def test_another_log_makes_another_recording_the_same_log_elsewhere_does_not(tmp_path, capsys):
     clean_folder(tmp_path / "drive", frames=2)
     out = tmp_path / "out"
     log = write(tmp_path / "drive.csv", "frame,steering_wheel_deg\n0,1\n1,2\n")
@@ -144,6 +144,8 @@ def test_another_log_makes_another_recording_the_same_log_elsewhere_does_not(tmp
     meta = rainify([tmp_path / "plain"], out, **QUIET)
     assert meta["steering"] is False
     assert np.isnan(layout.Recording.open(out).frames("plain")[0].steering_wheel_deg)
+    assert cli_main(["data", "inspect", str(out)]) == 0
+    assert "steering angles: 2 of 3 frames (frames without one: plain: 1)" in capsys.readouterr().out
 
 
 def test_a_recordings_own_frames_csv_is_a_drive_log_for_its_clear_frames(tmp_path):

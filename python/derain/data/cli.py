@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -120,6 +121,14 @@ def _inspect(args: argparse.Namespace) -> int:
             pairs[w] += min(found[w], found["clear"]) if w in held[town] else 0
     print("  images: " + ", ".join(f"{w} {counts[w]}" for w in WEATHERS))
     print("  pairs per rain weather: " + ", ".join(f"{w} {pairs[w]}" for w in RAIN_WEATHERS))
+    # recorded angles: what the steering trainer and test need (rainify leaves them out without a log)
+    unangled = {t: sum(math.isnan(r.steering_wheel_deg) for r in rec.frames(t)) for t in rec.towns}
+    frames = sum(len(rec.frames(t)) for t in rec.towns)
+    without = [f"{t}: {n}" for t, n in unangled.items() if n]
+    print(
+        f"  steering angles: {frames - sum(unangled.values())} of {frames} frames"
+        + (f" (frames without one: {', '.join(without)})" if without else "")
+    )
     defects = rec.validate(check_images=not args.quick)
     if defects:
         for d in defects[:50]:
