@@ -93,6 +93,7 @@ def test_frames_the_log_does_not_cover_are_refused_and_the_town_not_written(tmp_
         ("time_s,steering_wheel_deg,segment\n0,1,roundabout\n", "line 2: segment 'roundabout' is not one of"),
         ("frame,steering_wheel_deg\n3,1\n3,2\n", "frame 3 appears twice"),
         ("time_s,steering_wheel_deg\n0,\n1,\n", "every steering_wheel_deg cell is empty"),
+        ("time_s,steering_wheel_deg,speed_mps\n0,1,-3\n", r"speed_mps '-3' is not in \[0, 60\] m/s"),
     ],
 )
 def test_malformed_logs_name_the_file_and_the_problem(tmp_path, text, problem):
@@ -165,3 +166,19 @@ def test_a_recordings_own_frames_csv_is_a_drive_log_for_its_clear_frames(tmp_pat
         layout.Recording.open(tmp_path / "out").meta["sequences"]["town05"]["drive_log"]["keyed_by"]
         == "frame"
     )
+
+
+def test_a_logged_speed_slants_each_frames_streaks_as_that_constant_speed_would(tmp_path):
+    clean_folder(tmp_path / "drive", frames=2)
+    log = write(tmp_path / "drive.csv", "frame,steering_wheel_deg,speed_mps\n0,0,0\n1,0,30\n")
+    options = {"seed": 2, "intensity": "heavy", **QUIET}
+    meta = rainify([tmp_path / "drive"], tmp_path / "logged", drive_logs=[log], **options)
+    assert meta["sequences"]["drive"]["drive_log"]["columns"] == ["speed_mps", "steering_wheel_deg"]
+    for speed in (0, 30):  # the same drops (the same seed, town and frame), the car at one speed
+        rainify([tmp_path / "drive"], tmp_path / f"at{speed}", speed_mps=speed, **options)
+
+    def frame(folder: str, index: int) -> bytes:
+        return (tmp_path / folder / "drive" / "heavy_rain" / layout.image_name(index)).read_bytes()
+
+    assert frame("logged", 0) == frame("at0", 0) != frame("at30", 0)
+    assert frame("logged", 1) == frame("at30", 1) != frame("at0", 1)

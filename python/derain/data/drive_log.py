@@ -17,7 +17,8 @@ is a drive log for its ``clear`` frames.
 
 A time-keyed log is interpolated linearly to each frame's time, each column over the rows that
 have it (an empty cell is a sensor that had no reading then); ``yaw_deg`` across its ±180° wrap.
-``segment`` (a road kind of :data:`layout.SEGMENTS`; the steering test leaves out sharp turns and
+A ``speed_mps`` column (the car's speed, m/s) slants each frame's streaks as the car moved then,
+in place of rainify's one ``--speed``. ``segment`` (a road kind of :data:`layout.SEGMENTS`; the steering test leaves out sharp turns and
 intersections) holds from its row until the next; frames without one are ``straight``. A frame
 outside the log's steering readings is refused, naming the frame: a guess would enter the test as
 a recorded angle.
@@ -37,9 +38,13 @@ import numpy as np
 from derain.data import layout
 
 KEY_COLUMNS = ("frame", "time_s")
-#: the values a log may carry: frames.csv's columns that real footage may leave empty
+#: the values a log may carry for frames.csv: its columns that real footage may leave empty
 VALUE_COLUMNS = layout.OPTIONAL_COLUMNS
+#: the car's speed (m/s): not a frames.csv column, but the streaks' slant of each frame
+SPEED_COLUMN = "speed_mps"
 REQUIRED_VALUE = "steering_wheel_deg"
+#: the fastest car whose streaks the rain model slants (``derain.sim.rainify.CameraModel``)
+MAX_SPEED_MPS = 60.0
 #: a frame this close outside a time-keyed log's span still reads its end (clock rounding)
 TIME_TOLERANCE_S = 1e-6
 
@@ -60,7 +65,18 @@ class DriveLog:
 
     def describe(self) -> dict:
         """What ``meta.json`` records of the log (a rerun with another log is refused)."""
-        return {"file": str(self.path), "keyed_by": self.key, "sha256": self.sha256}
+        return {
+            "file": str(self.path),
+            "keyed_by": self.key,
+            "columns": sorted(self.columns),
+            "sha256": self.sha256,
+        }
+
+    def speed(self, input_frame: int, time_s: float) -> float | None:
+        """The car's speed (m/s) at the frame, where the log has a reading for it, else None."""
+        where = float(input_frame) if self.key == "frame" else float(time_s)
+        value = self._value(SPEED_COLUMN, where)
+        return None if math.isnan(value) else value
 
     def at(self, input_frame: int, time_s: float) -> dict:
         """The values for frames.csv of the input's frame ``input_frame``, taken at ``time_s``:
@@ -125,7 +141,7 @@ def read_drive_log(path: str | Path) -> DriveLog:
     if REQUIRED_VALUE not in header:
         raise DriveLogError(f"{path}: no {REQUIRED_VALUE} column (header: {header})")
     key = keys[0]  # a frame number joins exactly where a log has both (a recording's frames.csv)
-    columns = [c for c in VALUE_COLUMNS if c in header]
+    columns = [c for c in (*VALUE_COLUMNS, SPEED_COLUMN) if c in header]
     rows_keys: list[float] = []
     rows_values: list[list[float]] = []
     rows_segments: list[str] = []
@@ -147,6 +163,8 @@ def read_drive_log(path: str | Path) -> DriveLog:
                 raise DriveLogError(f"{where}: {column} {text_value!r} is not a number") from None
             if text_value and not math.isfinite(value):
                 raise DriveLogError(f"{where}: {column} {text_value!r} is not a finite number")
+            if column == SPEED_COLUMN and not 0.0 <= value <= MAX_SPEED_MPS:
+                raise DriveLogError(f"{where}: {column} {text_value!r} is not in [0, {MAX_SPEED_MPS:g}] m/s")
             values.append(value)
         segment = (row.get("segment") or "").strip()
         if segment and segment not in layout.SEGMENTS:

@@ -24,14 +24,18 @@ import re
 import shutil
 import zlib
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from derain.data import layout
 from derain.data.drive_log import DriveLog, DriveLogError, read_drive_log
 from derain.files import check_out_folder
+
+if TYPE_CHECKING:
+    from derain.sim.rainify import CameraModel
 
 GENERATOR = "derain-rainify"
 GENERATOR_VERSION = 1
@@ -389,14 +393,15 @@ def rainify(
                 layout.atomic_write_bytes(
                     partial / "clear" / layout.image_name(frame), layout.encode_png(clean)
                 )
+                record, moving = _frame_record(frame, every, fps, camera, drive_log)
+                records.append(record)
                 for k, (folder, weather) in enumerate(weathers.items()):
                     rainy = rainify_frame(
-                        clean, weather, camera, _rng(seed, town, 2 + k, frame), lens_drops, with_atmosphere
+                        clean, weather, moving, _rng(seed, town, 2 + k, frame), lens_drops, with_atmosphere
                     )
                     layout.atomic_write_bytes(
                         partial / folder / layout.image_name(frame), layout.encode_png(rainy)
                     )
-                records.append(_frame_record(frame, every, fps, drive_log))
             if camera is None:
                 raise RainifyError(f"{source}: no frames")
             layout.atomic_write_bytes(partial / layout.FRAMES_FILE, layout.frames_csv_bytes(records))
@@ -422,16 +427,21 @@ def rainify(
     return meta
 
 
-def _frame_record(frame: int, every: int, fps: float, drive_log: DriveLog | None) -> layout.FrameRecord:
-    """Output frame ``frame``'s row of frames.csv: its time, and what the drive log says then."""
+def _frame_record(
+    frame: int, every: int, fps: float, camera: CameraModel, drive_log: DriveLog | None
+) -> tuple[layout.FrameRecord, CameraModel]:
+    """Output frame ``frame``'s row of frames.csv (its time, and what the drive log says then), and
+    the camera as it moved then (the log's speed where it has one, else ``--speed``'s)."""
     input_frame, time_s = frame * every, frame * every / fps
     if drive_log is None:
         nan = float("nan")
-        return layout.FrameRecord(frame, time_s, nan, nan, nan, nan, nan, nan, "straight")
+        return layout.FrameRecord(frame, time_s, nan, nan, nan, nan, nan, nan, "straight"), camera
     try:
-        return layout.FrameRecord(frame=frame, time_s=time_s, **drive_log.at(input_frame, time_s))
+        record = layout.FrameRecord(frame=frame, time_s=time_s, **drive_log.at(input_frame, time_s))
     except DriveLogError as exc:
         raise RainifyError(str(exc)) from exc
+    speed = drive_log.speed(input_frame, time_s)
+    return record, camera if speed is None else replace(camera, speed_mps=speed)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -476,8 +486,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         nargs="+",
         metavar="CSV",
         help="the car's log for each --in, in order: a CSV keyed by frame (0-based input frame) or time_s "
-        "(seconds from the first frame) with steering_wheel_deg and any other frames.csv column; "
-        "docs/data.md",
+        "(seconds from the first frame) with steering_wheel_deg, any other frames.csv column and speed_mps "
+        "(each frame's streak slant, in place of --speed); docs/data.md",
     )
     r.add_argument(
         "--overwrite",
