@@ -147,6 +147,34 @@ def register(subparsers: argparse._SubParsersAction, name: str = "experiment", h
     )
     real.set_defaults(func=_real)
 
+    d = commands.add_parser(
+        "drive",
+        help="your own rainy drive and its steering log: PilotNet on the frames as they came and derained",
+        description="PilotNet steers on every lane-following frame of a drive (an image folder or a video) "
+        "as the camera saw it and derained, each against the angle the car's own log recorded (no clean "
+        "frames needed: real rain has none); writes drive.md, drive.json, drive_frames.csv and a figure.",
+    )
+    d.add_argument("--in", dest="inputs", type=Path, nargs="+", required=True, help="image folders or videos")
+    d.add_argument(
+        "--drive-log",
+        dest="drive_logs",
+        type=Path,
+        nargs="+",
+        required=True,
+        metavar="CSV",
+        help="each --in's log, in order, as `derain data rainify --drive-log` reads it (docs/data.md)",
+    )
+    d.add_argument("--town", dest="towns", nargs="+", metavar="NAME", help="each drive's name in the report")
+    d.add_argument("--fps", type=float, default=25.0, help="frame rate of the input, for a time-keyed log")
+    d.add_argument("--every", type=int, default=1, help="evaluate every N-th input frame")
+    d.add_argument("--max-frames", type=int, help="stop after N frames per input")
+    d.add_argument("--derain", type=Path, default=Path("models/derain.onnx"), help="the deraining model")
+    d.add_argument("--pilotnet", type=Path, default=Path("models/pilotnet.onnx"), help="the steering model")
+    d.add_argument("--backend", choices=BACKENDS, default="rust", help="engine that runs the models")
+    d.add_argument("--jobs", type=int, help="frames evaluated in parallel (default: one per CPU)")
+    d.add_argument("--out", type=Path, required=True, help="report folder")
+    d.set_defaults(func=_drive)
+
     sc = commands.add_parser(
         "steering-compare",
         help="two steering reports on the same frames, paired frame by frame (is a candidate better?)",
@@ -292,6 +320,28 @@ def _real(args: argparse.Namespace) -> int:
         seed=args.seed,
         command=command,
         full_frame=args.full_frame,
+    )
+    return 0
+
+
+def _drive(args: argparse.Namespace) -> int:
+    from derain.experiments.drive import run_drive
+
+    _folder_option(args.out, "--out")
+    if args.jobs is not None and args.jobs < 1:
+        raise ValueError(f"--jobs must be at least 1, got {args.jobs}")
+    run_drive(
+        args.inputs,
+        args.drive_logs,
+        args.out,
+        args.derain,
+        args.pilotnet,
+        towns=args.towns,
+        fps=args.fps,
+        every=args.every,
+        max_frames=args.max_frames,
+        backend=args.backend,
+        jobs=args.jobs,
     )
     return 0
 

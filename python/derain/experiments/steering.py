@@ -410,7 +410,7 @@ def frames_csv(frames: Sequence[FrameResult]) -> str:
     return buf.getvalue()
 
 
-def _model_line(role: str, info: dict[str, Any]) -> str:
+def model_line(role: str, info: dict[str, Any]) -> str:
     prov = info.get("provenance", {})
     metrics = prov.get("metrics") or {}
     shown = ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if isinstance(v, int | float))
@@ -560,11 +560,11 @@ def steering_markdown(results: dict[str, Any]) -> str:
         f"- Engine: `--backend {results['backend']}`"
         + (" (the Rust core the service runs, through the bindings)" if results["backend"] == "rust" else "")
         + f"; {results['jobs']} frame{'s' if results['jobs'] != 1 else ''} in parallel; {results['seconds']:.0f} s.",
-        _model_line("Deraining model (ours)", results["models"]["derain"]),
-        _model_line("PReNet", results["models"]["prenet"])
+        model_line("Deraining model (ours)", results["models"]["derain"]),
+        model_line("PReNet", results["models"]["prenet"])
         if results["models"].get("prenet")
         else "- PReNet: not evaluated (`--skip-prenet`)",
-        _model_line("PilotNet", results["models"]["pilotnet"]),
+        model_line("PilotNet", results["models"]["pilotnet"]),
         "- Error = PilotNet's predicted steering-wheel angle minus the recorded one, in degrees.",
         "",
         "## Table 2: mean absolute steering error (degrees)",
@@ -650,7 +650,7 @@ def steering_markdown(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _model_info(engine) -> dict[str, Any]:
+def model_info(engine) -> dict[str, Any]:
     return {"path": str(engine.source), "backend": engine.backend, "provenance": engine.provenance}
 
 
@@ -773,9 +773,9 @@ def run_steering(
         "backend": backend,
         "jobs": jobs,
         "models": {
-            "derain": _model_info(derainer),
-            "prenet": None if prenet is None else _model_info(prenet),
-            "pilotnet": _model_info(steerer),
+            "derain": model_info(derainer),
+            "prenet": None if prenet is None else model_info(prenet),
+            "pilotnet": model_info(steerer),
         },
         "summary": summary,
         "paper": {"table2": paper.TABLE2_MAE_DEG, "r2": paper.REGRESSION_R2},
