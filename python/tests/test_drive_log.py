@@ -69,13 +69,13 @@ def test_frames_the_log_does_not_cover_are_refused_and_the_town_not_written(tmp_
     with pytest.raises(
         RainifyError, match=r"short\.csv: frame 2 of the input, at 0\.080 s .*0\.000-0\.050 s"
     ):
-        rainify([tmp_path / "drive"], out, drive_logs=[short], **QUIET)
+        rainify([tmp_path / "drive"], out, fps=25, drive_logs=[short], **QUIET)
     assert not (out / "drive").exists() and not list(out.glob(".drive*"))
     gap = write(tmp_path / "gap.csv", "frame,steering_wheel_deg\n0,1\n1,\n2,3\n")
     with pytest.raises(RainifyError, match=r"gap\.csv: no steering_wheel_deg for frame 1"):
         rainify([tmp_path / "drive"], out, drive_logs=[gap], **QUIET)
     # --max-frames trims the input to what the log covers
-    rainify([tmp_path / "drive"], out, drive_logs=[short], max_frames=2, **QUIET)
+    rainify([tmp_path / "drive"], out, fps=25, drive_logs=[short], max_frames=2, **QUIET)
     assert layout.Recording.open(out).meta["towns"] == {"drive": 2}
 
 
@@ -182,3 +182,28 @@ def test_a_logged_speed_slants_each_frames_streaks_as_that_constant_speed_would(
 
     assert frame("logged", 0) == frame("at0", 0) != frame("at30", 0)
     assert frame("logged", 1) == frame("at30", 1) != frame("at0", 1)
+
+
+def test_a_time_keyed_log_takes_a_videos_own_frame_rate_and_an_image_folder_needs_fps(tmp_path):
+    import cv2
+
+    frames = clean_folder(tmp_path / "drive", frames=3)
+    video = tmp_path / "drive.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"FFV1"), 5, (320, 256))
+    for rgb in frames:
+        writer.write(rgb[..., ::-1])
+    writer.release()
+    log = write(tmp_path / "log.csv", "time_s,steering_wheel_deg\n0,0\n1,10\n")
+    # the video says 5 frames/s: frames at 0, 0.2, 0.4 s (25 would put them at 0, 0.04, 0.08)
+    meta = rainify([video], tmp_path / "out", drive_logs=[log], **QUIET)
+    assert meta["sequences"]["drive"]["fps"] == pytest.approx(5)
+    records = layout.Recording.open(tmp_path / "out").frames("drive")
+    assert [r.steering_wheel_deg for r in records] == pytest.approx([0, 2, 4], abs=1e-5)
+    assert [r.time_s for r in records] == pytest.approx([0, 0.2, 0.4])
+    # an image folder has no rate of its own: a log keyed by time is refused until --fps gives one
+    with pytest.raises(RainifyError, match=r"an image folder has no frame rate, and .*log\.csv is keyed by "):
+        rainify([tmp_path / "drive"], tmp_path / "out2", drive_logs=[log], **QUIET)
+    assert not (tmp_path / "out2").exists()
+    rainify([tmp_path / "drive"], tmp_path / "out2", fps=5, drive_logs=[log], **QUIET)
+    angles = [r.steering_wheel_deg for r in layout.Recording.open(tmp_path / "out2").frames("drive")]
+    assert angles == pytest.approx([0, 2, 4], abs=1e-5)

@@ -161,7 +161,7 @@ def test_bad_inputs_are_clear_errors(tmp_path, capsys):
     with pytest.raises(RainifyError, match="no such folder or video"):
         rainify([tmp_path / "missing.mp4"], tmp_path / "out", log=lambda *_: None)
     for fps in (float("nan"), float("inf"), 0.0):
-        with pytest.raises(RainifyError, match="--fps a positive number"):
+        with pytest.raises(RainifyError, match="--fps must be a positive number"):
             rainify([tmp_path / "bad"], tmp_path / "out", fps=fps, log=lambda *_: None)
     # an existing recording whose meta.json is broken, or JSON but not an object
     for text, problem in (("{not json", "unreadable JSON"), ("[]", "expected a JSON object")):

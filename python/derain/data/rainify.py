@@ -148,6 +148,36 @@ def town_name(source: Path) -> str:
     return name or "sequence"
 
 
+#: the frame rate of an image folder when --fps does not give one (and its log is keyed by frame)
+DEFAULT_FPS = 25.0
+
+
+def frame_rate(source: Path, fps: float | None, drive_log: DriveLog | None = None) -> float:
+    """The input's frames per second, for its frames' times: ``fps`` where given, else a video's own
+    rate; an image folder has none, so it takes :data:`DEFAULT_FPS`, except where a log keyed by time
+    would be joined at those guessed times (refused: give --fps)."""
+    if fps is not None:
+        if not (math.isfinite(fps) and fps > 0):
+            raise RainifyError(f"--fps must be a positive number, got {fps}")
+        return float(fps)
+    if source.is_file():
+        import cv2
+
+        capture = cv2.VideoCapture(str(source))
+        try:
+            rate = float(capture.get(cv2.CAP_PROP_FPS)) if capture.isOpened() else 0.0
+        finally:
+            capture.release()
+        if math.isfinite(rate) and rate > 0:
+            return rate
+        where = f"{source}: the video gives no frame rate"
+    else:
+        where = f"{source}: an image folder has no frame rate"
+    if drive_log is not None and drive_log.key == "time_s":
+        raise RainifyError(f"{where}, and {drive_log.path} is keyed by time_s: give the input's --fps")
+    return DEFAULT_FPS
+
+
 #: what a town's folder may be called (names made from inputs are reduced to it)
 TOWN_NAME = re.compile(r"[a-z0-9_]+")
 
@@ -286,7 +316,7 @@ def rainify(
     camera_height_m: float = 1.3,
     pitch_deg: float = 0.0,
     speed_mps: float = 15.0,
-    fps: float = 25.0,
+    fps: float | None = None,
     lens_drops: int = 0,
     width: int | None = None,
     every: int = 1,
@@ -309,10 +339,10 @@ def rainify(
 
     if split not in layout.SPLIT_NAMES:
         raise RainifyError(f"unknown split {split!r}; choose one of {list(layout.SPLIT_NAMES)}")
-    if every < 1 or (max_frames is not None and max_frames < 1) or not (math.isfinite(fps) and fps > 0):
-        raise RainifyError(
-            f"--every and --max-frames must be at least 1, --fps a positive number (got {fps})"
-        )
+    if every < 1 or (max_frames is not None and max_frames < 1):
+        raise RainifyError(f"--every and --max-frames must be at least 1 (got {every}, {max_frames})")
+    if fps is not None and not (math.isfinite(fps) and fps > 0):
+        raise RainifyError(f"--fps must be a positive number, got {fps}")
     if width is not None and width < 16:
         raise RainifyError(f"--width must be at least 16 pixels, got {width}")
     if lens_drops < 0:
@@ -372,7 +402,7 @@ def rainify(
             "atmosphere": with_atmosphere,
             "every": every,
             "max_frames": max_frames,
-            "fps": fps,
+            "fps": frame_rate(source, fps, drive_log),
             "seed": seed,  # the recording's "seed" is its first town's; each town keeps its own
             "drive_log": drive_log.describe() if drive_log is not None else None,
         }
@@ -393,7 +423,7 @@ def rainify(
                 layout.atomic_write_bytes(
                     partial / "clear" / layout.image_name(frame), layout.encode_png(clean)
                 )
-                record, moving = _frame_record(frame, every, fps, camera, drive_log)
+                record, moving = _frame_record(frame, every, sequence["fps"], camera, drive_log)
                 records.append(record)
                 for k, (folder, weather) in enumerate(weathers.items()):
                     rainy = rainify_frame(
@@ -460,7 +490,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--camera-height", type=float, default=1.3, help="metres above the road")
     r.add_argument("--pitch", type=float, default=0.0, help="degrees, negative looks down")
     r.add_argument("--speed", type=float, default=15.0, help="the car's speed in m/s (streak slant)")
-    r.add_argument("--fps", type=float, default=25.0, help="frame rate of the input, for time_s")
+    r.add_argument(
+        "--fps",
+        type=float,
+        help="frame rate of the input, for time_s (default: a video's own; 25 for an image folder, whose "
+        "log, if keyed by time, needs it given)",
+    )
     r.add_argument("--lens-drops", type=int, default=0, help="water drops on the lens per frame")
     r.add_argument("--width", type=int, help="resize frames to this width first (keeps the aspect)")
     r.add_argument("--every", type=int, default=1, help="keep every N-th input frame")

@@ -165,7 +165,9 @@ def register(subparsers: argparse._SubParsersAction, name: str = "experiment", h
         help="each --in's log, in order, as `derain data rainify --drive-log` reads it (docs/data.md)",
     )
     d.add_argument("--town", dest="towns", nargs="+", metavar="NAME", help="each drive's name in the report")
-    d.add_argument("--fps", type=float, default=25.0, help="frame rate of the input, for a time-keyed log")
+    d.add_argument(
+        "--fps", type=float, help="frame rate of the input, for a log keyed by time (default: a video's own)"
+    )
     d.add_argument("--every", type=int, default=1, help="evaluate every N-th input frame")
     d.add_argument("--max-frames", type=int, help="stop after N frames per input")
     d.add_argument("--derain", type=Path, default=Path("models/derain.onnx"), help="the deraining model")

@@ -242,7 +242,7 @@ def run_drive(
     derain_model: Path,
     pilotnet_model: Path,
     towns: Sequence[str] | None = None,
-    fps: float = 25.0,
+    fps: float | None = None,
     every: int = 1,
     max_frames: int | None = None,
     backend: str = "rust",
@@ -251,11 +251,10 @@ def run_drive(
 ) -> dict[str, Any]:
     """Evaluate every drive (one log each, in order) and write the report into ``out``."""
     import json
-    import math
     import os
 
     from derain.data.drive_log import DriveLogError, read_drive_log
-    from derain.data.rainify import town_names
+    from derain.data.rainify import frame_rate, town_names
     from derain.experiments import engines
     from derain.experiments.figures import write_text
     from derain.experiments.steering import EXCLUDED_SEGMENTS, model_info
@@ -264,10 +263,11 @@ def run_drive(
         raise ValueError(
             f"--drive-log gives {len(drive_logs)} log(s) for {len(inputs)} input(s); give one per --in, in order"
         )
-    if every < 1 or (max_frames is not None and max_frames < 1) or not (math.isfinite(fps) and fps > 0):
-        raise ValueError(f"--every and --max-frames must be at least 1, --fps a positive number (got {fps})")
+    if every < 1 or (max_frames is not None and max_frames < 1):
+        raise ValueError(f"--every and --max-frames must be at least 1 (got {every}, {max_frames})")
     started = time.perf_counter()
-    logs = [read_drive_log(p) for p in drive_logs]  # every log, before a frame is derained
+    logs = [read_drive_log(p) for p in drive_logs]  # every log and frame rate, before a frame is derained
+    rates = [frame_rate(Path(source), fps, drive_log) for source, drive_log in zip(inputs, logs, strict=True)]
     names = town_names(inputs, towns)
     if len(set(names)) != len(names):
         raise ValueError(f"inputs share a drive name ({names}); name them with --town")
@@ -277,12 +277,12 @@ def run_drive(
     frames: list[DriveFrame] = []
     left_out: dict[str, int] = {}
     drives = []
-    for source, name, drive_log in zip(inputs, names, logs, strict=True):
+    for source, name, drive_log, rate in zip(inputs, names, logs, rates, strict=True):
         log(f"drive: {name} ({source}) on --backend {backend}, {jobs} jobs")
         try:
             evaluated, skipped = evaluate_drive(
                 name,
-                logged_frames(Path(source), drive_log, fps, every, max_frames),
+                logged_frames(Path(source), drive_log, rate, every, max_frames),
                 derainer,
                 steerer,
                 jobs,
@@ -302,7 +302,7 @@ def run_drive(
                 "log": str(drive_log.path),
                 "keyed_by": drive_log.key,
                 "log_sha256": drive_log.sha256,
-                "fps": fps,
+                "fps": rate,
                 "every": every,
                 "frames": len(evaluated),
             }
