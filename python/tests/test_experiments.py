@@ -339,6 +339,24 @@ def test_readme_shows_the_steering_ceiling_under_table_2_when_it_has_one():
     assert text.index("## Table 2") < text.index("| constant (training median) | 4.17 |")
 
 
+def test_readme_shows_table_2_on_rainifys_rain_from_its_own_steering_file(tmp_path):
+    s = fixed_steering_results()
+    without = report.readme_markdown(None, s, None)
+    assert "## Table 2 on rain the generator did not render" in without
+    assert f"Not run yet: `{report.RAINIFIED_COMMAND}`." in without
+    rainified = fixed_steering_results()
+    rainified["summary"]["mae_deg"]["heavy_rain"] = 3.924
+    text = report.readme_markdown(None, s, None, rainified=rainified)
+    heavy = rainified["summary"]["image_scores"]["heavy_rain"]
+    assert "| Heavy rain | 3.924 | " in text and f"{heavy['ssim']:.3f} |" in text
+    assert text.index("## Table 2 on rain") < text.index("## Real camera frames")
+    # write_readme reads it from the report folder's rainified/ beside the main results
+    (tmp_path / report.RAINIFIED_DIR).mkdir()
+    (tmp_path / steering.RESULTS_FILE).write_text(json.dumps(s))
+    (tmp_path / report.RAINIFIED_DIR / steering.RESULTS_FILE).write_text(json.dumps(rainified))
+    assert "| Heavy rain | 3.924 | " in report.write_readme(tmp_path).read_text()
+
+
 def test_readme_from_a_partial_table_and_an_older_steering_file_says_what_it_has():
     b = fake_batching_results({"stsb": [0.03, 0.032], "strb": [0.010, 0.012], "rtrb": [0.011]})
     b["missing"] = ["rtrb-s1"]
