@@ -272,13 +272,18 @@ def _batching(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_out_and_jobs(args: argparse.Namespace) -> None:
+    """The frame-evaluating commands' --out and --jobs, refused before any model loads."""
+    _folder_option(args.out, "--out")
+    if args.jobs is not None and args.jobs < 1:
+        raise ValueError(f"--jobs must be at least 1, got {args.jobs}")
+
+
 def _steering(args: argparse.Namespace) -> int:
     from derain.experiments.steering import run_steering
 
     # EngineError and RecordingError are RuntimeError / ValueError: `derain` prints them and exits 1.
-    _folder_option(args.out, "--out")
-    if args.jobs is not None and args.jobs < 1:
-        raise ValueError(f"--jobs must be at least 1, got {args.jobs}")
+    _check_out_and_jobs(args)
     run_steering(
         args.data,
         args.derain,
@@ -329,9 +334,7 @@ def _real(args: argparse.Namespace) -> int:
 def _drive(args: argparse.Namespace) -> int:
     from derain.experiments.drive import run_drive
 
-    _folder_option(args.out, "--out")
-    if args.jobs is not None and args.jobs < 1:
-        raise ValueError(f"--jobs must be at least 1, got {args.jobs}")
+    _check_out_and_jobs(args)
     run_drive(
         args.inputs,
         args.drive_logs,
