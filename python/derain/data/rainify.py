@@ -178,6 +178,13 @@ def frame_rate(source: Path, fps: float | None, drive_log: DriveLog | None = Non
     return DEFAULT_FPS
 
 
+def frame_time(frame: int, every: int, fps: float) -> tuple[int, float]:
+    """The ``frame``-th frame kept of an input read with ``every``: its position in the input and its
+    time (what a drive log is joined at)."""
+    input_frame = frame * every
+    return input_frame, input_frame / fps
+
+
 #: what a town's folder may be called (names made from inputs are reduced to it)
 TOWN_NAME = re.compile(r"[a-z0-9_]+")
 
@@ -341,8 +348,6 @@ def rainify(
         raise RainifyError(f"unknown split {split!r}; choose one of {list(layout.SPLIT_NAMES)}")
     if every < 1 or (max_frames is not None and max_frames < 1):
         raise RainifyError(f"--every and --max-frames must be at least 1 (got {every}, {max_frames})")
-    if fps is not None and not (math.isfinite(fps) and fps > 0):
-        raise RainifyError(f"--fps must be a positive number, got {fps}")
     if width is not None and width < 16:
         raise RainifyError(f"--width must be at least 16 pixels, got {width}")
     if lens_drops < 0:
@@ -462,7 +467,7 @@ def _frame_record(
 ) -> tuple[layout.FrameRecord, CameraModel]:
     """Output frame ``frame``'s row of frames.csv (its time, and what the drive log says then), and
     the camera as it moved then (the log's speed where it has one, else ``--speed``'s)."""
-    input_frame, time_s = frame * every, frame * every / fps
+    input_frame, time_s = frame_time(frame, every, fps)
     if drive_log is None:
         nan = float("nan")
         return layout.FrameRecord(frame, time_s, nan, nan, nan, nan, nan, nan, "straight"), camera

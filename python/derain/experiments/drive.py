@@ -52,11 +52,10 @@ def logged_frames(
     source: Path, drive_log, fps: float, every: int, max_frames: int | None
 ) -> Iterator[tuple[int, float, dict, np.ndarray]]:
     """``(input frame, time, the log's values, RGB frame)`` of every frame read, in order."""
-    from derain.data.rainify import read_frames
+    from derain.data.rainify import frame_time, read_frames
 
     for n, rgb in enumerate(read_frames(source, None, every, max_frames)):
-        input_frame = n * every
-        time_s = input_frame / fps
+        input_frame, time_s = frame_time(n, every, fps)
         yield input_frame, time_s, drive_log.at(input_frame, time_s), rgb
 
 
