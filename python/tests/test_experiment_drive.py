@@ -69,6 +69,23 @@ def test_the_summary_on_fixed_numbers():
     assert -3 <= low <= gain["mean_deg"] <= high <= 1
     with pytest.raises(ValueError, match="no frames"):
         drive.drive_summary([])
+    # a straight road's log (one angle throughout) has no R² to give, nor has one frame
+    flat = [drive.DriveFrame("d", i, i / 10, "straight", 0.0, 0.5 * i, 0.1) for i in range(3)]
+    assert drive.drive_summary(flat, draws=50)["conditions"]["raw"]["r2_vs_recorded"] is None
+    one = drive.drive_summary(flat[:1], draws=50)
+    assert one["conditions"]["raw"]["r2_vs_recorded"] is None
+    assert one["derained_minus_raw_abs_error"]["interval95"] is None
+    assert "(too few frames)" in drive.report_markdown(
+        {
+            "summary": one,
+            "drives": [],
+            "left_out": {},
+            "backend": "rust",
+            "jobs": 1,
+            "seconds": 1.0,
+            "models": {k: {"path": f"{k}.onnx", "provenance": {}} for k in ("derain", "pilotnet")},
+        }
+    )
 
 
 def test_bad_drives_are_refused_naming_the_problem(tiny_recording, models, tmp_path, capsys):

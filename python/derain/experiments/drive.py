@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 import time
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -117,12 +118,13 @@ def drive_summary(frames: Sequence[DriveFrame], draws: int = 10_000, seed: int =
     conditions = {}
     for name, values in predicted.items():
         error = values - recorded
+        r2 = r2_score(recorded, values) if error.size > 1 else math.nan
         conditions[name] = {
             "mae_deg": mae(values, recorded),
             "max_abs_error_deg": float(np.abs(error).max()),
             "mean_error_deg": float(error.mean()),
             "sd_error_deg": float(error.std(ddof=1)) if error.size > 1 else 0.0,
-            "r2_vs_recorded": r2_score(recorded, values) if error.size > 1 else None,
+            "r2_vs_recorded": r2 if math.isfinite(r2) else None,  # None: one frame, or one recorded angle
         }
     gain = np.abs(predicted["derained"] - recorded) - np.abs(predicted["raw"] - recorded)
     return {
