@@ -23,17 +23,28 @@ SUBCOMMANDS: list[tuple[str, str, str]] = [
 ]
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser with ``command``'s module registered (every module for None); the others are
+    named with their help only, which is all ``derain --help`` shows: importing ``derain.train``
+    imports torch, 2-4 s before ``derain data inspect`` could start."""
     parser = argparse.ArgumentParser(prog="derain", description=__doc__.splitlines()[0])
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module_name, help_text in SUBCOMMANDS:
-        module = importlib.import_module(module_name)
-        module.register(subparsers, name=name, help=help_text)
+        if command is None or name == command:
+            importlib.import_module(module_name).register(subparsers, name=name, help=help_text)
+        else:
+            subparsers.add_parser(name, help=help_text)
     return parser
 
 
+def chosen_command(argv: list[str]) -> str:
+    """The subcommand ``argv`` names (its first word that is not an option), or "" for none."""
+    return next((a for a in argv if not a.startswith("-")), "")
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(chosen_command(argv))
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
