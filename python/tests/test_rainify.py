@@ -357,3 +357,17 @@ def test_town_names_each_input_and_bad_names_are_refused(tmp_path, capsys):
     assert cli_main([*argv, "--town", "one", "Two/"]) == 1
     assert "--town 'Two/': a town's name is lower-case letters, digits and _" in capsys.readouterr().err
     assert not (tmp_path / "o2").exists()
+
+
+def test_worker_processes_write_the_same_bytes_as_one(tmp_path):
+    clean_folder(tmp_path / "drive", frames=5)
+    for name, workers in (("one", 1), ("two", 2)):
+        rainify([tmp_path / "drive"], tmp_path / name, seed=4, workers=workers, log=lambda *_: None)
+    one, two = (
+        {p.relative_to(tmp_path / n): p.read_bytes() for p in (tmp_path / n).rglob("*") if p.is_file()}
+        for n in ("one", "two")
+    )
+    assert one.keys() == two.keys() and len(one) == 5 * 3 + 2  # three weathers, frames.csv, meta.json
+    assert all(one[k] == two[k] for k in one if k.name != layout.META_FILE)
+    with pytest.raises(RainifyError, match="--workers must be at least 1"):
+        rainify([tmp_path / "drive"], tmp_path / "three", workers=0, log=lambda *_: None)

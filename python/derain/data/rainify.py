@@ -18,13 +18,15 @@ lens drops): rain in sunshine. Output is a pure function of the input pixels, th
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import math
+import os
 import re
 import shutil
 import zlib
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -332,6 +334,7 @@ def rainify(
     overwrite: bool = False,
     drive_logs: Sequence[Path] | None = None,
     towns: Sequence[str] | None = None,
+    workers: int = 1,
     log=print,
 ) -> dict:
     """Write one town per source into ``out``; returns the meta.json written.
@@ -340,9 +343,10 @@ def rainify(
     per source, give each frame its recorded steering and odometry
     (:mod:`derain.data.drive_log`); without them those columns stay empty. Each town is written into
     a hidden folder beside it and renamed into place when whole. A town ``out`` already holds is
-    replaced only by the same command again or with ``overwrite``."""
+    replaced only by the same command again or with ``overwrite``. ``workers`` processes rain the
+    frames (the bytes are the same for any number: each frame's drops come from its own seed)."""
     from derain.sim.rain import weather_meta
-    from derain.sim.rainify import CameraModel, rainify_frame
+    from derain.sim.rainify import CameraModel
 
     if split not in layout.SPLIT_NAMES:
         raise RainifyError(f"unknown split {split!r}; choose one of {list(layout.SPLIT_NAMES)}")
@@ -352,6 +356,8 @@ def rainify(
         raise RainifyError(f"--width must be at least 16 pixels, got {width}")
     if lens_drops < 0:
         raise RainifyError(f"--lens-drops must be 0 or more, got {lens_drops}")
+    if workers < 1:
+        raise RainifyError(f"--workers must be at least 1, got {workers}")
     if drive_logs is not None and len(drive_logs) != len(sources):
         raise RainifyError(
             f"--drive-log gives {len(drive_logs)} log(s) for {len(sources)} input(s); give one per --in, in order"
@@ -418,24 +424,20 @@ def rainify(
         shutil.rmtree(partial, ignore_errors=True)  # an interrupted run's
         records, camera = [], None
         try:
-            for frame, clean in enumerate(read_frames(source, width, every, max_frames)):
-                if camera is None:
-                    camera = CameraModel(
-                        clean.shape[1], clean.shape[0], hfov_deg, camera_height_m, pitch_deg, speed_mps
-                    )
-                    sequence["camera"] = asdict(camera)
-                    _refuse_replacing(out, meta, town, sequence, overwrite)  # now with the frame size
-                layout.atomic_write_bytes(
-                    partial / "clear" / layout.image_name(frame), layout.encode_png(clean)
-                )
-                record, moving = _frame_record(frame, every, sequence["fps"], camera, drive_log)
-                records.append(record)
-                for k, (folder, weather) in enumerate(weathers.items()):
-                    rainy = rainify_frame(
-                        clean, weather, moving, _rng(seed, town, 2 + k, frame), lens_drops, with_atmosphere
-                    )
-                    layout.atomic_write_bytes(
-                        partial / folder / layout.image_name(frame), layout.encode_png(rainy)
+            with FrameWriters(workers) as writers:  # every frame written (or abandoned) when it closes
+                for frame, clean in enumerate(read_frames(source, width, every, max_frames)):
+                    if camera is None:
+                        camera = CameraModel(
+                            clean.shape[1], clean.shape[0], hfov_deg, camera_height_m, pitch_deg, speed_mps
+                        )
+                        sequence["camera"] = asdict(camera)
+                        _refuse_replacing(out, meta, town, sequence, overwrite)  # now with the frame size
+                    record, moving = _frame_record(frame, every, sequence["fps"], camera, drive_log)
+                    records.append(record)
+                    writers.write(
+                        RainyFrame(
+                            partial, frame, clean, weathers, moving, seed, town, lens_drops, with_atmosphere
+                        )
                     )
             if camera is None:
                 raise RainifyError(f"{source}: no frames")
@@ -460,6 +462,86 @@ def rainify(
         _replace_town(out, town, partial, meta)
         log(f"{town}: {len(records)} frames {camera.width}x{camera.height}, {', '.join(weathers)}")
     return meta
+
+
+@dataclass(frozen=True)
+class RainyFrame:
+    """One frame's work: its clean pixels written as ``clear/`` and, with each weather's rain, into
+    the town's folder being written."""
+
+    folder: Path
+    frame: int
+    clean: np.ndarray
+    weathers: dict
+    camera: CameraModel
+    seed: int
+    town: str
+    lens_drops: int
+    with_atmosphere: bool
+
+    def write(self) -> None:
+        from derain.sim.rainify import rainify_frame
+
+        name = layout.image_name(self.frame)
+        layout.atomic_write_bytes(self.folder / "clear" / name, layout.encode_png(self.clean))
+        for k, (weather_folder, weather) in enumerate(self.weathers.items()):
+            rng = _rng(self.seed, self.town, 2 + k, self.frame)
+            rainy = rainify_frame(
+                self.clean, weather, self.camera, rng, self.lens_drops, self.with_atmosphere
+            )
+            layout.atomic_write_bytes(self.folder / weather_folder / name, layout.encode_png(rainy))
+
+
+def _write(frame: RainyFrame) -> None:  # a worker process's task
+    frame.write()
+
+
+class FrameWriters:
+    """Writes :class:`RainyFrame` s in ``workers`` spawned processes (in this one for 1), holding at
+    most two a worker in flight so a long video is never all in memory. Leaving the ``with`` waits for
+    every frame; after an error the frames not started are dropped and the running ones finish, so
+    nothing writes into the town's folder after it is removed. A worker that dies is an error naming
+    the way round it."""
+
+    def __init__(self, workers: int) -> None:
+        self.workers = workers
+        self.pool = None
+        self.pending: collections.deque = collections.deque()
+
+    def __enter__(self) -> FrameWriters:
+        if self.workers > 1:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            self.pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"))
+        return self
+
+    def write(self, frame: RainyFrame) -> None:
+        if self.pool is None:
+            frame.write()
+            return
+        while len(self.pending) >= 2 * self.workers:
+            self._finish_oldest()
+        self.pending.append(self.pool.submit(_write, frame))
+
+    def _finish_oldest(self) -> None:
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            self.pending.popleft().result()
+        except BrokenProcessPool as exc:
+            raise RainifyError(
+                f"a rainify worker process died ({exc}); run the command again, or with --workers 1"
+            ) from exc
+
+    def __exit__(self, kind, error, trace) -> None:
+        if self.pool is None:
+            return
+        try:
+            while error is None and self.pending:
+                self._finish_oldest()
+        finally:
+            self.pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _frame_record(
@@ -530,6 +612,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(each frame's streak slant, in place of --speed); docs/data.md",
     )
     r.add_argument(
+        "--workers", type=int, default=0, help="processes that rain the frames (default or 0: all cores)"
+    )
+    r.add_argument(
         "--overwrite",
         action="store_true",
         help="replace a town --out already holds that was made from another input or with other options "
@@ -558,5 +643,6 @@ def _main(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         drive_logs=args.drive_logs,
         towns=args.towns,
+        workers=args.workers or os.cpu_count() or 1,
     )
     return 0
