@@ -110,6 +110,20 @@ def test_a_log_with_a_byte_order_mark_and_spaces_in_its_header_reads(tmp_path):
     assert log.at(0, 0.5)["steering_wheel_deg"] == pytest.approx(-1.0)  # rows sorted by time
 
 
+@pytest.mark.parametrize("separator", [";", "\t"])
+def test_a_spreadsheets_semicolons_or_tabs_separate_the_columns(tmp_path, separator):
+    path = write(
+        tmp_path / "log.csv", separator.join(["time_s", "steering_wheel_deg"]) + "\n0" + separator + "4\n"
+    )
+    assert read_drive_log(path).at(0, 0.0)["steering_wheel_deg"] == 4.0
+    # with semicolons a spreadsheet writes a decimal comma; with commas "1,5" is two cells
+    path = write(tmp_path / "comma.csv", "time_s;steering_wheel_deg\n0;1,5\n0,5;-2,25\n")
+    assert read_drive_log(path).at(0, 0.5)["steering_wheel_deg"] == -2.25
+    path = write(tmp_path / "tabs.csv", "time_s\tsteering_wheel_deg\n0\t1,5\n")
+    with pytest.raises(DriveLogError, match="line 2: steering_wheel_deg '1,5' is not a number"):
+        read_drive_log(path)
+
+
 def test_the_cli_refuses_a_log_count_that_does_not_match_the_inputs_and_a_missing_log(tmp_path, capsys):
     clean_folder(tmp_path / "a", frames=1)
     clean_folder(tmp_path / "b", frames=1)

@@ -130,7 +130,10 @@ def read_drive_log(path: str | Path) -> DriveLog:
         raise DriveLogError(f"{path}: drive log not found") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise DriveLogError(f"{path}: unreadable drive log ({exc})") from exc
-    reader = csv.DictReader(io.StringIO(text))
+    delimiter = _delimiter(text)
+    reader = csv.DictReader(io.StringIO(text), delimiter=delimiter)
+    # a spreadsheet that separates with semicolons writes its decimal point as a comma
+    number = (lambda cell: cell.replace(",", ".")) if delimiter == ";" else (lambda cell: cell)
     header = [h.strip() for h in reader.fieldnames or []]
     reader.fieldnames = header
     keys = [k for k in KEY_COLUMNS if k in header]
@@ -149,7 +152,7 @@ def read_drive_log(path: str | Path) -> DriveLog:
         where = f"{path}: line {line_no}"
         cell = (row.get(key) or "").strip()
         try:
-            k = float(int(cell)) if key == "frame" else float(cell)
+            k = float(int(cell)) if key == "frame" else float(number(cell))
         except ValueError:
             raise DriveLogError(f"{where}: {key} {cell!r} is not {_KIND[key]}") from None
         if not math.isfinite(k) or k < 0:
@@ -158,7 +161,7 @@ def read_drive_log(path: str | Path) -> DriveLog:
         for column in columns:
             text_value = (row.get(column) or "").strip()
             try:
-                value = float(text_value) if text_value else math.nan
+                value = float(number(text_value)) if text_value else math.nan
             except ValueError:
                 raise DriveLogError(f"{where}: {column} {text_value!r} is not a number") from None
             if text_value and not math.isfinite(value):
@@ -201,6 +204,18 @@ def read_drive_log(path: str | Path) -> DriveLog:
         ),
         sha256=hashlib.sha256(data).hexdigest(),
     )
+
+
+#: what separates a log's columns: a comma, or a spreadsheet's semicolon (its numbers then written
+#: with a decimal comma, read as a point) or tab
+DELIMITERS = ",;\t"
+
+
+def _delimiter(text: str) -> str:
+    """The header line's separator: the one of :data:`DELIMITERS` it holds most of (a comma where
+    it holds none: a one-column header is refused by its missing columns)."""
+    header = text.split("\n", 1)[0]
+    return max(DELIMITERS, key=header.count) if any(d in header for d in DELIMITERS) else ","
 
 
 _KIND = {"frame": "a whole number", "time_s": "a number of seconds"}
