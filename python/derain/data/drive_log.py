@@ -108,7 +108,7 @@ class DriveLog:
         return (
             f"{self.path}: frame {input_frame} of the input, at {time_s:.3f} s (frame / fps), is outside "
             f"the log's {REQUIRED_VALUE} readings ({keys[0]:.3f}-{keys[-1]:.3f} s); trim the input with "
-            "--max-frames or check --fps"
+            "--max-frames, check --fps, and give time_s as seconds from the input's first frame"
         )
 
     def _segment(self, where: float) -> str:
