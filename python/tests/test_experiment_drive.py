@@ -108,4 +108,8 @@ def test_bad_drives_are_refused_naming_the_problem(tiny_recording, models, tmp_p
     assert "no lane-following frames to evaluate (left out: {'sharp_turn':" in capsys.readouterr().err
     assert main([*argv, "--drive-log", str(tmp_path / "missing.csv")]) == 1
     assert "missing.csv: drive log not found" in capsys.readouterr().err
+    argv[3] = str(tmp_path / "nowhere")
+    assert main([*argv, "--drive-log", str(short), "--fps", "10"]) == 1
+    err = capsys.readouterr()
+    assert f"{tmp_path / 'nowhere'}: no such folder or video" in err.err and "drive:" not in err.out
     assert not (tmp_path / "out").exists()

@@ -160,6 +160,11 @@ def test_bad_inputs_are_clear_errors(tmp_path, capsys):
     assert "1.jpg" in capsys.readouterr().err
     with pytest.raises(RainifyError, match="no such folder or video"):
         rainify([tmp_path / "missing.mp4"], tmp_path / "out", log=lambda *_: None)
+    # a missing second input is refused before the first is written
+    clean_folder(tmp_path / "good", frames=1)
+    with pytest.raises(RainifyError, match="missing.mp4: no such folder or video"):
+        rainify([tmp_path / "good", tmp_path / "missing.mp4"], tmp_path / "out", log=lambda *_: None)
+    assert not (tmp_path / "out" / "good").exists()
     for fps in (float("nan"), float("inf"), 0.0):
         with pytest.raises(RainifyError, match="--fps must be a positive number"):
             rainify([tmp_path / "bad"], tmp_path / "out", fps=fps, log=lambda *_: None)

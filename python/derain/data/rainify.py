@@ -158,6 +158,8 @@ def frame_rate(source: Path, fps: float | None, drive_log: DriveLog | None = Non
     """The input's frames per second, for its frames' times: ``fps`` where given, else a video's own
     rate; an image folder has none, so it takes :data:`DEFAULT_FPS`, except where a log keyed by time
     would be joined at those guessed times (refused: give --fps)."""
+    if not source.exists():  # here, before any input's frames are written or a model loads
+        raise RainifyError(f"{source}: no such folder or video")
     if fps is not None:
         if not (math.isfinite(fps) and fps > 0):
             raise RainifyError(f"--fps must be a positive number, got {fps}")
