@@ -39,6 +39,7 @@ CSV_COLUMNS = ("frame", "timestamp_s", "steering_raw_deg", "steering_derained_de
 
 RAW_COLOUR = (0, 140, 255)  # BGR orange: the raw frame's angle
 DERAINED_COLOUR = (80, 220, 80)  # BGR green: the derained frame's angle
+RECORDED_COLOUR = (255, 255, 255)  # white: the driver's angle, from a drive log
 CROP_COLOUR = (0, 230, 255)  # BGR yellow: the contract's square crop
 ROAD_COLOUR = (255, 200, 0)  # BGR cyan-blue: PilotNet's road crop
 
@@ -273,9 +274,12 @@ def crop_regions(width: int, height: int, frame_contract: dict, road_crop: dict)
     return {"square": (left, top, left + side, top + side), "road": road}
 
 
-def draw_gauge(bgr: Any, raw_deg: float, derained_deg: float, full_scale: float) -> None:
+def draw_gauge(
+    bgr: Any, raw_deg: float, derained_deg: float, full_scale: float, recorded_deg: float | None = None
+) -> None:
     """A half-dial in the bottom-right corner with a needle per angle (straight up = 0, the end
-    stops = +-``full_scale``), and both numbers in the bottom-left corner."""
+    stops = +-``full_scale``), and the numbers in the bottom-left corner; ``recorded_deg``, the
+    driver's angle from a drive log, adds a thin white needle and its number (NaN: no reading)."""
     import cv2
 
     height, width = bgr.shape[:2]
@@ -290,7 +294,10 @@ def draw_gauge(bgr: Any, raw_deg: float, derained_deg: float, full_scale: float)
         inner = (centre[0] + (radius - 5) * math.sin(a), centre[1] - (radius - 5) * math.cos(a))
         outer = (centre[0] + radius * math.sin(a), centre[1] - radius * math.cos(a))
         cv2.line(bgr, _pt(inner), _pt(outer), (220, 220, 220), 1, cv2.LINE_AA)
-    for value, colour, thickness in ((raw_deg, RAW_COLOUR, 2), (derained_deg, DERAINED_COLOUR, 3)):
+    needles = [(raw_deg, RAW_COLOUR, 2), (derained_deg, DERAINED_COLOUR, 3)]
+    if recorded_deg is not None:
+        needles.append((recorded_deg, RECORDED_COLOUR, 1))
+    for value, colour, thickness in needles:
         if not math.isfinite(value):
             continue
         a = math.radians(90 * max(-1.0, min(1.0, value / full_scale)))
@@ -298,10 +305,12 @@ def draw_gauge(bgr: Any, raw_deg: float, derained_deg: float, full_scale: float)
         cv2.line(bgr, centre, _pt(tip), colour, thickness, cv2.LINE_AA)
     scale = max(0.4, min(0.7, height / 600))
     line = round(28 * scale) + 4
-    for row, (label, value, colour) in enumerate(
-        (("derained", derained_deg, DERAINED_COLOUR), ("raw", raw_deg, RAW_COLOUR))
-    ):
-        _label(bgr, f"{label} {value:+.1f} deg", (8, height - 8 - row * line), colour, scale)
+    labels = [("derained", derained_deg, DERAINED_COLOUR), ("raw", raw_deg, RAW_COLOUR)]
+    if recorded_deg is not None:
+        labels.append(("driver", recorded_deg, RECORDED_COLOUR))
+    for row, (label, value, colour) in enumerate(labels):
+        text = f"{label} {value:+.1f} deg" if math.isfinite(value) else f"{label} -"
+        _label(bgr, text, (8, height - 8 - row * line), colour, scale)
 
 
 def _label(bgr: Any, text: str, origin: tuple[int, int], colour: tuple[int, int, int], scale: float) -> None:
@@ -347,7 +356,7 @@ class Composer:
     def size(self) -> tuple[int, int]:
         return (self.left_size[0] + self.derained_size[0], self.derained_size[1])
 
-    def compose(self, rgb: Any, result: dict) -> Any:
+    def compose(self, rgb: Any, result: dict, recorded_deg: float | None = None) -> Any:
         import cv2
         import numpy as np
 
@@ -358,7 +367,13 @@ class Composer:
             derained = cv2.resize(derained, self.derained_size, interpolation=method)
         derained = np.ascontiguousarray(derained)
         if self.overlay:
-            draw_gauge(derained, result["steering_raw_deg"], result["steering_derained_deg"], self.full_scale)
+            draw_gauge(
+                derained,
+                result["steering_raw_deg"],
+                result["steering_derained_deg"],
+                self.full_scale,
+                recorded_deg,
+            )
         if self.layout == "derained":
             return derained
         original = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
@@ -394,8 +409,14 @@ def derain_video(
     pipeline: Any = None,
     overwrite: bool = False,
     full_frame: bool = False,
+    drive_log: str | os.PathLike[str] | None = None,
 ) -> dict[str, Any]:
     """Derains ``input`` into ``output`` and writes the per-frame CSV (default: beside the output).
+
+    ``drive_log`` (``derain data rainify --drive-log``'s CSV, joined at each frame's index or
+    timestamp) adds the driver's angle to the gauge and a ``recorded_deg`` column, and the summary
+    gives both angles' mean absolute error against it (frames without a reading are counted, not
+    guessed).
 
     Everything that can be refused is checked before the first frame is processed: the input opens
     and has a frame, the output and the CSV can be written, the models load. Returns a summary
@@ -413,7 +434,13 @@ def derain_video(
     check_output(csv_path, os.fspath(input), what="CSV", overwrite=overwrite)
     if csv_path.resolve() == output.resolve():
         raise VideoError(f"the CSV and the video would both be written to {output}")
+    log = _read_log(drive_log)
     source = open_source(input, fps)
+    if log is not None and log.key == "time_s" and source._images is not None and fps is None:
+        source.close()
+        raise VideoError(
+            f"{input}: an image sequence has no frame rate, and {log.path} is keyed by time_s: give its --fps"
+        )
     try:
         if pipeline is None:
             pipeline = _native.Pipeline.load(model, steering_model)
@@ -456,9 +483,12 @@ def derain_video(
     started = time.perf_counter()
     try:
         writer = csv.writer(csv_file)
-        writer.writerow(CSV_COLUMNS)
+        writer.writerow(CSV_COLUMNS if log is None else (*CSV_COLUMNS, "recorded_deg"))
+        errors: dict[str, list[float]] = {"raw": [], "derained": []}
+        unlogged = 0
 
         def write_oldest() -> None:
+            nonlocal unlogged
             index, timestamp, rgb, future = pending.popleft()
             try:
                 result, latency = future.result()
@@ -467,17 +497,24 @@ def derain_video(
                 raise VideoError(
                     f"{source.describe(index)}: {exc} (the {sink.written} frames before it are in {output})"
                 ) from exc
-            sink.write(composer.compose(rgb, result))
-            writer.writerow(
-                [
-                    index,
-                    f"{timestamp:.6f}",
-                    repr(float(result["steering_raw_deg"])),
-                    repr(float(result["steering_derained_deg"])),
-                    f"{latency * 1000:.3f}",
-                    f"{result['timings']['derain'] * 1000:.3f}",
-                ]
-            )
+            recorded = None if log is None else _recorded_angle(log, index, timestamp)
+            sink.write(composer.compose(rgb, result, recorded))
+            row = [
+                index,
+                f"{timestamp:.6f}",
+                repr(float(result["steering_raw_deg"])),
+                repr(float(result["steering_derained_deg"])),
+                f"{latency * 1000:.3f}",
+                f"{result['timings']['derain'] * 1000:.3f}",
+            ]
+            if recorded is not None:
+                row.append(repr(recorded) if math.isfinite(recorded) else "")
+                if math.isfinite(recorded):
+                    errors["raw"].append(abs(float(result["steering_raw_deg"]) - recorded))
+                    errors["derained"].append(abs(float(result["steering_derained_deg"]) - recorded))
+                else:
+                    unlogged += 1
+            writer.writerow(row)
             bar.update()
 
         with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="derain-video") as pool:
@@ -537,7 +574,38 @@ def derain_video(
         "frames_per_second": sink.written / elapsed if elapsed > 0 else float("nan"),
         "workers": workers,
         "interrupted": interrupted,
+        **(
+            {}
+            if log is None
+            else {
+                "logged_frames": len(errors["raw"]),
+                "unlogged_frames": unlogged,
+                "mae_raw_deg": float(np.mean(errors["raw"])) if errors["raw"] else None,
+                "mae_derained_deg": float(np.mean(errors["derained"])) if errors["derained"] else None,
+            }
+        ),
     }
+
+
+def _read_log(path: str | os.PathLike[str] | None):
+    from derain.data.drive_log import DriveLogError, read_drive_log
+
+    if path is None:
+        return None
+    try:
+        return read_drive_log(path)
+    except DriveLogError as exc:
+        raise VideoError(str(exc)) from exc
+
+
+def _recorded_angle(log, index: int, timestamp: float) -> float:
+    """The driver's angle at the frame, NaN where the log has no reading for it."""
+    from derain.data.drive_log import DriveLogError
+
+    try:
+        return float(log.at(index, timestamp)["steering_wheel_deg"])
+    except DriveLogError:
+        return math.nan
 
 
 def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> None:
@@ -568,6 +636,13 @@ def register(subparsers: argparse._SubParsersAction, name: str, help: str) -> No
     )
     parser.add_argument("--no-overlay", action="store_true", help="no steering gauge on the frames")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--drive-log",
+        type=Path,
+        metavar="CSV",
+        help="the car's log (as `derain data rainify --drive-log` reads it): the driver's angle on the gauge, "
+        "a recorded_deg column, and both angles' error against it",
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output video and CSV")
     parser.set_defaults(func=_main)
 
@@ -596,6 +671,7 @@ def _main(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             overwrite=args.overwrite,
             full_frame=args.full_frame,
+            drive_log=args.drive_log,
         )
     except DerainError as exc:  # a model or a frame the engine refused; the message names it
         raise VideoError(str(exc)) from exc
@@ -603,6 +679,12 @@ def _main(args: argparse.Namespace) -> int:
         f"wrote {summary['frames']} frames to {summary['output']} and {summary['csv']} "
         f"({summary['frames_per_second']:.1f} frames/s, {summary['workers']} workers)"
     )
+    if summary.get("mae_raw_deg") is not None:
+        print(
+            f"against the drive log ({summary['logged_frames']} frames; {summary['unlogged_frames']} without a "
+            f"reading): PilotNet's error {summary['mae_raw_deg']:.3f} deg on the raw frames, "
+            f"{summary['mae_derained_deg']:.3f} deg derained"
+        )
     if summary["interrupted"]:
         print("interrupted: the output is complete up to the last frame written", file=sys.stderr)
         return 130

@@ -13,7 +13,7 @@ import derain
 from derain import contract
 from derain.cli import main
 from derain.data.layout import Recording
-from derain.video import FrameSource, crop_regions, derain_video
+from derain.video import FrameSource, VideoError, crop_regions, derain_video
 
 FPS = 12.0
 
@@ -371,3 +371,45 @@ def test_gif_frame_delays_keep_the_clips_rate_in_hundredths_of_a_second(tmp_path
             gif.seek(frame)
             read.append(gif.info["duration"])
     assert sum(read) == 300 and read == gif_durations(9, 30.0)
+
+
+def test_a_drive_log_puts_the_drivers_angle_on_the_gauge_in_the_csv_and_the_summary(
+    models, rainy_video, rainy_frames, tmp_path
+):
+    n = len(rainy_frames)
+    # keyed by time at the video's own rate; the last frame is past the log's end
+    log = tmp_path / "log.csv"
+    log.write_text("time_s,steering_wheel_deg\n0,10\n" + f"{(n - 2) / FPS},{-10}\n")
+    summary = run(models, rainy_video, tmp_path / "logged.mkv", layout="derained", drive_log=log)
+    plain = run(models, rainy_video, tmp_path / "plain.mkv", layout="derained")
+    rows = read_csv(tmp_path / "logged.csv")
+    recorded = [float(r["recorded_deg"]) if r["recorded_deg"] else None for r in rows]
+    # joined at the container's own times (Matroska's: 1 ms), interpolated along the log
+    expected = [10 - 20 * float(r["timestamp_s"]) / ((n - 2) / FPS) for r in rows[:-1]]
+    assert recorded[:-1] == pytest.approx(expected, abs=1e-6) and recorded[-1] is None
+    assert "recorded_deg" not in read_csv(tmp_path / "plain.csv")[0]
+    assert (summary["logged_frames"], summary["unlogged_frames"]) == (n - 1, 1)
+    for key, column in (("mae_raw_deg", "steering_raw_deg"), ("mae_derained_deg", "steering_derained_deg")):
+        errors = [abs(float(r[column]) - a) for r, a in zip(rows, recorded, strict=True) if a is not None]
+        assert summary[key] == pytest.approx(sum(errors) / len(errors), abs=1e-6)
+    logged, _ = read_video(tmp_path / "logged.mkv")
+    unlogged, _ = read_video(tmp_path / "plain.mkv")
+    assert not np.array_equal(logged[0], unlogged[0])  # the driver's needle and number are drawn
+    assert "mae_raw_deg" not in plain
+
+
+def test_a_drive_log_is_refused_before_any_frame_where_it_cannot_be_joined(models, rainy_frames, tmp_path):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, frame in enumerate(rainy_frames[:2]):
+        cv2.imwrite(str(folder / f"{i}.png"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    log = tmp_path / "log.csv"
+    log.write_text("time_s,steering_wheel_deg\n0,1\n1,2\n")
+    with pytest.raises(
+        VideoError, match="an image sequence has no frame rate, and .*log.csv is keyed by time_s"
+    ):
+        run(models, folder, tmp_path / "o.mp4", drive_log=log)
+    log.write_text("time_s,wheel\n0,1\n")
+    with pytest.raises(VideoError, match="no steering_wheel_deg column"):
+        run(models, folder, tmp_path / "o.mp4", drive_log=log)
+    assert not (tmp_path / "o.mp4").exists()
