@@ -67,7 +67,7 @@ def test_frames_the_log_does_not_cover_are_refused_and_the_town_not_written(tmp_
     out = tmp_path / "out"
     short = write(tmp_path / "short.csv", "time_s,steering_wheel_deg\n0,1\n0.05,2\n")
     with pytest.raises(
-        RainifyError, match=r"short\.csv: frame 2 of the input, at 0\.080 s .*0\.000-0\.050 s"
+        RainifyError, match=r"short\.csv: frame 2 of the input, at 0\.080 s, .*0\.000-0\.050 s"
     ):
         rainify([tmp_path / "drive"], out, fps=25, drive_logs=[short], **QUIET)
     assert not (out / "drive").exists() and not list(out.glob(".drive*"))

@@ -10,7 +10,7 @@ The CSV's header names a key and the values (any of ``frames.csv``'s columns, se
 :data:`VALUE_COLUMNS`; ``steering_wheel_deg`` is required):
 
     frame,steering_wheel_deg,...   the frame's 0-based position in the input (before ``--every``)
-    time_s,steering_wheel_deg,...  seconds since the input's first frame (frame i at i / its fps)
+    time_s,steering_wheel_deg,...  seconds since the input's first frame (a video's own timestamps)
 
 A log with both keys joins by frame, so a recording's own ``frames.csv`` (the generator's, CARLA's)
 is a drive log for its ``clear`` frames.
@@ -106,7 +106,7 @@ class DriveLog:
         if self.key == "frame":
             return f"{self.path}: no {REQUIRED_VALUE} for frame {input_frame} of the input"
         return (
-            f"{self.path}: frame {input_frame} of the input, at {time_s:.3f} s (frame / fps), is outside "
+            f"{self.path}: frame {input_frame} of the input, at {time_s:.3f} s, is outside "
             f"the log's {REQUIRED_VALUE} readings ({keys[0]:.3f}-{keys[-1]:.3f} s); trim the input with "
             "--max-frames, check --fps, and give time_s as seconds from the input's first frame"
         )

@@ -43,6 +43,8 @@ GENERATOR = "derain-rainify"
 GENERATOR_VERSION = 1
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 INTENSITIES = ("random", "light", "heavy")
+#: the frame rate of an image folder when --fps does not give one (and its log is keyed by frame)
+DEFAULT_FPS = 25.0
 
 
 class RainifyError(ValueError):
@@ -61,9 +63,17 @@ def image_files(folder: Path) -> list[Path]:
 
 
 def read_frames(
-    source: Path, width: int | None = None, every: int = 1, limit: int | None = None
-) -> Iterator[np.ndarray]:
-    """(H, W, 3) uint8 RGB frames of an image folder or a video, optionally resized to ``width``.
+    source: Path,
+    width: int | None = None,
+    every: int = 1,
+    limit: int | None = None,
+    fps: float = DEFAULT_FPS,
+    container_times: bool = False,
+) -> Iterator[tuple[int, float, np.ndarray]]:
+    """``(position in the input, time in seconds, frame)`` of every ``every``-th frame of an image
+    folder or a video, as (H, W, 3) uint8 RGB optionally resized to ``width``. A frame's time is its
+    position / ``fps``, or with ``container_times`` a video's own timestamp (a variable-rate clip's
+    frames are not evenly apart; a stream without timestamps keeps position / ``fps``).
 
     The first frame's size (after the resize) must be one the contract takes, and every later
     frame must have it; both are checked before a frame is resized, so that a huge ``--width``
@@ -103,7 +113,7 @@ def read_frames(
                 frame = layout.read_image(path)
             except layout.RecordingError as exc:
                 raise RainifyError(str(exc)) from exc
-            yield resized(frame, str(path))
+            yield i, i / fps, resized(frame, str(path))
             count += 1
             if limit is not None and count >= limit:
                 return
@@ -114,13 +124,19 @@ def read_frames(
     if not capture.isOpened():
         raise RainifyError(f"{source}: OpenCV cannot open it as a video")
     try:
-        i = 0
+        i, previous = 0, -math.inf
         while True:
             ok, bgr = capture.read()
             if not ok:
                 break
+            time_s = i / fps
+            if container_times:  # a raw stream (.h264, .mjpeg) reads 0 for every frame: position / fps
+                stamp = capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+                if math.isfinite(stamp) and stamp > previous:
+                    time_s = stamp
+            previous = time_s
             if i % every == 0:
-                yield resized(np.ascontiguousarray(bgr[..., ::-1]), f"{source}, frame {i}")
+                yield i, time_s, resized(np.ascontiguousarray(bgr[..., ::-1]), f"{source}, frame {i}")
                 count += 1
                 if limit is not None and count >= limit:
                     return
@@ -150,10 +166,6 @@ def town_name(source: Path) -> str:
     return name or "sequence"
 
 
-#: the frame rate of an image folder when --fps does not give one (and its log is keyed by frame)
-DEFAULT_FPS = 25.0
-
-
 def frame_rate(source: Path, fps: float | None, drive_log: DriveLog | None = None) -> float:
     """The input's frames per second, for its frames' times: ``fps`` where given, else a video's own
     rate; an image folder has none, so it takes :data:`DEFAULT_FPS`, except where a log keyed by time
@@ -180,13 +192,6 @@ def frame_rate(source: Path, fps: float | None, drive_log: DriveLog | None = Non
     if drive_log is not None and drive_log.key == "time_s":
         raise RainifyError(f"{where}, and {drive_log.path} is keyed by time_s: give the input's --fps")
     return DEFAULT_FPS
-
-
-def frame_time(frame: int, every: int, fps: float) -> tuple[int, float]:
-    """The ``frame``-th frame kept of an input read with ``every``: its position in the input and its
-    time (what a drive log is joined at)."""
-    input_frame = frame * every
-    return input_frame, input_frame / fps
 
 
 #: what a town's folder may be called (names made from inputs are reduced to it)
@@ -427,14 +432,15 @@ def rainify(
         records, camera = [], None
         try:
             with FrameWriters(workers) as writers:  # every frame written (or abandoned) when it closes
-                for frame, clean in enumerate(read_frames(source, width, every, max_frames)):
+                timed = read_frames(source, width, every, max_frames, sequence["fps"], fps is None)
+                for frame, (input_frame, time_s, clean) in enumerate(timed):
                     if camera is None:
                         camera = CameraModel(
                             clean.shape[1], clean.shape[0], hfov_deg, camera_height_m, pitch_deg, speed_mps
                         )
                         sequence["camera"] = asdict(camera)
                         _refuse_replacing(out, meta, town, sequence, overwrite)  # now with the frame size
-                    record, moving = _frame_record(frame, every, sequence["fps"], camera, drive_log)
+                    record, moving = _frame_record(frame, input_frame, time_s, camera, drive_log)
                     records.append(record)
                     writers.write(
                         RainyFrame(
@@ -547,11 +553,11 @@ class FrameWriters:
 
 
 def _frame_record(
-    frame: int, every: int, fps: float, camera: CameraModel, drive_log: DriveLog | None
+    frame: int, input_frame: int, time_s: float, camera: CameraModel, drive_log: DriveLog | None
 ) -> tuple[layout.FrameRecord, CameraModel]:
-    """Output frame ``frame``'s row of frames.csv (its time, and what the drive log says then), and
-    the camera as it moved then (the log's speed where it has one, else ``--speed``'s)."""
-    input_frame, time_s = frame_time(frame, every, fps)
+    """Output frame ``frame``'s row of frames.csv (the input's frame ``input_frame`` at ``time_s``,
+    and what the drive log says then), and the camera as it moved then (the log's speed where it has
+    one, else ``--speed``'s)."""
     if drive_log is None:
         nan = float("nan")
         return layout.FrameRecord(frame, time_s, nan, nan, nan, nan, nan, nan, "straight"), camera

@@ -50,13 +50,13 @@ class DriveFrame:
 
 
 def logged_frames(
-    source: Path, drive_log, fps: float, every: int, max_frames: int | None
+    source: Path, drive_log, fps: float, container_times: bool, every: int, max_frames: int | None
 ) -> Iterator[tuple[int, float, dict, np.ndarray]]:
-    """``(input frame, time, the log's values, RGB frame)`` of every frame read, in order."""
-    from derain.data.rainify import frame_time, read_frames
+    """``(input frame, time, the log's values, RGB frame)`` of every frame read, in order, timed as
+    rainify times them."""
+    from derain.data.rainify import read_frames
 
-    for n, rgb in enumerate(read_frames(source, None, every, max_frames)):
-        input_frame, time_s = frame_time(n, every, fps)
+    for input_frame, time_s, rgb in read_frames(source, None, every, max_frames, fps, container_times):
         yield input_frame, time_s, drive_log.at(input_frame, time_s), rgb
 
 
@@ -283,7 +283,7 @@ def run_drive(
         try:
             evaluated, skipped = evaluate_drive(
                 name,
-                logged_frames(Path(source), drive_log, rate, every, max_frames),
+                logged_frames(Path(source), drive_log, rate, fps is None, every, max_frames),
                 derainer,
                 steerer,
                 jobs,
