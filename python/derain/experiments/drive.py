@@ -191,7 +191,7 @@ def report_markdown(results: dict[str, Any]) -> str:
         "",
         *(
             f"- Drive `{d['drive']}`: `{d['source']}`, log `{d['log']}` (keyed by {d['keyed_by']}), "
-            f"--fps {d['fps']:g}, every {d['every']}: {d['frames']} frames evaluated"
+            f"frames timed by {d['frame_times']}, every {d['every']}: {d['frames']} frames evaluated"
             for d in results["drives"]
         ),
         f"- Left out (not lane following, as the steering test does): {left_out}.",
@@ -304,6 +304,9 @@ def run_drive(
                 "keyed_by": drive_log.key,
                 "log_sha256": drive_log.sha256,
                 "fps": rate,
+                "frame_times": "the video's own timestamps"
+                if fps is None and Path(source).is_file()
+                else f"position / {rate:g} frames/s",
                 "every": every,
                 "frames": len(evaluated),
             }
