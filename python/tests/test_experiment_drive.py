@@ -75,6 +75,15 @@ def test_the_summary_on_fixed_numbers():
     one = drive.drive_summary(flat[:1], draws=50)
     assert one["conditions"]["raw"]["r2_vs_recorded"] is None
     assert one["derained_minus_raw_abs_error"]["interval95"] is None
+    # several drives: each its own row, and on how many deraining lowered the error
+    worse = [drive.DriveFrame("c", i, i / 10, "straight", 0.0, 0.0, 1.0) for i in range(3)]
+    three = [
+        {"drive": name, "summary": drive.drive_summary(rows, draws=50)}
+        for name, rows in (("a", frames), ("b", flat), ("c", worse))
+    ]
+    table = "\n".join(drive._per_drive(three))
+    assert "| a | 3 | 2.000 | 0.833 | -1.167 [" in table and "| c | 3 | 0.000 | 1.000 | +1.000 [" in table
+    assert "lowered PilotNet's mean error on 2 of 3 drives" in table
     assert "(too few frames)" in drive.report_markdown(
         {
             "summary": one,

@@ -174,13 +174,39 @@ def figure_steering(frames: Sequence[DriveFrame], path: Path) -> None:
     save_figure(fig, path)
 
 
+def _interval_text(interval: Sequence[float] | None) -> str:
+    return f"[{interval[0]:+.3f}, {interval[1]:+.3f}]" if interval else "(too few frames)"
+
+
+def _per_drive(drives: Sequence[dict[str, Any]]) -> list[str]:
+    """Each drive's own numbers, and on how many deraining lowered the error: drives, not the
+    frames of one, are the independent repeats a claim needs."""
+    lines = [
+        "### Per drive",
+        "",
+        "| Drive | Frames | MAE raw (deg) | MAE derained (deg) | Derained − raw [95%] |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    lower = 0
+    for d in drives:
+        s = d["summary"]
+        gain = s["derained_minus_raw_abs_error"]
+        lower += gain["mean_deg"] < 0
+        lines.append(
+            f"| {d['drive']} | {s['frames']} | {s['conditions']['raw']['mae_deg']:.3f} | "
+            f"{s['conditions']['derained']['mae_deg']:.3f} | {gain['mean_deg']:+.3f} "
+            f"{_interval_text(gain['interval95'])} |"
+        )
+    return [*lines, "", f"Deraining lowered PilotNet's mean error on {lower} of {len(drives)} drives."]
+
+
 def report_markdown(results: dict[str, Any]) -> str:
     from derain.experiments.steering import model_line
 
     s = results["summary"]
     gain = s["derained_minus_raw_abs_error"]
     interval = gain["interval95"]
-    shown = f"[{interval[0]:+.3f}, {interval[1]:+.3f}]" if interval else "(too few frames)"
+    shown = _interval_text(interval)
     left_out = ", ".join(f"{n} {k}" for k, n in results["left_out"].items()) or "none"
     lines = [
         "# Steering on a drive: the rainy frames as they came, and derained",
@@ -220,6 +246,7 @@ def report_markdown(results: dict[str, Any]) -> str:
         if interval and interval[0] > 0
         else "not separated from zero by this drive"
     )
+    lines += ["", *_per_drive(results["drives"])] if len(results["drives"]) > 1 else []
     lines += [
         "",
         f"Derained minus raw absolute error, frame by frame: mean {gain['mean_deg']:+.3f}° {shown} (95% "
@@ -309,6 +336,7 @@ def run_drive(
                 else f"position / {rate:g} frames/s",
                 "every": every,
                 "frames": len(evaluated),
+                "summary": drive_summary(evaluated),
             }
         )
     results = {
