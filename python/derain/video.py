@@ -685,6 +685,12 @@ def _main(args: argparse.Namespace) -> int:
             f"reading): PilotNet's error {summary['mae_raw_deg']:.3f} deg on the raw frames, "
             f"{summary['mae_derained_deg']:.3f} deg derained"
         )
+    elif "logged_frames" in summary:
+        print(
+            f"{args.drive_log}: no frame of the {summary['frames']} written has a steering reading in it "
+            "(check --fps, and that time_s counts from the first frame)",
+            file=sys.stderr,
+        )
     if summary["interrupted"]:
         print("interrupted: the output is complete up to the last frame written", file=sys.stderr)
         return 130

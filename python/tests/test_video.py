@@ -413,3 +413,15 @@ def test_a_drive_log_is_refused_before_any_frame_where_it_cannot_be_joined(model
     with pytest.raises(VideoError, match="no steering_wheel_deg column"):
         run(models, folder, tmp_path / "o.mp4", drive_log=log)
     assert not (tmp_path / "o.mp4").exists()
+
+
+def test_a_drive_log_that_covers_no_frame_is_said_so(models, rainy_video, tmp_path, capsys):
+    log = tmp_path / "later.csv"
+    log.write_text("time_s,steering_wheel_deg\n100,1\n200,2\n")  # a clock time, not from the first frame
+    model, steering = models
+    argv = ["video", str(rainy_video), "--out", str(tmp_path / "o.mkv"), "--model", str(model)]
+    argv += ["--steering-model", str(steering), "--drive-log", str(log), "--no-progress", "--max-frames", "2"]
+    assert main(argv) == 0
+    assert "later.csv: no frame of the 2 written has a steering reading in it" in capsys.readouterr().err
+    rows = read_csv(tmp_path / "o.csv")
+    assert [r["recorded_deg"] for r in rows] == ["", ""]
