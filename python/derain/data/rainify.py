@@ -504,6 +504,15 @@ def _write(frame: RainyFrame) -> None:  # a worker process's task
     frame.write()
 
 
+def _leave_interrupts_to_the_parent() -> None:
+    """Ctrl-C reaches every process of the terminal's group: the parent stops the run (the frames
+    being written finish, the town's folder goes), so a worker printing its own traceback only adds
+    noise."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 class FrameWriters:
     """Writes :class:`RainyFrame` s in ``workers`` spawned processes (in this one for 1), holding at
     most two a worker in flight so a long video is never all in memory. Leaving the ``with`` waits for
@@ -521,7 +530,9 @@ class FrameWriters:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
 
-            self.pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"))
+            self.pool = ProcessPoolExecutor(
+                self.workers, mp_context=mp.get_context("spawn"), initializer=_leave_interrupts_to_the_parent
+            )
         return self
 
     def write(self, frame: RainyFrame) -> None:
