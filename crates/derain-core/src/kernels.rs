@@ -1,8 +1,8 @@
 //! Which of tract's matrix kernels the engine runs on this CPU.
 //!
-//! tract-linalg 0.23 picks its AVX-512 f32 kernels wherever the CPU has AVX-512. On every CPU with
-//! AVX-512 this project has run on, Intel and AMD alike, its 256-bit FMA kernels run our networks
-//! faster: one thread, `TRACT_CPU_ISA=-avx512f` against tract's default, interleaved with
+//! tract-linalg 0.23 picks its AVX-512 f32 kernels wherever the CPU has AVX-512. On the CPUs with
+//! AVX-512 this project ran on before Zen 5, Intel and AMD alike, its 256-bit FMA kernels ran our
+//! networks faster: one thread, `TRACT_CPU_ISA=-avx512f` against tract's default, interleaved with
 //! onnxruntime (`scripts/bench_core.py`, minimum of each engine's runs):
 //!
 //! | 2-core machine | derain.onnx | pilotnet.onnx |
@@ -21,6 +21,13 @@
 //! deployer's word wins: with `TRACT_CPU_ISA` in the environment, or `DERAIN_TRACT_AVX512=1`,
 //! nothing is changed. Both kernel families are exact fp32, so outputs agree within the parity
 //! tests' 1e-4.
+//!
+//! AMD's Zen 5 (family 26) is the exception measured so far: its cores execute 512-bit
+//! multiply-adds at full width (Zen 4 splits each in two halves), and there tract's AVX-512
+//! kernels ran every remaining product of the shipped deraining model faster, 0.68-0.73 →
+//! 0.51-0.58 ms for the seven `OptMatMul` nodes together (node profile, four alternating runs,
+//! 2026-12-25; the direct ops do the rest of the network). So AMD family 26 and later keep tract's
+//! choice.
 
 use std::sync::OnceLock;
 
@@ -29,6 +36,8 @@ use std::sync::OnceLock;
 pub enum KernelPolicy {
     /// tract's own choice: a CPU without AVX-512, or the deployer chose.
     TractDefault,
+    /// tract's own choice on a CPU whose full-width AVX-512 ran its AVX-512 kernels faster (Zen 5).
+    TractAvx512FullWidth,
     /// AVX-512 taken out of tract's pool: its 256-bit FMA kernels run (`TRACT_CPU_ISA=-avx512f`).
     FmaOnAvx512,
 }
@@ -37,28 +46,69 @@ impl std::fmt::Display for KernelPolicy {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(match self {
             KernelPolicy::TractDefault => "tract's default kernels",
+            KernelPolicy::TractAvx512FullWidth => {
+                "tract's default kernels (AVX-512, kept on this full-width AVX-512 CPU)"
+            }
             KernelPolicy::FmaOnAvx512 => "tract's 256-bit FMA kernels (its AVX-512 ones off)",
         })
     }
 }
 
+/// What the policy reads of the CPU.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct HostCpu {
+    avx512f: bool,
+    /// AMD family 26 (Zen 5) or later: 512-bit multiply-adds at full width.
+    full_width_avx512: bool,
+}
+
 /// The decision, apart from the machine it is made on (so it can be tested anywhere).
-fn choose(host_avx512f: bool, deployer_isa: bool, keep_avx512: bool) -> KernelPolicy {
-    if host_avx512f && !deployer_isa && !keep_avx512 {
-        KernelPolicy::FmaOnAvx512
-    } else {
+fn choose(host: HostCpu, deployer_isa: bool, keep_avx512: bool) -> KernelPolicy {
+    if !host.avx512f || deployer_isa || keep_avx512 {
         KernelPolicy::TractDefault
+    } else if host.full_width_avx512 {
+        KernelPolicy::TractAvx512FullWidth
+    } else {
+        KernelPolicy::FmaOnAvx512
     }
 }
 
+/// AMD's family as CPUID leaf 1 gives it (base family plus extended family), where the vendor is
+/// AMD; `None` on other vendors.
 #[cfg(target_arch = "x86_64")]
-fn host_avx512f() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f")
+fn amd_family() -> Option<u32> {
+    use std::arch::x86_64::__cpuid;
+    // SAFETY: CPUID leaves 0 and 1 exist on every x86_64 CPU. (`__cpuid` is a safe function on
+    // newer compilers, an unsafe one on the MSRV: hence the allow.)
+    #[allow(unused_unsafe)]
+    let (vendor, signature) = unsafe { (__cpuid(0), __cpuid(1).eax) };
+    let amd = [vendor.ebx, vendor.edx, vendor.ecx]
+        .iter()
+        .flat_map(|r| r.to_le_bytes())
+        .eq(*b"AuthenticAMD");
+    let base = (signature >> 8) & 0xf;
+    let extended = if base == 0xf {
+        (signature >> 20) & 0xff
+    } else {
+        0
+    };
+    amd.then_some(base + extended)
+}
+
+#[cfg(target_arch = "x86_64")]
+fn host_cpu() -> HostCpu {
+    HostCpu {
+        avx512f: std::arch::is_x86_feature_detected!("avx512f"),
+        full_width_avx512: amd_family().is_some_and(|family| family >= 26),
+    }
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-fn host_avx512f() -> bool {
-    false
+fn host_cpu() -> HostCpu {
+    HostCpu {
+        avx512f: false,
+        full_width_avx512: false,
+    }
 }
 
 /// Applies the policy once per process (before tract probes the CPU) and says which it is.
@@ -68,7 +118,7 @@ pub fn apply_kernel_policy() -> KernelPolicy {
     *APPLIED.get_or_init(|| {
         let keep = std::env::var("DERAIN_TRACT_AVX512").is_ok_and(|v| v == "1");
         let policy = choose(
-            host_avx512f(),
+            host_cpu(),
             std::env::var_os("TRACT_CPU_ISA").is_some(),
             keep,
         );
@@ -85,10 +135,55 @@ mod tests {
 
     #[test]
     fn a_cpu_with_avx512_and_no_deployer_choice_drops_avx512() {
-        assert_eq!(choose(true, false, false), KernelPolicy::FmaOnAvx512);
-        assert_eq!(choose(true, true, false), KernelPolicy::TractDefault);
-        assert_eq!(choose(true, false, true), KernelPolicy::TractDefault);
-        assert_eq!(choose(false, false, false), KernelPolicy::TractDefault);
+        let cpu = |avx512f, full_width_avx512| HostCpu {
+            avx512f,
+            full_width_avx512,
+        };
+        assert_eq!(
+            choose(cpu(true, false), false, false),
+            KernelPolicy::FmaOnAvx512
+        );
+        assert_eq!(
+            choose(cpu(true, false), true, false),
+            KernelPolicy::TractDefault
+        );
+        assert_eq!(
+            choose(cpu(true, false), false, true),
+            KernelPolicy::TractDefault
+        );
+        assert_eq!(
+            choose(cpu(false, false), false, false),
+            KernelPolicy::TractDefault
+        );
+        assert_eq!(
+            choose(cpu(true, true), false, false),
+            KernelPolicy::TractAvx512FullWidth
+        );
+        assert_eq!(
+            choose(cpu(true, true), true, false),
+            KernelPolicy::TractDefault
+        );
+    }
+
+    /// The family read from CPUID matches the one the kernel reports in /proc/cpuinfo.
+    #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+    #[test]
+    fn amd_family_agrees_with_proc_cpuinfo() {
+        let Ok(info) = std::fs::read_to_string("/proc/cpuinfo") else {
+            return;
+        };
+        let field = |name: &str| {
+            info.lines()
+                .find(|l| l.split(':').next().is_some_and(|k| k.trim() == name))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|v| v.trim().to_owned())
+        };
+        let family = field("cpu family").and_then(|f| f.parse::<u32>().ok());
+        match field("vendor_id").as_deref() {
+            Some("AuthenticAMD") => assert_eq!(amd_family(), family),
+            Some(_) => assert_eq!(amd_family(), None),
+            None => {}
+        }
     }
 
     #[test]
