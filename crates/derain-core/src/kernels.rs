@@ -135,34 +135,27 @@ mod tests {
 
     #[test]
     fn a_cpu_with_avx512_and_no_deployer_choice_drops_avx512() {
-        let cpu = |avx512f, full_width_avx512| HostCpu {
-            avx512f,
-            full_width_avx512,
-        };
-        assert_eq!(
-            choose(cpu(true, false), false, false),
-            KernelPolicy::FmaOnAvx512
-        );
-        assert_eq!(
-            choose(cpu(true, false), true, false),
-            KernelPolicy::TractDefault
-        );
-        assert_eq!(
-            choose(cpu(true, false), false, true),
-            KernelPolicy::TractDefault
-        );
-        assert_eq!(
-            choose(cpu(false, false), false, false),
-            KernelPolicy::TractDefault
-        );
-        assert_eq!(
-            choose(cpu(true, true), false, false),
-            KernelPolicy::TractAvx512FullWidth
-        );
-        assert_eq!(
-            choose(cpu(true, true), true, false),
-            KernelPolicy::TractDefault
-        );
+        use KernelPolicy::*;
+        // (avx512f, full width, TRACT_CPU_ISA set, DERAIN_TRACT_AVX512=1) → policy
+        let cases = [
+            ((true, false, false, false), FmaOnAvx512),
+            ((true, false, true, false), TractDefault),
+            ((true, false, false, true), TractDefault),
+            ((false, false, false, false), TractDefault),
+            ((true, true, false, false), TractAvx512FullWidth),
+            ((true, true, true, false), TractDefault),
+        ];
+        for ((avx512f, full_width_avx512, isa, keep), want) in cases {
+            let host = HostCpu {
+                avx512f,
+                full_width_avx512,
+            };
+            assert_eq!(
+                choose(host, isa, keep),
+                want,
+                "{host:?} isa {isa} keep {keep}"
+            );
+        }
     }
 
     /// The family read from CPUID matches the one the kernel reports in /proc/cpuinfo.
