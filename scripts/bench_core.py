@@ -314,6 +314,7 @@ def main() -> int:
 
     print(f"{args.rounds} interleaved rounds x {args.runs} calls per engine")
     print(f"tract's direct convolution loops: {_native.direct_vectors()}")
+    print(f"tract's matrix kernels (the products the direct ops leave): {_native.tract_kernels()}")
     print(f"JPEG rows: a 1280x720 camera JPEG ({jpeg_source}); their reference column is Pillow's decode")
     print(
         "| measurement | tract (bindings) min / median ms | onnxruntime (Pillow) min / median ms | tract / ref (min) |"

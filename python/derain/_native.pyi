@@ -46,6 +46,7 @@ __all__ = [
     "decode_image",
     "decode_and_prepare",
     "direct_vectors",
+    "tract_kernels",
     "FULL_FRAME_GUIDE_RADIUS",
     "FULL_FRAME_GUIDE_EPS",
     "Derainer",
@@ -115,6 +116,12 @@ def direct_vectors() -> str:
     """Which vectors the core's direct convolution loops use on this CPU by default: "AVX-512 (16
     lanes)", "AVX2 + FMA (8 lanes)" or "none (tract's lowering)" (``DERAIN_DIRECT_AVX512=0`` turns
     AVX-512 off)."""
+
+def tract_kernels() -> str:
+    """Which of tract's matrix kernels this process runs (the core's policy, applied once per
+    process as a model load would): "tract's default kernels", "tract's 256-bit FMA kernels (its
+    AVX-512 ones off)" or "tract's default kernels (AVX-512, kept on this full-width AVX-512 CPU)"
+    (``DERAIN_TRACT_AVX512=1`` or ``TRACT_CPU_ISA`` keep tract's own choice)."""
 
 def output_to_image(output: _Tensor) -> _Frame:
     """A deraining output, (3, 256, 256) or (1, 3, 256, 256) float32, as (256, 256, 3) uint8:

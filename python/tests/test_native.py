@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import ast
 import multiprocessing
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,6 +25,20 @@ def models(tmp_path_factory):
 
 def random_frame(shape, seed=0):
     return np.random.default_rng(seed).integers(0, 256, size=shape, dtype=np.uint8)
+
+
+def test_the_stub_lists_what_the_module_holds():
+    # _native.pyi's __all__ is what type checkers and `from derain import *` believe exists: a
+    # function added to the module without its stub (or a stub for one that is gone) fails here
+    stub = Path(derain.__file__).with_name("_native.pyi")
+    tree = ast.parse(stub.read_text(encoding="utf-8"))
+    listed = next(
+        ast.literal_eval(node.value)
+        for node in tree.body
+        if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "__all__" for t in node.targets)
+    )
+    held = {name for name in dir(derain._native) if not name.startswith("_")}
+    assert sorted(listed) == sorted(held)
 
 
 # --- the exception classes -------------------------------------------------------------------
@@ -221,6 +237,11 @@ def test_both_vector_widths_compute_the_same(models):
         "AVX-512 (16 lanes)",
         "AVX2 + FMA (8 lanes)",
         "none (tract's lowering)",
+    )
+    assert derain.tract_kernels() in (
+        "tract's default kernels",
+        "tract's 256-bit FMA kernels (its AVX-512 ones off)",
+        "tract's default kernels (AVX-512, kept on this full-width AVX-512 CPU)",
     )
     tensor = contract.frame_tensor(random_frame((256, 256, 3), seed=9))[None]
     yuv = contract.steering_input(random_frame((256, 256, 3), seed=10))[None]

@@ -57,6 +57,14 @@ pub(crate) fn direct_vectors() -> String {
     VectorWidth::host().to_string()
 }
 
+/// Which of tract's matrix kernels this process runs (the core's policy, applied once per process
+/// as a model load would): "tract's default kernels", "tract's 256-bit FMA kernels (its AVX-512
+/// ones off)" or "tract's default kernels (AVX-512, kept on this full-width AVX-512 CPU)".
+#[pyfunction]
+pub(crate) fn tract_kernels() -> String {
+    derain_core::apply_kernel_policy().to_string()
+}
+
 /// The load options for `vector_lanes`: the core's defaults, or the direct ops' loops laid out
 /// for 8 (AVX2) or 16 (AVX-512) lanes per vector, so a benchmark can time both widths in one
 /// process (`scripts/bench_core.py`).

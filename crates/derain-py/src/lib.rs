@@ -25,6 +25,7 @@ fn _native(module: &Bound<'_, PyModule>) -> PyResult<()> {
     module.add_function(wrap_pyfunction!(decode::decode_image, module)?)?;
     module.add_function(wrap_pyfunction!(decode::decode_and_prepare, module)?)?;
     module.add_function(wrap_pyfunction!(engines::direct_vectors, module)?)?;
+    module.add_function(wrap_pyfunction!(engines::tract_kernels, module)?)?;
     // the guided filter `Derainer.derain_full` carries the network's correction to the camera
     // frame with (the reports name it)
     module.add(
