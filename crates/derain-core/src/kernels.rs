@@ -24,8 +24,9 @@
 //!
 //! AMD's Zen 5 (family 26) is the exception measured so far: its cores execute 512-bit
 //! multiply-adds at full width (Zen 4 splits each in two halves), and there tract's AVX-512
-//! kernels ran every remaining product of the shipped deraining model faster, 0.68-0.73 →
-//! 0.51-0.58 ms for the seven `OptMatMul` nodes together (node profile, four alternating runs,
+//! kernels ran every remaining product of the shipped deraining model faster: the seven
+//! `OptMatMul` nodes together 20-25% less in each of four alternating pairs of runs (0.74 → 0.59,
+//! 0.73 → 0.58, 0.68 → 0.51, 0.45 → 0.36 ms, the host's speed moving between pairs; node profile,
 //! 2026-12-25; the direct ops do the rest of the network). So AMD family 26 and later keep tract's
 //! choice.
 
