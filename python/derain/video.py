@@ -70,6 +70,8 @@ class FrameSource:
         """(index, timestamp in seconds, RGB uint8 frame)."""
         import cv2
 
+        from derain.data.rainify import video_frame_time
+
         yield 0, 0.0, self.first
         index, previous = 1, 0.0
         if self._images is not None:
@@ -81,16 +83,16 @@ class FrameSource:
             ok, bgr = self._capture.read()
             if not ok:
                 return
-            timestamp = index / self.fps
-            if self.container_times:
-                # a stream without timestamps (raw .h264, .mjpeg) reads 0 for every frame: its
-                # frames keep index / fps
-                container = self._capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
-                if math.isfinite(container) and container > previous:
-                    timestamp = container
-            previous = timestamp
+            timestamp = previous = video_frame_time(
+                self._capture, index, self.fps, previous, self.container_times
+            )
             yield index, timestamp, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
             index += 1
+
+    @property
+    def is_image_sequence(self) -> bool:
+        """An image folder or glob: its frames have no timestamps of their own."""
+        return self._images is not None
 
     def describe(self, index: int) -> str:
         """Frame ``index`` as a person finds it: the image file, or the video and frame number."""
@@ -436,7 +438,7 @@ def derain_video(
         raise VideoError(f"the CSV and the video would both be written to {output}")
     log = _read_log(drive_log)
     source = open_source(input, fps)
-    if log is not None and log.key == "time_s" and source._images is not None and fps is None:
+    if log is not None and log.key == "time_s" and source.is_image_sequence and fps is None:
         source.close()
         raise VideoError(
             f"{input}: an image sequence has no frame rate, and {log.path} is keyed by time_s: give its --fps"

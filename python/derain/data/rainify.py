@@ -129,12 +129,7 @@ def read_frames(
             ok, bgr = capture.read()
             if not ok:
                 break
-            time_s = i / fps
-            if container_times:  # a raw stream (.h264, .mjpeg) reads 0 for every frame: position / fps
-                stamp = capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
-                if math.isfinite(stamp) and stamp > previous:
-                    time_s = stamp
-            previous = time_s
+            time_s = previous = video_frame_time(capture, i, fps, previous, container_times)
             if i % every == 0:
                 yield i, time_s, resized(np.ascontiguousarray(bgr[..., ::-1]), f"{source}, frame {i}")
                 count += 1
@@ -145,6 +140,20 @@ def read_frames(
         capture.release()
     if count == 0:
         raise RainifyError(f"{source}: the video has no frames OpenCV can decode")
+
+
+def video_frame_time(capture, index: int, fps: float, previous: float, container_times: bool) -> float:
+    """The time in seconds of the frame an OpenCV ``capture`` has just read, its ``index``-th:
+    ``index / fps``, or with ``container_times`` the video's own timestamp where it is later than
+    ``previous`` (the frame before's time). A raw stream without timestamps (.h264, .mjpeg) reads 0
+    for every frame, so its frames keep ``index / fps``."""
+    import cv2
+
+    if container_times:
+        stamp = capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+        if math.isfinite(stamp) and stamp > previous:
+            return stamp
+    return index / fps
 
 
 def contract_refusal(width: int, height: int) -> str | None:
@@ -500,10 +509,6 @@ class RainyFrame:
             layout.atomic_write_bytes(self.folder / weather_folder / name, layout.encode_png(rainy))
 
 
-def _write(frame: RainyFrame) -> None:  # a worker process's task
-    frame.write()
-
-
 def _leave_interrupts_to_the_parent() -> None:
     """Ctrl-C reaches every process of the terminal's group: the parent stops the run (the frames
     being written finish, the town's folder goes), so a worker printing its own traceback only adds
@@ -541,7 +546,7 @@ class FrameWriters:
             return
         while len(self.pending) >= 2 * self.workers:
             self._finish_oldest()
-        self.pending.append(self.pool.submit(_write, frame))
+        self.pending.append(self.pool.submit(frame.write))
 
     def _finish_oldest(self) -> None:
         from concurrent.futures.process import BrokenProcessPool
