@@ -59,7 +59,8 @@ impl std::fmt::Display for KernelPolicy {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct HostCpu {
     avx512f: bool,
-    /// AMD family 26 (Zen 5) or later: 512-bit multiply-adds at full width.
+    /// AMD family 26 (Zen 5) or later: 512-bit multiply-adds at full width, as on the EPYC measured
+    /// (Zen 5's mobile parts are said to split them in halves as Zen 4 does; none has run here).
     full_width_avx512: bool,
 }
 
